@@ -1,0 +1,2 @@
+tsvdb_add_program(tsinfo tsinfo/main.cc)
+tsvdb_add_program(tssample tssample/main.cc)

@@ -1,0 +1,36 @@
+# SPDX-License-Identifier: Apache-2.0
+configure_file(tsvdb/Version.h.in ${CMAKE_CURRENT_BINARY_DIR}/include/tsvdb/Version.h @ONLY)
+
+add_library(tsvdb
+  tsvdb/Version.cc
+  tsvdb/math/BSpline.cc
+  tsvdb/lattice/TLattice.cc
+  tsvdb/model/ActiveBlocks.cc
+  tsvdb/model/Attribute.cc
+  tsvdb/model/BezierField.cc
+  tsvdb/model/TSplineVolume.cc
+  tsvdb/io/TsFile.cc
+)
+add_library(tsvdb::tsvdb ALIAS tsvdb)
+target_include_directories(tsvdb PUBLIC
+  $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>
+  $<BUILD_INTERFACE:${CMAKE_CURRENT_BINARY_DIR}/include>
+  $<INSTALL_INTERFACE:include>)
+target_link_libraries(tsvdb PUBLIC OpenVDB::openvdb TBB::tbb Eigen3::Eigen PRIVATE ZLIB::ZLIB)
+target_compile_features(tsvdb PUBLIC cxx_std_17)
+set_target_properties(tsvdb PROPERTIES POSITION_INDEPENDENT_CODE ON EXPORT_NAME tsvdb)
+target_compile_options(tsvdb PRIVATE -Wall -Wextra)
+
+include(GNUInstallDirs)
+include(CMakePackageConfigHelpers)
+install(TARGETS tsvdb EXPORT tsvdbTargets
+        ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
+install(DIRECTORY tsvdb/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/tsvdb FILES_MATCHING PATTERN "*.h")
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/include/tsvdb/Version.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/tsvdb)
+install(EXPORT tsvdbTargets NAMESPACE tsvdb:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/tsvdb)
+configure_package_config_file(${PROJECT_SOURCE_DIR}/cmake/tsvdbConfig.cmake.in
+  ${CMAKE_CURRENT_BINARY_DIR}/tsvdbConfig.cmake INSTALL_DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/tsvdb)
+write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/tsvdbConfigVersion.cmake
+  VERSION ${PROJECT_VERSION} COMPATIBILITY SameMajorVersion)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/tsvdbConfig.cmake ${CMAKE_CURRENT_BINARY_DIR}/tsvdbConfigVersion.cmake
+  DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/tsvdb)

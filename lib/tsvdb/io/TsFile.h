@@ -1,0 +1,78 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file TsFile.h
+/// @brief The .ts model file: read, write, and the byte-level (de)serialisation under them.
+///
+/// Layout (all little-endian):
+///   magic      8 bytes  "\x89TSVDB\r\n"   (detects text-mode and truncation-at-start damage)
+///   version    u32      kFormatVersion; files with a newer version are refused
+///   sections   each: tag (4 ASCII bytes), payload length (u64), payload, CRC-32 (u32) of tag,
+///              length and payload. Order: HEAD, MASK, one ATTR per attribute, META, END.
+///              Unknown tags with a valid checksum are skipped (forward-compatible additions).
+/// HEAD: domain origin (3 x i32), root size (i32), root counts (3 x i32), index-to-world
+///       matrix (16 x f64), source active voxel count (u64), attribute count (u32).
+/// MASK: log2 block size (u8), block count (u64), then the active blocks in ascending (x,y,z)
+///       order as zig-zag varint deltas of their coordinates.
+/// ATTR: name, type (u8), precision (u8), background (channels x f64), octree split bits
+///       (bit count u64 + packed bytes, pre-order per root: the structure, not a box list),
+///       anchor count (u64), control values (anchors x channels, f32 or f64), fit statistics.
+/// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes.
+///
+/// Every size field is checked against the bytes that remain before anything is allocated,
+/// so a corrupt file raises FormatError and never allocates absurd memory.
+#pragma once
+
+#include <tsvdb/model/TSplineVolume.h>
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace tsvdb {
+namespace io {
+
+constexpr uint32_t kFormatVersion = 1;
+
+/// Serialise a model to bytes.
+std::vector<uint8_t> serializeModel(const model::TSplineVolume& model);
+
+/// Parse a model from bytes. @a source names the data in error messages (a file name).
+/// @throw FormatError naming @a source and the problem.
+model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source);
+
+/// Write a model to @a path via a temporary file in the same folder, renamed into place.
+/// @throw IoError if the file cannot be written.
+void writeModel(const model::TSplineVolume& model, const std::string& path);
+
+/// Read a model. @throw IoError (unreadable) or FormatError (malformed), naming @a path.
+model::TSplineVolume readModel(const std::string& path);
+
+/// Read a whole file into memory. @throw IoError naming the file.
+std::vector<uint8_t> readFileBytes(const std::string& path);
+
+/// Write bytes atomically: temporary file in the same folder, fsync, rename.
+/// @throw IoError naming the file.
+void writeFileAtomic(const std::string& path, const void* data, size_t size);
+
+/// Same, for a writer that streams into the temporary file path it is given.
+template <typename WriteFn> void writeAtomicVia(const std::string& path, WriteFn&& fn);
+
+namespace detail {
+std::string tempPathFor(const std::string& path);
+void commitTemp(const std::string& tmp, const std::string& path);
+void removeQuietly(const std::string& path);
+} // namespace detail
+
+template <typename WriteFn> void writeAtomicVia(const std::string& path, WriteFn&& fn)
+{
+    const std::string tmp = detail::tempPathFor(path);
+    try {
+        fn(tmp);
+        detail::commitTemp(tmp, path);
+    } catch (...) {
+        detail::removeQuietly(tmp);
+        throw;
+    }
+}
+
+} // namespace io
+} // namespace tsvdb

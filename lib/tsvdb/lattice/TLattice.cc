@@ -1,0 +1,604 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/lattice/TLattice.h>
+
+#include <tsvdb/Exception.h>
+
+#include <algorithm>
+#include <cmath>
+#include <sstream>
+
+namespace tsvdb {
+namespace lattice {
+
+namespace {
+
+constexpr int kKeyBits = 19; // per axis: domains up to 2^19 - 1 voxels per axis
+constexpr int64_t kMaxExtent = (int64_t(1) << kKeyBits) - 1;
+
+bool isPowerOfTwo(int64_t v) { return v > 0 && (v & (v - 1)) == 0; }
+
+int phantomCode(const std::array<int8_t, 3>& ph)
+{
+    return (ph[0] + 1) + 3 * (ph[1] + 1) + 9 * (ph[2] + 1);
+}
+
+std::string str(const Coord& c)
+{
+    std::ostringstream os;
+    os << "(" << c[0] << "," << c[1] << "," << c[2] << ")";
+    return os.str();
+}
+
+} // namespace
+
+void TLattice::checkDomain(const Coord& origin, int32_t rootSize, const Coord& rootCounts)
+{
+    if (!isPowerOfTwo(rootSize))
+        throw ValueError("lattice root cell size " + std::to_string(rootSize) +
+                         " is not a power of two");
+    for (int a = 0; a < 3; ++a) {
+        if (rootCounts[a] < 1)
+            throw ValueError("lattice root count " + str(rootCounts) + " must be >= 1 per axis");
+        const int64_t extent = int64_t(rootCounts[a]) * rootSize;
+        if (extent > kMaxExtent)
+            throw ValueError("lattice domain extent " + std::to_string(extent) +
+                             " exceeds the supported " + std::to_string(kMaxExtent) + " voxels");
+        if (int64_t(origin[a]) + extent > INT32_MAX || int64_t(origin[a]) < INT32_MIN / 2)
+            throw ValueError("lattice domain at " + str(origin) + " overflows 32-bit coordinates");
+    }
+    if (int64_t(rootCounts[0]) * rootCounts[1] * rootCounts[2] > (int64_t(1) << 27))
+        throw ValueError("lattice has more than 2^27 root cells " + str(rootCounts) +
+                         "; use larger root cells");
+}
+
+TLattice::TLattice(const Coord& origin, int32_t rootSize, const Coord& rootCounts)
+    : mOrigin(origin), mRootSize(rootSize), mRootCounts(rootCounts)
+{
+    checkDomain(origin, rootSize, rootCounts);
+    const int32_t n = rootCount();
+    mNodes.reserve(size_t(n));
+    for (int32_t k = 0; k < rootCounts[2]; ++k)
+        for (int32_t j = 0; j < rootCounts[1]; ++j)
+            for (int32_t i = 0; i < rootCounts[0]; ++i) {
+                Node nd;
+                nd.origin = origin + scaled(Coord(i, j, k), rootSize);
+                nd.size = rootSize;
+                mNodes.push_back(nd);
+            }
+}
+
+void TLattice::split(int32_t node)
+{
+    if (node < 0 || size_t(node) >= mNodes.size())
+        throw ValueError("split: node " + std::to_string(node) + " does not exist");
+    const Node nd = mNodes[size_t(node)];
+    if (!nd.isLeaf()) throw ValueError("split: node " + std::to_string(node) + " is not a leaf");
+    if (nd.size < 2)
+        throw ValueError("split: cell at " + str(nd.origin) + " is one voxel and cannot split");
+    const int32_t half = nd.size / 2;
+    const int32_t first = int32_t(mNodes.size());
+    for (int c = 0; c < 8; ++c) {
+        Node ch;
+        ch.origin = nd.origin + Coord((c & 1) ? half : 0, (c & 2) ? half : 0, (c & 4) ? half : 0);
+        ch.size = half;
+        ch.parent = node;
+        mNodes.push_back(ch);
+    }
+    mNodes[size_t(node)].firstChild = first;
+    mBuilt = false;
+}
+
+void TLattice::refineUniform(int32_t cellSize)
+{
+    if (!isPowerOfTwo(cellSize)) throw ValueError("refineUniform: size must be a power of two");
+    for (size_t n = 0; n < mNodes.size(); ++n) // grows while iterating: children revisited
+        if (mNodes[n].isLeaf() && mNodes[n].size > cellSize) split(int32_t(n));
+}
+
+int TLattice::maxDepth() const
+{
+    int32_t minSize = mRootSize;
+    for (const Node& n : mNodes)
+        if (n.isLeaf()) minSize = std::min(minSize, n.size);
+    int d = 0;
+    while ((mRootSize >> d) > minSize) ++d;
+    return d;
+}
+
+void TLattice::collectLeaves(int32_t node)
+{
+    Node& nd = mNodes[size_t(node)];
+    if (nd.isLeaf()) {
+        nd.leaf = int32_t(mLeaves.size());
+        mLeaves.push_back(node);
+        return;
+    }
+    nd.leaf = -1;
+    const int32_t first = nd.firstChild;
+    for (int c = 0; c < 8; ++c) collectLeaves(first + c);
+}
+
+void TLattice::build()
+{
+    if (mBuilt) return;
+    mLeaves.clear();
+    for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
+    buildAnchors();
+    buildElements();
+    mBuilt = true;
+}
+
+int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const
+{
+    Coord rc;
+    for (int a = 0; a < 3; ++a) {
+        const int64_t rel = int64_t(p[a]) - mOrigin[a];
+        const int64_t extent = int64_t(mRootCounts[a]) * mRootSize;
+        if (rel < 0 || rel > extent) return -1;
+        if ((rel == 0 && dir[a] < 0) || (rel == extent && dir[a] > 0)) return -1;
+        int64_t r = rel / mRootSize;
+        if (rel % mRootSize == 0 && dir[a] < 0) --r;
+        rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
+    }
+    int32_t n = rootIndex(rc);
+    while (!mNodes[size_t(n)].isLeaf()) {
+        const Node& nd = mNodes[size_t(n)];
+        const int32_t half = nd.size / 2;
+        int c = 0;
+        for (int a = 0; a < 3; ++a) {
+            const int32_t mid = nd.origin[a] + half;
+            if (p[a] > mid || (p[a] == mid && dir[a] > 0)) c |= (1 << a);
+        }
+        n = nd.firstChild + c;
+    }
+    return n;
+}
+
+int32_t TLattice::cellAt(const Vec3d& p) const
+{
+    Coord rc;
+    for (int a = 0; a < 3; ++a) {
+        const double rel = p[a] - mOrigin[a];
+        const double extent = double(mRootCounts[a]) * mRootSize;
+        if (!(rel >= 0.0 && rel <= extent)) return -1; // also rejects NaN
+        rc[a] = std::min<int32_t>(int32_t(rel / mRootSize), mRootCounts[a] - 1);
+    }
+    int32_t n = rootIndex(rc);
+    while (!mNodes[size_t(n)].isLeaf()) {
+        const Node& nd = mNodes[size_t(n)];
+        const double half = 0.5 * nd.size;
+        int c = 0;
+        for (int a = 0; a < 3; ++a)
+            if (p[a] >= nd.origin[a] + half) c |= (1 << a);
+        n = nd.firstChild + c;
+    }
+    return mNodes[size_t(n)].leaf;
+}
+
+void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const
+{
+    const Node& nd = mNodes[size_t(node)];
+    for (int a = 0; a < 3; ++a)
+        if (!(box.lo[a] < nd.origin[a] + nd.size && nd.origin[a] < box.hi[a])) return;
+    if (nd.isLeaf()) {
+        out.push_back(nd.leaf);
+        return;
+    }
+    for (int c = 0; c < 8; ++c) overlapRecurse(nd.firstChild + c, box, out);
+}
+
+std::vector<int32_t> TLattice::cellsOverlapping(const IntBox& box) const
+{
+    std::vector<int32_t> out;
+    Coord r0, r1;
+    for (int a = 0; a < 3; ++a) {
+        const int64_t lo = std::max<int64_t>(0, (int64_t(box.lo[a]) - mOrigin[a]) / mRootSize - 1);
+        const int64_t hi = std::min<int64_t>(mRootCounts[a] - 1,
+                                             (int64_t(box.hi[a]) - mOrigin[a]) / mRootSize);
+        if (hi < lo) return out;
+        r0[a] = int32_t(lo);
+        r1[a] = int32_t(hi);
+    }
+    for (int32_t k = r0[2]; k <= r1[2]; ++k)
+        for (int32_t j = r0[1]; j <= r1[1]; ++j)
+            for (int32_t i = r0[0]; i <= r1[0]; ++i) overlapRecurse(rootIndex(Coord(i, j, k)), box, out);
+    std::sort(out.begin(), out.end());
+    return out;
+}
+
+IntKnots TLattice::inferKnots(const Coord& pos, const std::array<int8_t, 3>& phantom, int axis) const
+{
+    const IntBox dom = domain();
+    const int b = (axis + 1) % 3, c = (axis + 2) % 3;
+    // Walk the line through pos along +-axis; return the first `count` knots (faces met).
+    auto walk = [&](int sgn, int count, int32_t* out) {
+        int32_t t = pos[axis];
+        const int32_t bound = sgn > 0 ? dom.hi[axis] : dom.lo[axis];
+        for (int k = 0; k < count; ++k) {
+            if (t == bound) { out[k] = bound; continue; } // clamped end: repeat the boundary
+            int32_t next = bound;
+            for (int q = 0; q < 4; ++q) {
+                std::array<int, 3> dir;
+                dir[axis] = sgn;
+                dir[b] = (q & 1) ? 1 : -1;
+                dir[c] = (q & 2) ? 1 : -1;
+                Coord p = pos;
+                p[axis] = t;
+                const int32_t n = leafNodeAt(p, dir);
+                if (n < 0) continue;
+                const Node& nd = mNodes[size_t(n)];
+                const int32_t face = sgn > 0 ? nd.origin[axis] + nd.size : nd.origin[axis];
+                next = sgn > 0 ? std::min(next, face) : std::max(next, face);
+            }
+            out[k] = t = next;
+        }
+    };
+    IntKnots k;
+    if (phantom[axis] < 0) {
+        int32_t up;
+        walk(+1, 1, &up);
+        k = {dom.lo[axis], dom.lo[axis], dom.lo[axis], dom.lo[axis], up};
+    } else if (phantom[axis] > 0) {
+        int32_t down;
+        walk(-1, 1, &down);
+        k = {down, dom.hi[axis], dom.hi[axis], dom.hi[axis], dom.hi[axis]};
+    } else {
+        int32_t up[2], down[2];
+        walk(+1, 2, up);
+        walk(-1, 2, down);
+        k = {down[1], down[0], pos[axis], up[0], up[1]};
+    }
+    return k;
+}
+
+void TLattice::buildAnchors()
+{
+    auto key = [this](const Coord& p) {
+        return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
+               (uint64_t(p[1] - mOrigin[1]) << kKeyBits) | uint64_t(p[2] - mOrigin[2]);
+    };
+    std::vector<uint64_t> vertexKeys;
+    vertexKeys.reserve(mLeaves.size() * 8);
+    for (int32_t n : mLeaves) {
+        const Node& nd = mNodes[size_t(n)];
+        for (int c = 0; c < 8; ++c)
+            vertexKeys.push_back(key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
+                                                       (c & 4) ? nd.size : 0)));
+    }
+    std::sort(vertexKeys.begin(), vertexKeys.end());
+    vertexKeys.erase(std::unique(vertexKeys.begin(), vertexKeys.end()), vertexKeys.end());
+
+    const IntBox dom = domain();
+    const uint64_t mask = (uint64_t(1) << kKeyBits) - 1;
+    mAnchors.clear();
+    mAnchorKeys.clear();
+    for (uint64_t vk : vertexKeys) {
+        const Coord pos(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)),
+                        mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
+                        mOrigin[2] + int32_t(vk & mask));
+        // Phantom options per axis: 0, plus -1/+1 where the vertex is on that boundary.
+        std::array<std::array<int8_t, 2>, 3> opts;
+        std::array<int, 3> nopt;
+        for (int a = 0; a < 3; ++a) {
+            opts[a][0] = 0;
+            nopt[a] = 1;
+            if (pos[a] == dom.lo[a]) opts[a][nopt[a]++] = -1;
+            else if (pos[a] == dom.hi[a]) opts[a][nopt[a]++] = 1;
+        }
+        // Codes ascend with (p0, p1, p2) in this order, so keys stay sorted.
+        std::vector<std::array<int8_t, 3>> phs;
+        for (int i = 0; i < nopt[0]; ++i)
+            for (int j = 0; j < nopt[1]; ++j)
+                for (int k = 0; k < nopt[2]; ++k) phs.push_back({opts[0][i], opts[1][j], opts[2][k]});
+        std::sort(phs.begin(), phs.end(), [](const auto& x, const auto& y) {
+            return phantomCode(x) < phantomCode(y);
+        });
+        for (const auto& ph : phs) {
+            Anchor an;
+            an.position = pos;
+            an.phantom = ph;
+            for (int a = 0; a < 3; ++a) an.knots[a] = inferKnots(pos, ph, a);
+            mAnchors.push_back(an);
+            mAnchorKeys.push_back((vk << 5) | uint64_t(phantomCode(ph)));
+        }
+    }
+}
+
+int64_t TLattice::findAnchor(const Coord& p, const std::array<int8_t, 3>& phantom) const
+{
+    const IntBox dom = domain();
+    for (int a = 0; a < 3; ++a)
+        if (p[a] < dom.lo[a] || p[a] > dom.hi[a]) return -1;
+    const uint64_t vk = (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
+                        (uint64_t(p[1] - mOrigin[1]) << kKeyBits) | uint64_t(p[2] - mOrigin[2]);
+    const uint64_t k = (vk << 5) | uint64_t(phantomCode(phantom));
+    auto it = std::lower_bound(mAnchorKeys.begin(), mAnchorKeys.end(), k);
+    if (it == mAnchorKeys.end() || *it != k) return -1;
+    return int64_t(it - mAnchorKeys.begin());
+}
+
+std::vector<int32_t> TLattice::cellsInSupport(size_t a) const
+{
+    const Anchor& an = mAnchors[a];
+    return cellsOverlapping({an.supportMin(), an.supportMax()});
+}
+
+Vec3d TLattice::greville(size_t a) const
+{
+    const Anchor& an = mAnchors[a];
+    Vec3d g;
+    for (int ax = 0; ax < 3; ++ax)
+        g[ax] = (double(an.knots[ax][1]) + an.knots[ax][2] + an.knots[ax][3]) / 3.0;
+    return g;
+}
+
+void TLattice::buildElements()
+{
+    const size_t ncell = mLeaves.size();
+    // Cell -> overlapping anchors (CSR), anchors ascending within each cell.
+    std::vector<uint64_t> cellOffsets(ncell + 1, 0);
+    std::vector<std::vector<int32_t>> supportCells(mAnchors.size());
+    for (size_t a = 0; a < mAnchors.size(); ++a) {
+        supportCells[a] = cellsInSupport(a);
+        for (int32_t c : supportCells[a]) ++cellOffsets[size_t(c) + 1];
+    }
+    for (size_t c = 0; c < ncell; ++c) cellOffsets[c + 1] += cellOffsets[c];
+    std::vector<uint32_t> cellAnchors(cellOffsets[ncell]);
+    {
+        std::vector<uint64_t> fill(cellOffsets.begin(), cellOffsets.end() - 1);
+        for (size_t a = 0; a < mAnchors.size(); ++a) {
+            for (int32_t c : supportCells[a]) cellAnchors[fill[size_t(c)]++] = uint32_t(a);
+            std::vector<int32_t>().swap(supportCells[a]);
+        }
+    }
+
+    mCellElements.assign(ncell, CellElements());
+    mBreaks.clear();
+    mElementBoxes.clear();
+    mElemAnchorOffsets.assign(1, 0);
+    mElemAnchors.clear();
+    for (size_t c = 0; c < ncell; ++c) {
+        const IntBox cb = mNodes[size_t(mLeaves[c])].box();
+        const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
+        const uint32_t* aend = cellAnchors.data() + cellOffsets[c + 1];
+        std::array<std::vector<int32_t>, 3> cuts;
+        for (int ax = 0; ax < 3; ++ax) {
+            cuts[ax].push_back(cb.lo[ax]);
+            for (const uint32_t* it = abeg; it != aend; ++it)
+                for (int32_t k : mAnchors[*it].knots[ax])
+                    if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
+            cuts[ax].push_back(cb.hi[ax]);
+            std::sort(cuts[ax].begin(), cuts[ax].end());
+            cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
+        }
+        CellElements& ce = mCellElements[c];
+        ce.firstElement = uint32_t(mElementBoxes.size());
+        ce.firstBreak = uint32_t(mBreaks.size());
+        for (int ax = 0; ax < 3; ++ax) {
+            if (cuts[ax].size() - 1 > 255)
+                throw ValueError("cell at " + str(cb.lo) + " has more than 255 elements per axis");
+            ce.count[ax] = uint8_t(cuts[ax].size() - 1);
+            for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) mBreaks.push_back(cuts[ax][i]);
+        }
+        for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
+            for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
+                for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
+                    IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
+                              Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                    for (const uint32_t* it = abeg; it != aend; ++it) {
+                        const Anchor& an = mAnchors[*it];
+                        bool in = true;
+                        for (int ax = 0; ax < 3 && in; ++ax)
+                            in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
+                        if (in) mElemAnchors.push_back(*it);
+                    }
+                    mElemAnchorOffsets.push_back(mElemAnchors.size());
+                    mElementBoxes.push_back(eb);
+                }
+    }
+}
+
+uint32_t TLattice::elementInCell(size_t cell, const Vec3d& p) const
+{
+    const CellElements& ce = mCellElements[cell];
+    const int32_t* br = mBreaks.data() + ce.firstBreak;
+    int idx[3];
+    for (int ax = 0; ax < 3; ++ax) {
+        int i = 0;
+        const int nb = ce.count[ax] - 1;
+        while (i < nb && p[ax] >= br[i]) ++i;
+        idx[ax] = i;
+        br += nb;
+    }
+    return ce.firstElement + uint32_t((idx[2] * ce.count[1] + idx[1]) * ce.count[0] + idx[0]);
+}
+
+int64_t TLattice::elementAt(const Vec3d& p) const
+{
+    const int32_t c = cellAt(p);
+    if (c < 0) return -1;
+    return elementInCell(size_t(c), p);
+}
+
+std::vector<uint32_t> TLattice::anchorsCovering(const Vec3d& p) const
+{
+    const int64_t e = elementAt(p);
+    if (e < 0) return {};
+    return std::vector<uint32_t>(elementAnchorsBegin(size_t(e)), elementAnchorsEnd(size_t(e)));
+}
+
+std::vector<uint32_t> TLattice::anchorsCoveringCell(size_t cell) const
+{
+    const CellElements& ce = mCellElements[cell];
+    const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+    std::vector<uint32_t> out;
+    for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e)
+        out.insert(out.end(), elementAnchorsBegin(e), elementAnchorsEnd(e));
+    std::sort(out.begin(), out.end());
+    out.erase(std::unique(out.begin(), out.end()), out.end());
+    return out;
+}
+
+std::vector<std::string> TLattice::validate() const
+{
+    std::vector<std::string> errs;
+    if (!mBuilt) {
+        errs.push_back("lattice is not built");
+        return errs;
+    }
+    const IntBox dom = domain();
+    // 1. Leaves are aligned octree cells inside the domain whose volumes add up to it.
+    double volume = 0.0;
+    for (size_t c = 0; c < mLeaves.size(); ++c) {
+        const Node& nd = mNodes[size_t(mLeaves[c])];
+        if (!isPowerOfTwo(nd.size)) errs.push_back("cell " + str(nd.origin) + " size not 2^k");
+        for (int a = 0; a < 3; ++a) {
+            if (nd.origin[a] < dom.lo[a] || nd.origin[a] + nd.size > dom.hi[a])
+                errs.push_back("cell " + str(nd.origin) + " outside the domain");
+            if ((nd.origin[a] - mOrigin[a]) % nd.size != 0)
+                errs.push_back("cell " + str(nd.origin) + " not aligned to its size");
+        }
+        volume += double(nd.size) * nd.size * nd.size;
+    }
+    const Coord ext = dom.extent();
+    if (volume != double(ext[0]) * ext[1] * ext[2]) errs.push_back("cells do not tile the domain");
+
+    // 2. Each interior face is covered exactly by the cells on its other side, so knot
+    // intervals on opposite sides of every cell sum to the same value.
+    for (size_t c = 0; c < mLeaves.size(); ++c) {
+        const IntBox cb = cellBox(c);
+        for (int a = 0; a < 3; ++a)
+            for (int side = 0; side < 2; ++side) {
+                const int32_t f = side ? cb.hi[a] : cb.lo[a];
+                if (f == dom.lo[a] || f == dom.hi[a]) continue;
+                IntBox q = cb;
+                q.lo[a] = side ? f : f - 1;
+                q.hi[a] = side ? f + 1 : f;
+                double area = 0.0;
+                for (int32_t n : cellsOverlapping(q)) {
+                    const IntBox nb = cellBox(size_t(n));
+                    if ((side ? nb.lo[a] : nb.hi[a]) != f) {
+                        errs.push_back("cell " + str(cb.lo) + " overlaps cell " + str(nb.lo));
+                        continue;
+                    }
+                    double ar = 1.0;
+                    for (int d = 0; d < 3; ++d)
+                        if (d != a)
+                            ar *= double(std::min(cb.hi[d], nb.hi[d]) - std::max(cb.lo[d], nb.lo[d]));
+                    area += ar;
+                }
+                double full = 1.0;
+                for (int d = 0; d < 3; ++d)
+                    if (d != a) full *= double(cb.hi[d] - cb.lo[d]);
+                if (area != full)
+                    errs.push_back("face " + std::to_string(a) + (side ? "+" : "-") + " of cell " +
+                                   str(cb.lo) + " is not covered by its neighbours");
+            }
+    }
+
+    // 3. Every cell corner is an anchor; every real anchor is a corner of some cell; knot
+    // vectors are ordered, centred on the anchor, inside the domain and as inferred.
+    for (size_t c = 0; c < mLeaves.size(); ++c) {
+        const IntBox cb = cellBox(c);
+        for (int k = 0; k < 8; ++k) {
+            const Coord v((k & 1) ? cb.hi[0] : cb.lo[0], (k & 2) ? cb.hi[1] : cb.lo[1],
+                          (k & 4) ? cb.hi[2] : cb.lo[2]);
+            if (findAnchor(v) < 0) errs.push_back("vertex " + str(v) + " has no anchor");
+        }
+    }
+    for (size_t i = 0; i < mAnchors.size(); ++i) {
+        const Anchor& an = mAnchors[i];
+        if (!an.isPhantom()) {
+            bool corner = false;
+            for (int q = 0; q < 8 && !corner; ++q) {
+                const std::array<int, 3> dir{{(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}};
+                const int32_t n = leafNodeAt(an.position, dir);
+                if (n < 0) continue;
+                const Node& nd = mNodes[size_t(n)];
+                bool ok = true;
+                for (int a = 0; a < 3; ++a)
+                    ok = ok && an.position[a] == (dir[a] > 0 ? nd.origin[a] : nd.origin[a] + nd.size);
+                corner = ok;
+            }
+            if (!corner) errs.push_back("anchor " + str(an.position) + " is not a cell corner");
+        }
+        for (int a = 0; a < 3; ++a) {
+            const IntKnots& k = an.knots[a];
+            bool ok = k[0] >= dom.lo[a] && k[4] <= dom.hi[a] && k[0] < k[4];
+            for (int j = 0; j < 4; ++j) ok = ok && k[j] <= k[j + 1];
+            if (an.phantom[a] == 0) ok = ok && k[2] == an.position[a];
+            // Interior knots are simple; only the domain boundary repeats.
+            for (int j = 0; j < 4; ++j)
+                if (k[j] == k[j + 1]) ok = ok && (k[j] == dom.lo[a] || k[j] == dom.hi[a]);
+            if (!ok || k != inferKnots(an.position, an.phantom, a))
+                errs.push_back("anchor " + str(an.position) + " has an invalid knot vector on axis " +
+                               std::to_string(a));
+        }
+    }
+
+    // 4. Elements tile their cells and each is covered by at least one basis function.
+    for (size_t c = 0; c < mLeaves.size(); ++c) {
+        const CellElements& ce = mCellElements[c];
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        double vol = 0.0;
+        for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
+            const Coord x = mElementBoxes[e].extent();
+            vol += double(x[0]) * x[1] * x[2];
+            if (elementAnchorCount(e) == 0)
+                errs.push_back("element at " + str(mElementBoxes[e].lo) + " has no basis function");
+        }
+        const Coord x = cellBox(c).extent();
+        if (vol != double(x[0]) * x[1] * x[2])
+            errs.push_back("elements of cell " + str(cellBox(c).lo) + " do not tile it");
+    }
+    return errs;
+}
+
+std::vector<bool> TLattice::structureBits() const
+{
+    std::vector<bool> bits;
+    std::vector<int32_t> stack;
+    for (int32_t r = 0; r < rootCount(); ++r) {
+        stack.push_back(r);
+        while (!stack.empty()) {
+            const int32_t n = stack.back();
+            stack.pop_back();
+            const Node& nd = mNodes[size_t(n)];
+            bits.push_back(!nd.isLeaf());
+            if (!nd.isLeaf())
+                for (int c = 7; c >= 0; --c) stack.push_back(nd.firstChild + c);
+        }
+    }
+    return bits;
+}
+
+void TLattice::setStructureBits(const std::vector<bool>& bits)
+{
+    mNodes.resize(size_t(rootCount()));
+    for (Node& n : mNodes) {
+        n.firstChild = -1;
+        n.leaf = -1;
+    }
+    mBuilt = false;
+    size_t pos = 0;
+    std::vector<int32_t> stack;
+    for (int32_t r = 0; r < rootCount(); ++r) {
+        stack.push_back(r);
+        while (!stack.empty()) {
+            const int32_t n = stack.back();
+            stack.pop_back();
+            if (pos >= bits.size()) throw ValueError("lattice structure bits end early");
+            if (bits[pos++]) {
+                if (mNodes[size_t(n)].size < 2)
+                    throw ValueError("lattice structure splits a one-voxel cell");
+                split(n);
+                const int32_t first = mNodes[size_t(n)].firstChild;
+                for (int c = 7; c >= 0; --c) stack.push_back(first + c);
+            }
+        }
+    }
+    if (pos != bits.size()) throw ValueError("lattice structure has trailing bits");
+}
+
+} // namespace lattice
+} // namespace tsvdb

@@ -1,0 +1,214 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file TLattice.h
+/// @brief Octree T-lattice over a box in voxel (index) units, its anchors, local knot
+/// vectors and Bezier elements (METHOD.md section 3).
+///
+/// The domain is a grid of nx x ny x nz root cells of edge R (a power of two), each the root
+/// of an octree. Leaf cells tile the domain; splitting a leaf at its centre makes eight
+/// children. Every leaf corner (T-junctions included) is an anchor carrying one control value
+/// per channel. Knots are integers (cells are at least one voxel wide) and are inferred per
+/// anchor by walking the axis-parallel lines through it (Sederberg et al. 2003).
+///
+/// Boundary treatment (documented choice, METHOD.md 3): clamped ends of multiplicity four.
+/// Where the walk from an anchor reaches the domain boundary the boundary knot is repeated;
+/// in addition every vertex on the boundary carries a zero-width layer of phantom anchors
+/// whose knot vector in the boundary axis is [lo, lo, lo, lo, u3] (or [u1, hi, hi, hi, hi]).
+/// On a lattice without T-junctions this gives exactly the clamped tensor-product cubic
+/// B-spline space (n + 3 functions per axis for n cells), so the model interpolates its
+/// boundary control values and the basis sums to one without normalisation; on lattices with
+/// T-junctions the model is normalised rationally (see model/TSplineVolume.h).
+///
+/// Bezier elements: inside a leaf cell, the knot planes of the covering basis functions can
+/// cut the cell further; the cell is split into a small tensor grid of elements, on each of
+/// which every covering basis function is one tricubic polynomial.
+#pragma once
+
+#include <openvdb/math/Coord.h>
+#include <openvdb/math/Vec3.h>
+
+#include <array>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace tsvdb {
+namespace lattice {
+
+using Coord = openvdb::math::Coord;
+using Vec3d = openvdb::math::Vec3d;
+
+/// Component-wise c * s (openvdb::Coord has no scalar product).
+inline Coord scaled(const Coord& c, int32_t s) { return Coord(c[0] * s, c[1] * s, c[2] * s); }
+
+/// Integer knot vector t0..t4 of one axis of one anchor.
+using IntKnots = std::array<int32_t, 5>;
+
+/// One anchor: a lattice vertex (or a phantom copy of a boundary vertex) and its knots.
+struct Anchor {
+    Coord position;
+    /// Per axis: 0 for a real anchor, -1 / +1 for the phantom layer beyond the low / high
+    /// boundary (only on axes where the position lies on that boundary).
+    std::array<int8_t, 3> phantom{{0, 0, 0}};
+    std::array<IntKnots, 3> knots;
+
+    bool isPhantom() const { return phantom[0] != 0 || phantom[1] != 0 || phantom[2] != 0; }
+    /// Support box [t0, t4] per axis.
+    Coord supportMin() const { return Coord(knots[0][0], knots[1][0], knots[2][0]); }
+    Coord supportMax() const { return Coord(knots[0][4], knots[1][4], knots[2][4]); }
+};
+
+/// An axis-aligned integer box [lo, hi] (hi exclusive for cells, knot-aligned).
+struct IntBox {
+    Coord lo, hi;
+    Coord extent() const { return hi - lo; }
+};
+
+/// One octree node; leaves are the lattice cells.
+struct Node {
+    Coord origin;
+    int32_t size = 0;
+    int32_t firstChild = -1; ///< index of the first of 8 children, or -1 for a leaf
+    int32_t parent = -1;
+    int32_t leaf = -1; ///< leaf (cell) number when a leaf and the lattice is built
+    bool isLeaf() const { return firstChild < 0; }
+    IntBox box() const { return {origin, origin + Coord(size)}; }
+};
+
+/// Bezier elements of one leaf cell: a tensor grid of n[0] x n[1] x n[2] boxes.
+struct CellElements {
+    uint32_t firstElement = 0;
+    std::array<uint8_t, 3> count{{1, 1, 1}};
+    uint32_t firstBreak = 0; ///< into breakpoints(): count[0]-1, count[1]-1, count[2]-1 values
+};
+
+class TLattice {
+public:
+    /// @param origin     lowest corner of the domain (voxel index units)
+    /// @param rootSize   edge of a root cell, a power of two >= 1
+    /// @param rootCounts number of root cells per axis, each >= 1
+    TLattice(const Coord& origin, int32_t rootSize, const Coord& rootCounts);
+    TLattice() : TLattice(Coord(0), 1, Coord(1)) {}
+
+    /// Check domain parameters without allocating. @throw ValueError naming the problem.
+    static void checkDomain(const Coord& origin, int32_t rootSize, const Coord& rootCounts);
+
+    /// @name Domain
+    /// @{
+    const Coord& origin() const { return mOrigin; }
+    int32_t rootSize() const { return mRootSize; }
+    const Coord& rootCounts() const { return mRootCounts; }
+    IntBox domain() const { return {mOrigin, mOrigin + scaled(mRootCounts, mRootSize)}; }
+    /// @}
+
+    /// @name Octree structure and refinement
+    /// @{
+    const std::vector<Node>& nodes() const { return mNodes; }
+    int32_t rootCount() const { return int32_t(mRootCounts[0]) * mRootCounts[1] * mRootCounts[2]; }
+    /// Split leaf node @a node at its centre. Invalidates anchors and elements until build().
+    /// @throw ValueError if the node is not a leaf or has size 1.
+    void split(int32_t node);
+    /// Split every leaf whose size exceeds @a cellSize (a power of two).
+    void refineUniform(int32_t cellSize);
+    /// Depth of the deepest leaf below its root (0 = unrefined).
+    int maxDepth() const;
+    /// @}
+
+    /// Compute leaves, anchors, knot vectors and Bezier elements. Cheap to call when current.
+    void build();
+    bool isBuilt() const { return mBuilt; }
+
+    /// @name Cells (leaves); valid after build()
+    /// @{
+    size_t cellCount() const { return mLeaves.size(); }
+    int32_t cellNode(size_t cell) const { return mLeaves[cell]; }
+    IntBox cellBox(size_t cell) const { return mNodes[mLeaves[cell]].box(); }
+    /// Cell containing point @a p (index space); cells are half-open except at the domain's
+    /// upper faces. Returns -1 outside the domain.
+    int32_t cellAt(const Vec3d& p) const;
+    /// Leaf node containing integer point @a p, ties on cell faces broken toward @a dir
+    /// (each component -1 or +1). -1 if that side is outside the domain.
+    int32_t leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const;
+    /// Cells whose interior overlaps the open box (lo, hi).
+    std::vector<int32_t> cellsOverlapping(const IntBox& box) const;
+    /// @}
+
+    /// @name Anchors; valid after build()
+    /// @{
+    const std::vector<Anchor>& anchors() const { return mAnchors; }
+    size_t anchorCount() const { return mAnchors.size(); }
+    /// Index of the anchor at @a position with phantom code @a phantom, or -1.
+    int64_t findAnchor(const Coord& position, const std::array<int8_t, 3>& phantom = {{0, 0, 0}}) const;
+    /// Cells covered (interior overlap) by the support of anchor @a a.
+    std::vector<int32_t> cellsInSupport(size_t a) const;
+    /// Anchors whose support covers point @a p (basis value may be zero on the boundary).
+    std::vector<uint32_t> anchorsCovering(const Vec3d& p) const;
+    /// Anchors whose support overlaps the interior of cell @a cell.
+    std::vector<uint32_t> anchorsCoveringCell(size_t cell) const;
+    /// Greville abscissa (average of the three inner knots per axis) of anchor @a a.
+    Vec3d greville(size_t a) const;
+    /// @}
+
+    /// @name Bezier elements; valid after build()
+    /// @{
+    size_t elementCount() const { return mElementBoxes.size(); }
+    const IntBox& elementBox(size_t e) const { return mElementBoxes[e]; }
+    const CellElements& cellElements(size_t cell) const { return mCellElements[cell]; }
+    const std::vector<int32_t>& breakpoints() const { return mBreaks; }
+    /// Element containing @a p (same tie rules as cellAt), or -1 outside the domain.
+    int64_t elementAt(const Vec3d& p) const;
+    /// Element containing @a p inside cell @a cell (p must lie in the cell's closed box).
+    uint32_t elementInCell(size_t cell, const Vec3d& p) const;
+    /// Anchors whose basis function is non-zero on element @a e (CSR range).
+    const uint32_t* elementAnchorsBegin(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e]; }
+    const uint32_t* elementAnchorsEnd(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e + 1]; }
+    size_t elementAnchorCount(size_t e) const { return mElemAnchorOffsets[e + 1] - mElemAnchorOffsets[e]; }
+    /// @}
+
+    /// Check the T-lattice rules (leaves tile the domain, faces are covered by neighbours,
+    /// anchors at every vertex with consistent knot vectors, elements covered). Returns one
+    /// message per violation; empty when valid.
+    std::vector<std::string> validate() const;
+
+    /// Recompute the knot vector of anchor @a a on axis @a axis by walking the lattice
+    /// (what build() stores; exposed for tests and diagnostics).
+    IntKnots inferKnots(const Coord& position, const std::array<int8_t, 3>& phantom, int axis) const;
+
+    /// Pre-order split bits of every root (1 = split), the compact form stored in .ts files.
+    std::vector<bool> structureBits() const;
+    /// Rebuild the octree from structureBits(); @throw ValueError if the bits are inconsistent.
+    void setStructureBits(const std::vector<bool>& bits);
+
+private:
+    int32_t rootIndex(const Coord& rc) const
+    {
+        return (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
+    }
+    void collectLeaves(int32_t node);
+    void buildAnchors();
+    void buildElements();
+    void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
+
+    Coord mOrigin;
+    int32_t mRootSize;
+    Coord mRootCounts;
+    std::vector<Node> mNodes;
+    bool mBuilt = false;
+
+    std::vector<int32_t> mLeaves;
+    std::vector<Anchor> mAnchors;
+    std::vector<uint64_t> mAnchorKeys; ///< sorted, parallel to mAnchors
+    std::vector<CellElements> mCellElements;
+    std::vector<int32_t> mBreaks;
+    std::vector<IntBox> mElementBoxes;
+    std::vector<uint64_t> mElemAnchorOffsets;
+    std::vector<uint32_t> mElemAnchors;
+};
+
+/// Knot vector as doubles.
+inline std::array<double, 5> toDouble(const IntKnots& k)
+{
+    return {double(k[0]), double(k[1]), double(k[2]), double(k[3]), double(k[4])};
+}
+
+} // namespace lattice
+} // namespace tsvdb

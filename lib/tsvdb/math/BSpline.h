@@ -1,0 +1,62 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file BSpline.h
+/// @brief Cubic B-spline basis functions on a local knot vector t0..t4 (METHOD.md section 4).
+///
+/// A T-spline blending function is the product of three such functions, one per axis. Two
+/// forms are provided: point evaluation by the Cox-de Boor recursion (values and first and
+/// second derivatives), and extraction of the cubic piece over one knot span as Bernstein
+/// coefficients, which is what fast (Bezier-element) evaluation is built from.
+#pragma once
+
+#include <array>
+
+namespace tsvdb {
+namespace math {
+
+/// Local knot vector of one cubic basis function: t[0] <= ... <= t[4].
+using KnotVector = std::array<double, 5>;
+
+/// Value and derivatives of a cubic basis function at one point.
+struct BasisValue {
+    double value = 0.0;
+    double d1 = 0.0; ///< first derivative
+    double d2 = 0.0; ///< second derivative
+};
+
+/// @brief Cox-de Boor evaluation of the cubic B-spline with knots @a t at @a u.
+/// @details Spans are half-open [t_i, t_{i+1}), except that u == t4 is taken as the left
+/// limit (the right end of a clamped domain is closed). 0/0 := 0. Outside [t0, t4] the
+/// result is zero.
+BasisValue evalCubicBasis(const KnotVector& t, double u);
+
+/// @brief Bernstein coefficients of the basis function restricted to [e0, e1].
+/// @details [e0, e1] must not be crossed by any knot (it lies inside one span, or outside the
+/// support, in which case all four coefficients are zero). The polynomial piece is obtained
+/// by running the Cox-de Boor recursion on polynomials in the local parameter
+/// s = (u - e0) / (e1 - e0), then converting from the power to the Bernstein basis.
+std::array<double, 4> cubicPieceBernstein(const KnotVector& t, double e0, double e1);
+
+/// Cubic Bernstein basis B_i(s), i = 0..3, and its first and second derivatives in s.
+inline void bernstein3(double s, double b[4], double db[4], double ddb[4])
+{
+    const double r = 1.0 - s;
+    b[0] = r * r * r;
+    b[1] = 3.0 * s * r * r;
+    b[2] = 3.0 * s * s * r;
+    b[3] = s * s * s;
+    if (db) {
+        db[0] = -3.0 * r * r;
+        db[1] = 3.0 * r * r - 6.0 * s * r;
+        db[2] = 6.0 * s * r - 3.0 * s * s;
+        db[3] = 3.0 * s * s;
+    }
+    if (ddb) {
+        ddb[0] = 6.0 * r;
+        ddb[1] = 18.0 * s - 12.0;
+        ddb[2] = 6.0 - 18.0 * s;
+        ddb[3] = 6.0 * s;
+    }
+}
+
+} // namespace math
+} // namespace tsvdb

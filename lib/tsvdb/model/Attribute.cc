@@ -1,0 +1,60 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/model/Attribute.h>
+
+#include <tsvdb/Exception.h>
+
+#include <cmath>
+
+namespace tsvdb {
+namespace model {
+
+const char* typeName(AttributeType t)
+{
+    switch (t) {
+    case AttributeType::Float: return "float";
+    case AttributeType::Vec3: return "vec3";
+    }
+    return "unknown";
+}
+
+Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
+                     std::vector<double> background, Precision precision)
+    : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
+{
+    if (mName.empty()) throw ValueError("attribute name is empty");
+    if (int(mBackground.size()) != channels())
+        throw ValueError("attribute '" + mName + "': background has " +
+                         std::to_string(mBackground.size()) + " channels, expected " +
+                         std::to_string(channels()));
+    lat.build();
+    std::vector<double> values(lat.anchorCount() * size_t(channels()));
+    for (size_t a = 0; a < lat.anchorCount(); ++a)
+        for (int c = 0; c < channels(); ++c) values[a * size_t(channels()) + size_t(c)] = mBackground[size_t(c)];
+    setLattice(std::move(lat), std::move(values));
+}
+
+void Attribute::setControlValues(std::vector<double> values, bool threaded)
+{
+    if (values.size() != mLattice->anchorCount() * size_t(channels()))
+        throw ValueError("attribute '" + mName + "': " + std::to_string(values.size()) +
+                         " control values for " + std::to_string(mLattice->anchorCount()) +
+                         " anchors x " + std::to_string(channels()) + " channels");
+    for (double& v : values) {
+        if (mPrecision == Precision::Float32 && std::isfinite(v)) v = double(float(v));
+        if (!std::isfinite(v))
+            throw ValueError("attribute '" + mName + "': control value is not finite" +
+                             (mPrecision == Precision::Float32 ? " in float precision" : ""));
+    }
+    mControl = std::move(values);
+    mField.build(mLattice, mControl.data(), channels(), threaded);
+}
+
+void Attribute::setLattice(lattice::TLattice lat, std::vector<double> values, bool threaded)
+{
+    lat.build();
+    mLattice = std::make_shared<const lattice::TLattice>(std::move(lat));
+    setControlValues(std::move(values), threaded);
+}
+
+} // namespace model
+} // namespace tsvdb

@@ -1,0 +1,71 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file Attribute.h
+/// @brief One attribute of a heterogeneous model: a scalar or 3-vector T-spline field with a
+/// name, its own T-lattice, control values and background.
+#pragma once
+
+#include <tsvdb/lattice/TLattice.h>
+#include <tsvdb/model/BezierField.h>
+#include <tsvdb/model/FitStats.h>
+
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace tsvdb {
+namespace model {
+
+enum class AttributeType : uint8_t {
+    Float = 0, ///< one channel (from a FloatGrid or DoubleGrid)
+    Vec3 = 1,  ///< three channels sharing one lattice (colour, from a Vec3SGrid)
+};
+
+/// Precision with which control values are stored in .ts files. Control values are rounded
+/// to it when set, so a model in memory is exactly what a file holds.
+enum class Precision : uint8_t { Float32 = 0, Float64 = 1 };
+
+inline int channelCount(AttributeType t) { return t == AttributeType::Vec3 ? 3 : 1; }
+const char* typeName(AttributeType t);
+
+class Attribute {
+public:
+    /// @param lattice    T-lattice of this attribute (built here if it is not yet)
+    /// @param background value outside the active region, per channel (size = channels)
+    /// The control values start at the background, i.e. the attribute is constant.
+    Attribute(std::string name, AttributeType type, lattice::TLattice lattice,
+              std::vector<double> background, Precision precision = Precision::Float32);
+
+    const std::string& name() const { return mName; }
+    AttributeType type() const { return mType; }
+    int channels() const { return channelCount(mType); }
+    Precision precision() const { return mPrecision; }
+    const lattice::TLattice& lattice() const { return *mLattice; }
+    std::shared_ptr<const lattice::TLattice> latticePtr() const { return mLattice; }
+    const std::vector<double>& background() const { return mBackground; }
+
+    /// Control values, anchor-major: controlValues()[a * channels() + c].
+    const std::vector<double>& controlValues() const { return mControl; }
+    /// Replace the control values (size anchors x channels), rounding to precision(), and
+    /// rebuild the Bezier extraction. @throw ValueError on a size mismatch or non-finite value.
+    void setControlValues(std::vector<double> values, bool threaded = true);
+    /// Replace lattice and control values together (after refinement).
+    void setLattice(lattice::TLattice lattice, std::vector<double> values, bool threaded = true);
+
+    const FitStats& fitStats() const { return mStats; }
+    void setFitStats(const FitStats& s) { mStats = s; }
+
+    const BezierField& field() const { return mField; }
+
+private:
+    std::string mName;
+    AttributeType mType;
+    Precision mPrecision;
+    std::shared_ptr<const lattice::TLattice> mLattice;
+    std::vector<double> mBackground;
+    std::vector<double> mControl;
+    FitStats mStats;
+    BezierField mField;
+};
+
+} // namespace model
+} // namespace tsvdb

@@ -1,0 +1,206 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/model/TSplineVolume.h>
+
+#include <tsvdb/Exception.h>
+
+#include <openvdb/math/Maps.h>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <cmath>
+
+namespace tsvdb {
+namespace model {
+
+TSplineVolume::TSplineVolume(const lattice::Coord& origin, int32_t rootSize,
+                             const lattice::Coord& rootCounts)
+    : mOrigin(origin), mRootSize(rootSize), mRootCounts(rootCounts)
+{
+    lattice::TLattice::checkDomain(origin, rootSize, rootCounts);
+    setIndexToWorld(Mat4d::identity());
+}
+
+void TSplineVolume::setIndexToWorld(const Mat4d& m)
+{
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j)
+            if (!std::isfinite(m(i, j))) throw ValueError("transform has a non-finite entry");
+    if (m(0, 3) != 0.0 || m(1, 3) != 0.0 || m(2, 3) != 0.0 || m(3, 3) != 1.0)
+        throw ValueError("transform is not affine (projective column is not 0,0,0,1)");
+    const openvdb::math::Mat3d lin = m.getMat3();
+    const double det = lin.det();
+    if (!(std::abs(det) > 1e-300)) throw ValueError("transform is singular");
+    mIndexToWorld = m;
+    mWorldToIndex = m.inverse();
+    // world = index * L + t (row vectors) => index = (world - t) * L^-1; the Jacobian
+    // d(index_i)/d(world_j) = (L^-1)_{j i}.
+    mJacobian = lin.inverse().transpose();
+}
+
+void TSplineVolume::setTransform(const openvdb::math::Transform& xform)
+{
+    if (!xform.isLinear())
+        throw ValueError("transform of type '" + xform.mapType() + "' is not linear (frustum "
+                         "transforms are not supported)");
+    setIndexToWorld(xform.baseMap()->getAffineMap()->getMat4());
+}
+
+openvdb::math::Transform::Ptr TSplineVolume::transform() const
+{
+    openvdb::math::MapBase::Ptr map(new openvdb::math::AffineMap(mIndexToWorld));
+    return openvdb::math::Transform::Ptr(
+        new openvdb::math::Transform(openvdb::math::simplify(openvdb::StaticPtrCast<openvdb::math::AffineMap>(map))));
+}
+
+bool TSplineVolume::isActiveAt(const Vec3d& p) const
+{
+    const lattice::IntBox d = domain();
+    for (int a = 0; a < 3; ++a)
+        if (!(p[a] >= d.lo[a] && p[a] <= d.hi[a])) return false;
+    return mBlocks.empty() || mBlocks.isActiveAt(p);
+}
+
+size_t TSplineVolume::addAttribute(Attribute attr)
+{
+    const lattice::TLattice& lat = attr.lattice();
+    if (lat.origin() != mOrigin || lat.rootSize() != mRootSize || lat.rootCounts() != mRootCounts)
+        throw ValueError("attribute '" + attr.name() + "': lattice domain differs from the model's");
+    if (findAttribute(attr.name()) >= 0)
+        throw ValueError("attribute '" + attr.name() + "' already exists");
+    mAttributes.push_back(std::move(attr));
+    return mAttributes.size() - 1;
+}
+
+int64_t TSplineVolume::findAttribute(const std::string& name) const
+{
+    for (size_t i = 0; i < mAttributes.size(); ++i)
+        if (mAttributes[i].name() == name) return int64_t(i);
+    return -1;
+}
+
+size_t TSplineVolume::attributeIndex(const std::string& name) const
+{
+    const int64_t i = findAttribute(name);
+    if (i >= 0) return size_t(i);
+    std::string have;
+    for (const Attribute& a : mAttributes) have += (have.empty() ? "" : ", ") + a.name();
+    throw LookupError("no attribute '" + name + "' (the model has: " + (have.empty() ? "none" : have) + ")");
+}
+
+void TSplineVolume::setMeta(const std::string& key, const std::string& value)
+{
+    for (auto& kv : mMeta)
+        if (kv.first == key) {
+            kv.second = value;
+            return;
+        }
+    mMeta.emplace_back(key, value);
+}
+
+std::string TSplineVolume::meta(const std::string& key) const
+{
+    for (const auto& kv : mMeta)
+        if (kv.first == key) return kv.second;
+    return {};
+}
+
+void TSplineVolume::fillBackground(const Attribute& a, EvalResult& out) const
+{
+    out = EvalResult();
+    for (int c = 0; c < a.channels(); ++c) out.value[c] = a.background()[size_t(c)];
+}
+
+bool TSplineVolume::evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResult& out, bool masked) const
+{
+    const Attribute& a = mAttributes[attr];
+    if (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk)) {
+        fillBackground(a, out);
+        return false;
+    }
+    if (!a.field().eval(ijk, order, out)) {
+        fillBackground(a, out);
+        return false;
+    }
+    return true;
+}
+
+bool TSplineVolume::evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResult& out, bool masked) const
+{
+    const bool inside = evalIndex(attr, worldToIndex(xyz), order, out, masked);
+    if (!inside || order == 0) return inside;
+    const auto& J = mJacobian; // J(i, j) = d index_i / d world_j
+    const int nc = mAttributes[attr].channels();
+    for (int c = 0; c < nc; ++c) {
+        double g[3];
+        for (int j = 0; j < 3; ++j)
+            g[j] = out.grad[c][0] * J(0, j) + out.grad[c][1] * J(1, j) + out.grad[c][2] * J(2, j);
+        if (order >= 2) {
+            static const int hi[3][3] = {{0, 3, 4}, {3, 1, 5}, {4, 5, 2}};
+            const double* h = out.hess[c];
+            double hw[6];
+            static const int ra[6] = {0, 1, 2, 0, 0, 1}, rb[6] = {0, 1, 2, 1, 2, 2};
+            for (int q = 0; q < 6; ++q) {
+                double s = 0.0; // (J^T H J)_{ab}
+                for (int i = 0; i < 3; ++i)
+                    for (int k = 0; k < 3; ++k) s += J(i, ra[q]) * h[hi[i][k]] * J(k, rb[q]);
+                hw[q] = s;
+            }
+            for (int q = 0; q < 6; ++q) out.hess[c][q] = hw[q];
+        }
+        for (int j = 0; j < 3; ++j) out.grad[c][j] = g[j];
+    }
+    return true;
+}
+
+void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked,
+                                bool threaded) const
+{
+    const int nc = mAttributes.at(attr).channels();
+    auto range = [&](size_t b, size_t e) {
+        EvalResult r;
+        for (size_t i = b; i < e; ++i) {
+            evalIndex(attr, ijk[i], 0, r, masked);
+            for (int c = 0; c < nc; ++c) values[i * size_t(nc) + size_t(c)] = r.value[c];
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
+                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
+    else
+        range(0, n);
+}
+
+void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, double* values,
+                                   double* gradients, bool masked, bool threaded) const
+{
+    const int nc = mAttributes.at(attr).channels();
+    auto range = [&](size_t b, size_t e) {
+        EvalResult r;
+        for (size_t i = b; i < e; ++i) {
+            evalIndex(attr, ijk[i], 1, r, masked);
+            for (int c = 0; c < nc; ++c) {
+                values[i * size_t(nc) + size_t(c)] = r.value[c];
+                for (int a = 0; a < 3; ++a) gradients[(i * size_t(nc) + size_t(c)) * 3 + size_t(a)] = r.grad[c][a];
+            }
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
+                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
+    else
+        range(0, n);
+}
+
+void domainFor(const openvdb::CoordBBox& voxels, int32_t rootSize, lattice::Coord& origin,
+               lattice::Coord& rootCounts)
+{
+    if (voxels.empty()) throw ValueError("cannot make a domain for an empty voxel box");
+    for (int a = 0; a < 3; ++a) {
+        origin[a] = (voxels.min()[a] >> 3) << 3;
+        const int64_t span = int64_t(voxels.max()[a]) - origin[a]; // the domain is closed
+        rootCounts[a] = int32_t(std::max<int64_t>(1, (span + rootSize - 1) / rootSize));
+    }
+}
+
+} // namespace model
+} // namespace tsvdb

@@ -1,0 +1,16 @@
+# SPDX-License-Identifier: Apache-2.0
+include(GoogleTest)
+
+add_executable(tsvdb_unit
+  unit/TestBSpline.cc
+  unit/TestTLattice.cc
+  unit/TestTSplineVolume.cc
+  unit/TestTsFile.cc
+)
+target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
+gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)
+
+if(TSVDB_BUILD_TOOLS)
+  add_test(NAME cli.tsinfo
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsinfo.sh $<TARGET_FILE:tsinfo> $<TARGET_FILE:tssample>)
+endif()

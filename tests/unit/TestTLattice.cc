@@ -1,0 +1,205 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "TestUtil.h"
+
+#include <tsvdb/Exception.h>
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+
+using namespace tsvdb;
+using namespace tsvdb::test;
+using lattice::IntKnots;
+
+namespace {
+IntKnots knotsOf(const TLattice& lat, const Coord& p, int axis, std::array<int8_t, 3> ph = {{0, 0, 0}})
+{
+    const int64_t a = lat.findAnchor(p, ph);
+    EXPECT_GE(a, 0) << "no anchor at " << p;
+    return a >= 0 ? lat.anchors()[size_t(a)].knots[axis] : IntKnots{};
+}
+
+int32_t leafNodeContaining(const TLattice& lat, const Coord& lo)
+{
+    for (size_t n = 0; n < lat.nodes().size(); ++n)
+        if (lat.nodes()[n].isLeaf() && lat.nodes()[n].origin == lo) return int32_t(n);
+    return -1;
+}
+} // namespace
+
+TEST(TestTLattice, UniformLatticeIsClampedTensorProduct)
+{
+    TLattice lat(Coord(0), 4, Coord(2, 2, 2));
+    lat.build();
+    EXPECT_TRUE(lat.validate().empty());
+    EXPECT_EQ(lat.cellCount(), 8u);
+    // 3 vertices + 2 phantom layers per axis: the n + 3 functions of a clamped cubic.
+    EXPECT_EQ(lat.anchorCount(), 125u);
+    EXPECT_EQ(knotsOf(lat, Coord(0, 4, 4), 0), (IntKnots{0, 0, 0, 4, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(0, 4, 4), 0, {{-1, 0, 0}}), (IntKnots{0, 0, 0, 0, 4}));
+    EXPECT_EQ(knotsOf(lat, Coord(4, 4, 4), 0), (IntKnots{0, 0, 4, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(8, 4, 4), 0), (IntKnots{0, 4, 8, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(8, 4, 4), 0, {{1, 0, 0}}), (IntKnots{4, 8, 8, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(8, 8, 8), 1, {{1, 0, 1}}), (IntKnots{0, 4, 8, 8, 8}));
+    EXPECT_EQ(lat.elementCount(), 8u);
+    for (size_t e = 0; e < lat.elementCount(); ++e) EXPECT_EQ(lat.elementAnchorCount(e), 64u);
+}
+
+// Configuration A: one 8^3 root split once, its low corner child split again. The vertex
+// (2,2,4) lies inside the lower face of the big cell [0,4]x[0,4]x[4,8]: a face T-junction.
+TEST(TestTLattice, KnotsAtFaceTJunction)
+{
+    TLattice lat(Coord(0), 8, Coord(1));
+    lat.split(0);
+    lat.split(leafNodeContaining(lat, Coord(0, 0, 0)));
+    lat.build();
+    ASSERT_TRUE(lat.validate().empty());
+    EXPECT_EQ(knotsOf(lat, Coord(2, 2, 4), 0), (IntKnots{0, 0, 2, 4, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(2, 2, 4), 1), (IntKnots{0, 0, 2, 4, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(2, 2, 4), 2), (IntKnots{0, 2, 4, 8, 8}));
+    // The outer corner of the refined block sees the fine knot 2 on its low side only.
+    for (int a = 0; a < 3; ++a) EXPECT_EQ(knotsOf(lat, Coord(4, 4, 4), a), (IntKnots{0, 2, 4, 8, 8}));
+    // A centre vertex of the refined block: every walk leaves it through fine cells.
+    for (int a = 0; a < 3; ++a) EXPECT_EQ(knotsOf(lat, Coord(2, 2, 2), a), (IntKnots{0, 0, 2, 4, 8}));
+}
+
+// Same lattice: (2,4,4) is the midpoint of the edge y=4,z=4 shared by three big cells: an edge
+// T-junction.
+TEST(TestTLattice, KnotsAtEdgeTJunction)
+{
+    TLattice lat(Coord(0), 8, Coord(1));
+    lat.split(0);
+    lat.split(leafNodeContaining(lat, Coord(0, 0, 0)));
+    lat.build();
+    EXPECT_EQ(knotsOf(lat, Coord(2, 4, 4), 0), (IntKnots{0, 0, 2, 4, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(2, 4, 4), 1), (IntKnots{0, 2, 4, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(2, 4, 4), 2), (IntKnots{0, 2, 4, 8, 8}));
+    // Its phantom-free neighbour on the domain face x=0 has a phantom copy.
+    EXPECT_EQ(knotsOf(lat, Coord(0, 4, 4), 0, {{-1, 0, 0}}), (IntKnots{0, 0, 0, 0, 2}));
+}
+
+// Configuration C: two roots of 8 along x, the first split into 4s. The vertex (8,4,4) lies in
+// the middle of the unrefined root's face x=8; knots mix fine and coarse intervals.
+TEST(TestTLattice, KnotsAcrossRootsWithTJunction)
+{
+    TLattice lat(Coord(0), 8, Coord(2, 1, 1));
+    lat.split(0);
+    lat.build();
+    ASSERT_TRUE(lat.validate().empty());
+    EXPECT_EQ(knotsOf(lat, Coord(8, 4, 4), 0), (IntKnots{0, 4, 8, 16, 16}));
+    EXPECT_EQ(knotsOf(lat, Coord(8, 4, 4), 1), (IntKnots{0, 0, 4, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(8, 4, 4), 2), (IntKnots{0, 0, 4, 8, 8}));
+    EXPECT_EQ(knotsOf(lat, Coord(4, 4, 4), 0), (IntKnots{0, 0, 4, 8, 16}));
+    EXPECT_EQ(knotsOf(lat, Coord(16, 8, 8), 0, {{1, 0, 0}}), (IntKnots{8, 16, 16, 16, 16}));
+    EXPECT_EQ(knotsOf(lat, Coord(16, 8, 8), 0), (IntKnots{4, 8, 16, 16, 16}));
+    // The coarse root's interior is cut by the fine knot planes y=4, z=4 reaching into it.
+    const int32_t c = lat.cellAt(Vec3d(12, 4, 4));
+    ASSERT_GE(c, 0);
+    const auto& ce = lat.cellElements(size_t(c));
+    EXPECT_EQ(ce.count[0], 1);
+    EXPECT_EQ(ce.count[1], 2);
+    EXPECT_EQ(ce.count[2], 2);
+}
+
+TEST(TestTLattice, RandomLatticesAreValid)
+{
+    std::mt19937_64 rng(11);
+    for (int trial = 0; trial < 12; ++trial) {
+        const Coord counts(1 + trial % 3, 1 + (trial / 3) % 2, 1);
+        TLattice lat = randomLattice(rng, Coord(-8, 16, 0), 8, counts, 10 + 4 * trial);
+        const auto errs = lat.validate();
+        EXPECT_TRUE(errs.empty()) << errs.front();
+        // Every element knows exactly the anchors whose support box overlaps it.
+        for (size_t e = 0; e < lat.elementCount(); e += 7) {
+            const auto& eb = lat.elementBox(e);
+            std::vector<uint32_t> brute;
+            for (size_t a = 0; a < lat.anchorCount(); ++a) {
+                const auto& an = lat.anchors()[a];
+                bool in = true;
+                for (int ax = 0; ax < 3; ++ax)
+                    in = in && an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
+                if (in) brute.push_back(uint32_t(a));
+            }
+            std::vector<uint32_t> have(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
+            EXPECT_EQ(have, brute);
+            // No knot of a covering function crosses the element's interior.
+            for (uint32_t a : have)
+                for (int ax = 0; ax < 3; ++ax)
+                    for (int32_t k : lat.anchors()[a].knots[ax])
+                        EXPECT_FALSE(k > eb.lo[ax] && k < eb.hi[ax]);
+        }
+    }
+}
+
+TEST(TestTLattice, StructureBitsRoundTrip)
+{
+    std::mt19937_64 rng(5);
+    TLattice lat = randomLattice(rng, Coord(0), 16, Coord(2, 1, 2), 40);
+    TLattice copy(lat.origin(), lat.rootSize(), lat.rootCounts());
+    copy.setStructureBits(lat.structureBits());
+    copy.build();
+    ASSERT_EQ(copy.cellCount(), lat.cellCount());
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        EXPECT_EQ(copy.cellBox(c).lo, lat.cellBox(c).lo);
+        EXPECT_EQ(copy.cellBox(c).hi, lat.cellBox(c).hi);
+    }
+    EXPECT_EQ(copy.anchorCount(), lat.anchorCount());
+    std::vector<bool> bad = lat.structureBits();
+    bad.push_back(false);
+    EXPECT_THROW(copy.setStructureBits(bad), ValueError);
+    bad.resize(bad.size() - 2);
+    EXPECT_THROW(copy.setStructureBits(bad), ValueError);
+}
+
+TEST(TestTLattice, PointQueries)
+{
+    std::mt19937_64 rng(3);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 30);
+    const auto dom = lat.domain();
+    for (int i = 0; i < 2000; ++i) {
+        const Vec3d p = randomPoint(rng, dom);
+        const int32_t c = lat.cellAt(p);
+        ASSERT_GE(c, 0);
+        const auto cb = lat.cellBox(size_t(c));
+        for (int a = 0; a < 3; ++a) {
+            EXPECT_LE(cb.lo[a], p[a]);
+            EXPECT_LT(p[a], cb.hi[a]);
+        }
+        // anchorsCovering: exactly the anchors whose open support contains p.
+        std::vector<uint32_t> brute;
+        for (size_t a = 0; a < lat.anchorCount(); ++a) {
+            const auto& an = lat.anchors()[a];
+            bool in = true;
+            for (int ax = 0; ax < 3; ++ax) in = in && an.knots[ax][0] < p[ax] && p[ax] < an.knots[ax][4];
+            if (in) brute.push_back(uint32_t(a));
+        }
+        EXPECT_EQ(lat.anchorsCovering(p), brute);
+    }
+    EXPECT_EQ(lat.cellAt(Vec3d(-0.1, 1, 1)), -1);
+    EXPECT_GE(lat.cellAt(Vec3d(16, 16, 8)), 0); // the upper faces are closed
+    EXPECT_EQ(lat.cellAt(Vec3d(16.01, 1, 1)), -1);
+    // cellsInSupport agrees with a scan of all cells.
+    for (size_t a = 0; a < lat.anchorCount(); a += 5) {
+        const auto& an = lat.anchors()[a];
+        std::vector<int32_t> brute;
+        for (size_t c = 0; c < lat.cellCount(); ++c) {
+            const auto cb = lat.cellBox(c);
+            bool in = true;
+            for (int ax = 0; ax < 3; ++ax) in = in && an.knots[ax][0] < cb.hi[ax] && cb.lo[ax] < an.knots[ax][4];
+            if (in) brute.push_back(int32_t(c));
+        }
+        EXPECT_EQ(lat.cellsInSupport(a), brute);
+    }
+}
+
+TEST(TestTLattice, BadArguments)
+{
+    EXPECT_THROW(TLattice(Coord(0), 6, Coord(1)), ValueError);
+    EXPECT_THROW(TLattice(Coord(0), 8, Coord(0, 1, 1)), ValueError);
+    EXPECT_THROW(TLattice(Coord(0), 1 << 20, Coord(1)), ValueError);
+    TLattice lat(Coord(0), 2, Coord(1));
+    lat.split(0);
+    EXPECT_THROW(lat.split(0), ValueError); // not a leaf
+    EXPECT_THROW(lat.split(1), ValueError); // one voxel
+    EXPECT_THROW(lat.split(99), ValueError);
+}

@@ -1,0 +1,354 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "TestUtil.h"
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/model/TSplineVolume.h>
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+using namespace tsvdb;
+using namespace tsvdb::test;
+using model::Attribute;
+using model::AttributeType;
+using model::EvalResult;
+using model::Precision;
+using model::TSplineVolume;
+
+namespace {
+
+// ---------------------------------------------------------------------------------------
+// Independent reference: a clamped tensor-product cubic B-spline evaluated with de Boor's
+// algorithm, derivatives through the derivative control polygon.
+
+struct Spline1D {
+    std::vector<double> knots; // global, clamped: multiplicity 4 at both ends
+    int n() const { return int(knots.size()) - 4; }
+};
+
+// de Boor for degree p on coefficients c (size knots.size() - p - 1) at u.
+double deBoor(const std::vector<double>& t, std::vector<double> c, int p, double u)
+{
+    const int m = int(t.size());
+    int k = p;
+    while (k + 1 < m - p - 1 && u >= t[size_t(k + 1)]) ++k; // span t_k <= u < t_{k+1}
+    std::vector<double> d(static_cast<size_t>(p + 1));
+    for (int j = 0; j <= p; ++j) d[size_t(j)] = c[size_t(j + k - p)];
+    for (int r = 1; r <= p; ++r)
+        for (int j = p; j >= r; --j) {
+            const double den = t[size_t(j + 1 + k - r)] - t[size_t(j + k - p)];
+            const double al = den > 0 ? (u - t[size_t(j + k - p)]) / den : 0.0;
+            d[size_t(j)] = (1 - al) * d[size_t(j - 1)] + al * d[size_t(j)];
+        }
+    return d[size_t(p)];
+}
+
+// Value of the order-th derivative of the cubic spline with coefficients c.
+double evalDeriv(const std::vector<double>& t, std::vector<double> c, int order, double u)
+{
+    std::vector<double> tt = t;
+    int p = 3;
+    for (int o = 0; o < order; ++o) {
+        std::vector<double> q(c.size() - 1);
+        for (size_t i = 0; i + 1 < c.size(); ++i) {
+            const double den = tt[i + size_t(p) + 1] - tt[i + 1];
+            q[i] = den > 0 ? p * (c[i + 1] - c[i]) / den : 0.0;
+        }
+        c = q;
+        tt = std::vector<double>(tt.begin() + 1, tt.end() - 1);
+        --p;
+    }
+    return deBoor(tt, c, p, u);
+}
+
+struct TensorRef {
+    Spline1D ax[3];
+    std::vector<double> coef; // i + nx*(j + ny*k)
+    double eval(const Vec3d& p, int dx, int dy, int dz) const
+    {
+        const int nx = ax[0].n(), ny = ax[1].n(), nz = ax[2].n();
+        std::vector<double> tmpYZ(static_cast<size_t>(ny * nz));
+        for (int k = 0; k < nz; ++k)
+            for (int j = 0; j < ny; ++j) {
+                std::vector<double> row(static_cast<size_t>(nx));
+                for (int i = 0; i < nx; ++i) row[size_t(i)] = coef[size_t(i + nx * (j + ny * k))];
+                tmpYZ[size_t(j + ny * k)] = evalDeriv(ax[0].knots, row, dx, p[0]);
+            }
+        std::vector<double> tmpZ(static_cast<size_t>(nz));
+        for (int k = 0; k < nz; ++k) {
+            std::vector<double> col(tmpYZ.begin() + ny * k, tmpYZ.begin() + ny * (k + 1));
+            tmpZ[size_t(k)] = evalDeriv(ax[1].knots, col, dy, p[1]);
+        }
+        return evalDeriv(ax[2].knots, tmpZ, dz, p[2]);
+    }
+};
+
+// Index of an anchor in the tensor product: phantom -1 -> 0, vertex k -> k+1, phantom +1 -> n+2.
+int tensorIndex(int32_t pos, int8_t ph, int32_t lo, int32_t h, int ncell)
+{
+    if (ph < 0) return 0;
+    if (ph > 0) return ncell + 2;
+    return (pos - lo) / h + 1;
+}
+
+TSplineVolume makeModel(const TLattice& lat, int channels, std::mt19937_64& rng,
+                        std::vector<double>* controlOut = nullptr)
+{
+    TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    Attribute a("f", channels == 3 ? AttributeType::Vec3 : AttributeType::Float, lat,
+                std::vector<double>(size_t(channels), 0.0), Precision::Float64);
+    std::vector<double> cv(a.lattice().anchorCount() * size_t(channels));
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (double& v : cv) v = uni(rng);
+    a.setControlValues(cv);
+    if (controlOut) *controlOut = cv;
+    m.addAttribute(std::move(a));
+    return m;
+}
+
+} // namespace
+
+TEST(TestTSplineVolume, MatchesTensorProductBSplineWithoutTJunctions)
+{
+    std::mt19937_64 rng(42);
+    TLattice lat(Coord(-4, 8, 0), 4, Coord(3, 2, 2));
+    lat.refineUniform(2); // 6 x 4 x 4 cells of 2 voxels: no T-junctions
+    lat.build();
+    std::vector<double> cv;
+    TSplineVolume m = makeModel(lat, 1, rng, &cv);
+    EXPECT_EQ(m.attribute(0).field().rationalElementCount(), 0u); // basis sums to one
+
+    const auto dom = lat.domain();
+    TensorRef ref;
+    int ncell[3];
+    for (int a = 0; a < 3; ++a) {
+        ncell[a] = (dom.hi[a] - dom.lo[a]) / 2;
+        auto& k = ref.ax[a].knots;
+        k.assign(3, double(dom.lo[a]));
+        for (int i = 0; i <= ncell[a]; ++i) k.push_back(dom.lo[a] + 2.0 * i);
+        for (int r = 0; r < 3; ++r) k.push_back(double(dom.hi[a]));
+    }
+    const int nx = ref.ax[0].n(), ny = ref.ax[1].n(), nz = ref.ax[2].n();
+    ASSERT_EQ(size_t(nx * ny * nz), lat.anchorCount());
+    ref.coef.assign(size_t(nx * ny * nz), 0.0);
+    for (size_t a = 0; a < lat.anchorCount(); ++a) {
+        const auto& an = lat.anchors()[a];
+        int idx[3];
+        for (int d = 0; d < 3; ++d) idx[d] = tensorIndex(an.position[d], an.phantom[d], dom.lo[d], 2, ncell[d]);
+        ref.coef[size_t(idx[0] + nx * (idx[1] + ny * idx[2]))] = cv[a];
+    }
+
+    const int orders[10][3] = {{0, 0, 0}, {1, 0, 0}, {0, 1, 0}, {0, 0, 1}, {2, 0, 0},
+                               {0, 2, 0}, {0, 0, 2}, {1, 1, 0}, {1, 0, 1}, {0, 1, 1}};
+    double maxErr[10] = {};
+    for (int i = 0; i < 10000; ++i) {
+        const Vec3d p = randomPoint(rng, dom);
+        EvalResult r;
+        ASSERT_TRUE(m.evalIndex(0, p, 2, r));
+        const double got[10] = {r.value[0],   r.grad[0][0], r.grad[0][1], r.grad[0][2], r.hess[0][0],
+                                r.hess[0][1], r.hess[0][2], r.hess[0][3], r.hess[0][4], r.hess[0][5]};
+        for (int q = 0; q < 10; ++q)
+            maxErr[q] = std::max(maxErr[q], std::abs(got[q] - ref.eval(p, orders[q][0], orders[q][1], orders[q][2])));
+    }
+    for (int q = 0; q < 10; ++q) EXPECT_LT(maxErr[q], 1e-12) << "derivative " << q;
+    // The clamped boundary interpolates the corner control values.
+    EvalResult r;
+    m.evalIndex(0, Vec3d(dom.lo[0], dom.lo[1], dom.lo[2]), 0, r);
+    EXPECT_NEAR(r.value[0], ref.coef[0], 1e-14);
+}
+
+TEST(TestTSplineVolume, PartitionOfUnityOnRandomLattices)
+{
+    std::mt19937_64 rng(9);
+    for (int depth = 1; depth <= 3; ++depth) {
+        for (int trial = 0; trial < 3; ++trial) {
+            const int root = 8;
+            TLattice lat = randomLattice(rng, Coord(0, -8, 8), root, Coord(2, 1, 1), 6 * depth * depth,
+                                         root >> depth);
+            TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+            Attribute a("ones", AttributeType::Float, lat, {1.0}, Precision::Float64);
+            m.addAttribute(a);
+            double maxDev = 0.0, minW = 1e9, maxWErr = 0.0;
+            for (int i = 0; i < 3000; ++i) {
+                const Vec3d p = randomPoint(rng, lat.domain());
+                EvalResult r;
+                m.evalIndex(0, p, 0, r);
+                maxDev = std::max(maxDev, std::abs(r.value[0] - 1.0));
+                // The denominator from Bezier extraction equals the brute-force basis sum.
+                const BruteSums s = bruteSums(m.attribute(0).lattice(), m.attribute(0).controlValues(), 1, p);
+                minW = std::min(minW, s.w[0]);
+                maxWErr = std::max(maxWErr, std::abs(s.w[0] - m.attribute(0).field().basisSum(p)));
+            }
+            EXPECT_LT(maxDev, 1e-12);
+            EXPECT_LT(maxWErr, 1e-12);
+            EXPECT_GT(minW, 0.05) << "the basis must cover the domain";
+        }
+    }
+}
+
+TEST(TestTSplineVolume, BezierExtractionMatchesBruteForceOnTLattices)
+{
+    std::mt19937_64 rng(17);
+    for (int trial = 0; trial < 4; ++trial) {
+        TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 25);
+        ASSERT_TRUE(lat.validate().empty());
+        std::vector<double> cv;
+        TSplineVolume m = makeModel(lat, 3, rng, &cv);
+        EXPECT_GT(m.attribute(0).field().rationalElementCount(), 0u);
+        for (int i = 0; i < 1500; ++i) {
+            const Vec3d p = randomPoint(rng, lat.domain());
+            EvalResult r;
+            m.evalIndex(0, p, 1, r);
+            const BruteSums s = bruteSums(m.attribute(0).lattice(), cv, 3, p);
+            for (int c = 0; c < 3; ++c) {
+                const double v = s.n[c][0] / s.w[0];
+                EXPECT_NEAR(r.value[c], v, 1e-12);
+                for (int a = 0; a < 3; ++a)
+                    EXPECT_NEAR(r.grad[c][a], (s.n[c][1 + a] - v * s.w[1 + a]) / s.w[0], 1e-11);
+            }
+        }
+    }
+}
+
+TEST(TestTSplineVolume, DerivativesMatchFiniteDifferences)
+{
+    std::mt19937_64 rng(23);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 1, 2), 30);
+    TSplineVolume m = makeModel(lat, 1, rng);
+    const double h = 1e-5;
+    double gErr = 0, hErr = 0;
+    static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
+    for (int i = 0; i < 2000; ++i) {
+        lattice::IntBox inner = lat.domain();
+        Vec3d p = randomPoint(rng, inner);
+        for (int a = 0; a < 3; ++a) p[a] = std::min(std::max(p[a], inner.lo[a] + 2 * h), inner.hi[a] - 2 * h);
+        // Stay away from element faces, where the Hessian may jump (C1 at repeated knots).
+        const int64_t e = lat.elementAt(p);
+        const auto& eb = lat.elementBox(size_t(e));
+        bool nearFace = false;
+        for (int a = 0; a < 3; ++a) nearFace = nearFace || p[a] - eb.lo[a] < 3 * h || eb.hi[a] - p[a] < 3 * h;
+        if (nearFace) continue;
+        EvalResult r;
+        m.evalIndex(0, p, 2, r);
+        for (int a = 0; a < 3; ++a) {
+            Vec3d pp = p, pm = p;
+            pp[a] += h;
+            pm[a] -= h;
+            EvalResult rp, rm;
+            m.evalIndex(0, pp, 1, rp);
+            m.evalIndex(0, pm, 1, rm);
+            gErr = std::max(gErr, std::abs(r.grad[0][a] - (rp.value[0] - rm.value[0]) / (2 * h)));
+            for (int q = 0; q < 6; ++q)
+                if (ha[q] == a)
+                    hErr = std::max(hErr, std::abs(r.hess[0][q] - (rp.grad[0][hb[q]] - rm.grad[0][hb[q]]) / (2 * h)));
+        }
+    }
+    EXPECT_LT(gErr, 1e-7);
+    EXPECT_LT(hErr, 1e-6);
+}
+
+TEST(TestTSplineVolume, ContinuousAcrossCellFacesIncludingTJunctions)
+{
+    std::mt19937_64 rng(31);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 2), 40);
+    TSplineVolume m = makeModel(lat, 1, rng);
+    const auto dom = lat.domain();
+    int tFaces = 0;
+    double vJump = 0, gJump = 0;
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        const auto cb = lat.cellBox(c);
+        for (int a = 0; a < 3; ++a) {
+            if (cb.hi[a] == dom.hi[a]) continue;
+            for (int k = 0; k < 4; ++k) {
+                Vec3d p;
+                for (int d = 0; d < 3; ++d)
+                    p[d] = d == a ? cb.hi[a] : std::uniform_real_distribution<double>(cb.lo[d], cb.hi[d])(rng);
+                Vec3d in = p, out = p;
+                in[a] -= 1e-9;
+                out[a] += 1e-9;
+                const int32_t other = lat.cellAt(out);
+                if (lat.cellBox(size_t(other)).extent()[0] != cb.extent()[0]) ++tFaces;
+                EvalResult ri, ro;
+                m.evalIndex(0, in, 1, ri);
+                m.evalIndex(0, out, 1, ro);
+                vJump = std::max(vJump, std::abs(ri.value[0] - ro.value[0]));
+                for (int d = 0; d < 3; ++d) gJump = std::max(gJump, std::abs(ri.grad[0][d] - ro.grad[0][d]));
+            }
+        }
+    }
+    EXPECT_GT(tFaces, 20) << "the lattice should have faces with T-junctions";
+    EXPECT_LT(vJump, 1e-8);
+    EXPECT_LT(gJump, 1e-7);
+}
+
+TEST(TestTSplineVolume, WorldTransformAndChainRule)
+{
+    std::mt19937_64 rng(4);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(1), 6);
+    TSplineVolume m = makeModel(lat, 1, rng);
+    openvdb::math::Mat4d mat = openvdb::math::Mat4d::identity();
+    mat.setToRotation(openvdb::math::Vec3d(1, 2, 3).unit(), 0.4);
+    mat.preScale(openvdb::math::Vec3d(0.5, 0.25, 2.0));
+    mat.setTranslation(openvdb::math::Vec3d(1, -2, 3));
+    m.setIndexToWorld(mat);
+    const double h = 1e-5;
+    for (int i = 0; i < 200; ++i) {
+        const Vec3d ijk(1 + 6 * (i % 7) / 7.0, 1 + 6 * (i % 5) / 5.0, 1 + 6 * (i % 3) / 3.0);
+        const Vec3d xyz = m.indexToWorld(ijk);
+        EXPECT_NEAR((m.worldToIndex(xyz) - ijk).length(), 0, 1e-12);
+        EvalResult rw, ri;
+        m.evalWorld(0, xyz, 2, rw);
+        m.evalIndex(0, ijk, 0, ri);
+        EXPECT_NEAR(rw.value[0], ri.value[0], 1e-14);
+        for (int a = 0; a < 3; ++a) {
+            Vec3d xp = xyz, xm = xyz;
+            xp[a] += h;
+            xm[a] -= h;
+            EvalResult rp, rm;
+            m.evalWorld(0, xp, 1, rp);
+            m.evalWorld(0, xm, 1, rm);
+            EXPECT_NEAR(rw.grad[0][a], (rp.value[0] - rm.value[0]) / (2 * h), 1e-6);
+            EXPECT_NEAR(rw.hess[0][a], (rp.grad[0][a] - rm.grad[0][a]) / (2 * h), 1e-4);
+        }
+    }
+    openvdb::math::Mat4d proj = openvdb::math::Mat4d::identity();
+    proj(0, 3) = 0.1;
+    EXPECT_THROW(m.setIndexToWorld(proj), ValueError);
+    EXPECT_THROW(m.setIndexToWorld(openvdb::math::Mat4d::zero()), ValueError);
+}
+
+TEST(TestTSplineVolume, MaskAndBackground)
+{
+    std::mt19937_64 rng(8);
+    TLattice lat(Coord(0), 16, Coord(1));
+    TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    Attribute a("density", AttributeType::Float, lat, {0.25});
+    a.setControlValues(std::vector<double>(a.lattice().anchorCount(), 2.0));
+    m.addAttribute(a);
+    m.activeBlocks().setActive(openvdb::Coord(0, 0, 0));
+    EvalResult r;
+    EXPECT_TRUE(m.evalIndex(0, Vec3d(3, 3, 3), 0, r));
+    EXPECT_NEAR(r.value[0], 2.0, 1e-12);
+    EXPECT_FALSE(m.evalIndex(0, Vec3d(12, 3, 3), 1, r)); // block (1,0,0) is inactive
+    EXPECT_EQ(r.value[0], 0.25);
+    EXPECT_EQ(r.grad[0][0], 0.0);
+    EXPECT_TRUE(m.evalIndex(0, Vec3d(12, 3, 3), 0, r, /*masked=*/false));
+    EXPECT_FALSE(m.evalIndex(0, Vec3d(-1, 3, 3), 0, r, false)); // outside the domain
+    EXPECT_THROW(m.attributeIndex("colour"), LookupError);
+    EXPECT_THROW(m.addAttribute(a), ValueError); // duplicate name
+    TLattice other(Coord(8), 16, Coord(1));
+    EXPECT_THROW(m.addAttribute(Attribute("x", AttributeType::Float, other, {0.0})), ValueError);
+
+    // Batched evaluation equals single-point evaluation, threaded or not.
+    std::vector<Vec3d> pts(5000);
+    for (auto& p : pts) p = randomPoint(rng, lat.domain());
+    std::vector<double> v1(pts.size()), v2(pts.size()), g(pts.size() * 3);
+    m.valuesIndex(0, pts.data(), pts.size(), v1.data(), true, true);
+    m.gradientsIndex(0, pts.data(), pts.size(), v2.data(), g.data(), true, false);
+    for (size_t i = 0; i < pts.size(); ++i) {
+        m.evalIndex(0, pts[i], 0, r);
+        EXPECT_EQ(v1[i], r.value[0]);
+        EXPECT_EQ(v2[i], r.value[0]);
+    }
+}

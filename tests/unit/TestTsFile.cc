@@ -1,0 +1,201 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "TestUtil.h"
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/io/TsFile.h>
+
+#include <gtest/gtest.h>
+
+#include <zlib.h>
+
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+
+using namespace tsvdb;
+using namespace tsvdb::test;
+namespace fs = std::filesystem;
+
+namespace {
+
+model::TSplineVolume sampleModel(int splits, uint64_t seed = 1)
+{
+    std::mt19937_64 rng(seed);
+    TLattice lat = randomLattice(rng, Coord(-8, 0, 8), 8, Coord(2, 1, 1), splits);
+    model::TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    openvdb::math::Mat4d mat = openvdb::math::Mat4d::identity();
+    mat.preScale(openvdb::math::Vec3d(0.1, 0.1, 0.2));
+    mat.setTranslation(openvdb::math::Vec3d(1, 2, 3));
+    m.setIndexToWorld(mat);
+    m.activeBlocks().setActive(openvdb::Coord(-1, 0, 1));
+    m.activeBlocks().setActive(openvdb::Coord(0, 0, 1));
+    m.activeBlocks().setActive(openvdb::Coord(1, 0, 1));
+    m.setActiveVoxelCount(1234);
+    std::uniform_real_distribution<double> uni(0, 1);
+    model::Attribute d("density", model::AttributeType::Float, lat, {0.0});
+    std::vector<double> v(d.lattice().anchorCount());
+    for (double& x : v) x = uni(rng);
+    d.setControlValues(v);
+    model::FitStats st;
+    st.valid = true;
+    st.sampleCount = 1000;
+    st.valueMax = 1;
+    st.maxError = 0.009;
+    st.iterations.push_back({100, 0.05, 0.01, 0.5});
+    st.iterations.push_back({300, 0.009, 0.001, 0.7});
+    d.setFitStats(st);
+    m.addAttribute(d);
+    TLattice lat2 = randomLattice(rng, lat.origin(), 8, lat.rootCounts(), splits / 2);
+    model::Attribute c("Cd", model::AttributeType::Vec3, lat2, {0.1, 0.2, 0.3}, model::Precision::Float64);
+    std::vector<double> w(c.lattice().anchorCount() * 3);
+    for (double& x : w) x = uni(rng);
+    c.setControlValues(w);
+    m.addAttribute(c);
+    m.setMeta("command", "vdb2ts in.vdb out.ts --tolerance 0.01");
+    return m;
+}
+
+void expectSameModel(const model::TSplineVolume& a, const model::TSplineVolume& b)
+{
+    ASSERT_EQ(a.attributeCount(), b.attributeCount());
+    EXPECT_EQ(a.origin(), b.origin());
+    EXPECT_EQ(a.indexToWorld(), b.indexToWorld());
+    EXPECT_TRUE(a.activeBlocks() == b.activeBlocks());
+    EXPECT_EQ(a.activeVoxelCount(), b.activeVoxelCount());
+    EXPECT_EQ(a.metadata(), b.metadata());
+    for (size_t i = 0; i < a.attributeCount(); ++i) {
+        const auto& x = a.attribute(i);
+        const auto& y = b.attribute(i);
+        EXPECT_EQ(x.name(), y.name());
+        EXPECT_EQ(x.type(), y.type());
+        EXPECT_EQ(x.background(), y.background());
+        EXPECT_EQ(x.controlValues(), y.controlValues()); // bit-exact doubles
+        EXPECT_EQ(x.lattice().structureBits(), y.lattice().structureBits());
+        EXPECT_TRUE(x.fitStats() == y.fitStats());
+    }
+}
+
+void patchCrcs(std::vector<uint8_t>& bytes)
+{
+    size_t pos = 12;
+    while (pos + 12 <= bytes.size()) {
+        uint64_t len = 0;
+        for (int i = 0; i < 8; ++i) len |= uint64_t(bytes[pos + 4 + size_t(i)]) << (8 * i);
+        if (len > bytes.size() - pos - 16) return;
+        uLong crc = crc32(0L, Z_NULL, 0);
+        crc = crc32(crc, bytes.data() + pos, uInt(12 + len));
+        for (int i = 0; i < 4; ++i) bytes[pos + 12 + len + size_t(i)] = uint8_t(crc >> (8 * i));
+        pos += 16 + len;
+    }
+}
+
+} // namespace
+
+TEST(TestTsFile, RoundTripIsBitExact)
+{
+    const model::TSplineVolume m = sampleModel(30);
+    const auto bytes = io::serializeModel(m);
+    const model::TSplineVolume r = io::deserializeModel(bytes.data(), bytes.size(), "mem");
+    expectSameModel(m, r);
+    EXPECT_EQ(io::serializeModel(r), bytes);
+    // Evaluation is identical too.
+    std::mt19937_64 rng(2);
+    for (int i = 0; i < 500; ++i) {
+        const auto p = randomPoint(rng, m.attribute(0).lattice().domain());
+        model::EvalResult a, b;
+        m.evalIndex(1, p, 1, a, false);
+        r.evalIndex(1, p, 1, b, false);
+        EXPECT_EQ(std::memcmp(&a, &b, sizeof(a)), 0);
+    }
+    // And through the file system.
+    const fs::path dir = fs::temp_directory_path() / ("tsvdb_test_" + std::to_string(::getpid()));
+    fs::create_directories(dir);
+    const std::string path = (dir / "m.ts").string();
+    io::writeModel(m, path);
+    expectSameModel(m, io::readModel(path));
+    size_t files = 0;
+    for (const auto& e : fs::directory_iterator(dir)) { (void)e; ++files; }
+    EXPECT_EQ(files, 1u) << "no temporary file may be left behind";
+    fs::remove_all(dir);
+}
+
+TEST(TestTsFile, FloatPrecisionIsWhatTheFileHolds)
+{
+    model::TSplineVolume m = sampleModel(4);
+    const double v = m.attribute(0).controlValues()[0];
+    EXPECT_EQ(v, double(float(v)));
+}
+
+TEST(TestTsFile, EveryTruncationIsAFormatError)
+{
+    const auto bytes = io::serializeModel(sampleModel(3));
+    ASSERT_LT(bytes.size(), 20000u);
+    for (size_t n = 0; n < bytes.size(); ++n) {
+        try {
+            io::deserializeModel(bytes.data(), n, "cut.ts");
+            ADD_FAILURE() << "truncation at " << n << " was accepted";
+        } catch (const FormatError& e) {
+            EXPECT_EQ(std::string(e.what()).rfind("cut.ts", 0), 0u) << e.what();
+        }
+    }
+}
+
+TEST(TestTsFile, RandomCorruptionNeverCrashes)
+{
+    const auto bytes = io::serializeModel(sampleModel(3));
+    std::mt19937_64 rng(99);
+    int accepted = 0, rejected = 0;
+    for (int trial = 0; trial < 10000; ++trial) {
+        std::vector<uint8_t> b = bytes;
+        const int flips = 1 + int(rng() % 4);
+        for (int f = 0; f < flips; ++f) b[rng() % b.size()] = uint8_t(rng());
+        // Half the trials fix the checksums so that the semantic checks are exercised too.
+        if (trial % 2) patchCrcs(b);
+        try {
+            model::TSplineVolume m = io::deserializeModel(b.data(), b.size(), "bad.ts");
+            ++accepted; // a valid model: it must be usable
+            model::EvalResult r;
+            if (m.attributeCount()) m.evalIndex(0, Vec3d(0, 4, 12), 1, r, false);
+        } catch (const FormatError&) {
+            ++rejected;
+        }
+    }
+    EXPECT_GT(rejected, 5000);
+    std::printf("corruptions: %d rejected, %d accepted as valid models\n", rejected, accepted);
+}
+
+TEST(TestTsFile, BadMagicAndNewerVersion)
+{
+    auto bytes = io::serializeModel(sampleModel(2));
+    auto b = bytes;
+    b[1] = 'X';
+    EXPECT_THROW(io::deserializeModel(b.data(), b.size(), "x.ts"), FormatError);
+    b = bytes;
+    b[8] = 2; // version 2
+    try {
+        io::deserializeModel(b.data(), b.size(), "new.ts");
+        FAIL();
+    } catch (const FormatError& e) {
+        EXPECT_NE(std::string(e.what()).find("newer"), std::string::npos) << e.what();
+    }
+    b = bytes;
+    b[b.size() - 20] ^= 1;
+    try {
+        io::deserializeModel(b.data(), b.size(), "crc.ts");
+        FAIL();
+    } catch (const FormatError& e) {
+        EXPECT_NE(std::string(e.what()).find("checksum"), std::string::npos) << e.what();
+    }
+}
+
+TEST(TestTsFile, IoErrorsNameTheFile)
+{
+    try {
+        io::readModel("/nonexistent/dir/m.ts");
+        FAIL();
+    } catch (const IoError& e) {
+        EXPECT_NE(std::string(e.what()).find("/nonexistent/dir/m.ts"), std::string::npos);
+    }
+    EXPECT_THROW(io::writeModel(sampleModel(1), "/nonexistent/dir/m.ts"), IoError);
+    EXPECT_THROW(io::readModel("/"), IoError);
+}
