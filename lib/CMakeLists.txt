@@ -10,6 +10,7 @@ add_library(tsvdb
   tsvdb/model/BezierField.cc
   tsvdb/model/TSplineVolume.cc
   tsvdb/io/TsFile.cc
+  tsvdb/io/VdbIo.cc
 )
 add_library(tsvdb::tsvdb ALIAS tsvdb)
 target_include_directories(tsvdb PUBLIC

@@ -1,1 +1,4 @@
-
+# SPDX-License-Identifier: Apache-2.0
+# Benchmarks: not part of the test suite; run through scripts/bench/run.sh.
+add_executable(bench_eval bench_eval.cc)
+target_link_libraries(bench_eval PRIVATE tsvdb::tsvdb)

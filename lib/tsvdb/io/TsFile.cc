@@ -295,6 +295,14 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m)
 
 } // namespace
 
+uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& source)
+{
+    Reader r(data, size, source);
+    if (size < 8 || std::memcmp(data, kMagic, 8) != 0) r.fail("not a tsvdb model (bad magic number)");
+    r.take(8, "magic");
+    return r.u32("format version");
+}
+
 std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
 {
     Writer out;
@@ -344,9 +352,8 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
 model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source)
 {
     Reader r(data, size, source);
-    if (size < 8 || std::memcmp(data, kMagic, 8) != 0) r.fail("not a tsvdb model (bad magic number)");
-    r.take(8, "magic");
-    const uint32_t version = r.u32("format version");
+    const uint32_t version = formatVersion(data, size, source);
+    r.take(12, "header");
     if (version == 0) r.fail("invalid format version 0");
     if (version > kFormatVersion)
         r.fail("format version " + std::to_string(version) + " is newer than this build reads (" +

@@ -32,6 +32,10 @@ namespace io {
 
 constexpr uint32_t kFormatVersion = 1;
 
+/// Format version of serialised data (after checking the magic number).
+/// @throw FormatError naming @a source if the data is not a .ts file.
+uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& source);
+
 /// Serialise a model to bytes.
 std::vector<uint8_t> serializeModel(const model::TSplineVolume& model);
 

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# SPDX-License-Identifier: Apache-2.0
+# Build and run the benchmarks; each prints medians and ratios against the peers it runs.
+#   scripts/bench/run.sh [eval]
+set -euo pipefail
+root=$(cd "$(dirname "$0")/../.." && pwd)
+"$root/scripts/setup.sh"
+"$root/scripts/build.sh" -DTSVDB_BUILD_BENCH=ON
+build=${BUILD_DIR:-$root/build}
+what=${1:-all}
+if [ "$what" = all ] || [ "$what" = eval ]; then
+  echo "== evaluation: T-spline vs OpenVDB samplers (random points) =="
+  "$build/scripts/bench/bench_eval" 128 2000000 5
+fi

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# SPDX-License-Identifier: Apache-2.0
+# tsinfo on a real sample model (from a vdb_tool fog sphere) and on bad input.
+set -euo pipefail
+tsinfo=$1
+tssample=$2
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+cd "$work"
+fail() { echo "FAIL: $*" >&2; exit 1; }
+
+vdb_tool -sphere d=48 r=1 -ls2fog -write sphere.vdb >/dev/null
+cp sphere.vdb sphere.orig
+"$tssample" sphere.vdb model.ts
+cmp -s sphere.vdb sphere.orig || fail "tssample modified its input"
+[ -s model.ts ] || fail "no model written"
+ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
+
+out=$("$tsinfo" model.ts)
+for key in "format version   1" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
+           "attribute 'ls2fog_sphere' (float)" "control points" "meta command"; do
+  grep -qF "$key" <<<"$out" || fail "tsinfo output lacks '$key'"
+done
+"$tsinfo" model.ts --json > info.json
+/usr/bin/python3 - info.json <<'PY'
+import json, sys, os
+d = json.load(open(sys.argv[1]))
+assert d["format_version"] == 1
+assert d["file_bytes"] == os.path.getsize("model.ts")
+a = d["attributes"][0]
+assert a["name"] == "ls2fog_sphere" and a["type"] == "float" and a["control_points"] > 100
+assert abs(d["bits_per_active_voxel"] - 8 * d["file_bytes"] / d["active_voxels"]) < 1e-6
+PY
+
+check_bad() { # expected-substring, args...
+  local want=$1; shift
+  set +e
+  "$tsinfo" "$@" >stdout.txt 2>stderr.txt
+  local rc=$?
+  set -e
+  [ $rc -ne 0 ] || fail "tsinfo $* exited 0"
+  [ "$(wc -l < stderr.txt)" -eq 1 ] || fail "tsinfo $* printed $(wc -l < stderr.txt) error lines"
+  grep -qF "$want" stderr.txt || fail "tsinfo $* error lacks '$want': $(cat stderr.txt)"
+  [ ! -s stdout.txt ] || fail "tsinfo $* printed to stdout on error"
+}
+check_bad "sphere.vdb: not a tsvdb model" sphere.vdb
+check_bad "missing.ts: cannot open" missing.ts
+head -c 100 model.ts > cut.ts
+check_bad "cut.ts: " cut.ts
+cp model.ts flip.ts
+printf '\xff' | dd of=flip.ts bs=1 seek=200 conv=notrunc status=none
+check_bad "flip.ts: " flip.ts
+check_bad "required" 
+check_bad "bogus" model.ts --bogus
+
+"$tsinfo" --version | grep -q "tsinfo " || fail "--version"
+"$tsinfo" -h | grep -q "Usage" || fail "-h"
+echo "tsinfo CLI: all checks passed"
