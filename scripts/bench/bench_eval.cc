@@ -49,8 +49,10 @@ int main(int argc, char** argv)
     const int root = 16;
     lattice::TLattice lat(lattice::Coord(0), root, lattice::Coord(extent / root));
     lat.refineUniform(8);
-    const double c = extent / 2.0, r0 = extent * 0.25, r1 = extent * 0.36;
-    for (int level = 0; level < 2; ++level) {
+    const char* uniform = std::getenv("TSVDB_BENCH_UNIFORM"); // diagnostic: no T-junctions
+    if (uniform) lat.refineUniform(std::atoi(uniform));
+    const double c = extent / 2.0, r0 = extent * 0.18, r1 = extent * 0.42;
+    for (int level = 0; level < (uniform ? 0 : 2); ++level) {
         std::vector<int32_t> split;
         for (size_t n = 0; n < lat.nodes().size(); ++n) {
             const auto& nd = lat.nodes()[n];
@@ -93,7 +95,8 @@ int main(int argc, char** argv)
             const int ax = int(a[2]) / 4, bx = int(b[2]) / 4, ay = int(a[1]) / 4, by = int(b[1]) / 4;
             return ax != bx ? ax < bx : ay != by ? ay < by : a[0] < b[0];
         });
-    std::vector<double> tVal, tGrad, tBox, tQuad;
+    std::vector<double> tVal, tGrad, tBox, tQuad, tBatch, tBatchGrad;
+    std::vector<double> outV(npts), outG(npts * 3);
     for (int rep = 0; rep < reps; ++rep) {
         tVal.push_back(seconds([&] {
             double s = 0;
@@ -113,6 +116,10 @@ int main(int argc, char** argv)
             }
             gSink = s;
         }));
+        tBatch.push_back(seconds([&] { m.valuesIndex(0, pts.data(), npts, outV.data(), false, false); }));
+        tBatchGrad.push_back(seconds([&] {
+            m.gradientsIndex(0, pts.data(), npts, outV.data(), outG.data(), false, false);
+        }));
         tBox.push_back(seconds([&] {
             auto acc = grid->getConstAccessor();
             openvdb::tools::GridSampler<openvdb::FloatGrid::ConstAccessor, openvdb::tools::BoxSampler> smp(
@@ -131,6 +138,7 @@ int main(int argc, char** argv)
         }));
     }
     const double v = median(tVal), g = median(tGrad), b = median(tBox), q = median(tQuad);
+    const double vb = median(tBatch), gb = median(tBatchGrad);
     const double n = double(npts);
     std::printf("lattice: extent %d^3, %zu anchors, %zu cells, %zu elements (%zu rational), build %.2f s, "
                 "extraction %.2f s, %.1f MB coefficients\n",
@@ -139,10 +147,12 @@ int main(int argc, char** argv)
     std::printf("random points: %zu, repetitions: %d, one thread, medians\n", npts, reps);
     std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "tsvdb value", 1e9 * v / n, n / v / 1e6);
     std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "tsvdb value+gradient", 1e9 * g / n, n / g / 1e6);
+    std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "tsvdb value, batched", 1e9 * vb / n, n / vb / 1e6);
+    std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "tsvdb value+gradient, batched", 1e9 * gb / n, n / gb / 1e6);
     std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "openvdb BoxSampler (trilinear)", 1e9 * b / n, n / b / 1e6);
     std::printf("%-34s %10.1f ns/pt %8.2f Mpts/s\n", "openvdb QuadraticSampler", 1e9 * q / n, n / q / 1e6);
-    std::printf("ratio value/BoxSampler          %.2f (target <= 2)\n", v / b);
-    std::printf("ratio gradient/BoxSampler       %.2f (target <= 3)\n", g / b);
+    std::printf("ratio value/BoxSampler          %.2f per point, %.2f batched (target <= 2)\n", v / b, vb / b);
+    std::printf("ratio gradient/BoxSampler       %.2f per point, %.2f batched (target <= 3)\n", g / b, gb / b);
     std::printf("ratio value/QuadraticSampler    %.2f\n", v / q);
     return 0;
 }

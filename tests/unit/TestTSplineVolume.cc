@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 
 using namespace tsvdb;
 using namespace tsvdb::test;
@@ -351,4 +352,54 @@ TEST(TestTSplineVolume, MaskAndBackground)
         EXPECT_EQ(v1[i], r.value[0]);
         EXPECT_EQ(v2[i], r.value[0]);
     }
+}
+
+TEST(TestTSplineVolume, FloatCoefficientsAndBatchedEvaluation)
+{
+    std::mt19937_64 rng(77);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
+    // The same float-representable control values in a float32 and a float64 attribute.
+    Attribute a32("c32", AttributeType::Vec3, lat, {0, 0, 0}, Precision::Float32);
+    std::vector<double> cv(a32.lattice().anchorCount() * 3);
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (double& v : cv) v = double(float(uni(rng)));
+    a32.setControlValues(cv);
+    Attribute a64("c64", AttributeType::Vec3, lat, {0, 0, 0}, Precision::Float64);
+    a64.setControlValues(cv);
+    EXPECT_FALSE(a32.field().isDoublePrecision());
+    EXPECT_TRUE(a64.field().isDoublePrecision());
+    EXPECT_LT(a32.field().memoryBytes(), a64.field().memoryBytes());
+    TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    m.addAttribute(a32);
+    m.addAttribute(a64);
+    m.activeBlocks().setActive(openvdb::Coord(0, 0, 0));
+    m.activeBlocks().setActive(openvdb::Coord(1, 1, 0));
+
+    std::vector<Vec3d> pts(4000);
+    for (auto& p : pts) p = randomPoint(rng, lat.domain());
+    pts[0] = Vec3d(-1, 0, 0); // outside the domain
+    double maxV = 0, maxG = 0;
+    for (size_t attr = 0; attr < 2; ++attr)
+        for (int order = 0; order <= 2; ++order)
+            for (bool masked : {false, true}) {
+                std::vector<EvalResult> batch(pts.size());
+                m.evalIndexBatch(attr, pts.data(), pts.size(), order, batch.data(), masked, attr == 0);
+                for (size_t i = 0; i < pts.size(); ++i) {
+                    EvalResult one;
+                    m.evalIndex(attr, pts[i], order, one, masked);
+                    ASSERT_EQ(std::memcmp(&one, &batch[i], sizeof(one)), 0) << "point " << i;
+                }
+            }
+    for (const auto& p : pts) {
+        EvalResult r32, r64;
+        m.evalIndex(0, p, 1, r32, false);
+        m.evalIndex(1, p, 1, r64, false);
+        for (int c = 0; c < 3; ++c) {
+            maxV = std::max(maxV, std::abs(r32.value[c] - r64.value[c]));
+            for (int d = 0; d < 3; ++d) maxG = std::max(maxG, std::abs(r32.grad[c][d] - r64.grad[c][d]));
+        }
+    }
+    EXPECT_LT(maxV, 2e-6); // float coefficients: relative error near 1e-7 of values of order 1
+    EXPECT_LT(maxG, 2e-5);
+    EXPECT_GT(maxV, 0.0);
 }

@@ -46,7 +46,7 @@ void Attribute::setControlValues(std::vector<double> values, bool threaded)
                              (mPrecision == Precision::Float32 ? " in float precision" : ""));
     }
     mControl = std::move(values);
-    mField.build(mLattice, mControl.data(), channels(), threaded);
+    mField.build(*mLattice, mControl.data(), channels(), mPrecision == Precision::Float64, threaded);
 }
 
 void Attribute::setLattice(lattice::TLattice lat, std::vector<double> values, bool threaded)

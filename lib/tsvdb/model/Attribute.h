@@ -21,7 +21,9 @@ enum class AttributeType : uint8_t {
 };
 
 /// Precision with which control values are stored in .ts files. Control values are rounded
-/// to it when set, so a model in memory is exactly what a file holds.
+/// to it when set, so a model in memory is exactly what a file holds. The Bezier coefficients
+/// used for evaluation are kept in the same precision (float: half the memory and faster,
+/// relative error near 1e-7; double: exact to rounding).
 enum class Precision : uint8_t { Float32 = 0, Float64 = 1 };
 
 inline int channelCount(AttributeType t) { return t == AttributeType::Vec3 ? 3 : 1; }

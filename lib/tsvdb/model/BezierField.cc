@@ -7,6 +7,11 @@
 #include <tbb/parallel_for.h>
 
 #include <cmath>
+#include <cstdlib>
+#include <cstring>
+
+#include <sys/mman.h>
+#include <stdexcept>
 
 namespace tsvdb {
 namespace model {
@@ -50,27 +55,33 @@ bool isUnity(const double* w)
     return true;
 }
 
+template <typename T> struct Basis {
+    T b[3][3][4]; // axis, derivative order, Bernstein index
+};
+
 // Sum_{ijk} c_ijk Bx_d(i) By_e(j) Bz_f(k) for all d+e+f <= Order.
 // out: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz (derivatives in local s).
-template <int Order>
-inline void contract(const double* c, const double (&bx)[3][4], const double (&by)[3][4],
-                     const double (&bz)[3][4], double* out)
+template <int Order, typename T>
+inline void contract(const T* c, const Basis<T>& B, T* out)
 {
-    double tx[Order + 1][16];
+    const auto& bx = B.b[0];
+    const auto& by = B.b[1];
+    const auto& bz = B.b[2];
+    T tx[Order + 1][16];
     for (int d = 0; d <= Order; ++d)
         for (int jk = 0; jk < 16; ++jk) {
-            const double* r = c + 4 * jk;
+            const T* r = c + 4 * jk;
             tx[d][jk] = r[0] * bx[d][0] + r[1] * bx[d][1] + r[2] * bx[d][2] + r[3] * bx[d][3];
         }
-    double ty[Order + 1][Order + 1][4];
+    T ty[Order + 1][Order + 1][4];
     for (int d = 0; d <= Order; ++d)
         for (int e = 0; d + e <= Order; ++e)
             for (int k = 0; k < 4; ++k) {
-                const double* r = tx[d] + 4 * k;
+                const T* r = tx[d] + 4 * k;
                 ty[d][e][k] = r[0] * by[e][0] + r[1] * by[e][1] + r[2] * by[e][2] + r[3] * by[e][3];
             }
     auto z = [&](int d, int e, int f) {
-        const double* r = ty[d][e];
+        const T* r = ty[d][e];
         return r[0] * bz[f][0] + r[1] * bz[f][1] + r[2] * bz[f][2] + r[3] * bz[f][3];
     };
     out[0] = z(0, 0, 0);
@@ -89,36 +100,38 @@ inline void contract(const double* c, const double (&bx)[3][4], const double (&b
     }
 }
 
-template <int Order>
-void evalElement(const double* coeffs, int channels, bool rational, const double (&bx)[3][4],
-                 const double (&by)[3][4], const double (&bz)[3][4], const double inv[3],
+template <int Order, typename T>
+void evalElement(const T* coeffs, int channels, bool rational, const Basis<T>& B, const double inv[3],
                  EvalResult& out)
 {
     // Local-parameter derivatives -> index-space derivatives.
-    auto scale = [&](double* r) {
+    auto widen = [&](const T* r, double* o) {
+        o[0] = double(r[0]);
         if (Order >= 1) {
-            r[1] *= inv[0];
-            r[2] *= inv[1];
-            r[3] *= inv[2];
+            o[1] = double(r[1]) * inv[0];
+            o[2] = double(r[2]) * inv[1];
+            o[3] = double(r[3]) * inv[2];
         }
         if (Order >= 2) {
-            r[4] *= inv[0] * inv[0];
-            r[5] *= inv[1] * inv[1];
-            r[6] *= inv[2] * inv[2];
-            r[7] *= inv[0] * inv[1];
-            r[8] *= inv[0] * inv[2];
-            r[9] *= inv[1] * inv[2];
+            o[4] = double(r[4]) * inv[0] * inv[0];
+            o[5] = double(r[5]) * inv[1] * inv[1];
+            o[6] = double(r[6]) * inv[2] * inv[2];
+            o[7] = double(r[7]) * inv[0] * inv[1];
+            o[8] = double(r[8]) * inv[0] * inv[2];
+            o[9] = double(r[9]) * inv[1] * inv[2];
         }
     };
     double w[10] = {1, 0, 0, 0, 0, 0, 0, 0, 0, 0};
     if (rational) {
-        contract<Order>(coeffs + 64 * channels, bx, by, bz, w);
-        scale(w);
+        T wr[10];
+        contract<Order>(coeffs + 64 * channels, B, wr);
+        widen(wr, w);
     }
     for (int c = 0; c < channels; ++c) {
+        T rr[10];
         double r[10];
-        contract<Order>(coeffs + 64 * c, bx, by, bz, r);
-        scale(r);
+        contract<Order>(coeffs + 64 * c, B, rr);
+        widen(rr, r);
         if (!rational) {
             out.value[c] = r[0];
             if (Order >= 1)
@@ -144,90 +157,242 @@ void evalElement(const double* coeffs, int channels, bool rational, const double
     }
 }
 
-} // namespace
-
-void BezierField::build(std::shared_ptr<const lattice::TLattice> lat, const double* control,
-                        int channels, bool threaded)
+template <typename T> void basisAt(const double s[3], int order, Basis<T>& B)
 {
-    mLattice = std::move(lat);
-    mChannels = channels;
-    const size_t ne = mLattice->elementCount();
-    std::vector<uint8_t> rational(ne, 0);
-    auto flagRange = [&](size_t b, size_t e) {
-        double w[64];
-        for (size_t i = b; i < e; ++i) {
-            extractElement(*mLattice, i, control, channels, w, nullptr);
-            rational[i] = isUnity(w) ? 0 : 1;
-        }
-    };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, ne, 256),
-                          [&](const tbb::blocked_range<size_t>& r) { flagRange(r.begin(), r.end()); });
-    else
-        flagRange(0, ne);
-
-    mOffsets.assign(ne + 1, 0);
-    for (size_t i = 0; i < ne; ++i)
-        mOffsets[i + 1] = mOffsets[i] + uint64_t(channels + rational[i]) * 64;
-    mCoeffs.assign(mOffsets[ne], 0.0);
-    auto fillRange = [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-            double* dst = mCoeffs.data() + mOffsets[i];
-            extractElement(*mLattice, i, control, channels, rational[i] ? dst + 64 * channels : nullptr,
-                           dst);
-        }
-    };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, ne, 256),
-                          [&](const tbb::blocked_range<size_t>& r) { fillRange(r.begin(), r.end()); });
-    else
-        fillRange(0, ne);
+    for (int a = 0; a < 3; ++a) {
+        double b[3][4];
+        math::bernstein3(s[a], b[0], order >= 1 ? b[1] : nullptr, order >= 2 ? b[2] : nullptr);
+        for (int d = 0; d <= order; ++d)
+            for (int i = 0; i < 4; ++i) B.b[a][d][i] = T(b[d][i]);
+    }
 }
 
-size_t BezierField::rationalElementCount() const
+} // namespace
+
+void BezierField::Buffer::allocate(size_t n)
 {
-    size_t n = 0;
-    for (size_t e = 0; e < elementCount(); ++e) n += isRational(e) ? 1 : 0;
-    return n;
+    constexpr size_t kHuge = size_t(2) << 20;
+    const size_t align = n >= kHuge ? kHuge : 64;
+    const size_t rounded = (std::max<size_t>(n, 1) + align - 1) / align * align;
+    void* p = std::aligned_alloc(align, rounded);
+    if (!p) throw std::bad_alloc();
+#ifdef MADV_HUGEPAGE
+    if (align == kHuge) ::madvise(p, rounded, MADV_HUGEPAGE); // advice only: failure is harmless
+#endif
+    std::memset(p, 0, rounded);
+    data.reset(static_cast<uint8_t*>(p), [](uint8_t* q) { std::free(q); });
+    bytes = rounded;
+}
+
+void BezierField::build(const lattice::TLattice& lat, const double* control, int channels,
+                        bool doublePrecision, bool threaded)
+{
+    mChannels = channels;
+    mDouble = doublePrecision;
+    mOrigin = lat.origin();
+    mRootSize = lat.rootSize();
+    mRootCounts = lat.rootCounts();
+    mBreaks = lat.breakpoints();
+    const size_t ncell = lat.cellCount();
+    mElementCount = lat.elementCount();
+    const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
+
+    // Pass 1: which cells need a denominator.
+    std::vector<uint8_t> rational(ncell, 0);
+    auto flagRange = [&](size_t b, size_t e) {
+        double w[64];
+        for (size_t c = b; c < e; ++c) {
+            const lattice::CellElements& ce = lat.cellElements(c);
+            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+            for (size_t k = 0; k < n && !rational[c]; ++k) {
+                extractElement(lat, ce.firstElement + k, control, channels, w, nullptr);
+                rational[c] = isUnity(w) ? 0 : 1;
+            }
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, ncell, 128),
+                          [&](const tbb::blocked_range<size_t>& r) { flagRange(r.begin(), r.end()); });
+    else
+        flagRange(0, ncell);
+
+    // Cell records; coefficient blocks start on cache lines.
+    mCells.assign(ncell, CellRecord());
+    uint64_t lines = 0;
+    mRationalElements = 0;
+    for (size_t c = 0; c < ncell; ++c) {
+        const lattice::CellElements& ce = lat.cellElements(c);
+        CellRecord& rec = mCells[c];
+        for (int a = 0; a < 3; ++a) rec.count[a] = ce.count[a];
+        rec.rational = rational[c];
+        rec.firstBreak = ce.firstBreak;
+        rec.offset = lines * 64;
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        lines += (n * blockSize(rec) * tsize + 63) / 64;
+        if (rational[c]) mRationalElements += n;
+    }
+    mBlocks.allocate(size_t(lines) * 64);
+
+    const auto& nodes = lat.nodes();
+    mChild.resize(nodes.size());
+    for (size_t n = 0; n < nodes.size(); ++n)
+        mChild[n] = nodes[n].isLeaf() ? -(nodes[n].leaf + 1) : nodes[n].firstChild;
+
+    // Pass 2: headers and coefficients.
+    auto fillRange = [&](size_t b, size_t e) {
+        std::vector<double> tmp(size_t(channels + 1) * 64);
+        for (size_t c = b; c < e; ++c) {
+            const lattice::CellElements& ce = lat.cellElements(c);
+            const CellRecord* rec = &mCells[c];
+            uint8_t* blk = mBlocks.data.get() + rec->offset;
+            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+            const size_t bs = blockSize(*rec);
+            for (size_t k = 0; k < n; ++k) {
+                extractElement(lat, ce.firstElement + k, control, channels,
+                               rational[c] ? tmp.data() + 64 * channels : nullptr, tmp.data());
+                if (mDouble) {
+                    double* dst = reinterpret_cast<double*>(blk) + k * bs;
+                    for (size_t q = 0; q < bs; ++q) dst[q] = tmp[q];
+                } else {
+                    float* dst = reinterpret_cast<float*>(blk) + k * bs;
+                    for (size_t q = 0; q < bs; ++q) dst[q] = float(tmp[q]);
+                }
+            }
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, ncell, 128),
+                          [&](const tbb::blocked_range<size_t>& r) { fillRange(r.begin(), r.end()); });
+    else
+        fillRange(0, ncell);
+}
+
+size_t BezierField::memoryBytes() const
+{
+    return mBlocks.bytes + mCells.size() * sizeof(CellRecord) + mChild.size() * 4 +
+           mBreaks.size() * 4;
+}
+
+bool BezierField::locate(const Vec3d& p, Location& loc) const
+{
+    int32_t lo[3], rc[3];
+    for (int a = 0; a < 3; ++a) {
+        const double rel = p[a] - mOrigin[a];
+        const double extent = double(mRootCounts[a]) * mRootSize;
+        if (!(rel >= 0.0 && rel <= extent)) return false; // also rejects NaN
+        rc[a] = std::min<int32_t>(int32_t(rel / mRootSize), mRootCounts[a] - 1);
+        lo[a] = mOrigin[a] + rc[a] * mRootSize;
+    }
+    int32_t n = (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
+    int32_t size = mRootSize;
+    while (mChild[size_t(n)] >= 0) {
+        size >>= 1;
+        int c = 0;
+        for (int a = 0; a < 3; ++a)
+            if (p[a] >= lo[a] + size) {
+                c |= (1 << a);
+                lo[a] += size;
+            }
+        n = mChild[size_t(n)] + c;
+    }
+    const CellRecord& rec = mCells[size_t(-(mChild[size_t(n)] + 1))];
+    loc.cell = &rec;
+    if (rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1) {
+        loc.local = 0;
+        const double inv = 1.0 / size;
+        for (int a = 0; a < 3; ++a) {
+            loc.inv[a] = inv;
+            loc.s[a] = (p[a] - lo[a]) * inv;
+        }
+        return true;
+    }
+    const int32_t* br = mBreaks.data() + rec.firstBreak;
+    int idx[3];
+    for (int a = 0; a < 3; ++a) {
+        const int nb = rec.count[a] - 1;
+        int i = 0;
+        while (i < nb && p[a] >= br[i]) ++i;
+        const int32_t e0 = i > 0 ? br[i - 1] : lo[a];
+        const int32_t e1 = i < nb ? br[i] : lo[a] + size;
+        idx[a] = i;
+        loc.inv[a] = 1.0 / double(e1 - e0);
+        loc.s[a] = (p[a] - e0) * loc.inv[a];
+        br += nb;
+    }
+    loc.local = uint32_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
+    return true;
+}
+
+template <typename T> bool BezierField::evalT(const Vec3d& p, int order, EvalResult& out) const
+{
+    Location loc;
+    if (!locate(p, loc)) return false;
+    evalAt<T>(loc, order, out);
+    return true;
+}
+
+template <typename T> void BezierField::evalAt(const Location& loc, int order, EvalResult& out) const
+{
+    const T* coeffs = coefficients<T>(loc.cell) + loc.local * blockSize(*loc.cell);
+    const bool rational = loc.cell->rational != 0;
+    Basis<T> B;
+    basisAt<T>(loc.s, order, B);
+    switch (order) {
+    case 0: evalElement<0, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
+    case 1: evalElement<1, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
+    default: evalElement<2, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
+    }
+}
+
+template <typename T>
+void BezierField::evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const
+{
+    constexpr size_t kChunk = 16;
+    Location loc[kChunk];
+    for (size_t base = 0; base < n; base += kChunk) {
+        const size_t m = std::min(kChunk, n - base);
+        for (size_t i = 0; i < m; ++i) {
+            inside[base + i] = locate(p[base + i], loc[i]) ? 1 : 0;
+            if (!inside[base + i]) continue;
+            const uint8_t* c = reinterpret_cast<const uint8_t*>(coefficients<T>(loc[i].cell) +
+                                                                loc[i].local * blockSize(*loc[i].cell));
+            const size_t bytes = blockSize(*loc[i].cell) * sizeof(T);
+            for (size_t off = 0; off < bytes; off += 64) __builtin_prefetch(c + off);
+        }
+        for (size_t i = 0; i < m; ++i)
+            if (inside[base + i]) evalAt<T>(loc[i], order, out[base + i]);
+    }
+}
+
+void BezierField::evalBatch(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const
+{
+    if (mDouble) evalBatchT<double>(p, n, order, out, inside);
+    else evalBatchT<float>(p, n, order, out, inside);
 }
 
 bool BezierField::eval(const Vec3d& p, int order, EvalResult& out) const
 {
-    const int32_t cell = mLattice->cellAt(p);
-    if (cell < 0) return false;
-    const uint32_t e = mLattice->elementInCell(size_t(cell), p);
-    const lattice::IntBox& eb = mLattice->elementBox(e);
-    double bx[3][4], by[3][4], bz[3][4], inv[3];
-    double* b[3][3] = {{bx[0], bx[1], bx[2]}, {by[0], by[1], by[2]}, {bz[0], bz[1], bz[2]}};
-    for (int a = 0; a < 3; ++a) {
-        inv[a] = 1.0 / double(eb.hi[a] - eb.lo[a]);
-        const double s = (p[a] - eb.lo[a]) * inv[a];
-        math::bernstein3(s, b[a][0], order >= 1 ? b[a][1] : nullptr, order >= 2 ? b[a][2] : nullptr);
-    }
-    const double* coeffs = mCoeffs.data() + mOffsets[e];
-    const bool rational = isRational(e);
-    switch (order) {
-    case 0: evalElement<0>(coeffs, mChannels, rational, bx, by, bz, inv, out); break;
-    case 1: evalElement<1>(coeffs, mChannels, rational, bx, by, bz, inv, out); break;
-    default: evalElement<2>(coeffs, mChannels, rational, bx, by, bz, inv, out); break;
-    }
-    return true;
+    return mDouble ? evalT<double>(p, order, out) : evalT<float>(p, order, out);
 }
 
 double BezierField::basisSum(const Vec3d& p) const
 {
-    const int32_t cell = mLattice->cellAt(p);
-    if (cell < 0) return 0.0;
-    const uint32_t e = mLattice->elementInCell(size_t(cell), p);
-    if (!isRational(e)) return 1.0;
-    const lattice::IntBox& eb = mLattice->elementBox(e);
-    double bx[3][4], by[3][4], bz[3][4];
-    double* b[3] = {bx[0], by[0], bz[0]};
-    for (int a = 0; a < 3; ++a)
-        math::bernstein3((p[a] - eb.lo[a]) / double(eb.hi[a] - eb.lo[a]), b[a], nullptr, nullptr);
-    double r[10];
-    contract<0>(mCoeffs.data() + mOffsets[e] + 64 * mChannels, bx, by, bz, r);
-    return r[0];
+    Location loc;
+    if (!locate(p, loc)) return 0.0;
+    if (!loc.cell->rational) return 1.0;
+    const size_t off = loc.local * blockSize(*loc.cell) + 64 * size_t(mChannels);
+    if (mDouble) {
+        Basis<double> B;
+        basisAt<double>(loc.s, 0, B);
+        double r[10];
+        contract<0>(coefficients<double>(loc.cell) + off, B, r);
+        return r[0];
+    }
+    Basis<float> B;
+    basisAt<float>(loc.s, 0, B);
+    float r[10];
+    contract<0>(coefficients<float>(loc.cell) + off, B, r);
+    return double(r[0]);
 }
 
 } // namespace model

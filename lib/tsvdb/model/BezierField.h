@@ -4,10 +4,16 @@
 /// coefficients of the numerator (one set per channel) and, where the basis does not sum to
 /// one, of the denominator sum_a B_a (METHOD.md section 4).
 ///
-/// Evaluation is a cell lookup in the octree, a scan of at most a few breakpoints, and a
-/// separable contraction of 64 coefficients (de Casteljau-free Bernstein sums): no search over
-/// anchors. Elements whose denominator is identically one (everywhere away from T-junction
-/// neighbourhoods, since the boundary is clamped) store no denominator and skip the division.
+/// Evaluation walks a compact copy of the octree (4 bytes per node) to a 16-byte cell record
+/// (element counts, denominator flag, breakpoints, offset), scans at most a few breakpoints
+/// and contracts 64 coefficients per channel separably: no search over anchors. Tree and
+/// records are small enough to stay in cache; the coefficients of a cell are contiguous and
+/// 64-byte aligned, so a lookup costs one miss of 4 (8 with a denominator) adjacent lines. Cells in which the basis
+/// sums to one everywhere (everywhere away from T-junction neighbourhoods, since the boundary
+/// is clamped) store no denominator and skip the division.
+///
+/// Coefficients are stored as float or double (Precision); float halves memory and memory
+/// traffic at a relative error near 1e-7, matching float32 control values.
 #pragma once
 
 #include <tsvdb/lattice/TLattice.h>
@@ -37,32 +43,73 @@ public:
     BezierField() = default;
 
     /// Extract from @a lattice (built) and control values laid out anchor-major
-    /// (control[a * channels + c]).
-    void build(std::shared_ptr<const lattice::TLattice> lattice, const double* control, int channels,
-               bool threaded = true);
+    /// (control[a * channels + c]); coefficients kept as double or float.
+    void build(const lattice::TLattice& lattice, const double* control, int channels,
+               bool doublePrecision = true, bool threaded = true);
 
     int channels() const { return mChannels; }
-    size_t elementCount() const { return mOffsets.empty() ? 0 : mOffsets.size() - 1; }
-    bool isRational(size_t e) const
-    {
-        return mOffsets[e + 1] - mOffsets[e] == uint64_t(mChannels + 1) * 64;
-    }
-    /// Number of elements that carry a denominator.
-    size_t rationalElementCount() const;
-    /// Bytes held by the coefficients.
-    size_t memoryBytes() const { return mCoeffs.size() * sizeof(double) + mOffsets.size() * 8; }
+    bool isDoublePrecision() const { return mDouble; }
+    size_t elementCount() const { return mElementCount; }
+    /// Number of elements that carry a denominator (all elements of a cell do if one does).
+    size_t rationalElementCount() const { return mRationalElements; }
+    /// Bytes held by the evaluation structures.
+    size_t memoryBytes() const;
 
     /// Evaluate at index-space point @a p. @a order: 0 values, 1 + gradient, 2 + Hessian.
     /// @return false (and @a out untouched) when @a p lies outside the domain.
     bool eval(const Vec3d& p, int order, EvalResult& out) const;
+    /// Evaluate @a n points: out[i] as eval(p[i]); inside[i] = whether p[i] is in the domain.
+    /// Processes chunks of points, prefetching each chunk's coefficients before contracting
+    /// them, which hides most of the memory latency of incoherent queries.
+    void evalBatch(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const;
     /// Value of the denominator (sum of the basis functions) at @a p; 0 outside the domain.
     double basisSum(const Vec3d& p) const;
 
 private:
-    std::shared_ptr<const lattice::TLattice> mLattice;
+    struct CellRecord {
+        uint64_t offset = 0;     ///< byte offset of the cell's coefficients in mBlocks
+        uint8_t count[3] = {1, 1, 1};
+        uint8_t rational = 0;    ///< elements of this cell store a denominator
+        uint32_t firstBreak = 0; ///< into mBreaks
+    };
+    static_assert(sizeof(CellRecord) == 16, "cell record must be 16 bytes");
+    /// Where a point falls: its cell record, element box and local coordinates.
+    struct Location {
+        const CellRecord* cell;
+        uint32_t local;   ///< element index within the cell
+        double s[3];      ///< local parameters in [0, 1]
+        double inv[3];    ///< 1 / element size
+    };
+    bool locate(const Vec3d& p, Location& loc) const;
+    template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
+    template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
+    template <typename T> void evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* out,
+                                          uint8_t* inside) const;
+    /// Coefficients per element of a cell.
+    size_t blockSize(const CellRecord& c) const { return size_t(mChannels + c.rational) * 64; }
+    template <typename T> const T* coefficients(const CellRecord* c) const
+    {
+        return reinterpret_cast<const T*>(mBlocks.data.get() + c->offset);
+    }
+
     int mChannels = 0;
-    std::vector<uint64_t> mOffsets; ///< per element into mCoeffs, size elementCount()+1
-    std::vector<double> mCoeffs;    ///< per element: channels x 64 [+ 64 denominator]
+    bool mDouble = true;
+    lattice::Coord mOrigin;
+    int32_t mRootSize = 1;
+    lattice::Coord mRootCounts;
+    std::vector<int32_t> mChild; ///< per node: first child, or -(cell + 1) for a leaf
+    std::vector<CellRecord> mCells;
+    std::vector<int32_t> mBreaks;
+    /// Coefficients, each cell starting on a cache line. Large buffers are 2 MB aligned and
+    /// advised for transparent huge pages: lookups are random, and on 4 KB pages nearly every
+    /// one would also miss the TLB.
+    struct Buffer {
+        std::shared_ptr<uint8_t> data;
+        size_t bytes = 0;
+        void allocate(size_t n);
+    };
+    Buffer mBlocks;
+    size_t mElementCount = 0, mRationalElements = 0;
 };
 
 } // namespace model

@@ -152,15 +152,40 @@ bool TSplineVolume::evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResu
     return true;
 }
 
+void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
+                                   bool masked, bool threaded) const
+{
+    const Attribute& a = mAttributes.at(attr);
+    auto range = [&](size_t b, size_t e) {
+        constexpr size_t kChunk = 256;
+        uint8_t inside[kChunk];
+        for (size_t base = b; base < e; base += kChunk) {
+            const size_t m = std::min(kChunk, e - base);
+            a.field().evalBatch(ijk + base, m, order, out + base, inside);
+            for (size_t i = 0; i < m; ++i)
+                if (!inside[i] || (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk[base + i])))
+                    fillBackground(a, out[base + i]);
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
+                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
+    else
+        range(0, n);
+}
+
 void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked,
                                 bool threaded) const
 {
     const int nc = mAttributes.at(attr).channels();
     auto range = [&](size_t b, size_t e) {
-        EvalResult r;
-        for (size_t i = b; i < e; ++i) {
-            evalIndex(attr, ijk[i], 0, r, masked);
-            for (int c = 0; c < nc; ++c) values[i * size_t(nc) + size_t(c)] = r.value[c];
+        constexpr size_t kChunk = 256;
+        EvalResult r[kChunk];
+        for (size_t base = b; base < e; base += kChunk) {
+            const size_t m = std::min(kChunk, e - base);
+            evalIndexBatch(attr, ijk + base, m, 0, r, masked, false);
+            for (size_t i = 0; i < m; ++i)
+                for (int c = 0; c < nc; ++c) values[(base + i) * size_t(nc) + size_t(c)] = r[i].value[c];
         }
     };
     if (threaded)
@@ -175,13 +200,17 @@ void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, doub
 {
     const int nc = mAttributes.at(attr).channels();
     auto range = [&](size_t b, size_t e) {
-        EvalResult r;
-        for (size_t i = b; i < e; ++i) {
-            evalIndex(attr, ijk[i], 1, r, masked);
-            for (int c = 0; c < nc; ++c) {
-                values[i * size_t(nc) + size_t(c)] = r.value[c];
-                for (int a = 0; a < 3; ++a) gradients[(i * size_t(nc) + size_t(c)) * 3 + size_t(a)] = r.grad[c][a];
-            }
+        constexpr size_t kChunk = 256;
+        EvalResult r[kChunk];
+        for (size_t base = b; base < e; base += kChunk) {
+            const size_t m = std::min(kChunk, e - base);
+            evalIndexBatch(attr, ijk + base, m, 1, r, masked, false);
+            for (size_t i = 0; i < m; ++i)
+                for (int c = 0; c < nc; ++c) {
+                    const size_t k = (base + i) * size_t(nc) + size_t(c);
+                    values[k] = r[i].value[c];
+                    for (int d = 0; d < 3; ++d) gradients[k * 3 + size_t(d)] = r[i].grad[c][d];
+                }
         }
     };
     if (threaded)

@@ -92,6 +92,9 @@ public:
     bool evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResult& out, bool masked = true) const;
     /// Same at world point @a xyz; derivatives with respect to world coordinates.
     bool evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResult& out, bool masked = true) const;
+    /// evalIndex at @a n index points into @a out (prefetching, see BezierField::evalBatch).
+    void evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
+                        bool masked = true, bool threaded = true) const;
     /// Values at @a n index points into @a values (n x channels).
     void valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked = true,
                      bool threaded = true) const;
