@@ -228,15 +228,26 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         rec.firstBreak = ce.firstBreak;
         rec.offset = lines * 64;
         const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-        lines += (n * blockSize(rec) * tsize + 63) / 64;
+        lines += (n * blockSize(rec.rational) * tsize + 63) / 64;
         if (rational[c]) mRationalElements += n;
     }
     mBlocks.allocate(size_t(lines) * 64);
 
     const auto& nodes = lat.nodes();
-    mChild.resize(nodes.size());
-    for (size_t n = 0; n < nodes.size(); ++n)
-        mChild[n] = nodes[n].isLeaf() ? -(nodes[n].leaf + 1) : nodes[n].firstChild;
+    if (lines >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
+    mTree.resize(nodes.size());
+    for (size_t n = 0; n < nodes.size(); ++n) {
+        TreeEntry& t = mTree[n];
+        if (!nodes[n].isLeaf()) {
+            t = {nodes[n].firstChild, 0};
+            continue;
+        }
+        const CellRecord& rec = mCells[size_t(nodes[n].leaf)];
+        if (rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1)
+            t = {rec.rational ? kLeafSingleRational : kLeafSingle, uint32_t(rec.offset / 64)};
+        else
+            t = {kLeafMulti, uint32_t(nodes[n].leaf)};
+    }
 
     // Pass 2: headers and coefficients.
     auto fillRange = [&](size_t b, size_t e) {
@@ -246,7 +257,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             const CellRecord* rec = &mCells[c];
             uint8_t* blk = mBlocks.data.get() + rec->offset;
             const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-            const size_t bs = blockSize(*rec);
+            const size_t bs = blockSize(rec->rational);
             for (size_t k = 0; k < n; ++k) {
                 extractElement(lat, ce.firstElement + k, control, channels,
                                rational[c] ? tmp.data() + 64 * channels : nullptr, tmp.data());
@@ -269,7 +280,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
 
 size_t BezierField::memoryBytes() const
 {
-    return mBlocks.bytes + mCells.size() * sizeof(CellRecord) + mChild.size() * 4 +
+    return mBlocks.bytes + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) +
            mBreaks.size() * 4;
 }
 
@@ -285,7 +296,7 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
     }
     int32_t n = (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     int32_t size = mRootSize;
-    while (mChild[size_t(n)] >= 0) {
+    while (mTree[size_t(n)].child >= 0) {
         size >>= 1;
         int c = 0;
         for (int a = 0; a < 3; ++a)
@@ -293,12 +304,12 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
                 c |= (1 << a);
                 lo[a] += size;
             }
-        n = mChild[size_t(n)] + c;
+        n = mTree[size_t(n)].child + c;
     }
-    const CellRecord& rec = mCells[size_t(-(mChild[size_t(n)] + 1))];
-    loc.cell = &rec;
-    if (rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1) {
-        loc.local = 0;
+    const TreeEntry t = mTree[size_t(n)];
+    if (t.child != kLeafMulti) {
+        loc.rational = t.child == kLeafSingleRational;
+        loc.coeffs = mBlocks.data.get() + uint64_t(t.info) * 64;
         const double inv = 1.0 / size;
         for (int a = 0; a < 3; ++a) {
             loc.inv[a] = inv;
@@ -306,6 +317,7 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
         }
         return true;
     }
+    const CellRecord& rec = mCells[t.info];
     const int32_t* br = mBreaks.data() + rec.firstBreak;
     int idx[3];
     for (int a = 0; a < 3; ++a) {
@@ -319,7 +331,9 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
         loc.s[a] = (p[a] - e0) * loc.inv[a];
         br += nb;
     }
-    loc.local = uint32_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
+    const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
+    loc.rational = rec.rational != 0;
+    loc.coeffs = mBlocks.data.get() + rec.offset + local * blockSize(loc.rational) * (mDouble ? 8 : 4);
     return true;
 }
 
@@ -333,8 +347,8 @@ template <typename T> bool BezierField::evalT(const Vec3d& p, int order, EvalRes
 
 template <typename T> void BezierField::evalAt(const Location& loc, int order, EvalResult& out) const
 {
-    const T* coeffs = coefficients<T>(loc.cell) + loc.local * blockSize(*loc.cell);
-    const bool rational = loc.cell->rational != 0;
+    const T* coeffs = reinterpret_cast<const T*>(loc.coeffs);
+    const bool rational = loc.rational;
     Basis<T> B;
     basisAt<T>(loc.s, order, B);
     switch (order) {
@@ -354,9 +368,8 @@ void BezierField::evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* ou
         for (size_t i = 0; i < m; ++i) {
             inside[base + i] = locate(p[base + i], loc[i]) ? 1 : 0;
             if (!inside[base + i]) continue;
-            const uint8_t* c = reinterpret_cast<const uint8_t*>(coefficients<T>(loc[i].cell) +
-                                                                loc[i].local * blockSize(*loc[i].cell));
-            const size_t bytes = blockSize(*loc[i].cell) * sizeof(T);
+            const uint8_t* c = loc[i].coeffs;
+            const size_t bytes = blockSize(loc[i].rational) * sizeof(T);
             for (size_t off = 0; off < bytes; off += 64) __builtin_prefetch(c + off);
         }
         for (size_t i = 0; i < m; ++i)
@@ -379,19 +392,19 @@ double BezierField::basisSum(const Vec3d& p) const
 {
     Location loc;
     if (!locate(p, loc)) return 0.0;
-    if (!loc.cell->rational) return 1.0;
-    const size_t off = loc.local * blockSize(*loc.cell) + 64 * size_t(mChannels);
+    if (!loc.rational) return 1.0;
+    const size_t off = 64 * size_t(mChannels);
     if (mDouble) {
         Basis<double> B;
         basisAt<double>(loc.s, 0, B);
         double r[10];
-        contract<0>(coefficients<double>(loc.cell) + off, B, r);
+        contract<0>(reinterpret_cast<const double*>(loc.coeffs) + off, B, r);
         return r[0];
     }
     Basis<float> B;
     basisAt<float>(loc.s, 0, B);
     float r[10];
-    contract<0>(coefficients<float>(loc.cell) + off, B, r);
+    contract<0>(reinterpret_cast<const float*>(loc.coeffs) + off, B, r);
     return double(r[0]);
 }
 

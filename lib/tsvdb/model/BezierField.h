@@ -73,31 +73,36 @@ private:
         uint32_t firstBreak = 0; ///< into mBreaks
     };
     static_assert(sizeof(CellRecord) == 16, "cell record must be 16 bytes");
-    /// Where a point falls: its cell record, element box and local coordinates.
+    /// Where a point falls: its element's coefficients and local coordinates.
     struct Location {
-        const CellRecord* cell;
-        uint32_t local;   ///< element index within the cell
-        double s[3];      ///< local parameters in [0, 1]
-        double inv[3];    ///< 1 / element size
+        const uint8_t* coeffs; ///< first coefficient of the element
+        bool rational;
+        double s[3];   ///< local parameters in [0, 1]
+        double inv[3]; ///< 1 / element size
     };
+    /// One octree node. Internal: child = first child (>= 0). Leaf: child = kLeafSingle
+    /// (+ 1 if rational) with info = the cell's coefficient offset in 64-byte lines, or
+    /// kLeafMulti with info = cell index (cells cut into several elements, see mCells).
+    struct TreeEntry {
+        int32_t child;
+        uint32_t info;
+    };
+    static constexpr int32_t kLeafSingle = -2, kLeafSingleRational = -1, kLeafMulti = -3;
     bool locate(const Vec3d& p, Location& loc) const;
     template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
     template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
     template <typename T> void evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* out,
                                           uint8_t* inside) const;
     /// Coefficients per element of a cell.
-    size_t blockSize(const CellRecord& c) const { return size_t(mChannels + c.rational) * 64; }
-    template <typename T> const T* coefficients(const CellRecord* c) const
-    {
-        return reinterpret_cast<const T*>(mBlocks.data.get() + c->offset);
-    }
+    size_t blockSize(bool rational) const { return size_t(mChannels + (rational ? 1 : 0)) * 64; }
+
 
     int mChannels = 0;
     bool mDouble = true;
     lattice::Coord mOrigin;
     int32_t mRootSize = 1;
     lattice::Coord mRootCounts;
-    std::vector<int32_t> mChild; ///< per node: first child, or -(cell + 1) for a leaf
+    std::vector<TreeEntry> mTree;
     std::vector<CellRecord> mCells;
     std::vector<int32_t> mBreaks;
     /// Coefficients, each cell starting on a cache line. Large buffers are 2 MB aligned and
