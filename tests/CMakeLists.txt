@@ -14,3 +14,8 @@ if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.tsinfo
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsinfo.sh $<TARGET_FILE:tsinfo> $<TARGET_FILE:tssample>)
 endif()
+
+if(NOT TSVDB_SANITIZE) # an uninstrumented consumer cannot load the instrumented library
+  add_test(NAME find_package.consumer
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/find_package/run.sh ${PROJECT_BINARY_DIR})
+endif()

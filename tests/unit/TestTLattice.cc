@@ -189,6 +189,11 @@ TEST(TestTLattice, PointQueries)
             if (in) brute.push_back(int32_t(c));
         }
         EXPECT_EQ(lat.cellsInSupport(a), brute);
+        // elementsInSupport: exactly the elements whose anchor list holds a.
+        std::vector<uint32_t> elems;
+        for (size_t e = 0; e < lat.elementCount(); ++e)
+            if (std::count(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e), uint32_t(a))) elems.push_back(uint32_t(e));
+        EXPECT_EQ(lat.elementsInSupport(a), elems);
     }
 }
 

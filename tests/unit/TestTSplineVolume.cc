@@ -313,6 +313,16 @@ TEST(TestTSplineVolume, WorldTransformAndChainRule)
             EXPECT_NEAR(rw.hess[0][a], (rp.grad[0][a] - rm.grad[0][a]) / (2 * h), 1e-4);
         }
     }
+    // Batched world evaluation equals the single-point path.
+    std::vector<Vec3d> wp(300);
+    for (size_t i = 0; i < wp.size(); ++i) wp[i] = m.indexToWorld(randomPoint(rng, lat.domain()));
+    std::vector<EvalResult> wb(wp.size());
+    m.evalWorldBatch(0, wp.data(), wp.size(), 2, wb.data());
+    for (size_t i = 0; i < wp.size(); ++i) {
+        EvalResult one;
+        m.evalWorld(0, wp[i], 2, one);
+        EXPECT_EQ(std::memcmp(&one, &wb[i], sizeof(one)), 0);
+    }
     openvdb::math::Mat4d proj = openvdb::math::Mat4d::identity();
     proj(0, 3) = 0.1;
     EXPECT_THROW(m.setIndexToWorld(proj), ValueError);

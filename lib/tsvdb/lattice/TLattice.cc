@@ -323,6 +323,23 @@ std::vector<int32_t> TLattice::cellsInSupport(size_t a) const
     return cellsOverlapping({an.supportMin(), an.supportMax()});
 }
 
+std::vector<uint32_t> TLattice::elementsInSupport(size_t a) const
+{
+    const Anchor& an = mAnchors[a];
+    std::vector<uint32_t> out;
+    for (int32_t c : cellsInSupport(a)) {
+        const CellElements& ce = mCellElements[size_t(c)];
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
+            const IntBox& eb = mElementBoxes[e];
+            bool in = true;
+            for (int ax = 0; ax < 3 && in; ++ax) in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
+            if (in) out.push_back(uint32_t(e));
+        }
+    }
+    return out;
+}
+
 Vec3d TLattice::greville(size_t a) const
 {
     const Anchor& an = mAnchors[a];

@@ -140,6 +140,8 @@ public:
     int64_t findAnchor(const Coord& position, const std::array<int8_t, 3>& phantom = {{0, 0, 0}}) const;
     /// Cells covered (interior overlap) by the support of anchor @a a.
     std::vector<int32_t> cellsInSupport(size_t a) const;
+    /// Bezier elements inside the support of anchor @a a (where its basis function is non-zero).
+    std::vector<uint32_t> elementsInSupport(size_t a) const;
     /// Anchors whose support covers point @a p (basis value may be zero on the boundary).
     std::vector<uint32_t> anchorsCovering(const Vec3d& p) const;
     /// Anchors whose support overlaps the interior of cell @a cell.

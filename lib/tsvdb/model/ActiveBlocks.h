@@ -44,7 +44,8 @@ public:
     /// Voxel box covered by block @a b.
     openvdb::CoordBBox blockBox(const Coord& b) const
     {
-        const Coord lo(b[0] << mLog2, b[1] << mLog2, b[2] << mLog2);
+        const int32_t s = blockSize();
+        const Coord lo(b[0] * s, b[1] * s, b[2] * s);
         return openvdb::CoordBBox(lo, lo.offsetBy(blockSize() - 1));
     }
 

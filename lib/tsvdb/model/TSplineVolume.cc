@@ -127,18 +127,22 @@ bool TSplineVolume::evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResu
 bool TSplineVolume::evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResult& out, bool masked) const
 {
     const bool inside = evalIndex(attr, worldToIndex(xyz), order, out, masked);
-    if (!inside || order == 0) return inside;
+    if (inside && order > 0) toWorld(mAttributes[attr].channels(), order, out);
+    return inside;
+}
+
+void TSplineVolume::toWorld(int nc, int order, EvalResult& out) const
+{
     const auto& J = mJacobian; // J(i, j) = d index_i / d world_j
-    const int nc = mAttributes[attr].channels();
     for (int c = 0; c < nc; ++c) {
         double g[3];
         for (int j = 0; j < 3; ++j)
             g[j] = out.grad[c][0] * J(0, j) + out.grad[c][1] * J(1, j) + out.grad[c][2] * J(2, j);
         if (order >= 2) {
             static const int hi[3][3] = {{0, 3, 4}, {3, 1, 5}, {4, 5, 2}};
+            static const int ra[6] = {0, 1, 2, 0, 0, 1}, rb[6] = {0, 1, 2, 1, 2, 2};
             const double* h = out.hess[c];
             double hw[6];
-            static const int ra[6] = {0, 1, 2, 0, 0, 1}, rb[6] = {0, 1, 2, 1, 2, 2};
             for (int q = 0; q < 6; ++q) {
                 double s = 0.0; // (J^T H J)_{ab}
                 for (int i = 0; i < 3; ++i)
@@ -149,7 +153,28 @@ bool TSplineVolume::evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResu
         }
         for (int j = 0; j < 3; ++j) out.grad[c][j] = g[j];
     }
-    return true;
+}
+
+void TSplineVolume::evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int order, EvalResult* out,
+                                   bool masked, bool threaded) const
+{
+    const int nc = mAttributes.at(attr).channels();
+    auto range = [&](size_t b, size_t e) {
+        constexpr size_t kChunk = 256;
+        Vec3d ijk[kChunk];
+        for (size_t base = b; base < e; base += kChunk) {
+            const size_t m = std::min(kChunk, e - base);
+            for (size_t i = 0; i < m; ++i) ijk[i] = worldToIndex(xyz[base + i]);
+            evalIndexBatch(attr, ijk, m, order, out + base, masked, false);
+            if (order > 0)
+                for (size_t i = 0; i < m; ++i) toWorld(nc, order, out[base + i]);
+        }
+    };
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
+                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
+    else
+        range(0, n);
 }
 
 void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
@@ -225,7 +250,7 @@ void domainFor(const openvdb::CoordBBox& voxels, int32_t rootSize, lattice::Coor
 {
     if (voxels.empty()) throw ValueError("cannot make a domain for an empty voxel box");
     for (int a = 0; a < 3; ++a) {
-        origin[a] = (voxels.min()[a] >> 3) << 3;
+        origin[a] = (voxels.min()[a] >> 3) * 8; // floor to a multiple of 8 (>> is arithmetic)
         const int64_t span = int64_t(voxels.max()[a]) - origin[a]; // the domain is closed
         rootCounts[a] = int32_t(std::max<int64_t>(1, (span + rootSize - 1) / rootSize));
     }

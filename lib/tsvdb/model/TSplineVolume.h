@@ -95,6 +95,9 @@ public:
     /// evalIndex at @a n index points into @a out (prefetching, see BezierField::evalBatch).
     void evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
                         bool masked = true, bool threaded = true) const;
+    /// evalWorld at @a n world points into @a out.
+    void evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int order, EvalResult* out,
+                        bool masked = true, bool threaded = true) const;
     /// Values at @a n index points into @a values (n x channels).
     void valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked = true,
                      bool threaded = true) const;
@@ -106,6 +109,8 @@ public:
 
 private:
     void fillBackground(const Attribute& a, EvalResult& out) const;
+    /// Index-space derivatives in @a r -> world-space derivatives.
+    void toWorld(int channels, int order, EvalResult& r) const;
 
     lattice::Coord mOrigin;
     int32_t mRootSize;
