@@ -1,1 +1,1 @@
-# converters (vdb2ts, ts2vdb, vol2vdb) are added by later issues
+tsvdb_add_program(vdb2ts vdb2ts/main.cc)

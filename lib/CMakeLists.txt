@@ -11,6 +11,8 @@ add_library(tsvdb
   tsvdb/model/TSplineVolume.cc
   tsvdb/io/TsFile.cc
   tsvdb/io/VdbIo.cc
+  tsvdb/fit/SampleSource.cc
+  tsvdb/fit/Fitter.cc
 )
 add_library(tsvdb::tsvdb ALIAS tsvdb)
 target_include_directories(tsvdb PUBLIC

@@ -6,6 +6,7 @@ add_executable(tsvdb_unit
   unit/TestTLattice.cc
   unit/TestTSplineVolume.cc
   unit/TestTsFile.cc
+  unit/TestFitter.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)

@@ -1,0 +1,324 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file vdb2ts/main.cc
+/// @brief vdb2ts: fit the float, double and vec3 grids of a VDB file with adaptively refined
+/// trivariate T-splines and write a .ts model.
+///
+/// Exit codes: 0 success (also when the tolerance was not reached: that is reported), 1 error
+/// (bad input, unwritable output), 2 bad usage.
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/Version.h>
+#include <tsvdb/fit/Fitter.h>
+#include <tsvdb/io/TsFile.h>
+#include <tsvdb/io/VdbIo.h>
+
+#include <CLI/CLI.hpp>
+#include <openvdb/openvdb.h>
+#include <tbb/global_control.h>
+
+#include <sys/resource.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <iomanip>
+#include <iostream>
+#include <memory>
+#include <sstream>
+
+using namespace tsvdb;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+const char* kProg = "vdb2ts";
+
+struct Options {
+    std::string input, output, errorGrid, statsPath;
+    std::vector<std::string> grids;
+    fit::FitOptions fit;
+    int threads = 0;
+    bool verbose = false, progress = false, skipNonFinite = false;
+
+    std::string validate() const
+    {
+        if (!(fit.tolerance > 0.0 && fit.tolerance < 1.0)) return "--tolerance must be in (0, 1)";
+        if (!(fit.smoothing >= 0.0)) return "--smoothing must be >= 0";
+        if (fit.maxIterations < 1) return "--max-iterations must be >= 1";
+        auto pow2 = [](int v) { return v >= 1 && (v & (v - 1)) == 0; };
+        if (!pow2(fit.initialCell) || fit.initialCell > 4096) return "--initial-cell must be a power of two <= 4096";
+        if (fit.minCell < 1) return "--min-cell must be >= 1";
+        if (threads < 0) return "--threads must be >= 0";
+        return {};
+    }
+    void print(std::ostream& o) const
+    {
+        o << kProg << ": settings: tolerance " << fit.tolerance << ", smoothing " << fit.smoothing
+          << ", max-iterations " << fit.maxIterations << ", initial-cell " << fit.initialCell << ", min-cell "
+          << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
+          << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
+          << "\n";
+    }
+};
+
+std::string jsonEscape(const std::string& s)
+{
+    std::ostringstream o;
+    for (unsigned char c : s) {
+        if (c == '"' || c == '\\') o << '\\' << c;
+        else if (c < 0x20) o << "\\u" << std::hex << std::setw(4) << std::setfill('0') << int(c) << std::dec;
+        else o << c;
+    }
+    return o.str();
+}
+
+double peakMemoryMB()
+{
+    struct rusage ru;
+    getrusage(RUSAGE_SELF, &ru);
+    return double(ru.ru_maxrss) / 1024.0;
+}
+
+std::vector<double> backgroundOf(const openvdb::GridBase& g)
+{
+    if (auto f = dynamic_cast<const openvdb::FloatGrid*>(&g)) return {double(f->background())};
+    if (auto d = dynamic_cast<const openvdb::DoubleGrid*>(&g)) return {d->background()};
+    if (auto v = dynamic_cast<const openvdb::Vec3SGrid*>(&g))
+        return {v->background()[0], v->background()[1], v->background()[2]};
+    return {0.0};
+}
+
+/// |model - data| (max over channels) at every sample, and the mask of voxels above 1% of range.
+void errorGrids(const model::Attribute& a, const fit::SampleSource& src, double range,
+                const openvdb::math::Transform::Ptr& xform, openvdb::GridPtrVec& out)
+{
+    openvdb::FloatGrid::Ptr err = openvdb::FloatGrid::create(0.0f);
+    openvdb::BoolGrid::Ptr mask = openvdb::BoolGrid::create(false);
+    err->setName(a.name() + "_error");
+    mask->setName(a.name() + "_error_mask");
+    err->setTransform(xform->copy());
+    mask->setTransform(xform->copy());
+    err->setGridClass(openvdb::GRID_FOG_VOLUME);
+    auto ea = err->getAccessor();
+    auto ma = mask->getAccessor();
+    auto cur = src.cursor();
+    const int ch = src.channels();
+    double v[3];
+    for (const auto& box : src.regions()) {
+        std::vector<openvdb::Vec3d> pts;
+        std::vector<double> q;
+        for (auto it = box.beginZYX(); it; ++it)
+            if (cur->at(*it, v)) {
+                pts.push_back((*it).asVec3d());
+                q.insert(q.end(), v, v + ch);
+            }
+        std::vector<model::EvalResult> r(pts.size());
+        std::vector<uint8_t> inside(pts.size());
+        a.field().evalBatch(pts.data(), pts.size(), 0, r.data(), inside.data());
+        for (size_t i = 0; i < pts.size(); ++i) {
+            double e = 0.0;
+            for (int c = 0; c < ch; ++c) e = std::max(e, std::abs(r[i].value[c] - q[i * size_t(ch) + size_t(c)]));
+            const openvdb::Coord ijk = openvdb::Coord::round(pts[i]);
+            ea.setValue(ijk, float(e));
+            if (e > 0.01 * range) ma.setValue(ijk, true);
+        }
+    }
+    out.push_back(err);
+    out.push_back(mask);
+}
+
+} // namespace
+
+int main(int argc, char** argv)
+{
+    Options o;
+    CLI::App app{"vdb2ts: fit VDB grids with adaptive trivariate T-splines (least squares + thin-plate "
+                 "smoothing + local refinement) and write a .ts model",
+                 kProg};
+    app.add_option("input", o.input, "input .vdb file")->required();
+    app.add_option("output", o.output, "output .ts model")->required();
+    app.add_option("--grids", o.grids, "grids to fit (default: every float, double and vec3s grid)")->delimiter(',');
+    app.add_option("--tolerance", o.fit.tolerance, "target max error, fraction of each attribute's value range")
+        ->capture_default_str();
+    app.add_option("--smoothing", o.fit.smoothing,
+                   "thin-plate weight sigma per unit voxel volume, against squared error per voxel "
+                   "(independent of voxel count and cell size)")
+        ->capture_default_str();
+    app.add_option("--max-iterations", o.fit.maxIterations, "fit + refine rounds")->capture_default_str();
+    app.add_option("--initial-cell", o.fit.initialCell, "initial cell edge in voxels (power of two)")->capture_default_str();
+    app.add_option("--min-cell", o.fit.minCell, "smallest cell edge refinement may reach, in voxels")->capture_default_str();
+    app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
+    app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
+    app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
+    app.add_flag("--skip-nonfinite", o.skipNonFinite, "treat NaN/Inf voxels as missing instead of rejecting the file");
+    app.add_flag("--progress", o.progress, "report each iteration on stderr (default when stderr is a terminal)");
+    app.add_flag("-v,--verbose", o.verbose, "print the effective settings and timings");
+    app.set_version_flag("--version", std::string("vdb2ts ") + TSVDB_VERSION_STRING + " (library " +
+                                          libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
+    try {
+        app.parse(argc, argv);
+    } catch (const CLI::ParseError& e) {
+        if (e.get_exit_code() != 0) {
+            std::cerr << kProg << ": " << e.what() << " (see --help)\n";
+            return 2;
+        }
+        return app.exit(e);
+    }
+    if (const std::string err = o.validate(); !err.empty()) {
+        std::cerr << kProg << ": " << err << "\n";
+        return 2;
+    }
+
+    try {
+        const auto t0 = Clock::now();
+        std::unique_ptr<tbb::global_control> threads;
+        if (o.threads > 0)
+            threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(o.threads));
+        if (o.verbose) o.print(std::cerr);
+        const bool progress = o.progress || o.verbose || ::isatty(2);
+
+        const openvdb::GridPtrVec all = io::readVdbGrids(o.input);
+        openvdb::GridPtrVec grids;
+        if (!o.grids.empty()) {
+            for (const auto& name : o.grids) {
+                openvdb::GridBase::Ptr g = io::findGrid(all, name, o.input);
+                if (!fit::fittableChannels(*g))
+                    throw ValueError(o.input + ": grid '" + name + "' has unsupported value type " + g->valueType() +
+                                     " (supported: float, double, vec3s)");
+                grids.push_back(g);
+            }
+        } else {
+            for (const auto& g : all)
+                if (g && fit::fittableChannels(*g)) grids.push_back(g);
+            if (grids.empty()) throw ValueError(o.input + ": no float, double or vec3s grid to fit");
+        }
+        for (const auto& g : grids) {
+            if (!g->transform().isLinear())
+                throw ValueError(o.input + ": grid '" + g->getName() + "' has a non-linear (" + g->transform().mapType() +
+                                 ") transform; only linear transforms are supported");
+            if (g->transform() != grids.front()->transform())
+                throw ValueError(o.input + ": grids '" + grids.front()->getName() + "' and '" + g->getName() +
+                                 "' have different transforms; fit them into separate models");
+            if (g->activeVoxelCount() == 0) throw ValueError(o.input + ": grid '" + g->getName() + "' is empty");
+        }
+
+        std::vector<std::unique_ptr<fit::SampleSource>> sources, finite;
+        openvdb::CoordBBox bbox;
+        openvdb::MaskGrid topology(false);
+        for (const auto& g : grids) {
+            sources.push_back(fit::makeGridSource(g));
+            if (o.skipNonFinite) finite.push_back(fit::skipNonFinite(*sources.back()));
+            bbox.expand(sources.back()->bbox());
+            if (auto f = openvdb::GridBase::grid<openvdb::FloatGrid>(g)) topology.tree().topologyUnion(f->tree());
+            else if (auto d = openvdb::GridBase::grid<openvdb::DoubleGrid>(g)) topology.tree().topologyUnion(d->tree());
+            else if (auto v = openvdb::GridBase::grid<openvdb::Vec3SGrid>(g)) topology.tree().topologyUnion(v->tree());
+        }
+        lattice::Coord origin, counts;
+        model::domainFor(bbox, o.fit.initialCell, origin, counts);
+        model::TSplineVolume m(origin, o.fit.initialCell, counts);
+        m.setTransform(grids.front()->transform());
+        m.activeBlocks().setFromTopology(topology.tree());
+        m.setActiveVoxelCount(topology.activeVoxelCount());
+
+        openvdb::GridPtrVec errGrids;
+        for (size_t i = 0; i < grids.size(); ++i) {
+            const auto& g = grids[i];
+            const fit::SampleSource& src = o.skipNonFinite ? *finite[i] : *sources[i];
+            fit::FitOptions fo = o.fit;
+            const std::string name = g->getName().empty() ? "grid" + std::to_string(i) : g->getName();
+            if (progress)
+                fo.progress = [&](int it, const model::IterationStats& s) {
+                    std::fprintf(stderr, "%s: %s: iteration %d: %llu control points, max error %.3f%%, mean %.4f%%, %.2f s\n",
+                                 kProg, name.c_str(), it, (unsigned long long)s.controlPoints, 100 * s.maxError,
+                                 100 * s.meanError, s.seconds);
+                };
+            model::Attribute a = fit::fitAttribute(name, src, backgroundOf(*g), m, fo);
+            if (!o.errorGrid.empty()) errorGrids(a, src, fit::sampleStats(src).range(), m.transform(), errGrids);
+            m.addAttribute(std::move(a));
+        }
+        const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+
+        std::string cmd;
+        for (int i = 0; i < argc; ++i) cmd += (i ? " " : "") + std::string(argv[i]);
+        m.setMeta("command", cmd);
+        m.setMeta("source", o.input);
+        m.setMeta("tsvdb_version", TSVDB_VERSION_STRING);
+        m.setMeta("fit_seconds", std::to_string(seconds));
+        const auto tw = Clock::now();
+        io::writeModel(m, o.output);
+        if (!o.errorGrid.empty())
+            io::writeAtomicVia(o.errorGrid, [&](const std::string& tmp) {
+                openvdb::io::File f(tmp);
+                f.write(errGrids);
+                f.close();
+            });
+
+        // Summary in the form of the thesis's Table 1.
+        std::ostringstream tab;
+        tab << std::left << std::setw(20) << "attribute" << std::right << std::setw(12) << "samples" << std::setw(16)
+            << "control pts" << std::setw(10) << "cp/vox" << std::setw(11) << "max err" << std::setw(11) << "mean err"
+            << std::setw(12) << "RMSE" << std::setw(7) << "iters" << std::setw(10) << "seconds" << "\n";
+        bool allReached = true;
+        for (size_t i = 0; i < m.attributeCount(); ++i) {
+            const auto& s = m.attribute(i).fitStats();
+            allReached = allReached && s.toleranceReached;
+            tab << std::left << std::setw(20) << m.attribute(i).name() << std::right << std::setw(12) << s.sampleCount
+                << std::setw(16) << s.controlPoints << std::setw(10) << std::fixed << std::setprecision(4)
+                << double(s.controlPoints) / double(std::max<uint64_t>(1, s.sampleCount)) << std::setw(10)
+                << std::setprecision(3) << 100 * s.maxError << "%" << std::setw(10) << std::setprecision(4)
+                << 100 * s.meanError << "%" << std::setw(12) << std::setprecision(6) << std::defaultfloat << s.rmse
+                << std::setw(7) << s.iterations.size() << std::setw(10) << std::fixed << std::setprecision(2)
+                << s.seconds << std::defaultfloat << "\n";
+        }
+        const double fileBytes = double(io::readFileBytes(o.output).size());
+        tab << "model " << o.output << ": " << size_t(fileBytes) << " bytes, "
+            << std::setprecision(4) << 8.0 * fileBytes / double(std::max<uint64_t>(1, m.activeVoxelCount()))
+            << " bits per active voxel\n";
+        for (size_t i = 0; i < m.attributeCount(); ++i) {
+            const auto& s = m.attribute(i).fitStats();
+            if (!s.toleranceReached)
+                tab << "TOLERANCE NOT REACHED for '" << m.attribute(i).name() << "': max error "
+                    << std::setprecision(4) << 100 * s.maxError << "% > " << 100 * s.tolerance
+                    << "% (raise --max-iterations, lower --min-cell or --smoothing); the best model was written\n";
+        }
+        std::cout << tab.str();
+
+        if (!o.statsPath.empty()) {
+            std::ostringstream js;
+            js << std::setprecision(10) << "{\n  \"input\": \"" << jsonEscape(o.input) << "\",\n  \"output\": \""
+               << jsonEscape(o.output) << "\",\n  \"tolerance_reached\": " << (allReached ? "true" : "false")
+               << ",\n  \"seconds\": " << seconds << ",\n  \"peak_memory_mb\": " << peakMemoryMB()
+               << ",\n  \"file_bytes\": " << size_t(fileBytes) << ",\n  \"active_voxels\": " << m.activeVoxelCount()
+               << ",\n  \"attributes\": [";
+            for (size_t i = 0; i < m.attributeCount(); ++i) {
+                const auto& s = m.attribute(i).fitStats();
+                js << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(m.attribute(i).name()) << "\", \"type\": \""
+                   << model::typeName(m.attribute(i).type()) << "\", \"samples\": " << s.sampleCount
+                   << ", \"value_min\": " << s.valueMin << ", \"value_max\": " << s.valueMax
+                   << ", \"control_points\": " << s.controlPoints << ", \"max_error_pct\": " << 100 * s.maxError
+                   << ", \"mean_error_pct\": " << 100 * s.meanError << ", \"rmse\": " << s.rmse
+                   << ", \"tolerance_pct\": " << 100 * s.tolerance << ", \"tolerance_reached\": "
+                   << (s.toleranceReached ? "true" : "false") << ", \"seconds\": " << s.seconds << ", \"iterations\": [";
+                for (size_t k = 0; k < s.iterations.size(); ++k) {
+                    const auto& it = s.iterations[k];
+                    js << (k ? ", " : "") << "{\"control_points\": " << it.controlPoints << ", \"max_error_pct\": "
+                       << 100 * it.maxError << ", \"mean_error_pct\": " << 100 * it.meanError
+                       << ", \"seconds\": " << it.seconds << "}";
+                }
+                js << "]}";
+            }
+            js << "\n  ]\n}\n";
+            const std::string text = js.str();
+            io::writeFileAtomic(o.statsPath, text.data(), text.size());
+        }
+        if (o.verbose)
+            std::fprintf(stderr, "%s: fit %.2f s, write %.2f s, peak memory %.0f MB\n", kProg, seconds,
+                         std::chrono::duration<double>(Clock::now() - tw).count(), peakMemoryMB());
+    } catch (const std::exception& e) {
+        std::cerr << kProg << ": " << e.what() << "\n";
+        return 1;
+    }
+    return 0;
+}

@@ -1,0 +1,484 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/fit/Fitter.h>
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/math/BSpline.h>
+
+#include <Eigen/Dense>
+#include <Eigen/IterativeLinearSolvers>
+#include <Eigen/Sparse>
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <map>
+
+namespace tsvdb {
+namespace fit {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+using lattice::Coord;
+using lattice::IntBox;
+using lattice::TLattice;
+using SpMat = Eigen::SparseMatrix<double, Eigen::RowMajor, int32_t>;
+
+template <typename F> void forRange(size_t n, bool threaded, size_t grain, F&& f)
+{
+    if (threaded)
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, grain),
+                          [&](const tbb::blocked_range<size_t>& r) { f(r.begin(), r.end()); });
+    else
+        f(0, n);
+}
+
+/// Integer sample positions of a box along one axis: lo..hi-1, plus hi on the domain's upper face.
+void axisPositions(int32_t lo, int32_t hi, int32_t domainHi, std::vector<int32_t>& out)
+{
+    out.clear();
+    for (int32_t x = lo; x < hi; ++x) out.push_back(x);
+    if (hi == domainHi) out.push_back(hi);
+}
+
+/// Gauss-Legendre, 4 points on [0, 1]: exact for polynomials of degree <= 7.
+const double kGaussX[4] = {0.0694318442029737, 0.3300094782075719, 0.6699905217924281, 0.9305681557970263};
+const double kGaussW[4] = {0.1739274225687269, 0.3260725774312731, 0.3260725774312731, 0.1739274225687269};
+
+struct ElementSystem {
+    std::vector<uint32_t> anchors;
+    Eigen::MatrixXd G; // data Gram + sigma * thin-plate
+    Eigen::MatrixXd b; // right-hand sides, nA x channels
+};
+
+/// Local normal equations of element e.
+void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int ch, double sigma,
+                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q)
+{
+    const IntBox eb = lat.elementBox(e);
+    const IntBox dom = lat.domain();
+    out.anchors.assign(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
+    const int nA = int(out.anchors.size());
+    std::vector<int32_t> pos[3];
+    for (int a = 0; a < 3; ++a) axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
+
+    // Bernstein pieces of every anchor's three 1-D functions on this element.
+    std::vector<std::array<double, 4>> bern(size_t(nA) * 3);
+    for (int i = 0; i < nA; ++i) {
+        const auto& an = lat.anchors()[out.anchors[size_t(i)]];
+        for (int a = 0; a < 3; ++a)
+            bern[size_t(i) * 3 + size_t(a)] =
+                math::cubicPieceBernstein(lattice::toDouble(an.knots[a]), eb.lo[a], eb.hi[a]);
+    }
+    // 1-D basis values at the sample positions: T[a](i, x).
+    Eigen::MatrixXd T[3];
+    for (int a = 0; a < 3; ++a) {
+        const double w = double(eb.hi[a] - eb.lo[a]);
+        T[a].resize(nA, Eigen::Index(pos[a].size()));
+        for (size_t x = 0; x < pos[a].size(); ++x) {
+            double bb[4];
+            math::bernstein3((pos[a][x] - eb.lo[a]) / w, bb, nullptr, nullptr);
+            for (int i = 0; i < nA; ++i) {
+                const auto& c = bern[size_t(i) * 3 + size_t(a)];
+                T[a](i, Eigen::Index(x)) = c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3];
+            }
+        }
+    }
+
+    // Samples of the element.
+    const size_t nx = pos[0].size(), ny = pos[1].size(), nz = pos[2].size();
+    const size_t full = nx * ny * nz;
+    phi.resize(Eigen::Index(full), nA);
+    q.resize(Eigen::Index(full), ch);
+    size_t ns = 0;
+    bool unity = true;
+    double vals[3];
+    for (size_t k = 0; k < nz; ++k)
+        for (size_t j = 0; j < ny; ++j)
+            for (size_t i = 0; i < nx; ++i) {
+                if (!cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), vals)) continue;
+                double w = 0.0;
+                for (int a = 0; a < nA; ++a) {
+                    const double v = T[0](a, Eigen::Index(i)) * T[1](a, Eigen::Index(j)) * T[2](a, Eigen::Index(k));
+                    phi(Eigen::Index(ns), a) = v;
+                    w += v;
+                }
+                if (std::abs(w - 1.0) > 1e-12) unity = false;
+                const double iw = 1.0 / w;
+                for (int a = 0; a < nA; ++a) phi(Eigen::Index(ns), a) *= iw;
+                for (int c = 0; c < ch; ++c) q(Eigen::Index(ns), c) = vals[c];
+                ++ns;
+            }
+
+    const auto P = phi.topRows(Eigen::Index(ns));
+    out.b.noalias() = P.transpose() * q.topRows(Eigen::Index(ns));
+    if (ns == full && unity) {
+        // Fully sampled, polynomial: the Gram is the Hadamard product of 1-D Grams.
+        out.G = (T[0] * T[0].transpose()).cwiseProduct(T[1] * T[1].transpose()).cwiseProduct(T[2] * T[2].transpose());
+    } else if (ns > 0) {
+        out.G.setZero(nA, nA);
+        out.G.selfadjointView<Eigen::Lower>().rankUpdate(P.transpose());
+        out.G = out.G.selfadjointView<Eigen::Lower>();
+    } else {
+        out.G.setZero(nA, nA);
+    }
+
+    if (sigma > 0.0) {
+        // Exact thin-plate integral of the numerator: separable 1-D moment matrices.
+        Eigen::MatrixXd M[3][3]; // axis, derivative order: int f^(d)_i f^(d)_j
+        for (int a = 0; a < 3; ++a) {
+            const double h = double(eb.hi[a] - eb.lo[a]);
+            Eigen::MatrixXd F[3];
+            for (int d = 0; d < 3; ++d) F[d].resize(nA, 4);
+            for (int g = 0; g < 4; ++g) {
+                double bb[4], db[4], ddb[4];
+                math::bernstein3(kGaussX[g], bb, db, ddb);
+                const double sw = std::sqrt(kGaussW[g] * h);
+                for (int i = 0; i < nA; ++i) {
+                    const auto& c = bern[size_t(i) * 3 + size_t(a)];
+                    F[0](i, g) = sw * (c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3]);
+                    F[1](i, g) = sw * (c[0] * db[0] + c[1] * db[1] + c[2] * db[2] + c[3] * db[3]) / h;
+                    F[2](i, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
+                }
+            }
+            for (int d = 0; d < 3; ++d) M[a][d] = F[d] * F[d].transpose();
+        }
+        const auto term = [&](int dx, int dy, int dz) {
+            return M[0][dx].cwiseProduct(M[1][dy]).cwiseProduct(M[2][dz]);
+        };
+        out.G += sigma * (term(2, 0, 0) + term(0, 2, 0) + term(0, 0, 2) +
+                          2.0 * (term(1, 1, 0) + term(1, 0, 1) + term(0, 1, 1)));
+    }
+}
+
+/// Sparsity pattern of the normal matrix: anchors a, b are coupled when an element holds both.
+void buildPattern(const TLattice& lat, bool threaded, SpMat& A)
+{
+    const size_t n = lat.anchorCount();
+    std::vector<std::vector<int32_t>> rows(n);
+    forRange(n, threaded, 64, [&](size_t b, size_t e) {
+        std::vector<uint32_t> seen(n, 0); // last row that saw each anchor, + 1
+        for (size_t a = b; a < e; ++a) {
+            std::vector<int32_t>& r = rows[a];
+            for (uint32_t el : lat.elementsInSupport(a))
+                for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el); ++it)
+                    if (seen[*it] != uint32_t(a + 1)) {
+                        seen[*it] = uint32_t(a + 1);
+                        r.push_back(*it);
+                    }
+            std::sort(r.begin(), r.end());
+        }
+    });
+    int64_t nnz = 0;
+    for (const auto& r : rows) nnz += int64_t(r.size());
+    if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: " + std::to_string(nnz) + " non-zeros");
+    A.resize(int32_t(n), int32_t(n));
+    A.resizeNonZeros(nnz);
+    int32_t off = 0;
+    A.outerIndexPtr()[0] = 0;
+    for (size_t a = 0; a < n; ++a) {
+        std::copy(rows[a].begin(), rows[a].end(), A.innerIndexPtr() + off);
+        off += int32_t(rows[a].size());
+        A.outerIndexPtr()[a + 1] = off;
+        std::vector<int32_t>().swap(rows[a]);
+    }
+    std::fill(A.valuePtr(), A.valuePtr() + nnz, 0.0);
+}
+
+void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B)
+{
+    const int nA = int(es.anchors.size());
+    for (int i = 0; i < nA; ++i) {
+        const int64_t r = es.anchors[size_t(i)];
+        const int32_t* cols = A.innerIndexPtr() + A.outerIndexPtr()[r];
+        const int32_t* end = A.innerIndexPtr() + A.outerIndexPtr()[r + 1];
+        double* vals = A.valuePtr() + A.outerIndexPtr()[r];
+        const int32_t* c = cols;
+        for (int j = 0; j < nA; ++j) {
+            const int64_t col = es.anchors[size_t(j)];
+            while (c != end && *c < col) ++c;
+            vals[c - cols] += es.G(i, j);
+        }
+        for (Eigen::Index k = 0; k < es.b.cols(); ++k) B(r, k) += es.b(i, k);
+    }
+}
+
+} // namespace
+
+double SampleStats::range() const
+{
+    double r = 0.0;
+    for (int c = 0; c < 3; ++c) r = std::max(r, vmax[c] - vmin[c]);
+    return r > 0.0 ? r : 1.0;
+}
+
+SampleStats sampleStats(const SampleSource& src)
+{
+    SampleStats s;
+    const int ch = src.channels();
+    for (int c = 0; c < 3; ++c) {
+        s.vmin[c] = c < ch ? 1e300 : 0.0;
+        s.vmax[c] = c < ch ? -1e300 : 0.0;
+    }
+    auto cur = src.cursor();
+    double v[3];
+    for (const auto& box : src.regions())
+        for (auto it = box.beginZYX(); it; ++it) {
+            if (!cur->at(*it, v)) continue;
+            bool finite = true;
+            for (int c = 0; c < ch; ++c) finite = finite && std::isfinite(v[c]);
+            if (!finite) {
+                if (s.nonFinite++ == 0) s.firstNonFinite = *it;
+                continue;
+            }
+            ++s.count;
+            for (int c = 0; c < ch; ++c) {
+                s.vmin[c] = std::min(s.vmin[c], v[c]);
+                s.vmax[c] = std::max(s.vmax[c], v[c]);
+            }
+        }
+    if (s.count == 0)
+        for (int c = 0; c < 3; ++c) s.vmin[c] = s.vmax[c] = 0.0;
+    return s;
+}
+
+ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded)
+{
+    const TLattice& lat = attr.lattice();
+    const IntBox dom = lat.domain();
+    const int ch = attr.channels();
+    const size_t ncell = lat.cellCount();
+    ErrorStats out;
+    out.cellMaxError.assign(ncell, 0.0f);
+    std::vector<double> cellSum(ncell, 0.0), cellSq(ncell, 0.0);
+    std::vector<uint64_t> cellCount(ncell, 0);
+    forRange(ncell, threaded, 16, [&](size_t b, size_t e) {
+        auto cur = src.cursor();
+        std::vector<openvdb::Vec3d> pts;
+        std::vector<double> q;
+        std::vector<model::EvalResult> res;
+        std::vector<uint8_t> inside;
+        std::vector<int32_t> pos[3];
+        double v[3];
+        for (size_t c = b; c < e; ++c) {
+            const IntBox cb = lat.cellBox(c);
+            for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
+            pts.clear();
+            q.clear();
+            for (int32_t z : pos[2])
+                for (int32_t y : pos[1])
+                    for (int32_t x : pos[0])
+                        if (cur->at(Coord(x, y, z), v)) {
+                            pts.emplace_back(x, y, z);
+                            q.insert(q.end(), v, v + ch);
+                        }
+            res.resize(pts.size());
+            inside.resize(pts.size());
+            attr.field().evalBatch(pts.data(), pts.size(), 0, res.data(), inside.data());
+            float mx = 0.0f;
+            double sum = 0.0, sq = 0.0;
+            for (size_t i = 0; i < pts.size(); ++i) {
+                double em = 0.0;
+                for (int k = 0; k < ch; ++k) {
+                    const double d = res[i].value[k] - q[i * size_t(ch) + size_t(k)];
+                    em = std::max(em, std::abs(d));
+                    sq += d * d;
+                }
+                sum += em;
+                mx = std::max(mx, float(em / range));
+            }
+            out.cellMaxError[c] = mx;
+            cellSum[c] = sum;
+            cellSq[c] = sq;
+            cellCount[c] = pts.size();
+        }
+    });
+    double sum = 0.0, sq = 0.0, mx = 0.0;
+    for (size_t c = 0; c < ncell; ++c) {
+        sum += cellSum[c];
+        sq += cellSq[c];
+        out.samples += cellCount[c];
+        mx = std::max(mx, double(out.cellMaxError[c]));
+    }
+    out.maxError = mx;
+    if (out.samples) {
+        out.meanError = sum / double(out.samples) / range;
+        out.rmse = std::sqrt(sq / double(out.samples * uint64_t(ch)));
+    }
+    return out;
+}
+
+std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
+                                   const std::vector<double>* guess, const FitOptions& opts, int* cgIterations)
+{
+    const int ch = src.channels();
+    const size_t n = lat.anchorCount();
+    const auto tPattern = Clock::now();
+    SpMat A;
+    buildPattern(lat, opts.threaded, A);
+    const auto tAssemble = Clock::now();
+    Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
+
+    // Elements by spatial block of width 4 * root size; blocks of one colour share no anchor.
+    const int64_t bw = 4 * int64_t(lat.rootSize());
+    std::map<std::array<int64_t, 3>, std::vector<uint32_t>> blocks;
+    for (size_t e = 0; e < lat.elementCount(); ++e) {
+        const IntBox& eb = lat.elementBox(e);
+        std::array<int64_t, 3> key;
+        for (int a = 0; a < 3; ++a) key[a] = (int64_t(eb.lo[a]) - lat.origin()[a]) / bw;
+        blocks[key].push_back(uint32_t(e));
+    }
+    std::vector<const std::vector<uint32_t>*> byColour[8];
+    for (const auto& kv : blocks) {
+        const int colour = int(kv.first[0] & 1) | int(kv.first[1] & 1) << 1 | int(kv.first[2] & 1) << 2;
+        byColour[colour].push_back(&kv.second);
+    }
+    for (int colour = 0; colour < 8; ++colour) {
+        const auto& list = byColour[colour];
+        forRange(list.size(), opts.threaded, 1, [&](size_t b, size_t e) {
+            auto cur = src.cursor();
+            ElementSystem es;
+            Eigen::MatrixXd phi, q;
+            for (size_t i = b; i < e; ++i)
+                for (uint32_t el : *list[i]) {
+                    elementSystem(lat, el, *cur, ch, sigma, es, phi, q);
+                    scatter(es, A, B);
+                }
+        });
+    }
+    // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
+    double diag = 0.0;
+    for (int64_t r = 0; r < int64_t(n); ++r) diag += A.coeff(r, r);
+    const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
+    for (int64_t r = 0; r < int64_t(n); ++r) A.coeffRef(r, r) += ridge;
+
+    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper, Eigen::IncompleteCholesky<double>> cg;
+    cg.setTolerance(opts.solverTolerance);
+    cg.setMaxIterations(opts.solverMaxIterations);
+    const auto tFactor = Clock::now();
+    cg.compute(A);
+    Eigen::MatrixXd X0 = Eigen::MatrixXd::Zero(int64_t(n), ch);
+    if (guess && guess->size() == n * size_t(ch))
+        for (size_t a = 0; a < n; ++a)
+            for (int c = 0; c < ch; ++c) X0(int64_t(a), c) = (*guess)[a * size_t(ch) + size_t(c)];
+    int iters = 0;
+    Eigen::MatrixXd X(int64_t(n), ch);
+    const auto tSolve = Clock::now();
+    for (int c = 0; c < ch; ++c) {
+        X.col(c) = cg.solveWithGuess(B.col(c), X0.col(c));
+        iters = std::max<int>(iters, int(cg.iterations()));
+    }
+    if (cgIterations) *cgIterations = iters;
+    if (std::getenv("TSVDB_DEBUG_FIT"))
+        std::fprintf(stderr, "solve: %zu unknowns, %ld nonzeros, pattern %.2f s, assembly %.2f s, factor %.2f s, "
+                     "%d CG iterations %.2f s\n", n, long(A.nonZeros()),
+                     std::chrono::duration<double>(tAssemble - tPattern).count(),
+                     std::chrono::duration<double>(tFactor - tAssemble).count(),
+                     std::chrono::duration<double>(tSolve - tFactor).count(), iters,
+                     std::chrono::duration<double>(Clock::now() - tSolve).count());
+    std::vector<double> out(n * size_t(ch));
+    for (size_t a = 0; a < n; ++a)
+        for (int c = 0; c < ch; ++c) out[a * size_t(ch) + size_t(c)] = X(int64_t(a), c);
+    return out;
+}
+
+model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
+                              const model::TSplineVolume& domainModel, const FitOptions& opts)
+{
+    const auto t0 = Clock::now();
+    const int ch = src.channels();
+    const model::AttributeType type = ch == 3 ? model::AttributeType::Vec3 : model::AttributeType::Float;
+    if (opts.initialCell < 1 || (opts.initialCell & (opts.initialCell - 1)))
+        throw ValueError("initial cell size " + std::to_string(opts.initialCell) + " is not a power of two");
+    if (!(opts.tolerance > 0.0)) throw ValueError("tolerance must be positive");
+    if (!(opts.smoothing >= 0.0)) throw ValueError("smoothing must be >= 0");
+
+    const SampleStats ss = sampleStats(src);
+    if (ss.nonFinite)
+        throw ValueError("grid '" + name + "' has " + std::to_string(ss.nonFinite) + " NaN/Inf voxels (first at [" +
+                         std::to_string(ss.firstNonFinite[0]) + "," + std::to_string(ss.firstNonFinite[1]) + "," +
+                         std::to_string(ss.firstNonFinite[2]) + "])");
+    if (ss.count == 0) throw ValueError("grid '" + name + "' has no samples (no active voxels)");
+    const double range = ss.range();
+
+    lattice::TLattice lat = domainModel.makeLattice();
+    lat.refineUniform(opts.initialCell);
+    lat.build();
+    model::Attribute attr(name, type, lat, background);
+    std::vector<double> guess(lat.anchorCount() * size_t(ch));
+    for (size_t a = 0; a < lat.anchorCount(); ++a)
+        for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = 0.5 * (ss.vmin[c] + ss.vmax[c]);
+
+    model::FitStats stats;
+    stats.valid = true;
+    stats.sampleCount = ss.count;
+    stats.valueMin = *std::min_element(ss.vmin, ss.vmin + ch);
+    stats.valueMax = *std::max_element(ss.vmax, ss.vmax + ch);
+    stats.tolerance = opts.tolerance;
+    stats.smoothing = opts.smoothing;
+
+    std::unique_ptr<model::Attribute> best;
+    ErrorStats bestErr;
+    for (int it = 1; it <= std::max(1, opts.maxIterations); ++it) {
+        const auto ti = Clock::now();
+        std::vector<double> values = solveOnLattice(lat, src, opts.smoothing, &guess, opts);
+        const auto tExtract = Clock::now();
+        attr.setLattice(lat, std::move(values), opts.threaded);
+        const auto tMeasure = Clock::now();
+        const ErrorStats err = measureError(attr, src, range, opts.threaded);
+        if (std::getenv("TSVDB_DEBUG_FIT"))
+            std::fprintf(stderr, "extract %.2f s, measure %.2f s\n",
+                         std::chrono::duration<double>(tMeasure - tExtract).count(),
+                         std::chrono::duration<double>(Clock::now() - tMeasure).count());
+        model::IterationStats is;
+        is.controlPoints = attr.lattice().anchorCount();
+        is.maxError = err.maxError;
+        is.meanError = err.meanError;
+        is.seconds = std::chrono::duration<double>(Clock::now() - ti).count();
+        stats.iterations.push_back(is);
+        if (opts.progress) opts.progress(it, is);
+        if (!best || err.maxError < bestErr.maxError) {
+            best = std::make_unique<model::Attribute>(attr);
+            bestErr = err;
+        }
+        if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
+
+        // Refine: split every cell whose error exceeds the tolerance.
+        std::vector<int32_t> marked;
+        const lattice::TLattice& cur = attr.lattice();
+        for (size_t c = 0; c < cur.cellCount(); ++c)
+            if (err.cellMaxError[c] > opts.tolerance && cur.cellBox(c).extent()[0] > opts.minCell)
+                marked.push_back(cur.cellNode(c));
+        if (marked.empty()) break;
+        const auto tRefine = Clock::now();
+        lat = cur;
+        for (int32_t nd : marked) lat.split(nd);
+        lat.build();
+        if (std::getenv("TSVDB_DEBUG_FIT"))
+            std::fprintf(stderr, "lattice build %.2f s\n", std::chrono::duration<double>(Clock::now() - tRefine).count());
+        // Warm start: the current model at the new anchors' Greville points.
+        std::vector<openvdb::Vec3d> g(lat.anchorCount());
+        for (size_t a = 0; a < g.size(); ++a) g[a] = lat.greville(a);
+        std::vector<model::EvalResult> r(g.size());
+        std::vector<uint8_t> inside(g.size());
+        attr.field().evalBatch(g.data(), g.size(), 0, r.data(), inside.data());
+        guess.assign(g.size() * size_t(ch), 0.0);
+        for (size_t a = 0; a < g.size(); ++a)
+            for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = r[a].value[c];
+    }
+    stats.controlPoints = best->lattice().anchorCount();
+    stats.maxError = bestErr.maxError;
+    stats.meanError = bestErr.meanError;
+    stats.rmse = bestErr.rmse;
+    stats.toleranceReached = bestErr.maxError <= opts.tolerance;
+    stats.seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+    best->setFitStats(stats);
+    return std::move(*best);
+}
+
+} // namespace fit
+} // namespace tsvdb

@@ -1,0 +1,84 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file Fitter.h
+/// @brief Least-squares fitting of T-spline attributes to voxel data with thin-plate smoothing
+/// and adaptive local refinement (METHOD.md sections 5-6).
+///
+/// Energy, in voxel (index) units:
+///   E(p) = sum_k |M(x_k) - Q_k|^2 + sigma * integral over the domain of
+///          (M_uu^2 + M_vv^2 + M_ww^2 + 2 M_uv^2 + 2 M_uw^2 + 2 M_vw^2) dV
+/// The data term sums over samples (one per voxel) and the smoothing term integrates over
+/// voxel volume, so sigma is a ratio "per voxel" that does not depend on the voxel count or
+/// on the cell sizes of the lattice. The integral is exact per Bezier element (separable
+/// 4-point Gauss sums of products of cubic pieces). Near T-junctions, where the basis is
+/// normalised, it is taken of the numerator sum_a p_a B_a, whose curvature differs from M's
+/// only through the slowly varying normaliser; this keeps the term separable and exact and
+/// still gives every control point (also those without samples) a well-posed value.
+///
+/// Normal equations (A^T A + sigma S) p = A^T Q are assembled element by element into a
+/// precomputed sparse pattern, in parallel over spatial blocks of 8 colours that cannot share
+/// an anchor, so sums happen in a fixed order: results are bit-identical for any thread
+/// count. They are solved by Eigen's conjugate gradients (incomplete Cholesky preconditioner), warm-started
+/// after each refinement; the channels of a vector attribute share one matrix.
+#pragma once
+
+#include <tsvdb/fit/SampleSource.h>
+#include <tsvdb/model/TSplineVolume.h>
+
+#include <functional>
+#include <string>
+#include <vector>
+
+namespace tsvdb {
+namespace fit {
+
+struct FitOptions {
+    double tolerance = 0.01;    ///< target max error as a fraction of the value range
+    double smoothing = 1e-4;    ///< sigma (see file comment)
+    int maxIterations = 8;      ///< fit + refine rounds
+    int initialCell = 8;        ///< initial cell edge in voxels (power of two)
+    int minCell = 1;            ///< cells are not split below this edge (voxels)
+    double solverTolerance = 1e-7; ///< CG relative residual ||A p - b|| / ||b||
+    int solverMaxIterations = 5000;
+    bool threaded = true;
+    /// Called after each iteration (iteration number from 1, its statistics).
+    std::function<void(int, const model::IterationStats&)> progress;
+};
+
+/// Sample statistics of a source: count, per-channel min/max, non-finite values.
+struct SampleStats {
+    uint64_t count = 0;
+    double vmin[3] = {0, 0, 0}, vmax[3] = {0, 0, 0};
+    uint64_t nonFinite = 0;
+    openvdb::Coord firstNonFinite;
+    /// The attribute's value range: the largest channel range (> 0).
+    double range() const;
+};
+
+/// One pass over all samples of @a src. Deterministic.
+SampleStats sampleStats(const SampleSource& src);
+
+/// Errors of a model attribute at the samples of @a src (an independent pass).
+struct ErrorStats {
+    uint64_t samples = 0;
+    double maxError = 0, meanError = 0; ///< fractions of @a range, max over channels
+    double rmse = 0;                    ///< in value units, over all channels
+    std::vector<float> cellMaxError;    ///< per lattice cell, fraction of range
+};
+ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range,
+                        bool threaded = true);
+
+/// Least-squares solve on a fixed lattice (built). @a guess (anchors x channels) warm-starts
+/// the solver. Returns control values, anchor-major.
+std::vector<double> solveOnLattice(const lattice::TLattice& lat, const SampleSource& src,
+                                   double sigma, const std::vector<double>* guess,
+                                   const FitOptions& opts, int* cgIterations = nullptr);
+
+/// Adaptive fit of one attribute over the domain of @a domainModel: returns the attribute
+/// (lattice, control values, fit statistics). The best model found is returned even when the
+/// tolerance is not reached (stats.toleranceReached tells).
+model::Attribute fitAttribute(const std::string& name, const SampleSource& src,
+                              const std::vector<double>& background,
+                              const model::TSplineVolume& domainModel, const FitOptions& opts);
+
+} // namespace fit
+} // namespace tsvdb

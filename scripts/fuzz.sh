@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# SPDX-License-Identifier: Apache-2.0
+# Build the libFuzzer targets with clang (ASan + UBSan) and fuzz the .ts reader.
+#   scripts/fuzz.sh [seconds=120]
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+secs=${1:-120}
+"$root/scripts/setup.sh"
+if ! command -v clang++-14 >/dev/null; then
+  apt-get install -y -q --no-install-recommends clang-14 libclang-rt-14-dev >/dev/null
+fi
+build=$root/build-fuzz
+CXX=clang++-14 cmake -S "$root" -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
+  -DTSVDB_BUILD_FUZZ=ON -DTSVDB_BUILD_TESTS=OFF -DTSVDB_BUILD_TOOLS=OFF -DTSVDB_BUILD_BENCH=OFF \
+  -DCMAKE_CXX_FLAGS="-fsanitize=fuzzer-no-link,address,undefined -fno-omit-frame-pointer" \
+  -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" -DCMAKE_SHARED_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
+cmake --build "$build"
+corpus=$build/corpus
+mkdir -p "$corpus"
+"$build/tests/fuzz/fuzz_make_corpus" "$corpus"
+"$build/tests/fuzz/fuzz_tsfile" -max_total_time="$secs" -max_len=4096 -rss_limit_mb=2048 "$corpus"

@@ -1,0 +1,7 @@
+# SPDX-License-Identifier: Apache-2.0
+# libFuzzer targets (clang only): configure with CXX=clang++ -DTSVDB_BUILD_FUZZ=ON.
+add_executable(fuzz_tsfile FuzzTsFile.cc)
+target_link_libraries(fuzz_tsfile PRIVATE tsvdb::tsvdb)
+target_link_options(fuzz_tsfile PRIVATE -fsanitize=fuzzer)
+add_executable(fuzz_make_corpus make_corpus.cc)
+target_link_libraries(fuzz_make_corpus PRIVATE tsvdb::tsvdb)

@@ -1,0 +1,201 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "TestUtil.h"
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/fit/Fitter.h>
+
+#include <gtest/gtest.h>
+#include <openvdb/tools/LevelSetSphere.h>
+#include <openvdb/tools/LevelSetUtil.h>
+
+#include <cmath>
+#include <functional>
+
+using namespace tsvdb;
+using namespace tsvdb::test;
+
+namespace {
+
+openvdb::FloatGrid::Ptr denseGrid(int n, const std::function<double(double, double, double)>& f)
+{
+    openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.0f);
+    auto acc = g->getAccessor();
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j)
+            for (int k = 0; k < n; ++k) acc.setValue(openvdb::Coord(i, j, k), float(f(i, j, k)));
+    return g;
+}
+
+model::TSplineVolume domainOf(const fit::SampleSource& src, int rootSize)
+{
+    lattice::Coord origin, counts;
+    model::domainFor(src.bbox(), rootSize, origin, counts);
+    return model::TSplineVolume(origin, rootSize, counts);
+}
+
+int minCellSize(const lattice::TLattice& lat)
+{
+    int m = lat.rootSize();
+    for (size_t c = 0; c < lat.cellCount(); ++c) m = std::min(m, lat.cellBox(c).extent()[0]);
+    return m;
+}
+
+// Independent error: evaluate the attribute at every active voxel of the grid.
+double independentMaxError(const model::Attribute& a, const openvdb::FloatGrid& g, double range)
+{
+    double mx = 0.0;
+    for (auto it = g.cbeginValueOn(); it; ++it) {
+        model::EvalResult r;
+        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
+        mx = std::max(mx, std::abs(r.value[0] - double(*it)) / range);
+    }
+    return mx;
+}
+
+} // namespace
+
+TEST(TestFitter, ExactOnTheGeneratingLattice)
+{
+    // Data sampled from a known T-spline on a refined lattice is reproduced on that lattice.
+    std::mt19937_64 rng(5);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 2), 30, 2);
+    model::Attribute truth("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
+    std::vector<double> cv(truth.lattice().anchorCount());
+    std::uniform_real_distribution<double> uni(0, 1);
+    for (double& v : cv) v = uni(rng);
+    truth.setControlValues(cv);
+    openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.0f);
+    {
+        auto acc = g->getAccessor();
+        for (int i = 0; i <= 16; ++i)
+            for (int j = 0; j <= 16; ++j)
+                for (int k = 0; k <= 16; ++k) {
+                    model::EvalResult r;
+                    truth.field().eval(openvdb::Vec3d(i, j, k), 0, r);
+                    acc.setValue(openvdb::Coord(i, j, k), float(r.value[0]));
+                }
+    }
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.solverTolerance = 1e-13;
+    const std::vector<double> x = fit::solveOnLattice(truth.lattice(), *src, 0.0, nullptr, opts);
+    model::Attribute fitted("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
+    fitted.setControlValues(x);
+    const double range = fit::sampleStats(*src).range();
+    // float32 voxel data limits the achievable error to ~1e-7 of the range.
+    EXPECT_LT(fit::measureError(fitted, *src, range).maxError, 1e-6);
+    EXPECT_LT(independentMaxError(fitted, *g, range), 1e-6);
+}
+
+TEST(TestFitter, SmoothFieldsNeedNoFineCells)
+{
+    const int n = 40;
+    const std::function<double(double, double, double)> fields[2] = {
+        [](double x, double y, double z) { return 0.2 + 0.01 * x + 0.0004 * y * y - 0.0002 * x * z; },
+        [](double x, double y, double z) {
+            return std::exp(-((x - 20) * (x - 20) + (y - 18) * (y - 18) + (z - 21) * (z - 21)) / (2 * 9.0 * 9.0)); // smooth at the 4-voxel scale
+        }};
+    for (const auto& f : fields) {
+        auto g = denseGrid(n, f);
+        auto src = fit::makeGridSource(g);
+        fit::FitOptions opts;
+        opts.tolerance = 0.001;
+        opts.minCell = 4;
+        opts.initialCell = 8;
+        opts.smoothing = 1e-6;
+        const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+        EXPECT_TRUE(a.fitStats().toleranceReached) << "max error " << a.fitStats().maxError;
+        EXPECT_LE(a.fitStats().maxError, 0.001);
+        EXPECT_GE(minCellSize(a.lattice()), 4);
+    }
+}
+
+TEST(TestFitter, StatisticsAgreeWithIndependentRecomputation)
+{
+    auto g = denseGrid(24, [](double x, double y, double z) { return std::sin(0.3 * x) * std::cos(0.2 * y) + 0.01 * z; });
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.maxIterations = 2;
+    const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    const auto& st = a.fitStats();
+    ASSERT_TRUE(st.valid);
+    EXPECT_EQ(st.sampleCount, g->activeVoxelCount());
+    float lo, hi;
+    g->evalMinMax(lo, hi);
+    EXPECT_EQ(st.valueMin, double(lo));
+    EXPECT_EQ(st.valueMax, double(hi));
+    const double range = double(hi) - lo;
+    double mx = 0, sum = 0, sq = 0;
+    for (auto it = g->cbeginValueOn(); it; ++it) {
+        model::EvalResult r;
+        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
+        const double d = r.value[0] - double(*it);
+        mx = std::max(mx, std::abs(d));
+        sum += std::abs(d);
+        sq += d * d;
+    }
+    const double n = double(g->activeVoxelCount());
+    EXPECT_NEAR(st.maxError, mx / range, 1e-6);
+    EXPECT_NEAR(st.meanError, sum / n / range, 1e-9);
+    EXPECT_NEAR(st.rmse, std::sqrt(sq / n), 1e-9);
+    EXPECT_EQ(st.controlPoints, a.lattice().anchorCount());
+    EXPECT_EQ(st.iterations.back().controlPoints, a.lattice().anchorCount());
+}
+
+TEST(TestFitter, BitIdenticalForAnyThreadCount)
+{
+    auto g = denseGrid(24, [](double x, double y, double z) { return (x - 12) * (x - 12) + y * z > 90 ? 1.0 : 0.2; });
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.maxIterations = 3;
+    opts.threaded = true;
+    const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    opts.threaded = false;
+    const model::Attribute b = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    EXPECT_EQ(a.controlValues(), b.controlValues());
+    EXPECT_EQ(a.lattice().structureBits(), b.lattice().structureBits());
+}
+
+TEST(TestFitter, SparseFogSphere)
+{
+    // The same volume as `vdb_tool -sphere d=32 r=1 -ls2fog`.
+    openvdb::FloatGrid::Ptr g = openvdb::tools::createLevelSetSphere<openvdb::FloatGrid>(1.0f, openvdb::Vec3f(0), 1.0f / 16, 3.0f);
+    openvdb::tools::sdfToFogVolume(*g);
+    auto src = fit::makeGridSource(g);
+    model::TSplineVolume m = domainOf(*src, 8);
+    m.activeBlocks().setFromTopology(g->tree());
+    fit::FitOptions opts;
+    opts.tolerance = 0.02; // the C0 kinks of the fog ramp need 1-voxel cells for 1% (slow here)
+    const model::Attribute a = fit::fitAttribute("density", *src, {0.0}, m, opts);
+    m.addAttribute(a);
+    const auto& st = m.attribute(0).fitStats();
+    EXPECT_TRUE(st.toleranceReached) << st.maxError;
+    EXPECT_NEAR(independentMaxError(m.attribute(0), *g, st.valueMax - st.valueMin), st.maxError, 1e-6);
+    // Outside the active blocks the model is the background.
+    model::EvalResult r;
+    EXPECT_FALSE(m.evalIndex(0, openvdb::Vec3d(-33, -33, -33), 0, r));
+    int outside = 0;
+    const auto dom = m.domain();
+    std::mt19937_64 rng(3);
+    for (int i = 0; i < 2000; ++i) {
+        const auto p = randomPoint(rng, dom);
+        if (m.activeBlocks().isActiveAt(p)) continue;
+        ++outside;
+        m.evalIndex(0, p, 0, r);
+        EXPECT_EQ(r.value[0], 0.0);
+    }
+    EXPECT_GT(outside, 100);
+}
+
+TEST(TestFitter, RejectsNonFiniteAndEmpty)
+{
+    auto g = denseGrid(8, [](double x, double, double) { return x; });
+    g->tree().setValue(openvdb::Coord(3, 4, 5), std::numeric_limits<float>::quiet_NaN());
+    auto src = fit::makeGridSource(g);
+    try {
+        fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), fit::FitOptions());
+        FAIL();
+    } catch (const ValueError& e) {
+        EXPECT_NE(std::string(e.what()).find("1 NaN/Inf voxels (first at [3,4,5])"), std::string::npos) << e.what();
+    }
+}
