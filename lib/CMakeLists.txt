@@ -13,6 +13,7 @@ add_library(tsvdb
   tsvdb/io/VdbIo.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
+  tsvdb/sample/ProceduralVolume.cc
 )
 add_library(tsvdb::tsvdb ALIAS tsvdb)
 target_include_directories(tsvdb PUBLIC

@@ -13,7 +13,10 @@ gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)
 
 if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.tsinfo
-           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsinfo.sh $<TARGET_FILE:tsinfo> $<TARGET_FILE:tssample>)
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsinfo.sh $<TARGET_FILE:tsinfo> $<TARGET_FILE:vdb2ts>)
+  add_test(NAME cli.vdb2ts
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_vdb2ts.sh $<TARGET_FILE:vdb2ts> $<TARGET_FILE:tsinfo>
+                   $<TARGET_FILE:tssample>)
 endif()
 
 if(NOT TSVDB_SANITIZE) # an uninstrumented consumer cannot load the instrumented library

@@ -3,22 +3,22 @@
 # tsinfo on a real sample model (from a vdb_tool fog sphere) and on bad input.
 set -euo pipefail
 tsinfo=$1
-tssample=$2
+vdb2ts=$2
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cd "$work"
 fail() { echo "FAIL: $*" >&2; exit 1; }
 
-vdb_tool -sphere d=48 r=1 -ls2fog -write sphere.vdb >/dev/null
+vdb_tool -sphere d=24 r=1 -ls2fog -write sphere.vdb >/dev/null
 cp sphere.vdb sphere.orig
-"$tssample" sphere.vdb model.ts
-cmp -s sphere.vdb sphere.orig || fail "tssample modified its input"
+"$vdb2ts" sphere.vdb model.ts --tolerance 0.05 > /dev/null 2>&1
+cmp -s sphere.vdb sphere.orig || fail "vdb2ts modified its input"
 [ -s model.ts ] || fail "no model written"
 ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
 
 out=$("$tsinfo" model.ts)
 for key in "format version   1" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
-           "attribute 'ls2fog_sphere' (float)" "control points" "meta command"; do
+           "attribute 'ls2fog_sphere' (float)" "control points" "meta command" "tolerance 5% reached"; do
   grep -qF "$key" <<<"$out" || fail "tsinfo output lacks '$key'"
 done
 "$tsinfo" model.ts --json > info.json
@@ -29,6 +29,7 @@ assert d["format_version"] == 1
 assert d["file_bytes"] == os.path.getsize("model.ts")
 a = d["attributes"][0]
 assert a["name"] == "ls2fog_sphere" and a["type"] == "float" and a["control_points"] > 100
+assert a["fit"]["tolerance_reached"] and a["fit"]["max_error_pct"] <= 5
 assert abs(d["bits_per_active_voxel"] - 8 * d["file_bytes"] / d["active_voxels"]) < 1e-6
 PY
 
@@ -40,7 +41,7 @@ check_bad() { # expected-substring, args...
   set -e
   [ $rc -ne 0 ] || fail "tsinfo $* exited 0"
   [ "$(wc -l < stderr.txt)" -eq 1 ] || fail "tsinfo $* printed $(wc -l < stderr.txt) error lines"
-  grep -qF "$want" stderr.txt || fail "tsinfo $* error lacks '$want': $(cat stderr.txt)"
+  grep -qF -- "$want" stderr.txt || fail "tsinfo $* error lacks '$want': $(cat stderr.txt)"
   [ ! -s stdout.txt ] || fail "tsinfo $* printed to stdout on error"
 }
 check_bad "sphere.vdb: not a tsvdb model" sphere.vdb

@@ -450,13 +450,15 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // Refine: split every cell whose error exceeds the tolerance.
         std::vector<int32_t> marked;
         const lattice::TLattice& cur = attr.lattice();
+        const double threshold = std::max(opts.tolerance, opts.markFraction * err.maxError);
         for (size_t c = 0; c < cur.cellCount(); ++c)
-            if (err.cellMaxError[c] > opts.tolerance && cur.cellBox(c).extent()[0] > opts.minCell)
+            if (err.cellMaxError[c] > threshold && cur.cellBox(c).extent()[0] > opts.minCell)
                 marked.push_back(cur.cellNode(c));
         if (marked.empty()) break;
         const auto tRefine = Clock::now();
         lat = cur;
         for (int32_t nd : marked) lat.split(nd);
+        if (opts.graded) lat.balance();
         lat.build();
         if (std::getenv("TSVDB_DEBUG_FIT"))
             std::fprintf(stderr, "lattice build %.2f s\n", std::chrono::duration<double>(Clock::now() - tRefine).count());

@@ -37,6 +37,13 @@ struct FitOptions {
     int maxIterations = 8;      ///< fit + refine rounds
     int initialCell = 8;        ///< initial cell edge in voxels (power of two)
     int minCell = 1;            ///< cells are not split below this edge (voxels)
+    /// Mark cells whose max error exceeds max(tolerance, markFraction * current max error):
+    /// 0 splits every cell above the tolerance; larger values concentrate refinement where the
+    /// error is largest (at interfaces) and leave cells that only ring near them.
+    double markFraction = 0.0;
+    /// Keep the octree 2:1 graded after each refinement (no cell next to one more than twice
+    /// its size), which avoids large errors where fine cells meet coarse ones.
+    bool graded = true;
     double solverTolerance = 1e-7; ///< CG relative residual ||A p - b|| / ||b||
     int solverMaxIterations = 5000;
     bool threaded = true;

@@ -95,6 +95,45 @@ void TLattice::refineUniform(int32_t cellSize)
         if (mNodes[n].isLeaf() && mNodes[n].size > cellSize) split(int32_t(n));
 }
 
+size_t TLattice::balance()
+{
+    size_t splits = 0;
+    // Work list: leaves whose neighbours must be checked (new leaves are appended).
+    std::vector<int32_t> work;
+    for (size_t n = 0; n < mNodes.size(); ++n)
+        if (mNodes[n].isLeaf()) work.push_back(int32_t(n));
+    // Process small leaves first so one pass settles most of the grading.
+    std::stable_sort(work.begin(), work.end(), [this](int32_t a, int32_t b) { return mNodes[size_t(a)].size < mNodes[size_t(b)].size; });
+    for (size_t w = 0; w < work.size(); ++w) {
+        const Node nd = mNodes[size_t(work[w])];
+        if (!nd.isLeaf()) continue;
+        for (int q = 0; q < 27; ++q) {
+            if (q == 13) continue;
+            const int d[3] = {q % 3 - 1, (q / 3) % 3 - 1, q / 9 - 1};
+            Coord p;
+            std::array<int, 3> dir;
+            for (int a = 0; a < 3; ++a) {
+                // A point on the neighbouring side: the face itself, or the cell's centre line.
+                p[a] = d[a] < 0 ? nd.origin[a] : d[a] > 0 ? nd.origin[a] + nd.size : nd.origin[a] + nd.size / 2;
+                dir[a] = d[a] == 0 ? (nd.size > 1 ? 1 : 1) : d[a];
+            }
+            if (nd.size == 1)
+                for (int a = 0; a < 3; ++a)
+                    if (d[a] == 0) p[a] = nd.origin[a]; // dir +1 from the low face stays inside the column
+            const int32_t nb = leafNodeAt(p, dir);
+            if (nb < 0) continue;
+            if (mNodes[size_t(nb)].size > 2 * nd.size) {
+                const int32_t first = int32_t(mNodes.size());
+                split(nb);
+                ++splits;
+                for (int c = 0; c < 8; ++c) work.push_back(first + c);
+                work.push_back(work[w]); // re-check this leaf against the new neighbours
+            }
+        }
+    }
+    return splits;
+}
+
 int TLattice::maxDepth() const
 {
     int32_t minSize = mRootSize;

@@ -109,6 +109,9 @@ public:
     void split(int32_t node);
     /// Split every leaf whose size exceeds @a cellSize (a power of two).
     void refineUniform(int32_t cellSize);
+    /// Split leaves until no leaf has a neighbour (across a face, edge or corner) more than
+    /// twice its size: a 2:1 graded octree. Returns the number of splits.
+    size_t balance();
     /// Depth of the deepest leaf below its root (0 = unrefined).
     int maxDepth() const;
     /// @}

@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# SPDX-License-Identifier: Apache-2.0
+# vdb2ts on real VDB files (vdb_tool fog sphere, a procedural colour + opacity volume) and on
+# every kind of bad input: one-line error naming the file, non-zero exit, no output file.
+set -euo pipefail
+vdb2ts=$1
+tsinfo=$2
+mkvol=$3
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+cd "$work"
+fail() { echo "FAIL: $*" >&2; exit 1; }
+
+# --- a real fit: fog sphere from vdb_tool, sparse
+vdb_tool -sphere d=24 r=1 -ls2fog -write fog.vdb >/dev/null 2>&1
+cp fog.vdb fog.orig
+"$vdb2ts" fog.vdb fog.ts --tolerance 0.02 --stats fog.json --error-grid fog_err.vdb > table.txt 2> progress.txt
+cmp -s fog.vdb fog.orig || fail "vdb2ts modified its input"
+grep -q "ls2fog_sphere" table.txt || fail "summary table lacks the attribute"
+grep -q "bits per active voxel" table.txt || fail "summary lacks bits per active voxel"
+ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
+/usr/bin/python3 - <<'PY'
+import json
+d = json.load(open("fog.json"))
+a = d["attributes"][0]
+assert a["name"] == "ls2fog_sphere" and a["samples"] > 1000, a
+assert a["tolerance_reached"] and a["max_error_pct"] <= 2.0, a
+assert len(a["iterations"]) >= 1 and a["iterations"][-1]["control_points"] > 0
+assert d["peak_memory_mb"] > 0 and d["seconds"] > 0
+PY
+"$tsinfo" fog.ts | grep -q "tolerance 2% reached" || fail "tsinfo does not show the stored fit statistics"
+/usr/bin/python3 - <<'PY'
+import pyopenvdb as vdb
+grids = vdb.readAllGridMetadata("fog_err.vdb")
+names = sorted(g.name for g in grids)
+assert names == ["ls2fog_sphere_error", "ls2fog_sphere_error_mask"], names
+PY
+
+# --- colour + opacity, grid selection, -v settings, threads
+"$mkvol" vol.vdb 24
+"$vdb2ts" vol.vdb both.ts --tolerance 0.05 --max-iterations 3 -v --threads 1 > both.txt 2> both.err
+grep -q "settings: tolerance 0.05" both.err || fail "-v does not print the settings"
+grep -q "^Cd " both.txt && grep -q "^opacity " both.txt || fail "both attributes should be fitted"
+"$vdb2ts" vol.vdb one2.ts --grids opacity --tolerance 0.05 --max-iterations 3 --threads 2 > one.txt 2>/dev/null
+grep -q "^Cd " one.txt && fail "--grids opacity fitted Cd too"
+"$vdb2ts" vol.vdb one1.ts --grids opacity --tolerance 0.05 --max-iterations 3 --threads 1 > /dev/null 2>&1
+# Same inputs and flags, any thread count: identical model content (metadata holds the command).
+"$tsinfo" one2.ts --json | grep -v '"command"\|fit_seconds\|"seconds"\|"file"' > a.json
+"$tsinfo" one1.ts --json | grep -v '"command"\|fit_seconds\|"seconds"\|"file"' > b.json
+cmp -s a.json b.json || fail "models differ between --threads 1 and 2"
+
+# --- bad input
+check_bad() { # expected-substring, args...
+  local want=$1; shift
+  rm -f out.ts
+  set +e
+  "$vdb2ts" "$@" >stdout.txt 2>stderr.txt
+  local rc=$?
+  set -e
+  [ $rc -ne 0 ] || fail "vdb2ts $* exited 0"
+  [ "$(wc -l < stderr.txt)" -eq 1 ] || fail "vdb2ts $* printed $(wc -l < stderr.txt) error lines: $(cat stderr.txt)"
+  grep -qF -- "$want" stderr.txt || fail "vdb2ts $* error lacks '$want': $(cat stderr.txt)"
+  [ ! -e out.ts ] || fail "vdb2ts $* left an output file"
+}
+check_bad "missing.vdb: cannot open" missing.vdb out.ts
+head -c 3000 fog.vdb > cut.vdb
+check_bad "cut.vdb: not a readable VDB file" cut.vdb out.ts
+echo "not a vdb" > text.vdb
+check_bad "text.vdb: not a readable VDB file" text.vdb out.ts
+check_bad "no grid 'nope'" fog.vdb out.ts --grids nope
+/usr/bin/python3 - <<'PY'
+import pyopenvdb as vdb, math
+# a bool grid only (no fittable type)
+g = vdb.BoolGrid(); g.name = "labels"
+acc = g.getAccessor(); acc.setValueOn((1, 2, 3), True)
+vdb.write("bools.vdb", grids=[g])
+# an empty float grid
+e = vdb.FloatGrid(); e.name = "empty"
+vdb.write("empty.vdb", grids=[e])
+# NaN voxels
+f = vdb.FloatGrid(); f.name = "density"; a = f.getAccessor()
+for i in range(8):
+    a.setValueOn((i, 0, 0), 1.0)
+a.setValueOn((3, 0, 0), float("nan")); a.setValueOn((5, 0, 0), float("inf"))
+vdb.write("nan.vdb", grids=[f])
+# a frustum transform
+h = vdb.FloatGrid(); h.name = "density"; h.getAccessor().setValueOn((1, 1, 1), 1.0)
+h.transform = vdb.createFrustumTransform((0, 0, 0), (10, 10, 10), 0.5, 2.0, 0.1)
+vdb.write("frustum.vdb", grids=[h])
+PY
+check_bad "no float, double or vec3s grid" bools.vdb out.ts
+check_bad "unsupported value type bool" bools.vdb out.ts --grids labels
+check_bad "grid 'empty' is empty" empty.vdb out.ts
+check_bad "2 NaN/Inf voxels (first at [3,0,0])" nan.vdb out.ts
+"$vdb2ts" nan.vdb out.ts --skip-nonfinite --tolerance 0.05 > /dev/null 2>&1 || fail "--skip-nonfinite should fit the finite voxels"
+check_bad "non-linear" frustum.vdb out.ts
+check_bad "--tolerance must be in (0, 1)" fog.vdb out.ts --tolerance 0
+check_bad "--initial-cell must be a power of two" fog.vdb out.ts --initial-cell 6
+check_bad "cannot write" fog.vdb /nonexistent/dir/out.ts --tolerance 0.05
+"$vdb2ts" --version | grep -q "vdb2ts " || fail "--version"
+"$vdb2ts" -h | grep -q -- "--smoothing" || fail "-h"
+echo "vdb2ts CLI: all checks passed"
