@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
 # Build and run the benchmarks; each prints medians and ratios against the peers it runs.
-#   scripts/bench/run.sh [eval]
+#   scripts/bench/run.sh [all|eval|fit]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 "$root/scripts/setup.sh"
@@ -11,4 +11,8 @@ what=${1:-all}
 if [ "$what" = all ] || [ "$what" = eval ]; then
   echo "== evaluation: T-spline vs OpenVDB samplers (random points) =="
   "$build/scripts/bench/bench_eval" 128 2000000 5
+fi
+if [ "$what" = all ] || [ "$what" = fit ]; then
+  echo "== fitting: vdb2ts at 1% =="
+  "$root/scripts/bench/bench_fit.sh" "${FIT_SIZE:-48}" "${FIT_SPHERE:-48}"
 fi
