@@ -55,6 +55,32 @@ struct ElementSystem {
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
 
+/// Distinct 1-D functions of an element's anchors along one axis: within an element most
+/// anchors share their knot vectors, so pieces, tables and moments are computed per distinct
+/// function and looked up per anchor.
+struct AxisFunctions {
+    std::vector<lattice::IntKnots> knots;       // distinct knot vectors
+    std::vector<std::array<double, 4>> bern;    // their Bernstein pieces on the element
+    std::vector<int> of;                        // anchor -> distinct index
+    void build(const TLattice& lat, const std::vector<uint32_t>& anchors, int axis, int32_t lo, int32_t hi)
+    {
+        knots.clear();
+        bern.clear();
+        of.resize(anchors.size());
+        for (size_t i = 0; i < anchors.size(); ++i) {
+            const lattice::IntKnots& k = lat.anchors()[anchors[i]].knots[axis];
+            size_t u = 0;
+            while (u < knots.size() && knots[u] != k) ++u;
+            if (u == knots.size()) {
+                knots.push_back(k);
+                bern.push_back(math::cubicPieceBernstein(lattice::toDouble(k), lo, hi));
+            }
+            of[i] = int(u);
+        }
+    }
+    size_t size() const { return knots.size(); }
+};
+
 /// Local normal equations of element e.
 void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int ch, double sigma,
                    ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q)
@@ -64,30 +90,28 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
     out.anchors.assign(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
     const int nA = int(out.anchors.size());
     std::vector<int32_t> pos[3];
-    for (int a = 0; a < 3; ++a) axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
-
-    // Bernstein pieces of every anchor's three 1-D functions on this element.
-    std::vector<std::array<double, 4>> bern(size_t(nA) * 3);
-    for (int i = 0; i < nA; ++i) {
-        const auto& an = lat.anchors()[out.anchors[size_t(i)]];
-        for (int a = 0; a < 3; ++a)
-            bern[size_t(i) * 3 + size_t(a)] =
-                math::cubicPieceBernstein(lattice::toDouble(an.knots[a]), eb.lo[a], eb.hi[a]);
+    AxisFunctions fn[3];
+    for (int a = 0; a < 3; ++a) {
+        axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
+        fn[a].build(lat, out.anchors, a, eb.lo[a], eb.hi[a]);
     }
-    // 1-D basis values at the sample positions: T[a](i, x).
+    // 1-D basis values of the distinct functions at the sample positions: T[a](u, x).
     Eigen::MatrixXd T[3];
     for (int a = 0; a < 3; ++a) {
         const double w = double(eb.hi[a] - eb.lo[a]);
-        T[a].resize(nA, Eigen::Index(pos[a].size()));
+        T[a].resize(Eigen::Index(fn[a].size()), Eigen::Index(pos[a].size()));
         for (size_t x = 0; x < pos[a].size(); ++x) {
             double bb[4];
             math::bernstein3((pos[a][x] - eb.lo[a]) / w, bb, nullptr, nullptr);
-            for (int i = 0; i < nA; ++i) {
-                const auto& c = bern[size_t(i) * 3 + size_t(a)];
-                T[a](i, Eigen::Index(x)) = c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3];
+            for (size_t u = 0; u < fn[a].size(); ++u) {
+                const auto& c = fn[a].bern[u];
+                T[a](Eigen::Index(u), Eigen::Index(x)) = c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3];
             }
         }
     }
+    const int* ux = fn[0].of.data();
+    const int* uy = fn[1].of.data();
+    const int* uz = fn[2].of.data();
 
     // Samples of the element.
     const size_t nx = pos[0].size(), ny = pos[1].size(), nz = pos[2].size();
@@ -103,7 +127,8 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
                 if (!cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), vals)) continue;
                 double w = 0.0;
                 for (int a = 0; a < nA; ++a) {
-                    const double v = T[0](a, Eigen::Index(i)) * T[1](a, Eigen::Index(j)) * T[2](a, Eigen::Index(k));
+                    const double v = T[0](ux[a], Eigen::Index(i)) * T[1](uy[a], Eigen::Index(j)) *
+                                     T[2](uz[a], Eigen::Index(k));
                     phi(Eigen::Index(ns), a) = v;
                     w += v;
                 }
@@ -116,43 +141,54 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
 
     const auto P = phi.topRows(Eigen::Index(ns));
     out.b.noalias() = P.transpose() * q.topRows(Eigen::Index(ns));
-    if (ns == full && unity) {
-        // Fully sampled, polynomial: the Gram is the Hadamard product of 1-D Grams.
-        out.G = (T[0] * T[0].transpose()).cwiseProduct(T[1] * T[1].transpose()).cwiseProduct(T[2] * T[2].transpose());
-    } else if (ns > 0) {
-        out.G.setZero(nA, nA);
+    // Fully sampled and polynomial: the data Gram is the product of 1-D Grams (separable).
+    const bool separable = ns == full && unity;
+    Eigen::MatrixXd D[3];
+    if (separable)
+        for (int a = 0; a < 3; ++a) D[a] = T[a] * T[a].transpose();
+    out.G.resize(nA, nA);
+    if (!separable && ns > 0) {
+        out.G.setZero();
         out.G.selfadjointView<Eigen::Lower>().rankUpdate(P.transpose());
-        out.G = out.G.selfadjointView<Eigen::Lower>();
-    } else {
-        out.G.setZero(nA, nA);
     }
 
-    if (sigma > 0.0) {
-        // Exact thin-plate integral of the numerator: separable 1-D moment matrices.
-        Eigen::MatrixXd M[3][3]; // axis, derivative order: int f^(d)_i f^(d)_j
+    // Exact thin-plate integral of the numerator: 1-D moments of the distinct functions.
+    Eigen::MatrixXd M[3][3]; // axis, derivative order: int f^(d)_u f^(d)_v
+    if (sigma > 0.0)
         for (int a = 0; a < 3; ++a) {
             const double h = double(eb.hi[a] - eb.lo[a]);
+            const Eigen::Index nu = Eigen::Index(fn[a].size());
             Eigen::MatrixXd F[3];
-            for (int d = 0; d < 3; ++d) F[d].resize(nA, 4);
+            for (int d = 0; d < 3; ++d) F[d].resize(nu, 4);
             for (int g = 0; g < 4; ++g) {
                 double bb[4], db[4], ddb[4];
                 math::bernstein3(kGaussX[g], bb, db, ddb);
                 const double sw = std::sqrt(kGaussW[g] * h);
-                for (int i = 0; i < nA; ++i) {
-                    const auto& c = bern[size_t(i) * 3 + size_t(a)];
-                    F[0](i, g) = sw * (c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3]);
-                    F[1](i, g) = sw * (c[0] * db[0] + c[1] * db[1] + c[2] * db[2] + c[3] * db[3]) / h;
-                    F[2](i, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
+                for (Eigen::Index u = 0; u < nu; ++u) {
+                    const auto& c = fn[a].bern[size_t(u)];
+                    F[0](u, g) = sw * (c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3]);
+                    F[1](u, g) = sw * (c[0] * db[0] + c[1] * db[1] + c[2] * db[2] + c[3] * db[3]) / h;
+                    F[2](u, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
                 }
             }
             for (int d = 0; d < 3; ++d) M[a][d] = F[d] * F[d].transpose();
         }
-        const auto term = [&](int dx, int dy, int dz) {
-            return M[0][dx].cwiseProduct(M[1][dy]).cwiseProduct(M[2][dz]);
-        };
-        out.G += sigma * (term(2, 0, 0) + term(0, 2, 0) + term(0, 0, 2) +
-                          2.0 * (term(1, 1, 0) + term(1, 0, 1) + term(0, 1, 1)));
-    }
+
+    // One pass over the lower triangle: data Gram (separable case) + sigma * thin-plate.
+    for (int j = 0; j < nA; ++j)
+        for (int i = j; i < nA; ++i) {
+            const int xi = ux[i], xj = ux[j], yi = uy[i], yj = uy[j], zi = uz[i], zj = uz[j];
+            double v = separable ? D[0](xi, xj) * D[1](yi, yj) * D[2](zi, zj) : (ns > 0 ? out.G(i, j) : 0.0);
+            if (sigma > 0.0) {
+                const double x0 = M[0][0](xi, xj), x1 = M[0][1](xi, xj), x2 = M[0][2](xi, xj);
+                const double y0 = M[1][0](yi, yj), y1 = M[1][1](yi, yj), y2 = M[1][2](yi, yj);
+                const double z0 = M[2][0](zi, zj), z1 = M[2][1](zi, zj), z2 = M[2][2](zi, zj);
+                v += sigma * (x2 * y0 * z0 + x0 * y2 * z0 + x0 * y0 * z2 +
+                              2.0 * (x1 * y1 * z0 + x1 * y0 * z1 + x0 * y1 * z1));
+            }
+            out.G(i, j) = v;
+            out.G(j, i) = v;
+        }
 }
 
 /// Sparsity pattern of the normal matrix: anchors a, b are coupled when an element holds both.
@@ -356,7 +392,9 @@ std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src,
     const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
     for (int64_t r = 0; r < int64_t(n); ++r) A.coeffRef(r, r) += ridge;
 
-    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper, Eigen::IncompleteCholesky<double>> cg;
+    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper,
+                             Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>>
+        cg;
     cg.setTolerance(opts.solverTolerance);
     cg.setMaxIterations(opts.solverMaxIterations);
     const auto tFactor = Clock::now();

@@ -26,11 +26,22 @@ void extractElement(const lattice::TLattice& lat, size_t e, const double* contro
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
+    // Most anchors of an element share their knot vector along an axis: compute each distinct
+    // cubic piece once.
+    std::vector<lattice::IntKnots> seen[3];
+    std::vector<std::array<double, 4>> piece[3];
     for (const uint32_t* it = lat.elementAnchorsBegin(e); it != lat.elementAnchorsEnd(e); ++it) {
         const lattice::Anchor& an = lat.anchors()[*it];
         std::array<double, 4> b[3];
-        for (int ax = 0; ax < 3; ++ax)
-            b[ax] = math::cubicPieceBernstein(lattice::toDouble(an.knots[ax]), eb.lo[ax], eb.hi[ax]);
+        for (int ax = 0; ax < 3; ++ax) {
+            size_t u = 0;
+            while (u < seen[ax].size() && seen[ax][u] != an.knots[ax]) ++u;
+            if (u == seen[ax].size()) {
+                seen[ax].push_back(an.knots[ax]);
+                piece[ax].push_back(math::cubicPieceBernstein(lattice::toDouble(an.knots[ax]), eb.lo[ax], eb.hi[ax]));
+            }
+            b[ax] = piece[ax][u];
+        }
         double t[64];
         for (int k = 0; k < 4; ++k)
             for (int j = 0; j < 4; ++j) {
