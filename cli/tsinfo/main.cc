@@ -6,6 +6,7 @@
 /// Exit codes: 0 success, 1 the model could not be read, 2 bad usage.
 
 #include <tsvdb/Version.h>
+#include <tsvdb/util/Json.h>
 #include <tsvdb/io/TsFile.h>
 
 #include <CLI/CLI.hpp>
@@ -17,6 +18,7 @@
 #include <sstream>
 
 using namespace tsvdb;
+using util::jsonEscape;
 
 namespace {
 
@@ -25,23 +27,6 @@ struct AttrSummary {
     size_t controlPoints = 0, cells = 0, elements = 0, rationalElements = 0;
     int depth = 0, minCell = 0;
 };
-
-std::string jsonEscape(const std::string& s)
-{
-    std::ostringstream o;
-    for (unsigned char c : s) {
-        switch (c) {
-        case '"': o << "\\\""; break;
-        case '\\': o << "\\\\"; break;
-        case '\n': o << "\\n"; break;
-        case '\t': o << "\\t"; break;
-        default:
-            if (c < 0x20) o << "\\u" << std::hex << std::setw(4) << std::setfill('0') << int(c) << std::dec;
-            else o << c;
-        }
-    }
-    return o.str();
-}
 
 std::string num(double v)
 {

@@ -8,6 +8,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/Version.h>
+#include <tsvdb/util/Json.h>
 #include <tsvdb/fit/Fitter.h>
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/io/VdbIo.h>
@@ -29,6 +30,7 @@
 #include <sstream>
 
 using namespace tsvdb;
+using util::jsonEscape;
 using Clock = std::chrono::steady_clock;
 
 namespace {
@@ -62,17 +64,6 @@ struct Options {
           << "\n";
     }
 };
-
-std::string jsonEscape(const std::string& s)
-{
-    std::ostringstream o;
-    for (unsigned char c : s) {
-        if (c == '"' || c == '\\') o << '\\' << c;
-        else if (c < 0x20) o << "\\u" << std::hex << std::setw(4) << std::setfill('0') << int(c) << std::dec;
-        else o << c;
-    }
-    return o.str();
-}
 
 double peakMemoryMB()
 {
@@ -234,6 +225,8 @@ int main(int argc, char** argv)
                                  kProg, name.c_str(), it, (unsigned long long)s.controlPoints, 100 * s.maxError,
                                  100 * s.meanError, s.seconds);
                 };
+            if (o.verbose)
+                fo.log = [&](const std::string& line) { std::fprintf(stderr, "%s: %s: %s\n", kProg, name.c_str(), line.c_str()); };
             model::Attribute a = fit::fitAttribute(name, src, backgroundOf(*g), m, fo);
             if (!o.errorGrid.empty()) errorGrids(a, src, fit::sampleStats(src).range(), m.transform(), errGrids);
             m.addAttribute(std::move(a));

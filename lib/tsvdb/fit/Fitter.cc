@@ -7,14 +7,12 @@
 #include <Eigen/Dense>
 #include <Eigen/IterativeLinearSolvers>
 #include <Eigen/Sparse>
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <map>
 
 namespace tsvdb {
@@ -28,14 +26,7 @@ using lattice::IntBox;
 using lattice::TLattice;
 using SpMat = Eigen::SparseMatrix<double, Eigen::RowMajor, int32_t>;
 
-template <typename F> void forRange(size_t n, bool threaded, size_t grain, F&& f)
-{
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, grain),
-                          [&](const tbb::blocked_range<size_t>& r) { f(r.begin(), r.end()); });
-    else
-        f(0, n);
-}
+using util::forRange;
 
 /// Integer sample positions of a box along one axis: lo..hi-1, plus hi on the domain's upper face.
 void axisPositions(int32_t lo, int32_t hi, int32_t domainHi, std::vector<int32_t>& out)
@@ -411,13 +402,17 @@ std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src,
         iters = std::max<int>(iters, int(cg.iterations()));
     }
     if (cgIterations) *cgIterations = iters;
-    if (std::getenv("TSVDB_DEBUG_FIT"))
-        std::fprintf(stderr, "solve: %zu unknowns, %ld nonzeros, pattern %.2f s, assembly %.2f s, factor %.2f s, "
-                     "%d CG iterations %.2f s\n", n, long(A.nonZeros()),
-                     std::chrono::duration<double>(tAssemble - tPattern).count(),
-                     std::chrono::duration<double>(tFactor - tAssemble).count(),
-                     std::chrono::duration<double>(tSolve - tFactor).count(), iters,
-                     std::chrono::duration<double>(Clock::now() - tSolve).count());
+    if (opts.log) {
+        char line[256];
+        std::snprintf(line, sizeof(line),
+                      "solve: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
+                      "preconditioner %.2f s, %d CG iterations %.2f s",
+                      n, long(A.nonZeros()), std::chrono::duration<double>(tAssemble - tPattern).count(),
+                      std::chrono::duration<double>(tFactor - tAssemble).count(),
+                      std::chrono::duration<double>(tSolve - tFactor).count(), iters,
+                      std::chrono::duration<double>(Clock::now() - tSolve).count());
+        opts.log(line);
+    }
     std::vector<double> out(n * size_t(ch));
     for (size_t a = 0; a < n; ++a)
         for (int c = 0; c < ch; ++c) out[a * size_t(ch) + size_t(c)] = X(int64_t(a), c);
@@ -468,10 +463,13 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         attr.setLattice(lat, std::move(values), opts.threaded);
         const auto tMeasure = Clock::now();
         const ErrorStats err = measureError(attr, src, range, opts.threaded);
-        if (std::getenv("TSVDB_DEBUG_FIT"))
-            std::fprintf(stderr, "extract %.2f s, measure %.2f s\n",
-                         std::chrono::duration<double>(tMeasure - tExtract).count(),
-                         std::chrono::duration<double>(Clock::now() - tMeasure).count());
+        if (opts.log) {
+            char line[128];
+            std::snprintf(line, sizeof(line), "Bezier extraction %.2f s, error measurement %.2f s",
+                          std::chrono::duration<double>(tMeasure - tExtract).count(),
+                          std::chrono::duration<double>(Clock::now() - tMeasure).count());
+            opts.log(line);
+        }
         model::IterationStats is;
         is.controlPoints = attr.lattice().anchorCount();
         is.maxError = err.maxError;
@@ -498,8 +496,12 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         for (int32_t nd : marked) lat.split(nd);
         if (opts.graded) lat.balance();
         lat.build();
-        if (std::getenv("TSVDB_DEBUG_FIT"))
-            std::fprintf(stderr, "lattice build %.2f s\n", std::chrono::duration<double>(Clock::now() - tRefine).count());
+        if (opts.log) {
+            char line[128];
+            std::snprintf(line, sizeof(line), "refinement: %zu cells split, lattice built in %.2f s", marked.size(),
+                          std::chrono::duration<double>(Clock::now() - tRefine).count());
+            opts.log(line);
+        }
         // Warm start: the current model at the new anchors' Greville points.
         std::vector<openvdb::Vec3d> g(lat.anchorCount());
         for (size_t a = 0; a < g.size(); ++a) g[a] = lat.greville(a);

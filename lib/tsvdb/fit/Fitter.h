@@ -49,6 +49,8 @@ struct FitOptions {
     bool threaded = true;
     /// Called after each iteration (iteration number from 1, its statistics).
     std::function<void(int, const model::IterationStats&)> progress;
+    /// Called with one line of timing detail per phase (the library never prints).
+    std::function<void(const std::string&)> log;
 };
 
 /// Sample statistics of a source: count, per-channel min/max, non-finite values.

@@ -3,8 +3,7 @@
 
 #include <tsvdb/math/BSpline.h>
 
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <cmath>
 #include <cstdlib>
@@ -221,11 +220,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             }
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, ncell, 128),
-                          [&](const tbb::blocked_range<size_t>& r) { flagRange(r.begin(), r.end()); });
-    else
-        flagRange(0, ncell);
+    util::forRange(ncell, threaded, 128, flagRange);
 
     // Cell records; coefficient blocks start on cache lines.
     mCells.assign(ncell, CellRecord());
@@ -282,11 +277,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             }
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, ncell, 128),
-                          [&](const tbb::blocked_range<size_t>& r) { fillRange(r.begin(), r.end()); });
-    else
-        fillRange(0, ncell);
+    util::forRange(ncell, threaded, 128, fillRange);
 }
 
 size_t BezierField::memoryBytes() const

@@ -4,8 +4,7 @@
 #include <tsvdb/Exception.h>
 
 #include <openvdb/math/Maps.h>
-#include <tbb/blocked_range.h>
-#include <tbb/parallel_for.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <cmath>
 
@@ -170,11 +169,7 @@ void TSplineVolume::evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int 
                 for (size_t i = 0; i < m; ++i) toWorld(nc, order, out[base + i]);
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
-                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
-    else
-        range(0, n);
+    util::forRange(n, threaded, 1024, range);
 }
 
 void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
@@ -192,11 +187,7 @@ void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int 
                     fillBackground(a, out[base + i]);
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
-                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
-    else
-        range(0, n);
+    util::forRange(n, threaded, 1024, range);
 }
 
 void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked,
@@ -213,11 +204,7 @@ void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double*
                 for (int c = 0; c < nc; ++c) values[(base + i) * size_t(nc) + size_t(c)] = r[i].value[c];
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
-                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
-    else
-        range(0, n);
+    util::forRange(n, threaded, 1024, range);
 }
 
 void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, double* values,
@@ -238,11 +225,7 @@ void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, doub
                 }
         }
     };
-    if (threaded)
-        tbb::parallel_for(tbb::blocked_range<size_t>(0, n, 1024),
-                          [&](const tbb::blocked_range<size_t>& r) { range(r.begin(), r.end()); });
-    else
-        range(0, n);
+    util::forRange(n, threaded, 1024, range);
 }
 
 void domainFor(const openvdb::CoordBBox& voxels, int32_t rootSize, lattice::Coord& origin,
