@@ -406,11 +406,12 @@ std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src,
         char line[256];
         std::snprintf(line, sizeof(line),
                       "solve: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
-                      "preconditioner %.2f s, %d CG iterations %.2f s",
+                      "preconditioner %.2f s, %d CG iterations %.2f s, relative residual %.2g",
                       n, long(A.nonZeros()), std::chrono::duration<double>(tAssemble - tPattern).count(),
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), iters,
-                      std::chrono::duration<double>(Clock::now() - tSolve).count());
+                      std::chrono::duration<double>(Clock::now() - tSolve).count(),
+                      (B - A.selfadjointView<Eigen::Lower>() * X).norm() / std::max(B.norm(), 1e-300));
         opts.log(line);
     }
     std::vector<double> out(n * size_t(ch));
