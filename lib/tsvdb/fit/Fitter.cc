@@ -234,6 +234,34 @@ void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B)
     }
 }
 
+/// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
+/// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the (serial) factorisation
+/// cost while CG still runs on the full matrix.
+class PrunedIncompleteCholesky {
+public:
+    using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;
+    PrunedIncompleteCholesky() = default;
+    void setDropTolerance(double tau) { mTau = tau; }
+    template <typename M> explicit PrunedIncompleteCholesky(const M& m) { compute(m); }
+    template <typename M> PrunedIncompleteCholesky& analyzePattern(const M&) { return *this; }
+    template <typename M> PrunedIncompleteCholesky& factorize(const M& m) { return compute(m); }
+    template <typename M> PrunedIncompleteCholesky& compute(const M& m)
+    {
+        Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t> P = m;
+        Eigen::VectorXd d = P.diagonal().cwiseAbs().cwiseSqrt();
+        const double t = mTau;
+        if (t > 0.0) P.prune([&](int32_t i, int32_t j, double v) { return i == j || std::abs(v) >= t * d[i] * d[j]; });
+        mIC.compute(P);
+        return *this;
+    }
+    template <typename Rhs> auto solve(const Rhs& b) const { return mIC.solve(b); }
+    Eigen::ComputationInfo info() const { return mIC.info(); }
+
+private:
+    IC mIC;
+    double mTau = 0.0;
+};
+
 } // namespace
 
 double SampleStats::range() const
@@ -383,9 +411,8 @@ std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src,
     const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
     for (int64_t r = 0; r < int64_t(n); ++r) A.coeffRef(r, r) += ridge;
 
-    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper,
-                             Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>>
-        cg;
+    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper, PrunedIncompleteCholesky> cg;
+    cg.preconditioner().setDropTolerance(opts.preconditionerDropTolerance);
     cg.setTolerance(opts.solverTolerance);
     cg.setMaxIterations(opts.solverMaxIterations);
     const auto tFactor = Clock::now();

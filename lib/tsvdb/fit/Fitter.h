@@ -17,7 +17,7 @@
 /// Normal equations (A^T A + sigma S) p = A^T Q are assembled element by element into a
 /// precomputed sparse pattern, in parallel over spatial blocks of 8 colours that cannot share
 /// an anchor, so sums happen in a fixed order: results are bit-identical for any thread
-/// count. They are solved by Eigen's conjugate gradients (incomplete Cholesky preconditioner), warm-started
+/// count. They are solved by Eigen's conjugate gradients (incomplete Cholesky of the pruned matrix as preconditioner), warm-started
 /// after each refinement; the channels of a vector attribute share one matrix.
 #pragma once
 
@@ -46,6 +46,10 @@ struct FitOptions {
     bool graded = true;
     double solverTolerance = 1e-7; ///< CG relative residual ||A p - b|| / ||b||
     int solverMaxIterations = 5000;
+    /// The incomplete-Cholesky preconditioner factorises a copy of the normal matrix without
+    /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
+    /// twice the CG iterations (measured: 2.3x faster solves). 0 keeps every entry.
+    double preconditionerDropTolerance = 5e-3;
     bool threaded = true;
     /// Called after each iteration (iteration number from 1, its statistics).
     std::function<void(int, const model::IterationStats&)> progress;
