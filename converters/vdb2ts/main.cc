@@ -230,6 +230,9 @@ int main(int argc, char** argv)
             model::Attribute a = fit::fitAttribute(name, src, backgroundOf(*g), m, fo);
             if (!o.errorGrid.empty()) errorGrids(a, src, fit::sampleStats(src).range(), m.transform(), errGrids);
             m.addAttribute(std::move(a));
+            // What ts2vdb needs to give the grid back as it came: value type and class.
+            m.setMeta("grid." + name + ".value_type", g->valueType());
+            m.setMeta("grid." + name + ".class", openvdb::GridBase::gridClassToString(g->getGridClass()));
         }
         const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
 

@@ -29,6 +29,8 @@ assert len(a["iterations"]) >= 1 and a["iterations"][-1]["control_points"] > 0
 assert d["peak_memory_mb"] > 0 and d["seconds"] > 0
 PY
 "$tsinfo" fog.ts | grep -q "tolerance 2% reached" || fail "tsinfo does not show the stored fit statistics"
+"$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.value_type = float" || fail "source value type not kept"
+"$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.class = fog volume" || fail "source grid class not kept"
 /usr/bin/python3 - <<'PY'
 import pyopenvdb as vdb
 grids = vdb.readAllGridMetadata("fog_err.vdb")
