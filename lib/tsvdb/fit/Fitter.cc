@@ -530,15 +530,23 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                           std::chrono::duration<double>(Clock::now() - tRefine).count());
             opts.log(line);
         }
-        // Warm start: the current model at the new anchors' Greville points.
+        // Warm start: anchors whose basis function did not change keep their solved values;
+        // new or changed ones take the current model at their Greville points. The residual
+        // then starts non-zero only near the refinement.
         std::vector<openvdb::Vec3d> g(lat.anchorCount());
         for (size_t a = 0; a < g.size(); ++a) g[a] = lat.greville(a);
         std::vector<model::EvalResult> r(g.size());
         std::vector<uint8_t> inside(g.size());
         attr.field().evalBatch(g.data(), g.size(), 0, r.data(), inside.data());
         guess.assign(g.size() * size_t(ch), 0.0);
-        for (size_t a = 0; a < g.size(); ++a)
-            for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = r[a].value[c];
+        const std::vector<double>& solved = attr.controlValues();
+        for (size_t a = 0; a < g.size(); ++a) {
+            const lattice::Anchor& an = lat.anchors()[a];
+            const int64_t o = cur.findAnchor(an.position, an.phantom);
+            const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
+            for (int c = 0; c < ch; ++c)
+                guess[a * size_t(ch) + size_t(c)] = same ? solved[size_t(o) * size_t(ch) + size_t(c)] : r[a].value[c];
+        }
     }
     stats.controlPoints = best->lattice().anchorCount();
     stats.maxError = bestErr.maxError;
