@@ -5,5 +5,6 @@
 function(tsvdb_add_program name)
   add_executable(${name} ${ARGN})
   target_link_libraries(${name} PRIVATE tsvdb::tsvdb CLI11::CLI11)
+  target_include_directories(${name} PRIVATE ${PROJECT_SOURCE_DIR}/cli/common)
   install(TARGETS ${name} RUNTIME DESTINATION bin)
 endfunction()

@@ -9,6 +9,8 @@
 #include <tsvdb/util/Json.h>
 #include <tsvdb/io/TsFile.h>
 
+#include "ToolMain.h"
+
 #include <CLI/CLI.hpp>
 #include <openvdb/openvdb.h>
 
@@ -47,15 +49,7 @@ int main(int argc, char** argv)
     app.add_flag("--json", json, "print JSON instead of text");
     app.set_version_flag("--version", std::string("tsinfo ") + TSVDB_VERSION_STRING + " (library " +
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
-    try {
-        app.parse(argc, argv);
-    } catch (const CLI::ParseError& e) {
-        if (e.get_exit_code() != 0) {
-            std::cerr << prog << ": " << e.what() << " (see --help)\n";
-            return 2;
-        }
-        return app.exit(e);
-    }
+    if (const int rc = tool::parse(app, argc, argv, prog); rc >= 0) return rc;
 
     try {
         openvdb::initialize();

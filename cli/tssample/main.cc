@@ -10,10 +10,14 @@
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/sample/ProceduralVolume.h>
 
+#include "ToolMain.h"
+
 #include <CLI/CLI.hpp>
 #include <openvdb/openvdb.h>
 
 #include <iostream>
+
+using namespace tsvdb;
 
 int main(int argc, char** argv)
 {
@@ -25,15 +29,7 @@ int main(int argc, char** argv)
     app.add_option("size", pv.size, "edge of the volume in voxels")->capture_default_str()->check(CLI::Range(8, 2048));
     app.add_option("--voxel-size", pv.voxelSize, "world units per voxel")->capture_default_str()->check(CLI::PositiveNumber);
     app.set_version_flag("--version", std::string("tssample ") + TSVDB_VERSION_STRING);
-    try {
-        app.parse(argc, argv);
-    } catch (const CLI::ParseError& e) {
-        if (e.get_exit_code() != 0) {
-            std::cerr << prog << ": " << e.what() << " (see --help)\n";
-            return 2;
-        }
-        return app.exit(e);
-    }
+    if (const int rc = tool::parse(app, argc, argv, prog); rc >= 0) return rc;
     try {
         openvdb::initialize();
         const openvdb::GridPtrVec grids = pv.makeGrids();

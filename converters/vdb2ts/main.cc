@@ -13,6 +13,8 @@
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/io/VdbIo.h>
 
+#include "ToolMain.h"
+
 #include <CLI/CLI.hpp>
 #include <openvdb/openvdb.h>
 #include <tbb/global_control.h>
@@ -22,6 +24,7 @@
 
 #include <chrono>
 #include <cmath>
+#include <filesystem>
 #include <cstdio>
 #include <fstream>
 #include <iomanip>
@@ -148,18 +151,10 @@ int main(int argc, char** argv)
     app.add_flag("-v,--verbose", o.verbose, "print the effective settings and timings");
     app.set_version_flag("--version", std::string("vdb2ts ") + TSVDB_VERSION_STRING + " (library " +
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
-    try {
-        app.parse(argc, argv);
-    } catch (const CLI::ParseError& e) {
-        if (e.get_exit_code() != 0) {
-            std::cerr << kProg << ": " << e.what() << " (see --help)\n";
-            return 2;
-        }
-        return app.exit(e);
-    }
+    if (const int rc = tool::parse(app, argc, argv, kProg); rc >= 0) return rc;
     if (const std::string err = o.validate(); !err.empty()) {
         std::cerr << kProg << ": " << err << "\n";
-        return 2;
+        return tool::kUsageError;
     }
 
     try {
@@ -268,7 +263,7 @@ int main(int argc, char** argv)
                 << std::setw(7) << s.iterations.size() << std::setw(10) << std::fixed << std::setprecision(2)
                 << s.seconds << std::defaultfloat << "\n";
         }
-        const double fileBytes = double(io::readFileBytes(o.output).size());
+        const double fileBytes = double(std::filesystem::file_size(o.output));
         tab << "model " << o.output << ": " << size_t(fileBytes) << " bytes, "
             << std::setprecision(4) << 8.0 * fileBytes / double(std::max<uint64_t>(1, m.activeVoxelCount()))
             << " bits per active voxel\n";

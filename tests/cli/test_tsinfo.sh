@@ -2,12 +2,12 @@
 # SPDX-License-Identifier: Apache-2.0
 # tsinfo on a real sample model (from a vdb_tool fog sphere) and on bad input.
 set -euo pipefail
+source "$(dirname "$0")/common.sh"
 tsinfo=$1
 vdb2ts=$2
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cd "$work"
-fail() { echo "FAIL: $*" >&2; exit 1; }
 
 vdb_tool -sphere d=24 r=1 -ls2fog -write sphere.vdb >/dev/null
 cp sphere.vdb sphere.orig
@@ -34,14 +34,7 @@ assert abs(d["bits_per_active_voxel"] - 8 * d["file_bytes"] / d["active_voxels"]
 PY
 
 check_bad() { # expected-substring, args...
-  local want=$1; shift
-  set +e
-  "$tsinfo" "$@" >stdout.txt 2>stderr.txt
-  local rc=$?
-  set -e
-  [ $rc -ne 0 ] || fail "tsinfo $* exited 0"
-  [ "$(wc -l < stderr.txt)" -eq 1 ] || fail "tsinfo $* printed $(wc -l < stderr.txt) error lines"
-  grep -qF -- "$want" stderr.txt || fail "tsinfo $* error lacks '$want': $(cat stderr.txt)"
+  expect_error "$tsinfo" "$@"
   [ ! -s stdout.txt ] || fail "tsinfo $* printed to stdout on error"
 }
 check_bad "sphere.vdb: not a tsvdb model" sphere.vdb

@@ -3,13 +3,13 @@
 # vdb2ts on real VDB files (vdb_tool fog sphere, a procedural colour + opacity volume) and on
 # every kind of bad input: one-line error naming the file, non-zero exit, no output file.
 set -euo pipefail
+source "$(dirname "$0")/common.sh"
 vdb2ts=$1
 tsinfo=$2
 mkvol=$3
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cd "$work"
-fail() { echo "FAIL: $*" >&2; exit 1; }
 
 # --- a real fit: fog sphere from vdb_tool, sparse
 vdb_tool -sphere d=24 r=1 -ls2fog -write fog.vdb >/dev/null 2>&1
@@ -53,15 +53,8 @@ cmp -s a.json b.json || fail "models differ between --threads 1 and 2"
 
 # --- bad input
 check_bad() { # expected-substring, args...
-  local want=$1; shift
   rm -f out.ts
-  set +e
-  "$vdb2ts" "$@" >stdout.txt 2>stderr.txt
-  local rc=$?
-  set -e
-  [ $rc -ne 0 ] || fail "vdb2ts $* exited 0"
-  [ "$(wc -l < stderr.txt)" -eq 1 ] || fail "vdb2ts $* printed $(wc -l < stderr.txt) error lines: $(cat stderr.txt)"
-  grep -qF -- "$want" stderr.txt || fail "vdb2ts $* error lacks '$want': $(cat stderr.txt)"
+  expect_error "$vdb2ts" "$@"
   [ ! -e out.ts ] || fail "vdb2ts $* left an output file"
 }
 check_bad "missing.vdb: cannot open" missing.vdb out.ts

@@ -154,78 +154,60 @@ void TSplineVolume::toWorld(int nc, int order, EvalResult& out) const
     }
 }
 
+constexpr size_t kBatch = 256; // points per stack buffer in the batched paths
+
 void TSplineVolume::evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int order, EvalResult* out,
                                    bool masked, bool threaded) const
 {
     const int nc = mAttributes.at(attr).channels();
-    auto range = [&](size_t b, size_t e) {
-        constexpr size_t kChunk = 256;
-        Vec3d ijk[kChunk];
-        for (size_t base = b; base < e; base += kChunk) {
-            const size_t m = std::min(kChunk, e - base);
-            for (size_t i = 0; i < m; ++i) ijk[i] = worldToIndex(xyz[base + i]);
-            evalIndexBatch(attr, ijk, m, order, out + base, masked, false);
-            if (order > 0)
-                for (size_t i = 0; i < m; ++i) toWorld(nc, order, out[base + i]);
-        }
-    };
-    util::forRange(n, threaded, 1024, range);
+    util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
+        Vec3d ijk[kBatch];
+        for (size_t i = 0; i < m; ++i) ijk[i] = worldToIndex(xyz[first + i]);
+        evalIndexBatch(attr, ijk, m, order, out + first, masked, false);
+        if (order > 0)
+            for (size_t i = 0; i < m; ++i) toWorld(nc, order, out[first + i]);
+    });
 }
 
 void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
                                    bool masked, bool threaded) const
 {
     const Attribute& a = mAttributes.at(attr);
-    auto range = [&](size_t b, size_t e) {
-        constexpr size_t kChunk = 256;
-        uint8_t inside[kChunk];
-        for (size_t base = b; base < e; base += kChunk) {
-            const size_t m = std::min(kChunk, e - base);
-            a.field().evalBatch(ijk + base, m, order, out + base, inside);
-            for (size_t i = 0; i < m; ++i)
-                if (!inside[i] || (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk[base + i])))
-                    fillBackground(a, out[base + i]);
-        }
-    };
-    util::forRange(n, threaded, 1024, range);
+    util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
+        uint8_t inside[kBatch];
+        a.field().evalBatch(ijk + first, m, order, out + first, inside);
+        for (size_t i = 0; i < m; ++i)
+            if (!inside[i] || (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk[first + i])))
+                fillBackground(a, out[first + i]);
+    });
 }
 
 void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked,
                                 bool threaded) const
 {
     const int nc = mAttributes.at(attr).channels();
-    auto range = [&](size_t b, size_t e) {
-        constexpr size_t kChunk = 256;
-        EvalResult r[kChunk];
-        for (size_t base = b; base < e; base += kChunk) {
-            const size_t m = std::min(kChunk, e - base);
-            evalIndexBatch(attr, ijk + base, m, 0, r, masked, false);
-            for (size_t i = 0; i < m; ++i)
-                for (int c = 0; c < nc; ++c) values[(base + i) * size_t(nc) + size_t(c)] = r[i].value[c];
-        }
-    };
-    util::forRange(n, threaded, 1024, range);
+    util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
+        EvalResult r[kBatch];
+        evalIndexBatch(attr, ijk + first, m, 0, r, masked, false);
+        for (size_t i = 0; i < m; ++i)
+            for (int c = 0; c < nc; ++c) values[(first + i) * size_t(nc) + size_t(c)] = r[i].value[c];
+    });
 }
 
 void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, double* values,
                                    double* gradients, bool masked, bool threaded) const
 {
     const int nc = mAttributes.at(attr).channels();
-    auto range = [&](size_t b, size_t e) {
-        constexpr size_t kChunk = 256;
-        EvalResult r[kChunk];
-        for (size_t base = b; base < e; base += kChunk) {
-            const size_t m = std::min(kChunk, e - base);
-            evalIndexBatch(attr, ijk + base, m, 1, r, masked, false);
-            for (size_t i = 0; i < m; ++i)
-                for (int c = 0; c < nc; ++c) {
-                    const size_t k = (base + i) * size_t(nc) + size_t(c);
-                    values[k] = r[i].value[c];
-                    for (int d = 0; d < 3; ++d) gradients[k * 3 + size_t(d)] = r[i].grad[c][d];
-                }
-        }
-    };
-    util::forRange(n, threaded, 1024, range);
+    util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
+        EvalResult r[kBatch];
+        evalIndexBatch(attr, ijk + first, m, 1, r, masked, false);
+        for (size_t i = 0; i < m; ++i)
+            for (int c = 0; c < nc; ++c) {
+                const size_t k = (first + i) * size_t(nc) + size_t(c);
+                values[k] = r[i].value[c];
+                for (int d = 0; d < 3; ++d) gradients[k * 3 + size_t(d)] = r[i].grad[c][d];
+            }
+    });
 }
 
 void domainFor(const openvdb::CoordBBox& voxels, int32_t rootSize, lattice::Coord& origin,

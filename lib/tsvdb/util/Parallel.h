@@ -22,5 +22,14 @@ template <typename F> void forRange(size_t n, bool threaded, size_t grain, F&& f
         f(size_t(0), n);
 }
 
+/// Call f(first, count) over consecutive chunks of at most @a Chunk items covering [0, n) (for
+/// fixed-size stack buffers), the chunks spread over threads when @a threaded.
+template <size_t Chunk, typename F> void forChunks(size_t n, bool threaded, F&& f)
+{
+    forRange(n, threaded, 4 * Chunk, [&](size_t b, size_t e) {
+        for (size_t first = b; first < e; first += Chunk) f(first, e - first < Chunk ? e - first : Chunk);
+    });
+}
+
 } // namespace util
 } // namespace tsvdb

@@ -1,0 +1,34 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file ToolMain.h
+/// @brief What every tsvdb tool's main does the same way: parse with CLI11, print -h/--version
+/// to stdout (exit 0), and report bad usage as one `prog: message` line (exit 2).
+#pragma once
+
+#include <CLI/CLI.hpp>
+
+#include <iostream>
+#include <string>
+
+namespace tsvdb {
+namespace tool {
+
+/// Exit code for bad usage.
+constexpr int kUsageError = 2;
+
+/// Parse @a argv into @a app. Returns -1 to go on, or the exit code to return from main.
+inline int parse(CLI::App& app, int argc, char** argv, const std::string& prog)
+{
+    try {
+        app.parse(argc, argv);
+    } catch (const CLI::ParseError& e) {
+        if (e.get_exit_code() != 0) {
+            std::cerr << prog << ": " << e.what() << " (see --help)\n";
+            return kUsageError;
+        }
+        return app.exit(e); // --help / --version
+    }
+    return -1;
+}
+
+} // namespace tool
+} // namespace tsvdb
