@@ -14,13 +14,20 @@ add_library(tsvdb
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/sample/ProceduralVolume.cc
+  tsvdb/render/Camera.cc
+  tsvdb/render/BlockScene.cc
+  tsvdb/render/TransferFunction.cc
+  tsvdb/render/ShadowGrid.cc
+  tsvdb/render/Renderer.cc
+  tsvdb/render/ImageIo.cc
 )
 add_library(tsvdb::tsvdb ALIAS tsvdb)
 target_include_directories(tsvdb PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>
   $<BUILD_INTERFACE:${CMAKE_CURRENT_BINARY_DIR}/include>
   $<INSTALL_INTERFACE:include>)
-target_link_libraries(tsvdb PUBLIC OpenVDB::openvdb TBB::tbb Eigen3::Eigen PRIVATE ZLIB::ZLIB)
+target_link_libraries(tsvdb PUBLIC OpenVDB::openvdb TBB::tbb Eigen3::Eigen
+                      PRIVATE ZLIB::ZLIB embree OpenEXR::OpenEXR PNG::PNG)
 target_compile_features(tsvdb PUBLIC cxx_std_17)
 set_target_properties(tsvdb PROPERTIES POSITION_INDEPENDENT_CODE ON EXPORT_NAME tsvdb)
 target_compile_options(tsvdb PRIVATE -Wall -Wextra)

@@ -8,7 +8,7 @@ PKGS=(
   build-essential cmake ninja-build pkg-config
   libopenvdb-dev libboost-iostreams-dev libopenvdb-tools
   libembree-dev libopenexr-dev libeigen3-dev libtbb-dev
-  libgtest-dev libcli11-dev zlib1g-dev
+  libgtest-dev libcli11-dev zlib1g-dev libpng-dev
   python3-openvdb
 )
 

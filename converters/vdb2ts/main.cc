@@ -228,6 +228,12 @@ int main(int argc, char** argv)
             // What ts2vdb needs to give the grid back as it came: value type and class.
             m.setMeta("grid." + name + ".value_type", g->valueType());
             m.setMeta("grid." + name + ".class", openvdb::GridBase::gridClassToString(g->getGridClass()));
+            // The renderer's default camera looks at the centre of this box, as vdb_render does.
+            const openvdb::CoordBBox abb = g->evalActiveVoxelBoundingBox();
+            m.setMeta("grid." + name + ".active_bbox",
+                      std::to_string(abb.min()[0]) + " " + std::to_string(abb.min()[1]) + " " +
+                          std::to_string(abb.min()[2]) + " " + std::to_string(abb.max()[0]) + " " +
+                          std::to_string(abb.max()[1]) + " " + std::to_string(abb.max()[2]));
         }
         const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
 

@@ -2,3 +2,5 @@
 # Benchmarks: not part of the test suite; run through scripts/bench/run.sh.
 add_executable(bench_eval bench_eval.cc)
 target_link_libraries(bench_eval PRIVATE tsvdb::tsvdb)
+add_executable(exrdiff exrdiff.cc)
+target_link_libraries(exrdiff PRIVATE tsvdb::tsvdb)

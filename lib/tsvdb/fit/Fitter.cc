@@ -555,7 +555,49 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     stats.toleranceReached = bestErr.maxError <= opts.tolerance;
     stats.seconds = std::chrono::duration<double>(Clock::now() - t0).count();
     best->setFitStats(stats);
+    if (!domainModel.activeBlocks().empty())
+        best->setBlockErrors(blockErrors(*best, src, range, domainModel.activeBlocks(), opts.threaded));
     return std::move(*best);
+}
+
+std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource& src, double range,
+                               const model::ActiveBlocks& blocks, bool threaded)
+{
+    const std::vector<Coord> sorted = blocks.sortedBlocks();
+    std::vector<float> out(sorted.size(), 0.0f);
+    const int ch = attr.channels();
+    const double inv = range > 0.0 ? 1.0 / range : 0.0;
+    forRange(sorted.size(), threaded, 16, [&](size_t b, size_t e) {
+        auto cur = src.cursor();
+        std::vector<openvdb::Vec3d> pts;
+        std::vector<double> q;
+        std::vector<model::EvalResult> res;
+        std::vector<uint8_t> inside;
+        double v[3];
+        for (size_t i = b; i < e; ++i) {
+            const openvdb::CoordBBox bb = blocks.blockBox(sorted[i]);
+            pts.clear();
+            q.clear();
+            for (auto it = bb.begin(); it; ++it)
+                if (cur->at(*it, v)) {
+                    pts.emplace_back((*it)[0], (*it)[1], (*it)[2]);
+                    q.insert(q.end(), v, v + ch);
+                }
+            if (pts.empty()) continue;
+            res.resize(pts.size());
+            inside.resize(pts.size());
+            attr.field().evalBatch(pts.data(), pts.size(), 0, res.data(), inside.data());
+            double sum = 0.0;
+            for (size_t k = 0; k < pts.size(); ++k) {
+                double em = 0.0;
+                for (int c = 0; c < ch; ++c)
+                    em = std::max(em, std::abs(res[k].value[c] - q[k * size_t(ch) + size_t(c)]));
+                sum += em;
+            }
+            out[i] = float(sum / double(pts.size()) * inv);
+        }
+    });
+    return out;
 }
 
 } // namespace fit

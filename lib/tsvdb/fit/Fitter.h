@@ -80,6 +80,11 @@ struct ErrorStats {
 ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range,
                         bool threaded = true);
 
+/// Mean error per active block of @a blocks (sortedBlocks order), as a fraction of @a range,
+/// max over channels; 0 for blocks without samples. Deterministic.
+std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource& src, double range,
+                               const model::ActiveBlocks& blocks, bool threaded = true);
+
 /// Least-squares solve on a fixed lattice (built). @a guess (anchors x channels) warm-starts
 /// the solver. Returns control values, anchor-major.
 std::vector<double> solveOnLattice(const lattice::TLattice& lat, const SampleSource& src,

@@ -336,6 +336,15 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
         writeAttribute(a, m.attribute(i));
         section(out, "ATTR", a);
     }
+    for (size_t i = 0; i < m.attributeCount(); ++i) {
+        const std::vector<float>& be = m.attribute(i).blockErrors();
+        if (be.empty()) continue;
+        Writer e;
+        e.u32(uint32_t(i));
+        e.u64(be.size());
+        for (float v : be) e.f32(v);
+        section(out, "BERR", e);
+    }
     {
         Writer t;
         t.u32(uint32_t(m.metadata().size()));
@@ -421,6 +430,20 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 model::Attribute a = readAttribute(s, *m);
                 if (m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
                 m->addAttribute(std::move(a));
+            } else if (t == "BERR") {
+                const uint32_t ai = s.u32("attribute index");
+                if (ai >= m->attributeCount()) r.fail("BERR names attribute " + std::to_string(ai) + ", which does not exist");
+                const uint64_t n = s.u64("block error count");
+                if (n != m->activeBlocks().count())
+                    r.fail("BERR has " + std::to_string(n) + " block errors for " +
+                           std::to_string(m->activeBlocks().count()) + " active blocks");
+                if (n > s.remaining() / 4) r.fail("block error count exceeds the section");
+                std::vector<float> be(static_cast<size_t>(n));
+                for (auto& v : be) {
+                    v = s.f32("block error");
+                    if (!(v >= 0.0f) || !std::isfinite(v)) r.fail("block error is negative or not finite");
+                }
+                m->attribute(ai).setBlockErrors(std::move(be));
             } else if (t == "META") {
                 if (haveMeta) r.fail("duplicate META section");
                 haveMeta = true;

@@ -6,7 +6,7 @@
 ///   magic      8 bytes  "\x89TSVDB\r\n"   (detects text-mode and truncation-at-start damage)
 ///   version    u32      kFormatVersion; files with a newer version are refused
 ///   sections   each: tag (4 ASCII bytes), payload length (u64), payload, CRC-32 (u32) of tag,
-///              length and payload. Order: HEAD, MASK, one ATTR per attribute, META, END.
+///              length and payload. Order: HEAD, MASK, one ATTR per attribute, BERR*, META, END.
 ///              Unknown tags with a valid checksum are skipped (forward-compatible additions).
 /// HEAD: domain origin (3 x i32), root size (i32), root counts (3 x i32), index-to-world
 ///       matrix (16 x f64), source active voxel count (u64), attribute count (u32).
@@ -15,6 +15,8 @@
 /// ATTR: name, type (u8), precision (u8), background (channels x f64), octree split bits
 ///       (bit count u64 + packed bytes, pre-order per root: the structure, not a box list),
 ///       anchor count (u64), control values (anchors x channels, f32 or f64), fit statistics.
+/// BERR: (optional, after the ATTRs, one per attribute that has them) attribute index (u32),
+///       block count (u64, = MASK's), mean fitting error per active block (f32, MASK order).
 /// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes.
 ///
 /// Every size field is checked against the bytes that remain before anything is allocated,

@@ -56,6 +56,12 @@ public:
     const FitStats& fitStats() const { return mStats; }
     void setFitStats(const FitStats& s) { mStats = s; }
 
+    /// Mean fitting error per active block (fraction of the value range, max over channels),
+    /// in the order of ActiveBlocks::sortedBlocks(); empty when unknown. The renderer's
+    /// adaptive sampling reads it (METHOD.md 8.3).
+    const std::vector<float>& blockErrors() const { return mBlockErrors; }
+    void setBlockErrors(std::vector<float> e) { mBlockErrors = std::move(e); }
+
     const BezierField& field() const { return mField; }
 
 private:
@@ -66,6 +72,7 @@ private:
     std::vector<double> mBackground;
     std::vector<double> mControl;
     FitStats mStats;
+    std::vector<float> mBlockErrors;
     BezierField mField;
 };
 

@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 
 #include <sys/mman.h>
 #include <stdexcept>
@@ -278,6 +279,79 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         }
     };
     util::forRange(ncell, threaded, 128, fillRange);
+}
+
+bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const
+{
+    if (mTree.empty()) return false;
+    double blo[3], bhi[3];
+    int32_t r0[3], r1[3];
+    for (int a = 0; a < 3; ++a) {
+        const double extent = double(mRootCounts[a]) * mRootSize;
+        blo[a] = std::max(lo[a] - mOrigin[a], 0.0);
+        bhi[a] = std::min(hi[a] - mOrigin[a], extent);
+        if (!(blo[a] <= bhi[a])) return false;
+        r0[a] = std::min<int32_t>(int32_t(blo[a] / mRootSize), mRootCounts[a] - 1);
+        r1[a] = std::min<int32_t>(int32_t(bhi[a] / mRootSize), mRootCounts[a] - 1);
+    }
+    double mn[kMaxChannels], mx[kMaxChannels];
+    for (int c = 0; c < mChannels; ++c) {
+        mn[c] = std::numeric_limits<double>::infinity();
+        mx[c] = -mn[c];
+    }
+    auto coeffAt = [this](const uint8_t* block, size_t q) {
+        return mDouble ? reinterpret_cast<const double*>(block)[q]
+                       : double(reinterpret_cast<const float*>(block)[q]);
+    };
+    auto elementRange = [&](const uint8_t* block, bool rational) {
+        for (int q = 0; q < 64; ++q) {
+            const double w = rational ? coeffAt(block, size_t(mChannels) * 64 + size_t(q)) : 1.0;
+            for (int c = 0; c < mChannels; ++c) {
+                const double v = coeffAt(block, size_t(c) * 64 + size_t(q)) / w;
+                mn[c] = std::min(mn[c], v);
+                mx[c] = std::max(mx[c], v);
+            }
+        }
+    };
+    const size_t tsize = mDouble ? 8 : 4;
+    // Walk the octree depth first through the nodes that overlap the box (relative coords).
+    struct Item { int32_t node; int32_t lo[3]; int32_t size; };
+    std::vector<Item> stack;
+    for (int32_t z = r0[2]; z <= r1[2]; ++z)
+        for (int32_t y = r0[1]; y <= r1[1]; ++y)
+            for (int32_t x = r0[0]; x <= r1[0]; ++x)
+                stack.push_back({(z * mRootCounts[1] + y) * mRootCounts[0] + x,
+                                 {x * mRootSize, y * mRootSize, z * mRootSize}, mRootSize});
+    while (!stack.empty()) {
+        const Item it = stack.back();
+        stack.pop_back();
+        const TreeEntry t = mTree[size_t(it.node)];
+        if (t.child >= 0) {
+            const int32_t h = it.size / 2;
+            for (int c = 0; c < 8; ++c) {
+                Item ch{t.child + c, {it.lo[0], it.lo[1], it.lo[2]}, h};
+                bool overlap = true;
+                for (int a = 0; a < 3; ++a) {
+                    if (c & (1 << a)) ch.lo[a] += h;
+                    overlap = overlap && double(ch.lo[a]) <= bhi[a] && double(ch.lo[a] + h) >= blo[a];
+                }
+                if (overlap) stack.push_back(ch);
+            }
+        } else if (t.child != kLeafMulti) {
+            elementRange(mBlocks.data.get() + uint64_t(t.info) * 64, t.child == kLeafSingleRational);
+        } else {
+            const CellRecord& rec = mCells[t.info];
+            const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
+            const size_t bs = blockSize(rec.rational != 0) * tsize;
+            for (size_t k = 0; k < n; ++k)
+                elementRange(mBlocks.data.get() + rec.offset + k * bs, rec.rational != 0);
+        }
+    }
+    for (int c = 0; c < mChannels; ++c) {
+        vmin[c] = mn[c];
+        vmax[c] = mx[c];
+    }
+    return true;
 }
 
 size_t BezierField::memoryBytes() const

@@ -64,6 +64,11 @@ public:
     void evalBatch(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const;
     /// Value of the denominator (sum of the basis functions) at @a p; 0 outside the domain.
     double basisSum(const Vec3d& p) const;
+    /// Bounds per channel of the field over the index box [lo, hi] (clipped to the domain):
+    /// the range of the Bernstein coefficients (ratios to the denominator's in rational cells)
+    /// of every cell the box touches, which contain the field by the convex-hull property.
+    /// @return false (outputs untouched) when the box misses the domain.
+    bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const;
 
 private:
     struct CellRecord {

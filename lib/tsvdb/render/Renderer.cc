@@ -1,0 +1,607 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/render/Renderer.h>
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/render/BlockScene.h>
+#include <tsvdb/render/ShadowGrid.h>
+#include <tsvdb/util/Parallel.h>
+
+#include <openvdb/openvdb.h>
+
+#include <tbb/parallel_for.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <mutex>
+#include <sstream>
+
+namespace tsvdb {
+namespace render {
+
+using model::Attribute;
+using model::AttributeType;
+using model::EvalResult;
+
+const char* shadingName(Shading s)
+{
+    switch (s) {
+    case Shading::Auto: return "auto";
+    case Shading::Emission: return "emission";
+    case Shading::Transfer: return "transfer";
+    case Shading::Scatter: return "scatter";
+    }
+    return "?";
+}
+
+std::string RenderSettings::validate() const
+{
+    std::ostringstream os;
+    auto nonneg = [](const Vec3d& v) { return v[0] >= 0 && v[1] >= 0 && v[2] >= 0; };
+    if (!(step > 0.0) || !std::isfinite(step)) os << "expected a positive step, got " << step;
+    else if (!(shadowStep > 0.0) || !std::isfinite(shadowStep)) os << "expected a positive shadow step, got " << shadowStep;
+    else if (!(shadowGrid > 0.0) || !std::isfinite(shadowGrid)) os << "expected a positive shadow grid spacing, got " << shadowGrid;
+    else if (!nonneg(absorb) || !nonneg(scatter)) os << "absorption and scattering must be non-negative";
+    else if (!((scatter + absorb)[0] > 0 && (scatter + absorb)[1] > 0 && (scatter + absorb)[2] > 0))
+        os << "absorption + scattering must be positive in every channel";
+    else if (!(lightDir.lengthSqr() > 0.0)) os << "the light direction must be non-zero";
+    else if (!nonneg(lightColor)) os << "the light colour must be non-negative";
+    else if (!(gain >= 0.0)) os << "expected gain >= 0, got " << gain;
+    else if (!(cutoff >= 0.0 && cutoff < 1.0)) os << "expected 0 <= cutoff < 1, got " << cutoff;
+    else if (!(threshold >= 0.0 && threshold < 1.0)) os << "expected 0 <= threshold < 1, got " << threshold;
+    else if (!(opacityScale > 0.0)) os << "expected a positive opacity scale, got " << opacityScale;
+    else if (!(newtonTolerance > 0.0) || newtonMaxIterations < 1) os << "bad Newton settings";
+    else if (shading == Shading::Transfer && transfer.empty()) os << "transfer shading needs a transfer function";
+    return os.str();
+}
+
+namespace {
+
+using ErrorAccessor = openvdb::tree::ValueAccessor<const openvdb::FloatTree>;
+
+int findNamed(const model::TSplineVolume& m, AttributeType type, std::initializer_list<const char*> names)
+{
+    for (const char* n : names) {
+        const int64_t i = m.findAttribute(n);
+        if (i >= 0 && m.attribute(size_t(i)).type() == type) return int(i);
+    }
+    for (size_t i = 0; i < m.attributeCount(); ++i)
+        if (m.attribute(i).type() == type) return int(i);
+    return -1;
+}
+
+int namedOfType(const model::TSplineVolume& m, const std::string& name, AttributeType type, const char* role)
+{
+    const size_t i = m.attributeIndex(name); // throws LookupError listing the attributes
+    if (m.attribute(i).type() != type)
+        throw ValueError(std::string(role) + " attribute '" + name + "' is " +
+                         model::typeName(m.attribute(i).type()) + ", expected " + model::typeName(type));
+    return int(i);
+}
+
+/// Deterministic per-pixel jitter in [0, 1) (a 32-bit integer hash of the pixel).
+double pixelJitter(int x, int y)
+{
+    uint32_t h = uint32_t(x) * 0x8da6b343u ^ uint32_t(y) * 0xd8163841u;
+    h ^= h >> 16;
+    h *= 0x7feb352du;
+    h ^= h >> 15;
+    h *= 0x846ca68bu;
+    h ^= h >> 16;
+    return double(h >> 8) * (1.0 / 16777216.0);
+}
+
+/// One node of the quadrature along a ray.
+struct Node {
+    double t = 0.0;
+    double o = 0.0;      ///< boundary field
+    bool medium = false; ///< o >= threshold
+    double kappa[3] = {0, 0, 0};
+    double emit[3] = {0, 0, 0};
+};
+
+struct Counters {
+    uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
+};
+
+} // namespace
+
+AttributeChoice pickAttributes(const model::TSplineVolume& m, const RenderSettings& s)
+{
+    AttributeChoice c;
+    c.shading = s.shading;
+    if (c.shading == Shading::Auto) {
+        if (!s.transfer.empty()) c.shading = Shading::Transfer;
+        else if (!s.color.empty() || (findNamed(m, AttributeType::Vec3, {}) >= 0 &&
+                                      findNamed(m, AttributeType::Float, {}) >= 0))
+            c.shading = Shading::Emission;
+        else c.shading = Shading::Scatter;
+    }
+    if (!s.attribute.empty()) c.scalar = namedOfType(m, s.attribute, AttributeType::Float, "the scalar");
+    else c.scalar = findNamed(m, AttributeType::Float, {"opacity", "density", "alpha", "Alpha", "A"});
+    if (c.scalar < 0) throw LookupError("the model has no scalar (Float) attribute to render");
+    if (c.shading == Shading::Emission) {
+        if (!s.color.empty()) c.color = namedOfType(m, s.color, AttributeType::Vec3, "the colour");
+        else c.color = findNamed(m, AttributeType::Vec3, {"Cd", "color", "colour", "rgb"});
+        if (c.color < 0) throw LookupError("emission shading needs a colour (Vec3) attribute; the model has none");
+    }
+    if (c.shading == Shading::Transfer && s.transfer.empty())
+        throw ValueError("transfer shading needs a transfer function");
+    return c;
+}
+
+struct Renderer::Impl {
+    const model::TSplineVolume& model;
+    RenderSettings s;
+    AttributeChoice choice;
+    const Attribute* scalar = nullptr;
+    const Attribute* color = nullptr;
+    std::unique_ptr<BlockScene> scene;
+    Box domainBox;
+    std::unique_ptr<ShadowGrid> shadow;
+    openvdb::FloatTree::Ptr errorTree; // block coordinate -> mean error (adaptive sampling)
+    int log2Block = 3;
+    double boundaryThreshold = 0.0;
+    Vec3d ext{1.0}, albedo{1.0};
+    uint64_t blocks = 0, visibleBlocks = 0;
+    size_t shadowPoints = 0;
+    double setupSeconds = 0.0;
+
+    Impl(const model::TSplineVolume& m, const RenderSettings& st) : model(m), s(st) {}
+
+    /// Scalar value at index point p (order 0 or 1); the background outside the model.
+    void scalarAt(const Vec3d& p, int order, EvalResult& r, Counters& c) const
+    {
+        ++c.evaluations;
+        if (s.skip) {
+            if (!scalar->field().eval(p, order, r)) {
+                r = EvalResult();
+                r.value[0] = scalar->background()[0];
+            }
+        } else {
+            model.evalIndex(size_t(choice.scalar), p, order, r, true);
+        }
+    }
+
+    /// Boundary field from the scalar value (and its derivative with respect to the value).
+    double boundary(double v, double* dv = nullptr) const
+    {
+        if (choice.shading == Shading::Transfer) return s.transfer(v, dv)[3];
+        if (dv) *dv = 1.0;
+        return v;
+    }
+
+    static double opacityToKappa(double o)
+    {
+        return -std::log1p(-std::min(std::max(o, 0.0), 1.0 - 1e-7));
+    }
+
+    /// Fill the medium part of a node at index point p with scalar value v.
+    void shade(const Vec3d& p, double v, Node& n, Counters& c) const
+    {
+        switch (choice.shading) {
+        case Shading::Emission: {
+            const double k = opacityToKappa(v) * s.opacityScale;
+            EvalResult col;
+            ++c.evaluations;
+            bool in = s.skip ? color->field().eval(p, 0, col)
+                             : model.evalIndex(size_t(choice.color), p, 0, col, true);
+            if (!in)
+                for (int ch = 0; ch < 3; ++ch) col.value[ch] = color->background()[size_t(ch)];
+            for (int ch = 0; ch < 3; ++ch) {
+                n.kappa[ch] = k;
+                n.emit[ch] = std::max(0.0, col.value[ch]);
+            }
+            break;
+        }
+        case Shading::Transfer: {
+            const TransferFunction::RGBA rgba = s.transfer(v);
+            const double k = opacityToKappa(rgba[3]) * s.opacityScale;
+            for (int ch = 0; ch < 3; ++ch) {
+                n.kappa[ch] = k;
+                n.emit[ch] = rgba[size_t(ch)];
+            }
+            break;
+        }
+        case Shading::Scatter:
+        default: {
+            const double d = std::max(v, 0.0);
+            const double tau = shadow ? shadow->opticalDepth(p) : 0.0;
+            for (int ch = 0; ch < 3; ++ch) {
+                n.kappa[ch] = ext[ch] * d;
+                n.emit[ch] = albedo[ch] * std::exp(-ext[ch] * tau);
+            }
+            break;
+        }
+        }
+    }
+
+    Node node(const Vec3d& org, const Vec3d& dir, double t, Counters& c) const
+    {
+        Node n;
+        n.t = t;
+        const Vec3d p = org + dir * t;
+        EvalResult r;
+        scalarAt(p, 0, r, c);
+        n.o = boundary(r.value[0]);
+        n.medium = n.o >= boundaryThreshold;
+        if (n.medium) shade(p, r.value[0], n, c);
+        return n;
+    }
+
+    /// The crossing of the boundary field through the threshold between nodes a and b (one
+    /// in the medium, one not): Newton on o(t) - s with d o/dt = grad o . dir, kept inside
+    /// the shrinking bracket by bisection steps.
+    Node crossing(const Vec3d& org, const Vec3d& dir, const Node& a, const Node& b, Counters& c) const
+    {
+        ++c.newtonSolves;
+        const double s0 = boundaryThreshold;
+        double lo = a.t, hi = b.t;
+        const bool loInside = a.medium; // sign of (o - s) at lo: inside = non-negative
+        double flo = a.o - s0, fhi = b.o - s0;
+        double t = (std::abs(fhi - flo) > 0.0) ? lo + (hi - lo) * (-flo) / (fhi - flo) : 0.5 * (lo + hi);
+        if (!(t > lo && t < hi)) t = 0.5 * (lo + hi);
+        bool converged = false;
+        for (int it = 0; it < s.newtonMaxIterations; ++it) {
+            ++c.newtonIterations;
+            EvalResult r;
+            const Vec3d p = org + dir * t;
+            scalarAt(p, 1, r, c);
+            double dodv = 1.0;
+            const double f = boundary(r.value[0], &dodv) - s0;
+            const double df = dodv * (r.grad[0][0] * dir[0] + r.grad[0][1] * dir[1] + r.grad[0][2] * dir[2]);
+            if ((f >= 0.0) == loInside) lo = t;
+            else hi = t;
+            double tn = (df != 0.0 && std::isfinite(df)) ? t - f / df : 0.5 * (lo + hi);
+            if (!(tn > lo && tn < hi)) tn = 0.5 * (lo + hi); // left the bracket: bisect
+            const double moved = std::abs(tn - t);
+            t = tn;
+            if (moved < s.newtonTolerance || hi - lo < s.newtonTolerance) {
+                converged = true;
+                break;
+            }
+        }
+        if (!converged) ++c.newtonFailures; // give up: the last iterate, still bracketed
+        Node n;
+        n.t = t;
+        EvalResult r;
+        const Vec3d p = org + dir * t;
+        scalarAt(p, 0, r, c);
+        n.o = s0;
+        n.medium = true;
+        shade(p, r.value[0], n, c);
+        return n;
+    }
+
+    double stepAt(const Vec3d& p, ErrorAccessor* acc, double d1, double d2) const
+    {
+        if (!acc) return s.step;
+        const openvdb::Coord v = openvdb::Coord::round(p);
+        const openvdb::Coord b(v[0] >> log2Block, v[1] >> log2Block, v[2] >> log2Block);
+        const double e = acc->getValue(b);
+        if (e < d1) return s.step;
+        if (e < d2) return s.step / 5.0;
+        return s.step / 10.0;
+    }
+
+    struct PixelResult {
+        double rgb[3] = {0, 0, 0};
+        double T[3] = {1, 1, 1};
+        double depth = std::numeric_limits<double>::infinity();
+        uint64_t samples = 0;
+    };
+
+    bool terminated(const double T[3]) const
+    {
+        if (choice.shading == Shading::Scatter) // vdb_render's rule
+            return T[0] * T[0] + T[1] * T[1] + T[2] * T[2] < s.cutoff;
+        return (T[0] + T[1] + T[2]) / 3.0 < 1e-3;
+    }
+
+    /// Composite the medium part of segment [a, b] (nodes already refined: both medium, or
+    /// neither).
+    void segment(const Node& a, const Node& b, PixelResult& px) const
+    {
+        if (!(a.medium && b.medium)) return;
+        const double dt = b.t - a.t;
+        if (!(dt > 0.0)) return;
+        for (int ch = 0; ch < 3; ++ch) {
+            const double ks = a.kappa[ch] + b.kappa[ch];
+            if (!(ks > 0.0)) continue;
+            const double alpha = -std::expm1(-0.5 * ks * dt);
+            const double e = (a.kappa[ch] * a.emit[ch] + b.kappa[ch] * b.emit[ch]) / ks;
+            px.rgb[ch] += px.T[ch] * alpha * e;
+            px.T[ch] *= 1.0 - alpha;
+        }
+    }
+
+    void pixel(const Camera& cam, int x, int y, std::vector<Interval>& iv,
+               ErrorAccessor* errAcc, double d1, double d2, PixelResult& px,
+               Counters& c) const
+    {
+        const WorldRay wr = cam.ray(x, y);
+        const Vec3d org = model.worldToIndex(wr.eye);
+        Vec3d dir = model.worldToIndex(wr.eye + wr.dir) - org;
+        const double len = dir.length();
+        if (!(len > 0.0)) return;
+        dir /= len;
+        const double tnear = wr.t0 * len, tfar = wr.t1 * len;
+        if (s.skip) {
+            scene->intervals(org, dir, tnear, tfar, iv);
+        } else {
+            iv.clear();
+            double t0, t1;
+            if (clipRayToBox(domainBox, org, dir, tnear, tfar, t0, t1)) iv.push_back({t0, t1});
+        }
+        const double jit = s.jitter ? pixelJitter(x, y) : 0.0;
+        bool hit = false;
+        auto visit = [&](const Node& a0, const Node& b0) {
+            // Refine a boundary crossing between a0 and b0, then composite.
+            if (a0.medium == b0.medium) {
+                if (a0.medium && !hit) {
+                    hit = true;
+                    px.depth = a0.t / len;
+                }
+                segment(a0, b0, px);
+                return;
+            }
+            const Node m = crossing(org, dir, a0, b0, c);
+            if (b0.medium) { // entering
+                if (!hit) {
+                    hit = true;
+                    px.depth = m.t / len;
+                }
+                segment(m, b0, px);
+            } else {
+                if (!hit) { // a0 inside: the interval started in the medium
+                    hit = true;
+                    px.depth = a0.t / len;
+                }
+                segment(a0, m, px);
+            }
+        };
+        for (const Interval& in : iv) {
+            if (terminated(px.T)) break;
+            Node a = node(org, dir, in.t0, c);
+            ++px.samples;
+            double t;
+            if (s.sampling == Sampling::Uniform) {
+                // Global sample grid along the ray (as vdb_render), offset by the jitter.
+                t = s.step * (std::floor(in.t0 / s.step - jit) + 1.0 + jit);
+            } else {
+                t = in.t0 + std::max(jit, 1e-3) * stepAt(org + dir * in.t0, errAcc, d1, d2);
+            }
+            bool done = false;
+            while (t < in.t1) {
+                const Node b = node(org, dir, t, c);
+                ++px.samples;
+                visit(a, b);
+                a = b;
+                if (terminated(px.T)) {
+                    done = true;
+                    break;
+                }
+                t += s.sampling == Sampling::Uniform ? s.step : stepAt(org + dir * t, errAcc, d1, d2);
+            }
+            if (done) break;
+            if (in.t1 > a.t) {
+                const Node b = node(org, dir, in.t1, c);
+                ++px.samples;
+                visit(a, b);
+            }
+        }
+    }
+};
+
+Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& settings, bool threaded)
+    : mImpl(new Impl(model, settings))
+{
+    const auto t0 = std::chrono::steady_clock::now();
+    Impl& im = *mImpl;
+    const std::string err = settings.validate();
+    if (!err.empty()) throw ValueError(err);
+    mChoice = pickAttributes(model, settings);
+    im.choice = mChoice;
+    im.scalar = &model.attribute(size_t(mChoice.scalar));
+    if (mChoice.color >= 0) im.color = &model.attribute(size_t(mChoice.color));
+    im.boundaryThreshold = mChoice.shading == Shading::Scatter ? settings.cutoff : settings.threshold;
+    im.ext = settings.scatter + settings.absorb;
+    for (int c = 0; c < 3; ++c) im.albedo[c] = settings.lightColor[c] * settings.scatter[c] / im.ext[c];
+
+    const lattice::IntBox dom = model.domain();
+    im.domainBox = {Vec3d(dom.lo[0], dom.lo[1], dom.lo[2]), Vec3d(dom.hi[0], dom.hi[1], dom.hi[2])};
+
+    // Blocks that can hold visible material, by the convex-hull bound of the scalar.
+    const model::ActiveBlocks& ab = model.activeBlocks();
+    im.log2Block = ab.log2BlockSize();
+    std::vector<openvdb::Coord> blocks;
+    if (ab.empty()) { // the whole domain is active: its 8^3 blocks
+        const int32_t bs = ab.blockSize();
+        for (int32_t z = dom.lo[2] / bs; z * bs < dom.hi[2]; ++z)
+            for (int32_t y = dom.lo[1] / bs; y * bs < dom.hi[1]; ++y)
+                for (int32_t x = dom.lo[0] / bs; x * bs < dom.hi[0]; ++x) blocks.emplace_back(x, y, z);
+    } else {
+        blocks = ab.sortedBlocks();
+    }
+    im.blocks = blocks.size();
+    std::vector<uint8_t> visible(blocks.size(), 0);
+    const int32_t bs = ab.blockSize();
+    util::forRange(blocks.size(), threaded, 64, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+            const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
+            const Vec3d lo(vb.min()[0] - 0.5, vb.min()[1] - 0.5, vb.min()[2] - 0.5);
+            const Vec3d hi = lo + Vec3d(bs);
+            double vmin = 0, vmax = 0;
+            if (!im.scalar->field().valueBounds(lo, hi, &vmin, &vmax)) continue;
+            double omax;
+            if (mChoice.shading == Shading::Transfer) omax = settings.transfer.maxOpacity(vmin, vmax);
+            else omax = vmax;
+            visible[i] = omax >= im.boundaryThreshold ? 1 : 0;
+        }
+    });
+    std::vector<Box> boxes;
+    Box bounds{Vec3d(std::numeric_limits<double>::max()), Vec3d(-std::numeric_limits<double>::max())};
+    for (size_t i = 0; i < blocks.size(); ++i) {
+        if (!visible[i]) continue;
+        const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
+        Box b{Vec3d(vb.min()[0] - 0.5, vb.min()[1] - 0.5, vb.min()[2] - 0.5), Vec3d()};
+        b.hi = b.lo + Vec3d(bs);
+        for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
+            b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
+            b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
+            bounds.lo[a] = std::min(bounds.lo[a], b.lo[a]);
+            bounds.hi[a] = std::max(bounds.hi[a], b.hi[a]);
+        }
+        boxes.push_back(b);
+    }
+    im.visibleBlocks = boxes.size();
+    im.scene.reset(new BlockScene(std::move(boxes)));
+
+    if (mChoice.shading == Shading::Scatter && im.visibleBlocks > 0) {
+        ShadowSettings ss;
+        // The light direction in index space (directions map by the linear part).
+        const Vec3d c0 = model.worldToIndex(Vec3d(0.0));
+        ss.lightDir = model.worldToIndex(settings.lightDir.unitSafe()) - c0;
+        ss.gain = settings.gain;
+        ss.offset = settings.shadowStep;
+        ss.spacing = settings.shadowGrid;
+        ss.cutoff = settings.cutoff;
+        const size_t attr = size_t(mChoice.scalar);
+        auto density = [&model, attr](const Vec3d* p, size_t n, double* out) {
+            model.valuesIndex(attr, p, n, out, /*masked=*/true, /*threaded=*/false);
+        };
+        im.shadow.reset(new ShadowGrid(bounds, ss, density, threaded));
+        im.shadowPoints = im.shadow->pointCount();
+    }
+
+    // Adaptive sampling: block error field and thresholds.
+    if (settings.sampling == Sampling::Adaptive) {
+        std::vector<const Attribute*> errAttrs{im.scalar};
+        if (im.color) errAttrs.insert(errAttrs.begin(), im.color); // thesis: the colour error
+        const model::FitStats& fs = errAttrs.front()->fitStats();
+        mD1 = settings.d1 >= 0 ? settings.d1 : (fs.valid ? fs.meanError : 0.0);
+        mD2 = settings.d2 >= 0 ? settings.d2 : (fs.valid ? 0.5 * (fs.meanError + fs.maxError) : 0.0);
+        if (mD2 < mD1) mD2 = mD1;
+        const std::vector<openvdb::Coord> sorted = ab.sortedBlocks();
+        bool have = false;
+        im.errorTree.reset(new openvdb::FloatTree(0.0f));
+        for (const Attribute* a : errAttrs) {
+            const std::vector<float>& be = a->blockErrors();
+            if (be.size() != sorted.size() || be.empty()) continue;
+            have = true;
+            openvdb::tree::ValueAccessor<openvdb::FloatTree> acc(*im.errorTree);
+            for (size_t i = 0; i < sorted.size(); ++i)
+                acc.setValue(sorted[i], std::max(acc.getValue(sorted[i]), be[i]));
+        }
+        if (!have)
+            throw ValueError("adaptive sampling needs the per-block fitting errors that vdb2ts stores; "
+                             "this model has none (use --sampling uniform)");
+    }
+    im.setupSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+}
+
+Renderer::~Renderer() = default;
+
+Vec3d Renderer::defaultTarget() const
+{
+    const model::TSplineVolume& m = mImpl->model;
+    const std::string bb = m.meta("grid." + mImpl->scalar->name() + ".active_bbox");
+    std::istringstream is(bb);
+    double v[6];
+    bool ok = !bb.empty();
+    for (int i = 0; i < 6 && ok; ++i) ok = bool(is >> v[i]);
+    if (ok) return m.indexToWorld(Vec3d(0.5 * (v[0] + v[3]), 0.5 * (v[1] + v[4]), 0.5 * (v[2] + v[5])));
+    // Fallback: the centre of the active blocks' voxels.
+    const model::ActiveBlocks& ab = m.activeBlocks();
+    openvdb::CoordBBox box;
+    if (ab.empty()) {
+        const lattice::IntBox d = m.domain();
+        return m.indexToWorld(Vec3d(0.5 * (d.lo[0] + d.hi[0]), 0.5 * (d.lo[1] + d.hi[1]), 0.5 * (d.lo[2] + d.hi[2])) - Vec3d(0.5));
+    }
+    for (const openvdb::Coord& b : ab.sortedBlocks()) box.expand(ab.blockBox(b));
+    return m.indexToWorld(box.getCenter());
+}
+
+Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) const
+{
+    const Impl& im = *mImpl;
+    const auto t0 = std::chrono::steady_clock::now();
+    Image img;
+    img.fullWidth = cam.width();
+    img.fullHeight = cam.height();
+    img.window = im.s.window;
+    if (img.window.empty()) img.window = {0, cam.width() - 1, 0, cam.height() - 1};
+    const PixelWindow& w = img.window;
+    if (w.x0 < 0 || w.y0 < 0 || w.x1 >= cam.width() || w.y1 >= cam.height())
+        throw ValueError("the pixel window lies outside the " + std::to_string(cam.width()) + "x" +
+                         std::to_string(cam.height()) + " frame");
+    const size_t npx = size_t(img.width()) * size_t(img.height());
+    img.rgba.assign(npx * 4, 0.0f);
+    img.depth.assign(npx, std::numeric_limits<float>::infinity());
+    if (im.s.aovs) {
+        img.samples.assign(npx, 0.0f);
+        img.transmittance.assign(npx, 1.0f);
+    }
+    constexpr int kTile = 16;
+    const int tilesX = (img.width() + kTile - 1) / kTile, tilesY = (img.height() + kTile - 1) / kTile;
+    const size_t ntiles = size_t(tilesX) * size_t(tilesY);
+    std::atomic<uint64_t> aSamples{0}, aEvals{0}, aSolves{0}, aIters{0}, aFails{0};
+    std::atomic<size_t> tilesDone{0};
+    std::mutex progressMutex;
+    const double d1 = mD1, d2 = mD2;
+
+    auto renderTiles = [&](size_t tb, size_t te) {
+        std::vector<Interval> iv;
+        std::unique_ptr<ErrorAccessor> acc;
+        if (im.errorTree) acc.reset(new ErrorAccessor(*im.errorTree));
+        Counters c;
+        for (size_t tile = tb; tile < te; ++tile) {
+            const int tx = int(tile % size_t(tilesX)), ty = int(tile / size_t(tilesX));
+            for (int y = w.y0 + ty * kTile; y <= std::min(w.y1, w.y0 + ty * kTile + kTile - 1); ++y)
+                for (int x = w.x0 + tx * kTile; x <= std::min(w.x1, w.x0 + tx * kTile + kTile - 1); ++x) {
+                    Impl::PixelResult px;
+                    im.pixel(cam, x, y, iv, acc.get(), d1, d2, px, c);
+                    const double Tm = (px.T[0] + px.T[1] + px.T[2]) / 3.0;
+                    const size_t o = size_t(y - w.y0) * size_t(img.width()) + size_t(x - w.x0);
+                    for (int ch = 0; ch < 3; ++ch)
+                        img.rgba[o * 4 + size_t(ch)] = float(px.rgb[ch] + px.T[ch] * im.s.background[size_t(ch)]);
+                    img.rgba[o * 4 + 3] = float((1.0 - Tm) + Tm * im.s.background[3]);
+                    img.depth[o] = float(px.depth);
+                    if (im.s.aovs) {
+                        img.samples[o] = float(px.samples);
+                        img.transmittance[o] = float(Tm);
+                    }
+                    c.samples += px.samples;
+                }
+            const size_t done = ++tilesDone;
+            if (im.s.progress && (done % 64 == 0 || done == ntiles)) {
+                std::lock_guard<std::mutex> lock(progressMutex);
+                im.s.progress(double(done) / double(ntiles));
+            }
+        }
+        aSamples += c.samples;
+        aEvals += c.evaluations;
+        aSolves += c.newtonSolves;
+        aIters += c.newtonIterations;
+        aFails += c.newtonFailures;
+    };
+    util::forRange(ntiles, threaded, 1, renderTiles);
+
+    if (stats) {
+        stats->rays = npx;
+        stats->samples = aSamples;
+        stats->evaluations = aEvals;
+        stats->newtonSolves = aSolves;
+        stats->newtonIterations = aIters;
+        stats->newtonFailures = aFails;
+        stats->blocks = im.blocks;
+        stats->visibleBlocks = im.visibleBlocks;
+        stats->shadowGridPoints = im.shadowPoints;
+        stats->setupSeconds = im.setupSeconds;
+        stats->renderSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    }
+    return img;
+}
+
+} // namespace render
+} // namespace tsvdb

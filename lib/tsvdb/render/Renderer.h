@@ -1,0 +1,148 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file Renderer.h
+/// @brief Ray casting of T-spline models (METHOD.md 8): empty-space skipping through Embree
+/// block boxes, Newton-refined boundary intersection, uniform or adaptive sampling and
+/// front-to-back emission-absorption compositing with opacity correction.
+///
+/// Along each ray the medium is where the boundary field (opacity, density, or the transfer
+/// function's opacity) is at least a threshold s. The integral is taken by the trapezoidal
+/// rule over nodes that are: the ends of each block interval, the march samples, and the
+/// points where the boundary field crosses s, found by Newton's method on the field along
+/// the ray (bracketed by the samples on either side, bisection as fallback). So silhouettes
+/// are exact to the Newton tolerance whatever the step, and per segment
+///   alpha_c = 1 - exp(-(kappa_c(a) + kappa_c(b)) / 2 * (b - a))
+/// uses the actual segment length: the image does not depend on the step beyond
+/// quadrature error. Distances are in index (voxel) units along the ray, as in vdb_render.
+///
+/// Shading modes:
+/// - Emission: colour attribute c and opacity attribute O (opacity per voxel of path):
+///   kappa = -ln(1 - O), emission c.
+/// - Transfer: a scalar attribute classified by a TransferFunction.
+/// - Scatter: vdb_render's dense-volume model (single scattering of a directional light,
+///   kappa_c = (scatter_c + absorb_c) density, emission = albedo * shadow transmittance),
+///   with the shadow transmittance precomputed once (ShadowGrid).
+///
+/// Pixels are computed independently (TBB over 16 x 16 tiles, a deterministic per-pixel
+/// jitter of the sample offsets against banding): bit-identical for any thread count.
+#pragma once
+
+#include <tsvdb/model/TSplineVolume.h>
+#include <tsvdb/render/Camera.h>
+#include <tsvdb/render/TransferFunction.h>
+
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace tsvdb {
+namespace render {
+
+enum class Shading { Auto, Emission, Transfer, Scatter };
+enum class Sampling { Uniform, Adaptive };
+const char* shadingName(Shading s);
+
+/// A pixel window, inclusive bounds; empty (x0 > x1) = the whole image.
+struct PixelWindow {
+    int x0 = 0, x1 = -1, y0 = 0, y1 = -1;
+    bool empty() const { return x0 > x1 || y0 > y1; }
+};
+
+struct RenderSettings {
+    Shading shading = Shading::Auto;
+    std::string attribute; ///< opacity / density / transfer input ("" = pick, see pickAttributes)
+    std::string color;     ///< colour attribute of Emission shading ("" = pick)
+    TransferFunction transfer;
+
+    /// @name vdb_render's dense-volume settings (Scatter shading), same defaults
+    /// @{
+    Vec3d absorb{0.1, 0.1, 0.1}, scatter{1.5, 1.5, 1.5};
+    Vec3d lightDir{0.3, 0.3, 0.0}; ///< toward the light, world space
+    Vec3d lightColor{0.7, 0.7, 0.7};
+    double gain = 0.2, cutoff = 0.005;
+    double step = 1.0;       ///< primary step (voxels); tau0 of adaptive sampling
+    double shadowStep = 3.0; ///< where the shadow integral starts (see ShadowGrid.h)
+    double shadowGrid = 2.0; ///< spacing of the precomputed shadow grid (voxels)
+    /// @}
+
+    double threshold = 1e-3;  ///< boundary opacity s of Emission / Transfer (Scatter: cutoff)
+    double opacityScale = 1.0; ///< multiplies extinction in Emission / Transfer
+    Sampling sampling = Sampling::Uniform;
+    /// Adaptive sampling thresholds on the local fitting error (fractions of the range);
+    /// negative = from the model's stored statistics: d1 = mean, d2 = (mean + max) / 2.
+    double d1 = -1.0, d2 = -1.0;
+    bool jitter = true;
+    bool skip = true;         ///< empty-space skipping (false: march the whole domain box)
+    double newtonTolerance = 1e-6; ///< voxels
+    int newtonMaxIterations = 20;
+    std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
+    PixelWindow window;       ///< pixels to render (data window)
+    bool aovs = false;        ///< also fill samples and transmittance per pixel
+    /// Called with the fraction done, from the calling thread or a worker (serialised).
+    std::function<void(double)> progress;
+
+    /// Empty if valid, else what is wrong.
+    std::string validate() const;
+};
+
+/// Which attributes a render uses; filled by pickAttributes.
+struct AttributeChoice {
+    Shading shading = Shading::Auto;
+    int scalar = -1; ///< opacity / density / transfer input
+    int color = -1;  ///< Emission only
+};
+
+/// Resolve Auto shading and default attribute names: a transfer function means Transfer; a
+/// model with a colour (Vec3) and a scalar attribute renders by Emission; else Scatter. The
+/// scalar is the one named "opacity", "density", "alpha" or the first Float attribute; the
+/// colour "Cd", "color", "colour", "rgb" or the first Vec3. @throw LookupError / ValueError.
+AttributeChoice pickAttributes(const model::TSplineVolume& model, const RenderSettings& s);
+
+struct RenderStats {
+    uint64_t rays = 0, samples = 0, evaluations = 0;
+    uint64_t newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
+    uint64_t blocks = 0, visibleBlocks = 0;
+    double setupSeconds = 0.0, renderSeconds = 0.0;
+    size_t shadowGridPoints = 0;
+};
+
+/// Rendered pixels of the data window (row-major, top row first).
+struct Image {
+    int fullWidth = 0, fullHeight = 0;
+    PixelWindow window; ///< data window inside the full frame (inclusive)
+    std::vector<float> rgba;          ///< premultiplied, 4 per pixel
+    std::vector<float> depth;         ///< Z: world distance along the ray to the first boundary; +inf if none
+    std::vector<float> samples;       ///< AOV: samples along the ray (when asked)
+    std::vector<float> transmittance; ///< AOV: mean transmittance before the background
+    int width() const { return window.x1 - window.x0 + 1; }
+    int height() const { return window.y1 - window.y0 + 1; }
+};
+
+class Renderer {
+public:
+    /// Prepare a render of @a model: attribute choice, per-block bounds, the Embree scene and,
+    /// for Scatter shading, the shadow grid. @throw ValueError / LookupError on bad settings.
+    Renderer(const model::TSplineVolume& model, const RenderSettings& settings, bool threaded = true);
+    ~Renderer();
+
+    const AttributeChoice& choice() const { return mChoice; }
+    /// Adaptive-sampling thresholds in effect (fractions of the range).
+    double d1() const { return mD1; }
+    double d2() const { return mD2; }
+    /// The centre of the active voxels (world space): vdb_render's default camera target.
+    Vec3d defaultTarget() const;
+
+    Image render(const Camera& camera, RenderStats* stats = nullptr, bool threaded = true) const;
+
+private:
+    struct Impl;
+    std::unique_ptr<Impl> mImpl;
+    AttributeChoice mChoice;
+    double mD1 = 0.0, mD2 = 0.0;
+};
+
+} // namespace render
+} // namespace tsvdb

@@ -1,0 +1,76 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file ShadowGrid.h
+/// @brief Shadow transmittance precomputed once per directional light (METHOD.md 9), instead
+/// of a shadow ray marched from every primary sample as vdb_render does.
+///
+/// What is stored is the weighted optical depth toward the light,
+///   tau(x) = integral_{s0}^{inf} d(x + s L) w(s) ds,   w(s) = 1 / (1 + gain s),
+/// with d the density (values below the cutoff count as empty) and s in voxels: vdb_render's
+/// shadow model, whose march scales each step by 1 / (1 + gain s). Its first shadow sample
+/// sits one shadow step out and the shadow density falls off along the ray near a surface,
+/// so its sum is closest to the integral from s0 = shadowstep (measured: 33.6 dB against
+/// vdb_render's image with s0 = shadowstep, 20.9 dB with s0 = shadowstep / 2).
+/// The transmittance of channel c is then exp(-sigma_c tau(x)).
+///
+/// How: w is approximated by a sum of K exponentials a_j exp(-lambda_j s) (least squares,
+/// max error below 0.3%), and each exponential moment J_j(x) = integral d(x + s L)
+/// exp(-lambda_j s) ds obeys a one-step recursion along L. Sweeping the planes of a grid
+/// (spacing h voxels) perpendicular to L's dominant axis, away from the light, costs one
+/// density evaluation and K bilinear lookups per grid point: O(N^3), not O(N^4).
+#pragma once
+
+#include <tsvdb/render/BlockScene.h>
+
+#include <functional>
+#include <vector>
+
+namespace tsvdb {
+namespace render {
+
+struct ShadowSettings {
+    Vec3d lightDir{0.3, 0.3, 0.0}; ///< toward the light, index space (normalised here)
+    double gain = 0.2;              ///< vdb_render's -gain
+    double offset = 3.0;            ///< s0, voxels (vdb_render look: shadowstep)
+    double spacing = 2.0;           ///< grid spacing h, voxels
+    double cutoff = 0.005;          ///< densities below this are empty
+    int terms = 8;                  ///< K exponentials
+};
+
+class ShadowGrid {
+public:
+    /// Densities at n index points: density(points, n, out). Called from several threads at
+    /// once when @a threaded.
+    using DensityFn = std::function<void(const Vec3d*, size_t, double*)>;
+
+    /// Precompute over @a bounds (index space; outside it the density is taken as zero).
+    ShadowGrid(const Box& bounds, const ShadowSettings& s, const DensityFn& density,
+               bool threaded = true);
+
+    /// Weighted optical depth tau at index point @a p (trilinear; 0 outside the grid).
+    double opticalDepth(const Vec3d& p) const;
+
+    /// The exponential sum approximating w: w(s) ~ sum_j a[j] exp(-lambda[j] s).
+    const std::vector<double>& weights() const { return mA; }
+    const std::vector<double>& rates() const { return mLambda; }
+    /// Max |sum - w| on the fitted range (for -v and the tests).
+    double kernelError() const { return mKernelError; }
+    size_t pointCount() const { return mTau.size(); }
+    size_t memoryBytes() const { return mTau.size() * sizeof(float); }
+
+private:
+    float at(int i, int j, int k) const { return mTau[(size_t(k) * mDim[1] + size_t(j)) * mDim[0] + size_t(i)]; }
+
+    Vec3d mOrigin;
+    double mH;
+    int mDim[3];
+    std::vector<float> mTau;
+    std::vector<double> mA, mLambda;
+    double mKernelError = 0.0;
+};
+
+/// Fit w(s) = 1 / (1 + gain s) on [0, smax] by K exponentials (exposed for tests).
+void fitShadowKernel(double gain, double smax, int terms, std::vector<double>& a,
+                     std::vector<double>& lambda, double* maxError = nullptr);
+
+} // namespace render
+} // namespace tsvdb
