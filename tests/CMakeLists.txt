@@ -7,6 +7,7 @@ add_executable(tsvdb_unit
   unit/TestTSplineVolume.cc
   unit/TestTsFile.cc
   unit/TestFitter.cc
+  unit/TestRender.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)

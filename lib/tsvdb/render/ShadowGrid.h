@@ -14,9 +14,11 @@
 ///
 /// How: w is approximated by a sum of K exponentials a_j exp(-lambda_j s) (least squares,
 /// max error below 0.3%), and each exponential moment J_j(x) = integral d(x + s L)
-/// exp(-lambda_j s) ds obeys a one-step recursion along L. Sweeping the planes of a grid
-/// (spacing h voxels) perpendicular to L's dominant axis, away from the light, costs one
-/// density evaluation and K bilinear lookups per grid point: O(N^3), not O(N^4).
+/// exp(-lambda_j s) ds obeys a one-step recursion along L. The grid (spacing h voxels) is
+/// aligned with the light, so each grid column is one shadow ray: the recursion runs down
+/// the column exactly (no interpolation between columns, hence no numerical diffusion of the
+/// shadow), at one density evaluation per grid point: O(N^3), not O(N^4) for a march per
+/// point. Shading reads tau trilinearly in light space.
 #pragma once
 
 #include <tsvdb/render/BlockScene.h>
@@ -60,7 +62,8 @@ public:
 private:
     float at(int i, int j, int k) const { return mTau[(size_t(k) * mDim[1] + size_t(j)) * mDim[0] + size_t(i)]; }
 
-    Vec3d mOrigin;
+    Vec3d mAxis[3]; ///< light space: U, V across the light, W toward it
+    double mLo[3];  ///< grid origin in light-space coordinates
     double mH;
     int mDim[3];
     std::vector<float> mTau;
