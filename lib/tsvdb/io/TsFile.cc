@@ -287,8 +287,8 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m)
         v = prec == 0 ? double(r.f32("control values")) : r.f64("control values");
         if (!std::isfinite(v)) r.fail("attribute '" + name + "' has a non-finite control value");
     }
-    model::Attribute attr(std::move(name), atype, std::move(lat), std::move(bg), model::Precision(prec));
-    attr.setControlValues(std::move(values));
+    model::Attribute attr(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
+                          model::Precision(prec));
     attr.setFitStats(readStats(r));
     return attr;
 }

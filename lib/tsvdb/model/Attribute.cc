@@ -33,6 +33,19 @@ Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat
     setLattice(std::move(lat), std::move(values));
 }
 
+Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
+                     std::vector<double> background, std::vector<double> controlValues,
+                     Precision precision, bool threaded)
+    : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
+{
+    if (mName.empty()) throw ValueError("attribute name is empty");
+    if (int(mBackground.size()) != channels())
+        throw ValueError("attribute '" + mName + "': background has " +
+                         std::to_string(mBackground.size()) + " channels, expected " +
+                         std::to_string(channels()));
+    setLattice(std::move(lat), std::move(controlValues), threaded);
+}
+
 void Attribute::setControlValues(std::vector<double> values, bool threaded)
 {
     if (values.size() != mLattice->anchorCount() * size_t(channels()))

@@ -36,6 +36,11 @@ public:
     /// The control values start at the background, i.e. the attribute is constant.
     Attribute(std::string name, AttributeType type, lattice::TLattice lattice,
               std::vector<double> background, Precision precision = Precision::Float32);
+    /// Same with the control values given (anchor-major): the evaluation structures are
+    /// built once. @throw ValueError as setControlValues.
+    Attribute(std::string name, AttributeType type, lattice::TLattice lattice,
+              std::vector<double> background, std::vector<double> controlValues,
+              Precision precision = Precision::Float32, bool threaded = true);
 
     const std::string& name() const { return mName; }
     AttributeType type() const { return mType; }

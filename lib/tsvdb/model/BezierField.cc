@@ -8,6 +8,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <unordered_map>
 #include <limits>
 
 #include <sys/mman.h>
@@ -20,41 +21,128 @@ namespace {
 
 // Accumulate the tricubic Bernstein coefficients of element e. w: 64 doubles (denominator),
 // n: channels x 64 (numerators); either may be null.
-void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
-                    double* w, double* n)
+//
+// The Bernstein coefficients of an anchor's basis function on the element are the outer
+// product bx (x) by (x) bz of its three cubic pieces. Anchors share pieces (in a regular
+// region the 64 anchors have 4 distinct pieces per axis), so the pieces are computed once
+// per distinct knot vector, and anchors with the same (by, bz) are first summed along x
+// (4 multiply-adds each) before one outer product per (by, bz) group: about 8x fewer
+// operations than one outer product per anchor.
+/// Per axis, a small integer naming each anchor's knot vector (equal vectors, equal ids), so
+/// that extraction deduplicates pieces by id instead of comparing knot vectors.
+struct KnotIds {
+    std::vector<uint32_t> id; // anchor * 3 + axis
+    uint32_t count[3] = {0, 0, 0};
+};
+
+KnotIds knotIds(const lattice::TLattice& lat, bool threaded)
 {
+    struct Hash {
+        size_t operator()(const lattice::IntKnots& k) const
+        {
+            uint64_t h = 1469598103934665603ull;
+            for (int32_t v : k) h = (h ^ uint32_t(v)) * 1099511628211ull;
+            return size_t(h ^ (h >> 29));
+        }
+    };
+    KnotIds out;
+    const auto& anchors = lat.anchors();
+    out.id.resize(anchors.size() * 3);
+    util::forRange(3, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t ax = b; ax < e; ++ax) {
+            std::unordered_map<lattice::IntKnots, uint32_t, Hash> map;
+            map.reserve(anchors.size() / 4 + 16);
+            for (size_t a = 0; a < anchors.size(); ++a)
+                out.id[a * 3 + ax] = map.emplace(anchors[a].knots[ax], uint32_t(map.size())).first->second;
+            out.count[ax] = uint32_t(map.size());
+        }
+    });
+    return out;
+}
+
+void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
+                    const KnotIds& ids, double* w, double* n)
+{
+    struct Scratch {
+        std::vector<std::array<double, 4>> piece[3];
+        std::vector<uint32_t> stamp[3], slot[3];    // by knot id: last element seen, piece index
+        uint32_t current = 0;
+        std::vector<std::array<uint16_t, 3>> which; // per anchor: piece index per axis
+        std::vector<int32_t> group;                 // (uy, uz) -> group slot
+        std::vector<double> acc;                    // per group: (1 + channels) x 4
+    };
+    thread_local Scratch sc;
+    if (++sc.current == 0) { // stamp wrap-around: start afresh
+        for (auto& st : sc.stamp) std::fill(st.begin(), st.end(), 0u);
+        sc.current = 1;
+    }
+    for (int ax = 0; ax < 3; ++ax) {
+        sc.piece[ax].clear();
+        if (sc.stamp[ax].size() < ids.count[ax]) {
+            sc.stamp[ax].resize(ids.count[ax], 0u);
+            sc.slot[ax].resize(ids.count[ax], 0u);
+        }
+    }
+    sc.which.clear();
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
-    // Most anchors of an element share their knot vector along an axis: compute each distinct
-    // cubic piece once.
-    std::vector<lattice::IntKnots> seen[3];
-    std::vector<std::array<double, 4>> piece[3];
-    for (const uint32_t* it = lat.elementAnchorsBegin(e); it != lat.elementAnchorsEnd(e); ++it) {
-        const lattice::Anchor& an = lat.anchors()[*it];
-        std::array<double, 4> b[3];
+    const uint32_t* first = lat.elementAnchorsBegin(e);
+    const uint32_t* last = lat.elementAnchorsEnd(e);
+    for (const uint32_t* it = first; it != last; ++it) {
+        std::array<uint16_t, 3> u3;
         for (int ax = 0; ax < 3; ++ax) {
-            size_t u = 0;
-            while (u < seen[ax].size() && seen[ax][u] != an.knots[ax]) ++u;
-            if (u == seen[ax].size()) {
-                seen[ax].push_back(an.knots[ax]);
-                piece[ax].push_back(math::cubicPieceBernstein(lattice::toDouble(an.knots[ax]), eb.lo[ax], eb.hi[ax]));
+            const uint32_t id = ids.id[size_t(*it) * 3 + size_t(ax)];
+            if (sc.stamp[ax][id] != sc.current) {
+                sc.stamp[ax][id] = sc.current;
+                sc.slot[ax][id] = uint32_t(sc.piece[ax].size());
+                sc.piece[ax].push_back(math::cubicPieceBernstein(
+                    lattice::toDouble(lat.anchors()[*it].knots[ax]), eb.lo[ax], eb.hi[ax]));
             }
-            b[ax] = piece[ax][u];
+            u3[size_t(ax)] = uint16_t(sc.slot[ax][id]);
         }
-        double t[64];
+        sc.which.push_back(u3);
+    }
+    const size_t ny = sc.piece[1].size(), nz = sc.piece[2].size();
+    const size_t stride = size_t(1 + channels) * 4;
+    sc.group.assign(ny * nz, -1);
+    sc.acc.clear();
+    std::vector<std::pair<uint16_t, uint16_t>> keys;
+    keys.reserve(16);
+    for (size_t k = 0; k < sc.which.size(); ++k) {
+        const auto& u3 = sc.which[k];
+        int32_t& g = sc.group[size_t(u3[1]) * nz + u3[2]];
+        if (g < 0) {
+            g = int32_t(keys.size());
+            keys.emplace_back(u3[1], u3[2]);
+            sc.acc.resize(sc.acc.size() + stride, 0.0);
+        }
+        double* a = sc.acc.data() + size_t(g) * stride;
+        const std::array<double, 4>& bx = sc.piece[0][u3[0]];
+        for (int i = 0; i < 4; ++i) a[i] += bx[size_t(i)];
+        const uint32_t anchor = first[k];
+        for (int c = 0; c < channels; ++c) {
+            const double p = control[size_t(anchor) * size_t(channels) + size_t(c)];
+            double* ac = a + 4 * (1 + c);
+            for (int i = 0; i < 4; ++i) ac[i] += p * bx[size_t(i)];
+        }
+    }
+    for (size_t g = 0; g < keys.size(); ++g) {
+        const std::array<double, 4>& by = sc.piece[1][keys[g].first];
+        const std::array<double, 4>& bz = sc.piece[2][keys[g].second];
+        const double* a = sc.acc.data() + g * stride;
+        double yz[16];
         for (int k = 0; k < 4; ++k)
-            for (int j = 0; j < 4; ++j) {
-                const double vw = b[1][j] * b[2][k];
-                for (int i = 0; i < 4; ++i) t[i + 4 * j + 16 * k] = b[0][i] * vw;
-            }
+            for (int j = 0; j < 4; ++j) yz[j + 4 * k] = by[size_t(j)] * bz[size_t(k)];
         if (w)
-            for (int q = 0; q < 64; ++q) w[q] += t[q];
+            for (int jk = 0; jk < 16; ++jk)
+                for (int i = 0; i < 4; ++i) w[i + 4 * jk] += a[i] * yz[jk];
         if (n)
             for (int c = 0; c < channels; ++c) {
-                const double p = control[size_t(*it) * channels + c];
+                const double* ac = a + 4 * (1 + c);
                 double* nc = n + 64 * c;
-                for (int q = 0; q < 64; ++q) nc[q] += p * t[q];
+                for (int jk = 0; jk < 16; ++jk)
+                    for (int i = 0; i < 4; ++i) nc[i + 4 * jk] += ac[i] * yz[jk];
             }
     }
 }
@@ -180,7 +268,7 @@ template <typename T> void basisAt(const double s[3], int order, Basis<T>& B)
 
 } // namespace
 
-void BezierField::Buffer::allocate(size_t n)
+void BezierField::Buffer::allocate(size_t n, bool zero)
 {
     constexpr size_t kHuge = size_t(2) << 20;
     const size_t align = n >= kHuge ? kHuge : 64;
@@ -190,7 +278,7 @@ void BezierField::Buffer::allocate(size_t n)
 #ifdef MADV_HUGEPAGE
     if (align == kHuge) ::madvise(p, rounded, MADV_HUGEPAGE); // advice only: failure is harmless
 #endif
-    std::memset(p, 0, rounded);
+    if (zero) std::memset(p, 0, rounded);
     data.reset(static_cast<uint8_t*>(p), [](uint8_t* q) { std::free(q); });
     bytes = rounded;
 }
@@ -208,20 +296,43 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     mElementCount = lat.elementCount();
     const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
 
-    // Pass 1: which cells need a denominator.
+    const KnotIds ids = knotIds(lat, threaded);
+
+    // One extraction pass into a staging buffer laid out as if every cell were rational;
+    // then the exact layout (denominators only where the basis does not sum to one) is
+    // copied out. Extraction dominates model loading, so it runs once, not twice.
+    std::vector<uint64_t> stageOffset(ncell + 1, 0);
+    for (size_t c = 0; c < ncell; ++c) {
+        const lattice::CellElements& ce = lat.cellElements(c);
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        stageOffset[c + 1] = stageOffset[c] + (n * blockSize(true) * tsize + 63) / 64 * 64;
+    }
+    Buffer stage;
+    stage.allocate(size_t(std::max<uint64_t>(stageOffset[ncell], 64)), /*zero=*/false); // fully written
     std::vector<uint8_t> rational(ncell, 0);
-    auto flagRange = [&](size_t b, size_t e) {
-        double w[64];
+    auto extractRange = [&](size_t b, size_t e) {
+        std::vector<double> tmp(size_t(channels + 1) * 64);
+        const size_t bs = blockSize(true);
         for (size_t c = b; c < e; ++c) {
             const lattice::CellElements& ce = lat.cellElements(c);
+            uint8_t* blk = stage.data.get() + stageOffset[c];
             const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-            for (size_t k = 0; k < n && !rational[c]; ++k) {
-                extractElement(lat, ce.firstElement + k, control, channels, w, nullptr);
-                rational[c] = isUnity(w) ? 0 : 1;
+            bool rat = false;
+            for (size_t k = 0; k < n; ++k) {
+                extractElement(lat, ce.firstElement + k, control, channels, ids, tmp.data() + 64 * channels, tmp.data());
+                rat = rat || !isUnity(tmp.data() + 64 * channels);
+                if (mDouble) {
+                    double* dst = reinterpret_cast<double*>(blk) + k * bs;
+                    for (size_t q = 0; q < bs; ++q) dst[q] = tmp[q];
+                } else {
+                    float* dst = reinterpret_cast<float*>(blk) + k * bs;
+                    for (size_t q = 0; q < bs; ++q) dst[q] = float(tmp[q]);
+                }
             }
+            rational[c] = rat ? 1 : 0;
         }
     };
-    util::forRange(ncell, threaded, 128, flagRange);
+    util::forRange(ncell, threaded, 128, extractRange);
 
     // Cell records; coefficient blocks start on cache lines.
     mCells.assign(ncell, CellRecord());
@@ -238,10 +349,20 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         lines += (n * blockSize(rec.rational) * tsize + 63) / 64;
         if (rational[c]) mRationalElements += n;
     }
+    if (lines >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
     mBlocks.allocate(size_t(lines) * 64);
+    util::forRange(ncell, threaded, 256, [&](size_t b, size_t e) {
+        for (size_t c = b; c < e; ++c) {
+            const lattice::CellElements& ce = lat.cellElements(c);
+            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+            const uint8_t* src = stage.data.get() + stageOffset[c];
+            uint8_t* dst = mBlocks.data.get() + mCells[c].offset;
+            const size_t want = blockSize(rational[c] != 0) * tsize, have = blockSize(true) * tsize;
+            for (size_t k = 0; k < n; ++k) std::memcpy(dst + k * want, src + k * have, want);
+        }
+    });
 
     const auto& nodes = lat.nodes();
-    if (lines >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
     mTree.resize(nodes.size());
     for (size_t n = 0; n < nodes.size(); ++n) {
         TreeEntry& t = mTree[n];
@@ -255,30 +376,6 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         else
             t = {kLeafMulti, uint32_t(nodes[n].leaf)};
     }
-
-    // Pass 2: headers and coefficients.
-    auto fillRange = [&](size_t b, size_t e) {
-        std::vector<double> tmp(size_t(channels + 1) * 64);
-        for (size_t c = b; c < e; ++c) {
-            const lattice::CellElements& ce = lat.cellElements(c);
-            const CellRecord* rec = &mCells[c];
-            uint8_t* blk = mBlocks.data.get() + rec->offset;
-            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-            const size_t bs = blockSize(rec->rational);
-            for (size_t k = 0; k < n; ++k) {
-                extractElement(lat, ce.firstElement + k, control, channels,
-                               rational[c] ? tmp.data() + 64 * channels : nullptr, tmp.data());
-                if (mDouble) {
-                    double* dst = reinterpret_cast<double*>(blk) + k * bs;
-                    for (size_t q = 0; q < bs; ++q) dst[q] = tmp[q];
-                } else {
-                    float* dst = reinterpret_cast<float*>(blk) + k * bs;
-                    for (size_t q = 0; q < bs; ++q) dst[q] = float(tmp[q]);
-                }
-            }
-        }
-    };
-    util::forRange(ncell, threaded, 128, fillRange);
 }
 
 bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const

@@ -116,7 +116,7 @@ private:
     struct Buffer {
         std::shared_ptr<uint8_t> data;
         size_t bytes = 0;
-        void allocate(size_t n);
+        void allocate(size_t n, bool zero = true);
     };
     Buffer mBlocks;
     size_t mElementCount = 0, mRationalElements = 0;
