@@ -18,6 +18,13 @@ if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.vdb2ts
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_vdb2ts.sh $<TARGET_FILE:vdb2ts> $<TARGET_FILE:tsinfo>
                    $<TARGET_FILE:tssample>)
+  if(NOT TARGET exrdiff)
+    add_executable(exrdiff ${PROJECT_SOURCE_DIR}/scripts/bench/exrdiff.cc)
+    target_link_libraries(exrdiff PRIVATE tsvdb::tsvdb)
+  endif()
+  add_test(NAME cli.tsrender
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsrender.sh $<TARGET_FILE:tsrender> $<TARGET_FILE:vdb2ts>
+                   $<TARGET_FILE:tssample> $<TARGET_FILE:exrdiff>)
 endif()
 
 if(NOT TSVDB_SANITIZE) # an uninstrumented consumer cannot load the instrumented library

@@ -214,6 +214,8 @@ int main(int argc, char** argv)
             const std::vector<double> w = parseList(r.substr(0, x), "-res"), h = parseList(r.substr(x + 1), "-res");
             if (w.size() != 1 || h.size() != 1 || w[0] != std::floor(w[0]) || h[0] != std::floor(h[0]))
                 throw ValueError("-res: expected WxH, got '" + r + "'");
+            if (!(w[0] >= 1 && h[0] >= 1 && w[0] <= 65536 && h[0] <= 65536))
+                throw ValueError("-res: expected WxH between 1x1 and 65536x65536, got '" + r + "'");
             cs.width = int(std::min(w[0], 1e6));
             cs.height = int(std::min(h[0], 1e6));
         }
