@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
 # Build and run the benchmarks; each prints medians and ratios against the peers it runs.
-#   scripts/bench/run.sh [all|eval|fit]
+#   scripts/bench/run.sh [all|eval|fit|render]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 "$root/scripts/setup.sh"
@@ -15,4 +15,8 @@ fi
 if [ "$what" = all ] || [ "$what" = fit ]; then
   echo "== fitting: vdb2ts at 1% =="
   "$root/scripts/bench/bench_fit.sh" "${FIT_SIZE:-48}" "${FIT_SPHERE:-48}"
+fi
+if [ "$what" = all ] || [ "$what" = render ]; then
+  echo "== rendering: tsrender vs vdb_render =="
+  "$root/scripts/bench/bench_render.sh" "${RENDER_SPHERE:-256}" "${RENDER_RES:-1920x1080}"
 fi

@@ -2,6 +2,7 @@
 #include <tsvdb/lattice/TLattice.h>
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <algorithm>
 #include <cmath>
@@ -336,11 +337,15 @@ void TLattice::buildAnchors()
             Anchor an;
             an.position = pos;
             an.phantom = ph;
-            for (int a = 0; a < 3; ++a) an.knots[a] = inferKnots(pos, ph, a);
             mAnchors.push_back(an);
             mAnchorKeys.push_back((vk << 5) | uint64_t(phantomCode(ph)));
         }
     }
+    // Knot inference only reads the octree: independent per anchor.
+    util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i)
+            for (int a = 0; a < 3; ++a) mAnchors[i].knots[a] = inferKnots(mAnchors[i].position, mAnchors[i].phantom, a);
+    });
 }
 
 int64_t TLattice::findAnchor(const Coord& p, const std::array<int8_t, 3>& phantom) const
@@ -394,10 +399,11 @@ void TLattice::buildElements()
     // Cell -> overlapping anchors (CSR), anchors ascending within each cell.
     std::vector<uint64_t> cellOffsets(ncell + 1, 0);
     std::vector<std::vector<int32_t>> supportCells(mAnchors.size());
-    for (size_t a = 0; a < mAnchors.size(); ++a) {
-        supportCells[a] = cellsInSupport(a);
+    util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
+        for (size_t a = b; a < e; ++a) supportCells[a] = cellsInSupport(a);
+    });
+    for (size_t a = 0; a < mAnchors.size(); ++a)
         for (int32_t c : supportCells[a]) ++cellOffsets[size_t(c) + 1];
-    }
     for (size_t c = 0; c < ncell; ++c) cellOffsets[c + 1] += cellOffsets[c];
     std::vector<uint32_t> cellAnchors(cellOffsets[ncell]);
     {
@@ -408,49 +414,86 @@ void TLattice::buildElements()
         }
     }
 
-    mCellElements.assign(ncell, CellElements());
+    // Elements per cell, in fixed chunks of cells (computed in parallel, concatenated in
+    // order: the result does not depend on the thread count).
+    struct Chunk {
+        std::vector<CellElements> cells;
+        std::vector<int32_t> breaks;
+        std::vector<IntBox> boxes;
+        std::vector<uint32_t> anchors;
+        std::vector<uint64_t> anchorCounts;
+    };
+    constexpr size_t kChunk = 512;
+    std::vector<Chunk> chunks((ncell + kChunk - 1) / kChunk);
+    util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
+        for (size_t ci = b; ci < e; ++ci) {
+            Chunk& ch = chunks[ci];
+            for (size_t c = ci * kChunk; c < std::min(ncell, (ci + 1) * kChunk); ++c) {
+                const IntBox cb = mNodes[size_t(mLeaves[c])].box();
+                const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
+                const uint32_t* aend = cellAnchors.data() + cellOffsets[c + 1];
+                std::array<std::vector<int32_t>, 3> cuts;
+                for (int ax = 0; ax < 3; ++ax) {
+                    cuts[ax].push_back(cb.lo[ax]);
+                    for (const uint32_t* it = abeg; it != aend; ++it)
+                        for (int32_t k : mAnchors[*it].knots[ax])
+                            if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
+                    cuts[ax].push_back(cb.hi[ax]);
+                    std::sort(cuts[ax].begin(), cuts[ax].end());
+                    cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
+                }
+                CellElements ce;
+                ce.firstElement = uint32_t(ch.boxes.size()); // chunk-relative for now
+                ce.firstBreak = uint32_t(ch.breaks.size());
+                for (int ax = 0; ax < 3; ++ax) {
+                    if (cuts[ax].size() - 1 > 255)
+                        throw ValueError("cell at " + str(cb.lo) + " has more than 255 elements per axis");
+                    ce.count[ax] = uint8_t(cuts[ax].size() - 1);
+                    for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) ch.breaks.push_back(cuts[ax][i]);
+                }
+                ch.cells.push_back(ce);
+                for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
+                    for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
+                        for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
+                            IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
+                                      Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                            uint64_t n = 0;
+                            for (const uint32_t* it = abeg; it != aend; ++it) {
+                                const Anchor& an = mAnchors[*it];
+                                bool in = true;
+                                for (int ax = 0; ax < 3 && in; ++ax)
+                                    in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
+                                if (in) {
+                                    ch.anchors.push_back(*it);
+                                    ++n;
+                                }
+                            }
+                            ch.anchorCounts.push_back(n);
+                            ch.boxes.push_back(eb);
+                        }
+            }
+        }
+    });
+
+    mCellElements.clear();
+    mCellElements.reserve(ncell);
     mBreaks.clear();
     mElementBoxes.clear();
     mElemAnchorOffsets.assign(1, 0);
     mElemAnchors.clear();
-    for (size_t c = 0; c < ncell; ++c) {
-        const IntBox cb = mNodes[size_t(mLeaves[c])].box();
-        const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
-        const uint32_t* aend = cellAnchors.data() + cellOffsets[c + 1];
-        std::array<std::vector<int32_t>, 3> cuts;
-        for (int ax = 0; ax < 3; ++ax) {
-            cuts[ax].push_back(cb.lo[ax]);
-            for (const uint32_t* it = abeg; it != aend; ++it)
-                for (int32_t k : mAnchors[*it].knots[ax])
-                    if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
-            cuts[ax].push_back(cb.hi[ax]);
-            std::sort(cuts[ax].begin(), cuts[ax].end());
-            cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
+    for (Chunk& ch : chunks) {
+        const uint32_t e0 = uint32_t(mElementBoxes.size()), b0 = uint32_t(mBreaks.size());
+        for (CellElements ce : ch.cells) {
+            ce.firstElement += e0;
+            ce.firstBreak += b0;
+            mCellElements.push_back(ce);
         }
-        CellElements& ce = mCellElements[c];
-        ce.firstElement = uint32_t(mElementBoxes.size());
-        ce.firstBreak = uint32_t(mBreaks.size());
-        for (int ax = 0; ax < 3; ++ax) {
-            if (cuts[ax].size() - 1 > 255)
-                throw ValueError("cell at " + str(cb.lo) + " has more than 255 elements per axis");
-            ce.count[ax] = uint8_t(cuts[ax].size() - 1);
-            for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) mBreaks.push_back(cuts[ax][i]);
-        }
-        for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
-            for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
-                for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
-                    IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
-                              Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
-                    for (const uint32_t* it = abeg; it != aend; ++it) {
-                        const Anchor& an = mAnchors[*it];
-                        bool in = true;
-                        for (int ax = 0; ax < 3 && in; ++ax)
-                            in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
-                        if (in) mElemAnchors.push_back(*it);
-                    }
-                    mElemAnchorOffsets.push_back(mElemAnchors.size());
-                    mElementBoxes.push_back(eb);
-                }
+        mBreaks.insert(mBreaks.end(), ch.breaks.begin(), ch.breaks.end());
+        mElementBoxes.insert(mElementBoxes.end(), ch.boxes.begin(), ch.boxes.end());
+        mElemAnchors.insert(mElemAnchors.end(), ch.anchors.begin(), ch.anchors.end());
+        for (uint64_t n : ch.anchorCounts) mElemAnchorOffsets.push_back(mElemAnchorOffsets.back() + n);
+        Chunk().cells.swap(ch.cells);
+        std::vector<uint32_t>().swap(ch.anchors);
     }
 }
 
