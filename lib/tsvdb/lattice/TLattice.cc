@@ -4,6 +4,8 @@
 #include <tsvdb/Exception.h>
 #include <tsvdb/util/Parallel.h>
 
+#include <tbb/parallel_sort.h>
+
 #include <algorithm>
 #include <cmath>
 #include <sstream>
@@ -194,6 +196,64 @@ int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) cons
     return n;
 }
 
+void TLattice::leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const
+{
+    // The four leaves leafNodeAt(p, dir) for dir[axis] = sgn and dir[b], dir[c] = +-1 share
+    // their path from the root until p lies on a splitting plane of b or c: descend once and
+    // branch only there.
+    const int b = (axis + 1) % 3, c = (axis + 2) % 3;
+    std::array<int, 3> dir;
+    dir[axis] = sgn;
+    bool tie = false;
+    for (int a : {b, c}) {
+        const int64_t rel = int64_t(p[a]) - mOrigin[a];
+        if (rel % mRootSize == 0) tie = true; // root boundary: the directions pick roots
+    }
+    if (tie) {
+        for (int q = 0; q < 4; ++q) {
+            dir[b] = (q & 1) ? 1 : -1;
+            dir[c] = (q & 2) ? 1 : -1;
+            out[q] = leafNodeAt(p, dir);
+        }
+        return;
+    }
+    dir[b] = dir[c] = 1;
+    // Same root for all four (p is strictly inside a root along b and c).
+    Coord rc;
+    for (int a = 0; a < 3; ++a) {
+        const int64_t rel = int64_t(p[a]) - mOrigin[a];
+        const int64_t extent = int64_t(mRootCounts[a]) * mRootSize;
+        if (rel < 0 || rel > extent || (a == axis && ((rel == 0 && sgn < 0) || (rel == extent && sgn > 0)))) {
+            out[0] = out[1] = out[2] = out[3] = -1;
+            return;
+        }
+        int64_t r = rel / mRootSize;
+        if (a == axis && rel % mRootSize == 0 && sgn < 0) --r;
+        rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
+    }
+    // Descend with up to four cursors (one per (dir b, dir c) sign pair).
+    int32_t cur[4];
+    cur[0] = cur[1] = cur[2] = cur[3] = rootIndex(rc);
+    bool done = false;
+    while (!done) {
+        done = true;
+        for (int q = 0; q < 4; ++q) {
+            const Node& nd = mNodes[size_t(cur[q])];
+            if (nd.isLeaf()) continue;
+            done = false;
+            const int32_t half = nd.size / 2;
+            int ch = 0;
+            for (int a = 0; a < 3; ++a) {
+                const int32_t mid = nd.origin[a] + half;
+                const int d = a == axis ? sgn : (a == b ? ((q & 1) ? 1 : -1) : ((q & 2) ? 1 : -1));
+                if (p[a] > mid || (p[a] == mid && d > 0)) ch |= (1 << a);
+            }
+            cur[q] = nd.firstChild + ch;
+        }
+    }
+    for (int q = 0; q < 4; ++q) out[q] = cur[q];
+}
+
 int32_t TLattice::cellAt(const Vec3d& p) const
 {
     Coord rc;
@@ -249,7 +309,7 @@ std::vector<int32_t> TLattice::cellsOverlapping(const IntBox& box) const
 IntKnots TLattice::inferKnots(const Coord& pos, const std::array<int8_t, 3>& phantom, int axis) const
 {
     const IntBox dom = domain();
-    const int b = (axis + 1) % 3, c = (axis + 2) % 3;
+
     // Walk the line through pos along +-axis; return the first `count` knots (faces met).
     auto walk = [&](int sgn, int count, int32_t* out) {
         int32_t t = pos[axis];
@@ -257,14 +317,12 @@ IntKnots TLattice::inferKnots(const Coord& pos, const std::array<int8_t, 3>& pha
         for (int k = 0; k < count; ++k) {
             if (t == bound) { out[k] = bound; continue; } // clamped end: repeat the boundary
             int32_t next = bound;
+            Coord p = pos;
+            p[axis] = t;
+            int32_t leaves[4];
+            leavesAround(p, axis, sgn, leaves);
             for (int q = 0; q < 4; ++q) {
-                std::array<int, 3> dir;
-                dir[axis] = sgn;
-                dir[b] = (q & 1) ? 1 : -1;
-                dir[c] = (q & 2) ? 1 : -1;
-                Coord p = pos;
-                p[axis] = t;
-                const int32_t n = leafNodeAt(p, dir);
+                const int32_t n = leaves[q];
                 if (n < 0) continue;
                 const Node& nd = mNodes[size_t(n)];
                 const int32_t face = sgn > 0 ? nd.origin[axis] + nd.size : nd.origin[axis];
@@ -305,7 +363,7 @@ void TLattice::buildAnchors()
             vertexKeys.push_back(key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
                                                        (c & 4) ? nd.size : 0)));
     }
-    std::sort(vertexKeys.begin(), vertexKeys.end());
+    tbb::parallel_sort(vertexKeys.begin(), vertexKeys.end()); // integers: same result as std::sort
     vertexKeys.erase(std::unique(vertexKeys.begin(), vertexKeys.end()), vertexKeys.end());
 
     const IntBox dom = domain();

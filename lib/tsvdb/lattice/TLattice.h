@@ -131,6 +131,9 @@ public:
     /// Leaf node containing integer point @a p, ties on cell faces broken toward @a dir
     /// (each component -1 or +1). -1 if that side is outside the domain.
     int32_t leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const;
+    /// The four leaves leafNodeAt(p, dir) with dir[axis] = sgn and both signs on the other axes
+    /// (out[q]: bit 0 = +(axis+1), bit 1 = +(axis+2)), in one descent.
+    void leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const;
     /// Cells whose interior overlaps the open box (lo, hi).
     std::vector<int32_t> cellsOverlapping(const IntBox& box) const;
     /// @}

@@ -23,11 +23,10 @@ namespace {
 // n: channels x 64 (numerators); either may be null.
 //
 // The Bernstein coefficients of an anchor's basis function on the element are the outer
-// product bx (x) by (x) bz of its three cubic pieces. Anchors share pieces (in a regular
-// region the 64 anchors have 4 distinct pieces per axis), so the pieces are computed once
-// per distinct knot vector, and anchors with the same (by, bz) are first summed along x
-// (4 multiply-adds each) before one outer product per (by, bz) group: about 8x fewer
-// operations than one outer product per anchor.
+// product bx (x) by (x) bz of its three cubic pieces. Anchors share pieces (an element has
+// about ten distinct knot vectors per axis among its ~66 anchors), so each piece is computed
+// once per distinct knot vector (by id), and anchors are summed into one 4x4 (x, y) slab
+// per distinct z piece before the outer products with z.
 /// Per axis, a small integer naming each anchor's knot vector (equal vectors, equal ids), so
 /// that extraction deduplicates pieces by id instead of comparing knot vectors.
 struct KnotIds {
@@ -60,28 +59,43 @@ KnotIds knotIds(const lattice::TLattice& lat, bool threaded)
     return out;
 }
 
+/// The Bernstein coefficients of a cubic B-spline's piece over [e0, e1] depend only on the
+/// knots relative to e0 (translation invariance), and octree lattices repeat a few hundred
+/// relative patterns over and over: a small per-thread cache keyed by the pattern replaces
+/// most Cox-de Boor evaluations.
+std::array<double, 4> cachedPiece(const lattice::IntKnots& k, int32_t e0, int32_t e1)
+{
+    struct Entry {
+        int32_t key[6];
+        bool used = false;
+        std::array<double, 4> piece;
+    };
+    constexpr size_t kSize = 4096; // power of two
+    thread_local std::vector<Entry> table(kSize);
+    int32_t key[6] = {k[0] - e0, k[1] - e0, k[2] - e0, k[3] - e0, k[4] - e0, e1 - e0};
+    uint64_t h = 1469598103934665603ull;
+    for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
+    Entry& en = table[size_t(h ^ (h >> 31)) & (kSize - 1)];
+    if (en.used && std::equal(key, key + 6, en.key)) return en.piece;
+    en.piece = math::cubicPieceBernstein(lattice::toDouble(k), e0, e1);
+    std::copy(key, key + 6, en.key);
+    en.used = true;
+    return en.piece;
+}
+
 void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
                     const KnotIds& ids, double* w, double* n)
 {
     struct Scratch {
         std::vector<std::array<double, 4>> piece[3];
-        std::vector<uint32_t> stamp[3], slot[3];    // by knot id: last element seen, piece index
-        uint32_t current = 0;
+        std::vector<uint32_t> pieceId[3];           // knot id of each piece
         std::vector<std::array<uint16_t, 3>> which; // per anchor: piece index per axis
-        std::vector<int32_t> group;                 // (uy, uz) -> group slot
-        std::vector<double> acc;                    // per group: (1 + channels) x 4
+        std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     };
     thread_local Scratch sc;
-    if (++sc.current == 0) { // stamp wrap-around: start afresh
-        for (auto& st : sc.stamp) std::fill(st.begin(), st.end(), 0u);
-        sc.current = 1;
-    }
     for (int ax = 0; ax < 3; ++ax) {
         sc.piece[ax].clear();
-        if (sc.stamp[ax].size() < ids.count[ax]) {
-            sc.stamp[ax].resize(ids.count[ax], 0u);
-            sc.slot[ax].resize(ids.count[ax], 0u);
-        }
+        sc.pieceId[ax].clear();
     }
     sc.which.clear();
     const lattice::IntBox& eb = lat.elementBox(e);
@@ -91,59 +105,58 @@ void extractElement(const lattice::TLattice& lat, size_t e, const double* contro
     const uint32_t* last = lat.elementAnchorsEnd(e);
     for (const uint32_t* it = first; it != last; ++it) {
         std::array<uint16_t, 3> u3;
+        const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
         for (int ax = 0; ax < 3; ++ax) {
-            const uint32_t id = ids.id[size_t(*it) * 3 + size_t(ax)];
-            if (sc.stamp[ax][id] != sc.current) {
-                sc.stamp[ax][id] = sc.current;
-                sc.slot[ax][id] = uint32_t(sc.piece[ax].size());
-                sc.piece[ax].push_back(math::cubicPieceBernstein(
-                    lattice::toDouble(lat.anchors()[*it].knots[ax]), eb.lo[ax], eb.hi[ax]));
+            // An element has about ten distinct knot vectors per axis: a linear scan of their
+            // ids (contiguous, no hashing) is the cheapest lookup.
+            const uint32_t id = idp[ax];
+            const std::vector<uint32_t>& seen = sc.pieceId[ax];
+            size_t u = 0;
+            while (u < seen.size() && seen[u] != id) ++u;
+            if (u == seen.size()) {
+                sc.pieceId[ax].push_back(id);
+                sc.piece[ax].push_back(cachedPiece(lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
             }
-            u3[size_t(ax)] = uint16_t(sc.slot[ax][id]);
+            u3[size_t(ax)] = uint16_t(u);
         }
         sc.which.push_back(u3);
     }
-    const size_t ny = sc.piece[1].size(), nz = sc.piece[2].size();
-    const size_t stride = size_t(1 + channels) * 4;
-    sc.group.assign(ny * nz, -1);
-    sc.acc.clear();
-    std::vector<std::pair<uint16_t, uint16_t>> keys;
-    keys.reserve(16);
+    // Sum p_a bx (x) by into one 4x4 slab per distinct z piece, then one outer product with
+    // bz per slab: 16 multiply-adds per anchor and channel plus 64 per z piece, instead of 64
+    // per anchor.
+    const size_t nz = sc.piece[2].size();
+    const size_t slab = size_t(1 + channels) * 16; // denominator slab, then one per channel
+    sc.acc.assign(nz * slab, 0.0);
     for (size_t k = 0; k < sc.which.size(); ++k) {
         const auto& u3 = sc.which[k];
-        int32_t& g = sc.group[size_t(u3[1]) * nz + u3[2]];
-        if (g < 0) {
-            g = int32_t(keys.size());
-            keys.emplace_back(u3[1], u3[2]);
-            sc.acc.resize(sc.acc.size() + stride, 0.0);
-        }
-        double* a = sc.acc.data() + size_t(g) * stride;
         const std::array<double, 4>& bx = sc.piece[0][u3[0]];
-        for (int i = 0; i < 4; ++i) a[i] += bx[size_t(i)];
+        const std::array<double, 4>& by = sc.piece[1][u3[1]];
+        double xy[16];
+        for (int j = 0; j < 4; ++j)
+            for (int i = 0; i < 4; ++i) xy[i + 4 * j] = bx[size_t(i)] * by[size_t(j)];
+        double* a = sc.acc.data() + size_t(u3[2]) * slab;
+        for (int q = 0; q < 16; ++q) a[q] += xy[q];
         const uint32_t anchor = first[k];
         for (int c = 0; c < channels; ++c) {
             const double p = control[size_t(anchor) * size_t(channels) + size_t(c)];
-            double* ac = a + 4 * (1 + c);
-            for (int i = 0; i < 4; ++i) ac[i] += p * bx[size_t(i)];
+            double* ac = a + 16 * (1 + c);
+            for (int q = 0; q < 16; ++q) ac[q] += p * xy[q];
         }
     }
-    for (size_t g = 0; g < keys.size(); ++g) {
-        const std::array<double, 4>& by = sc.piece[1][keys[g].first];
-        const std::array<double, 4>& bz = sc.piece[2][keys[g].second];
-        const double* a = sc.acc.data() + g * stride;
-        double yz[16];
-        for (int k = 0; k < 4; ++k)
-            for (int j = 0; j < 4; ++j) yz[j + 4 * k] = by[size_t(j)] * bz[size_t(k)];
-        if (w)
-            for (int jk = 0; jk < 16; ++jk)
-                for (int i = 0; i < 4; ++i) w[i + 4 * jk] += a[i] * yz[jk];
-        if (n)
-            for (int c = 0; c < channels; ++c) {
-                const double* ac = a + 4 * (1 + c);
-                double* nc = n + 64 * c;
-                for (int jk = 0; jk < 16; ++jk)
-                    for (int i = 0; i < 4; ++i) nc[i + 4 * jk] += ac[i] * yz[jk];
-            }
+    for (size_t g = 0; g < nz; ++g) {
+        const std::array<double, 4>& bz = sc.piece[2][g];
+        const double* a = sc.acc.data() + g * slab;
+        for (int k = 0; k < 4; ++k) {
+            const double z = bz[size_t(k)];
+            if (w)
+                for (int q = 0; q < 16; ++q) w[q + 16 * k] += a[q] * z;
+            if (n)
+                for (int c = 0; c < channels; ++c) {
+                    const double* ac = a + 16 * (1 + c);
+                    double* nc = n + 64 * c + 16 * k;
+                    for (int q = 0; q < 16; ++q) nc[q] += ac[q] * z;
+                }
+        }
     }
 }
 
@@ -350,7 +363,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         if (rational[c]) mRationalElements += n;
     }
     if (lines >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
-    mBlocks.allocate(size_t(lines) * 64);
+    mBlocks.allocate(size_t(lines) * 64, /*zero=*/false); // every byte is written below
     util::forRange(ncell, threaded, 256, [&](size_t b, size_t e) {
         for (size_t c = b; c < e; ++c) {
             const lattice::CellElements& ce = lat.cellElements(c);
@@ -359,6 +372,8 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             uint8_t* dst = mBlocks.data.get() + mCells[c].offset;
             const size_t want = blockSize(rational[c] != 0) * tsize, have = blockSize(true) * tsize;
             for (size_t k = 0; k < n; ++k) std::memcpy(dst + k * want, src + k * have, want);
+            const uint64_t end = c + 1 < ncell ? mCells[c + 1].offset : uint64_t(mBlocks.bytes);
+            std::memset(dst + n * want, 0, size_t(end - mCells[c].offset - n * want)); // padding
         }
     });
 
