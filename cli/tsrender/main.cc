@@ -90,6 +90,7 @@ struct Options {
     // tsvdb's
     std::string shading = "auto", transfer, sampling = "uniform", background = "0,0,0,0", crop, aov;
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
+    int skipBox = 4;
     bool noSkip = false, noJitter = false, half = false, progress = false;
 };
 
@@ -178,6 +179,7 @@ int main(int argc, char** argv)
     opt("--d1", o.d1, "adaptive threshold d1, fraction of range (default: the model's mean error)");
     opt("--d2", o.d2, "adaptive threshold d2 (default: (mean + max) / 2)");
     opt("--shadow-grid", o.shadowGrid, "spacing of the precomputed shadow transmittance grid, voxels");
+    opt("--skip-box", o.skipBox, "edge of the empty-space skipping boxes in voxels: 1, 2, 4 or 8");
     opt("--background", o.background, "premultiplied background R,G,B,A composited last");
     opt("--crop", o.crop, "render only pixels x0,x1,y0,y1 (inclusive): an EXR data window");
     opt("--aov", o.aov, "extra EXR channels: samples,transmittance");
@@ -277,6 +279,7 @@ int main(int argc, char** argv)
         rs.d1 = o.d1;
         rs.d2 = o.d2;
         rs.skip = !o.noSkip;
+        rs.skipBoxSize = o.skipBox;
         rs.jitter = !o.noJitter;
         {
             const std::vector<double> b = parseList(o.background, "--background");
@@ -367,12 +370,12 @@ int main(int argc, char** argv)
         const double perRay = st.rays ? double(st.samples) / double(st.rays) : 0.0;
         if (o.verbose) {
             std::fprintf(stderr,
-                         "%s: read %.3f s, setup %.3f s (%llu of %llu blocks visible, %zu shadow grid points), "
+                         "%s: read %.3f s, setup %.3f s (%llu active blocks, %llu skipping boxes, %zu shadow grid points), "
                          "render %.3f s, write %.3f s, total %.3f s\n"
                          "%s: %llu rays, %.2f samples/ray, %llu evaluations (%.2f M/s), %llu Newton solves "
                          "(%llu iterations, %llu gave up)\n",
-                         kProg, readSeconds, st.setupSeconds, (unsigned long long)st.visibleBlocks,
-                         (unsigned long long)st.blocks, st.shadowGridPoints, st.renderSeconds, writeSeconds, total, kProg,
+                         kProg, readSeconds, st.setupSeconds, (unsigned long long)st.blocks,
+                         (unsigned long long)st.visibleBlocks, st.shadowGridPoints, st.renderSeconds, writeSeconds, total, kProg,
                          (unsigned long long)st.rays, perRay, (unsigned long long)st.evaluations,
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
                          (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
@@ -386,7 +389,7 @@ int main(int argc, char** argv)
               << ",\n  \"samples\": " << st.samples << ",\n  \"samples_per_ray\": " << perRay
               << ",\n  \"evaluations\": " << st.evaluations << ",\n  \"newton_solves\": " << st.newtonSolves
               << ",\n  \"newton_iterations\": " << st.newtonIterations << ",\n  \"newton_failures\": "
-              << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"visible_blocks\": "
+              << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"skip_boxes\": "
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
               << ",\n  \"setup_seconds\": " << st.setupSeconds << ",\n  \"render_seconds\": " << st.renderSeconds
               << ",\n  \"seconds\": " << total << "\n}\n";

@@ -51,6 +51,6 @@ print(f"   tsrender: setup {r['setup_seconds']:.2f} s (shadow grid {r['shadow_gr
       f"{r['evaluations']/r1/1e6:.2f} M evaluations/s on one core")
 print(f"   threads: 1 core {t1:.2f} s wall, 2 cores {tt:.2f} s; render-phase speed-up {r1/rs:.2f}x")
 print(f"   skipping: {ns['evaluations']/r['evaluations']:.2f}x fewer evaluations than --no-skip "
-      f"({r['visible_blocks']} of {r['blocks']} blocks visible)")
+      f"({r['skip_boxes']} skipping boxes in {r['blocks']} active blocks)")
 print(f"   image against vdb_render's: {psnr}")
 PY

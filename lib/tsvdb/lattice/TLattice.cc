@@ -460,17 +460,38 @@ void TLattice::buildElements()
     util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
         for (size_t a = b; a < e; ++a) supportCells[a] = cellsInSupport(a);
     });
-    for (size_t a = 0; a < mAnchors.size(); ++a)
-        for (int32_t c : supportCells[a]) ++cellOffsets[size_t(c) + 1];
-    for (size_t c = 0; c < ncell; ++c) cellOffsets[c + 1] += cellOffsets[c];
-    std::vector<uint32_t> cellAnchors(cellOffsets[ncell]);
-    {
-        std::vector<uint64_t> fill(cellOffsets.begin(), cellOffsets.end() - 1);
-        for (size_t a = 0; a < mAnchors.size(); ++a) {
-            for (int32_t c : supportCells[a]) cellAnchors[fill[size_t(c)]++] = uint32_t(a);
-            std::vector<int32_t>().swap(supportCells[a]);
-        }
+    // Transpose in R fixed anchor ranges: per-range counts, then each range fills its own
+    // slots; ranges fill in anchor order, so every cell's anchors stay ascending.
+    constexpr size_t R = 8;
+    const size_t na = mAnchors.size();
+    std::vector<std::vector<uint32_t>> rangeCount(R, std::vector<uint32_t>(ncell, 0));
+    util::forRange(R, true, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a)
+                for (int32_t c : supportCells[a]) ++rangeCount[r][size_t(c)];
+    });
+    for (size_t c = 0; c < ncell; ++c) {
+        uint64_t n = 0;
+        for (size_t r = 0; r < R; ++r) n += rangeCount[r][c];
+        cellOffsets[c + 1] = cellOffsets[c] + n;
     }
+    std::vector<uint32_t> cellAnchors(cellOffsets[ncell]);
+    util::forRange(R, true, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            // This range's first slot in each cell: after the earlier ranges' anchors.
+            std::vector<uint64_t> fill(ncell);
+            for (size_t c = 0; c < ncell; ++c) {
+                uint64_t o = cellOffsets[c];
+                for (size_t q = 0; q < r; ++q) o += rangeCount[q][c];
+                fill[c] = o;
+            }
+            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a) {
+                for (int32_t c : supportCells[a]) cellAnchors[fill[size_t(c)]++] = uint32_t(a);
+                std::vector<int32_t>().swap(supportCells[a]);
+            }
+        }
+    });
+    std::vector<std::vector<uint32_t>>().swap(rangeCount);
 
     // Elements per cell, in fixed chunks of cells (computed in parallel, concatenated in
     // order: the result does not depend on the thread count).
@@ -533,26 +554,40 @@ void TLattice::buildElements()
         }
     });
 
-    mCellElements.clear();
-    mCellElements.reserve(ncell);
-    mBreaks.clear();
-    mElementBoxes.clear();
-    mElemAnchorOffsets.assign(1, 0);
-    mElemAnchors.clear();
-    for (Chunk& ch : chunks) {
-        const uint32_t e0 = uint32_t(mElementBoxes.size()), b0 = uint32_t(mBreaks.size());
-        for (CellElements ce : ch.cells) {
-            ce.firstElement += e0;
-            ce.firstBreak += b0;
-            mCellElements.push_back(ce);
-        }
-        mBreaks.insert(mBreaks.end(), ch.breaks.begin(), ch.breaks.end());
-        mElementBoxes.insert(mElementBoxes.end(), ch.boxes.begin(), ch.boxes.end());
-        mElemAnchors.insert(mElemAnchors.end(), ch.anchors.begin(), ch.anchors.end());
-        for (uint64_t n : ch.anchorCounts) mElemAnchorOffsets.push_back(mElemAnchorOffsets.back() + n);
-        Chunk().cells.swap(ch.cells);
-        std::vector<uint32_t>().swap(ch.anchors);
+    // Concatenate the chunks: offsets by prefix sums, copies in parallel.
+    std::vector<size_t> cellAt(chunks.size() + 1, 0), breakAt(chunks.size() + 1, 0), boxAt(chunks.size() + 1, 0),
+        anchorAt(chunks.size() + 1, 0);
+    for (size_t i = 0; i < chunks.size(); ++i) {
+        cellAt[i + 1] = cellAt[i] + chunks[i].cells.size();
+        breakAt[i + 1] = breakAt[i] + chunks[i].breaks.size();
+        boxAt[i + 1] = boxAt[i] + chunks[i].boxes.size();
+        anchorAt[i + 1] = anchorAt[i] + chunks[i].anchors.size();
     }
+    mCellElements.assign(cellAt.back(), CellElements());
+    mBreaks.assign(breakAt.back(), 0);
+    mElementBoxes.assign(boxAt.back(), IntBox());
+    mElemAnchors.assign(anchorAt.back(), 0);
+    mElemAnchorOffsets.assign(boxAt.back() + 1, 0);
+    util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+            Chunk& ch = chunks[i];
+            for (size_t k = 0; k < ch.cells.size(); ++k) {
+                CellElements ce = ch.cells[k];
+                ce.firstElement += uint32_t(boxAt[i]);
+                ce.firstBreak += uint32_t(breakAt[i]);
+                mCellElements[cellAt[i] + k] = ce;
+            }
+            std::copy(ch.breaks.begin(), ch.breaks.end(), mBreaks.begin() + ptrdiff_t(breakAt[i]));
+            std::copy(ch.boxes.begin(), ch.boxes.end(), mElementBoxes.begin() + ptrdiff_t(boxAt[i]));
+            std::copy(ch.anchors.begin(), ch.anchors.end(), mElemAnchors.begin() + ptrdiff_t(anchorAt[i]));
+            uint64_t o = anchorAt[i];
+            for (size_t k = 0; k < ch.anchorCounts.size(); ++k) {
+                o += ch.anchorCounts[k];
+                mElemAnchorOffsets[boxAt[i] + k + 1] = o;
+            }
+            Chunk().anchors.swap(ch.anchors);
+        }
+    });
 }
 
 uint32_t TLattice::elementInCell(size_t cell, const Vec3d& p) const

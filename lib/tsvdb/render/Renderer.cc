@@ -51,6 +51,8 @@ std::string RenderSettings::validate() const
     else if (!(threshold >= 0.0 && threshold < 1.0)) os << "expected 0 <= threshold < 1, got " << threshold;
     else if (!(opacityScale > 0.0)) os << "expected a positive opacity scale, got " << opacityScale;
     else if (!(newtonTolerance > 0.0) || newtonMaxIterations < 1) os << "bad Newton settings";
+    else if (skipBoxSize != 1 && skipBoxSize != 2 && skipBoxSize != 4 && skipBoxSize != 8)
+        os << "expected a skip box size of 1, 2, 4 or 8 voxels, got " << skipBoxSize;
     else if (shading == Shading::Transfer && transfer.empty()) os << "transfer shading needs a transfer function";
     return os.str();
 }
@@ -424,35 +426,46 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         blocks = ab.sortedBlocks();
     }
     im.blocks = blocks.size();
-    std::vector<uint8_t> visible(blocks.size(), 0);
+    // Each block splits into sub-boxes of skipBoxSize voxels; a sub-box goes into the BVH when
+    // the convex-hull bound of the scalar over it can reach the threshold. Smaller boxes start
+    // rays closer to the material (fewer empty samples) at the cost of more boxes per ray.
     const int32_t bs = ab.blockSize();
-    util::forRange(blocks.size(), threaded, 64, [&](size_t b, size_t e) {
+    const int32_t sub = std::min<int32_t>(bs, std::max(1, settings.skipBoxSize));
+    const int32_t per = bs / sub, perBlock = per * per * per;
+    std::vector<uint8_t> visible(blocks.size() * size_t(perBlock), 0);
+    util::forRange(blocks.size(), threaded, 16, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
-            const Vec3d lo(vb.min()[0] - 0.5, vb.min()[1] - 0.5, vb.min()[2] - 0.5);
-            const Vec3d hi = lo + Vec3d(bs);
-            double vmin = 0, vmax = 0;
-            if (!im.scalar->field().valueBounds(lo, hi, &vmin, &vmax)) continue;
-            double omax;
-            if (mChoice.shading == Shading::Transfer) omax = settings.transfer.maxOpacity(vmin, vmax);
-            else omax = vmax;
-            visible[i] = omax >= im.boundaryThreshold ? 1 : 0;
+            for (int q = 0; q < perBlock; ++q) {
+                const Vec3d lo(vb.min()[0] - 0.5 + sub * (q % per), vb.min()[1] - 0.5 + sub * ((q / per) % per),
+                               vb.min()[2] - 0.5 + sub * (q / (per * per)));
+                const Vec3d hi = lo + Vec3d(sub);
+                double vmin = 0, vmax = 0;
+                if (!im.scalar->field().valueBounds(lo, hi, &vmin, &vmax)) continue;
+                const double omax =
+                    mChoice.shading == Shading::Transfer ? settings.transfer.maxOpacity(vmin, vmax) : vmax;
+                visible[i * size_t(perBlock) + size_t(q)] = omax >= im.boundaryThreshold ? 1 : 0;
+            }
         }
     });
     std::vector<Box> boxes;
     Box bounds{Vec3d(std::numeric_limits<double>::max()), Vec3d(-std::numeric_limits<double>::max())};
     for (size_t i = 0; i < blocks.size(); ++i) {
-        if (!visible[i]) continue;
         const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
-        Box b{Vec3d(vb.min()[0] - 0.5, vb.min()[1] - 0.5, vb.min()[2] - 0.5), Vec3d()};
-        b.hi = b.lo + Vec3d(bs);
-        for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
-            b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
-            b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
-            bounds.lo[a] = std::min(bounds.lo[a], b.lo[a]);
-            bounds.hi[a] = std::max(bounds.hi[a], b.hi[a]);
+        for (int q = 0; q < perBlock; ++q) {
+            if (!visible[i * size_t(perBlock) + size_t(q)]) continue;
+            Box b{Vec3d(vb.min()[0] - 0.5 + sub * (q % per), vb.min()[1] - 0.5 + sub * ((q / per) % per),
+                        vb.min()[2] - 0.5 + sub * (q / (per * per))),
+                  Vec3d()};
+            b.hi = b.lo + Vec3d(sub);
+            for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
+                b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
+                b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
+                bounds.lo[a] = std::min(bounds.lo[a], b.lo[a]);
+                bounds.hi[a] = std::max(bounds.hi[a], b.hi[a]);
+            }
+            if (b.lo[0] < b.hi[0] && b.lo[1] < b.hi[1] && b.lo[2] < b.hi[2]) boxes.push_back(b);
         }
-        boxes.push_back(b);
     }
     im.visibleBlocks = boxes.size();
     im.scene.reset(new BlockScene(std::move(boxes)));

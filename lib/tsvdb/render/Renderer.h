@@ -76,6 +76,7 @@ struct RenderSettings {
     double d1 = -1.0, d2 = -1.0;
     bool jitter = true;
     bool skip = true;         ///< empty-space skipping (false: march the whole domain box)
+    int skipBoxSize = 4;      ///< edge of the skipping boxes in voxels (1, 2, 4 or 8 = a block)
     double newtonTolerance = 1e-6; ///< voxels
     int newtonMaxIterations = 20;
     std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
@@ -104,7 +105,7 @@ AttributeChoice pickAttributes(const model::TSplineVolume& model, const RenderSe
 struct RenderStats {
     uint64_t rays = 0, samples = 0, evaluations = 0;
     uint64_t newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
-    uint64_t blocks = 0, visibleBlocks = 0;
+    uint64_t blocks = 0, visibleBlocks = 0; ///< active blocks; skipping boxes in the BVH
     double setupSeconds = 0.0, renderSeconds = 0.0;
     size_t shadowGridPoints = 0;
 };
