@@ -11,6 +11,7 @@ add_library(tsvdb
   tsvdb/model/TSplineVolume.cc
   tsvdb/io/TsFile.cc
   tsvdb/io/VdbIo.cc
+  tsvdb/io/VdbBake.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/sample/ProceduralVolume.cc

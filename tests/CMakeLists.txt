@@ -8,6 +8,7 @@ add_executable(tsvdb_unit
   unit/TestTsFile.cc
   unit/TestFitter.cc
   unit/TestRender.cc
+  unit/TestVdbBake.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)
@@ -22,6 +23,9 @@ if(TSVDB_BUILD_TOOLS)
     add_executable(exrdiff ${PROJECT_SOURCE_DIR}/scripts/bench/exrdiff.cc)
     target_link_libraries(exrdiff PRIVATE tsvdb::tsvdb)
   endif()
+  add_test(NAME cli.ts2vdb
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_ts2vdb.sh $<TARGET_FILE:ts2vdb> $<TARGET_FILE:vdb2ts>
+                   $<TARGET_FILE:tssample>)
   add_test(NAME cli.tsrender
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsrender.sh $<TARGET_FILE:tsrender> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample> $<TARGET_FILE:exrdiff>)

@@ -90,7 +90,7 @@ struct Options {
     // tsvdb's
     std::string shading = "auto", transfer, sampling = "uniform", background = "0,0,0,0", crop, aov;
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
-    int skipBox = 4;
+    int skipBox = 8;
     bool noSkip = false, noJitter = false, half = false, progress = false;
 };
 

@@ -76,8 +76,8 @@ struct RenderSettings {
     double d1 = -1.0, d2 = -1.0;
     bool jitter = true;
     bool skip = true;         ///< empty-space skipping (false: march the whole domain box)
-    int skipBoxSize = 4;      ///< edge of the skipping boxes in voxels (1, 2, 4 or 8 = a block)
-    double newtonTolerance = 1e-6; ///< voxels
+    int skipBoxSize = 8;      ///< edge of the skipping boxes in voxels (1, 2, 4 or 8 = a block)
+    double newtonTolerance = 1e-4; ///< voxels (Newton converges quadratically: the last step is far smaller)
     int newtonMaxIterations = 20;
     std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
     PixelWindow window;       ///< pixels to render (data window)

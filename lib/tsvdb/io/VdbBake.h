@@ -1,0 +1,42 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file VdbBake.h
+/// @brief Baking model attributes back into OpenVDB grids, at the source resolution, at any
+/// other resolution (the model is continuous), or at the active voxels of a reference grid.
+#pragma once
+
+#include <tsvdb/model/TSplineVolume.h>
+
+#include <openvdb/openvdb.h>
+
+#include <functional>
+
+namespace tsvdb {
+namespace io {
+
+struct BakeOptions {
+    /// Output voxels per model voxel along each axis (2: twice the resolution per axis).
+    double scale = 1.0;
+    /// When set, sample exactly at this grid's active voxels (and use its transform).
+    openvdb::GridBase::ConstPtr like;
+    /// Without @c like: voxels of the active blocks whose value is within this fraction of
+    /// the attribute's value range of the background stay inactive (0 keeps every voxel).
+    double backgroundTolerance = 1e-3;
+    /// Also bake the world-space gradient (scalar attributes) as a Vec3SGrid NAME_gradient.
+    bool gradient = false;
+    bool threaded = true;
+};
+
+/// Bake attribute @a attr of @a m. The value grid is a FloatGrid (DoubleGrid when the model's
+/// metadata says the source grid was double) or a Vec3SGrid, named after the attribute, with
+/// its background and, from the metadata, the source grid class. Only voxels inside the
+/// model's active blocks are filled (the output is sparse like the source).
+/// @return the value grid, then the gradient grid when asked.
+/// @throw ValueError for a bad scale or a non-uniform voxel size with a scale.
+openvdb::GridPtrVec bakeAttribute(const model::TSplineVolume& m, size_t attr, const BakeOptions& opts);
+
+/// The output transform for @a scale: the model's index-to-world map with index units
+/// divided by @a scale.
+openvdb::math::Transform::Ptr scaledTransform(const model::TSplineVolume& m, double scale);
+
+} // namespace io
+} // namespace tsvdb
