@@ -12,6 +12,7 @@ add_library(tsvdb
   tsvdb/io/TsFile.cc
   tsvdb/io/VdbIo.cc
   tsvdb/io/VdbBake.cc
+  tsvdb/io/VolumeFile.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/sample/ProceduralVolume.cc

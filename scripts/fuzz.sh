@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
-# Build the libFuzzer targets with clang (ASan + UBSan) and fuzz the .ts reader.
+# Build the libFuzzer targets with clang (ASan + UBSan) and fuzz the .ts reader, then the
+# NRRD / NIfTI readers.
 #   scripts/fuzz.sh [seconds=120]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -19,3 +20,8 @@ corpus=$build/corpus
 mkdir -p "$corpus"
 "$build/tests/fuzz/fuzz_make_corpus" "$corpus"
 "$build/tests/fuzz/fuzz_tsfile" -max_total_time="$secs" -max_len=4096 -rss_limit_mb=2048 "$corpus"
+# The dense-volume readers (NRRD, NIfTI-1), seeded with small valid headers.
+vcorpus=$build/corpus-volume
+mkdir -p "$vcorpus"
+printf 'NRRD0004\ntype: short\ndimension: 3\nsizes: 2 2 2\nendian: little\nencoding: raw\nspacings: 1 1 1\n\n0123456789abcdef' > "$vcorpus/a.nrrd"
+"$build/tests/fuzz/fuzz_volumefile" -max_total_time="$secs" -max_len=1024 -rss_limit_mb=2048 "$vcorpus"

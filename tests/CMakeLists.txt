@@ -26,6 +26,7 @@ if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.ts2vdb
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_ts2vdb.sh $<TARGET_FILE:ts2vdb> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample>)
+  add_test(NAME cli.vol2vdb COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_vol2vdb.sh $<TARGET_FILE:vol2vdb>)
   add_test(NAME cli.tsrender
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsrender.sh $<TARGET_FILE:tsrender> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample> $<TARGET_FILE:exrdiff>)
