@@ -16,6 +16,7 @@ add_library(tsvdb
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/sample/ProceduralVolume.cc
+  tsvdb/classify/RegionGrowing.cc
   tsvdb/render/Camera.cc
   tsvdb/render/BlockScene.cc
   tsvdb/render/TransferFunction.cc

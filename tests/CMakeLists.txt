@@ -9,6 +9,7 @@ add_executable(tsvdb_unit
   unit/TestFitter.cc
   unit/TestRender.cc
   unit/TestVdbBake.cc
+  unit/TestRegionGrowing.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)
@@ -27,6 +28,9 @@ if(TSVDB_BUILD_TOOLS)
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_ts2vdb.sh $<TARGET_FILE:ts2vdb> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample>)
   add_test(NAME cli.vol2vdb COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_vol2vdb.sh $<TARGET_FILE:vol2vdb>)
+  add_test(NAME cli.tsclassify
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsclassify.sh $<TARGET_FILE:tsclassify> $<TARGET_FILE:vdb2ts>
+                   $<TARGET_FILE:tsrender>)
   add_test(NAME cli.tsrender
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsrender.sh $<TARGET_FILE:tsrender> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample> $<TARGET_FILE:exrdiff>)

@@ -12,6 +12,7 @@
 #include <tsvdb/Exception.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/io/TsFile.h>
+#include <tsvdb/io/VdbIo.h>
 #include <tsvdb/render/Camera.h>
 #include <tsvdb/render/ImageIo.h>
 #include <tsvdb/render/Renderer.h>
@@ -88,6 +89,7 @@ struct Options {
     double gain = 0.2, cutoff = 0.005, step = 1.0, shadowstep = 3.0;
     bool verbose = false;
     // tsvdb's
+    std::string labels, palette = "0.9,0.3,0.2;0.2,0.6,0.9;0.95,0.8,0.2;0.3,0.8,0.3;0.7,0.4,0.9;0.9,0.5,0.7;0.5,0.9,0.9;0.6,0.6,0.6";
     std::string shading = "auto", transfer, sampling = "uniform", background = "0,0,0,0", crop, aov;
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
     int skipBox = 8;
@@ -184,6 +186,8 @@ int main(int argc, char** argv)
     opt("--crop", o.crop, "render only pixels x0,x1,y0,y1 (inclusive): an EXR data window");
     opt("--aov", o.aov, "extra EXR channels: samples,transmittance");
     opt("--stats", o.statsPath, "write render statistics as JSON");
+    opt("--labels", o.labels, "label grid from tsclassify (.vdb): colour each label, hide unlabelled voxels");
+    opt("--palette", o.palette, "label colours 'R,G,B;R,G,B;...' (label k takes colour k, cycled)");
     app.add_flag("--half", o.half, "write RGBA as half floats");
     app.add_flag("--no-skip", o.noSkip, "march the whole domain box (no empty-space skipping)");
     app.add_flag("--no-jitter", o.noJitter, "no per-pixel jitter of the sample offsets");
@@ -303,6 +307,16 @@ int main(int argc, char** argv)
             rs.aovs = exr.writeAovs = true;
         }
         exr.half = o.half;
+        {
+            std::stringstream ps(o.palette);
+            std::string item;
+            while (std::getline(ps, item, ';')) {
+                const std::vector<double> c = parseList(item, "--palette");
+                if (c.size() != 3 || c[0] < 0 || c[1] < 0 || c[2] < 0) throw ValueError("--palette: expected R,G,B;R,G,B;...");
+                rs.palette.emplace_back(c[0], c[1], c[2]);
+            }
+            if (rs.palette.empty()) throw ValueError("--palette: no colours");
+        }
         if (const std::string e = rs.validate(); !e.empty()) throw ValueError(e);
         if (const std::string e = cs.validate(); !e.empty()) throw ValueError(e);
     } catch (const std::exception& e) {
@@ -319,6 +333,12 @@ int main(int argc, char** argv)
         const std::vector<uint8_t> bytes = io::readFileBytes(o.input);
         const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input);
         const uint32_t checksum = uint32_t(crc32(0L, bytes.data(), uInt(bytes.size())));
+        if (!o.labels.empty()) {
+            const openvdb::GridPtrVec lg = io::readVdbGrids(o.labels);
+            for (const auto& g : lg)
+                if (!rs.labels && (rs.labels = openvdb::GridBase::grid<openvdb::Int32Grid>(g))) break;
+            if (!rs.labels) throw ValueError(o.labels + ": no Int32 label grid (write one with tsclassify)");
+        }
         const double readSeconds = std::chrono::duration<double>(Clock::now() - t0).count();
 
         const bool progress = o.progress || ::isatty(2);

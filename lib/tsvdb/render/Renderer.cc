@@ -54,6 +54,7 @@ std::string RenderSettings::validate() const
     else if (skipBoxSize != 1 && skipBoxSize != 2 && skipBoxSize != 4 && skipBoxSize != 8)
         os << "expected a skip box size of 1, 2, 4 or 8 voxels, got " << skipBoxSize;
     else if (shading == Shading::Transfer && transfer.empty()) os << "transfer shading needs a transfer function";
+    else if (labels && palette.empty()) os << "a label grid needs a palette";
     return os.str();
 }
 
@@ -178,8 +179,34 @@ struct Renderer::Impl {
         return -std::log1p(-std::min(std::max(o, 0.0), 1.0 - 1e-7));
     }
 
+    /// Label colour at index point p: false where unlabelled (not rendered).
+    bool labelColour(const Vec3d& p, Vec3d& rgb) const
+    {
+        const Vec3d li = s.labels->transform().worldToIndex(model.indexToWorld(p));
+        const int32_t l = s.labels->tree().getValue(openvdb::Coord::round(li));
+        if (l <= 0) return false;
+        rgb = s.palette[size_t(l - 1) % s.palette.size()];
+        return true;
+    }
+
     /// Fill the medium part of a node at index point p with scalar value v.
     void shade(const Vec3d& p, double v, Node& n, Counters& c) const
+    {
+        if (s.labels) {
+            Vec3d rgb;
+            if (!labelColour(p, rgb)) {
+                for (int ch = 0; ch < 3; ++ch) n.kappa[ch] = n.emit[ch] = 0.0;
+                return;
+            }
+            shadeMaterial(p, v, n, c);
+            for (int ch = 0; ch < 3; ++ch)
+                n.emit[ch] = choice.shading == Shading::Scatter ? n.emit[ch] * rgb[ch] : rgb[ch];
+            return;
+        }
+        shadeMaterial(p, v, n, c);
+    }
+
+    void shadeMaterial(const Vec3d& p, double v, Node& n, Counters& c) const
     {
         switch (choice.shading) {
         case Shading::Emission: {

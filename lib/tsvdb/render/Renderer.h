@@ -30,6 +30,8 @@
 #include <tsvdb/render/Camera.h>
 #include <tsvdb/render/TransferFunction.h>
 
+#include <openvdb/openvdb.h>
+
 #include <array>
 #include <atomic>
 #include <cstdint>
@@ -82,6 +84,10 @@ struct RenderSettings {
     std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
     PixelWindow window;       ///< pixels to render (data window)
     bool aovs = false;        ///< also fill samples and transmittance per pixel
+    /// Label grid (tsclassify): where set, the material takes the colour palette[label - 1]
+    /// (cycled) and unlabelled voxels (0) are not rendered (thesis Fig. 13).
+    openvdb::Int32Grid::ConstPtr labels;
+    std::vector<Vec3d> palette;
     /// Called with the fraction done, from the calling thread or a worker (serialised).
     std::function<void(double)> progress;
 
