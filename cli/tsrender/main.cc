@@ -307,6 +307,7 @@ int main(int argc, char** argv)
             rs.aovs = exr.writeAovs = true;
         }
         exr.half = o.half;
+        exr.threads = o.cpus;
         {
             std::stringstream ps(o.palette);
             std::string item;

@@ -10,6 +10,7 @@
 #include <ImfInputFile.h>
 #include <ImfOutputFile.h>
 #include <ImfStringAttribute.h>
+#include <ImfThreading.h>
 #include <ImathBox.h>
 #include <half.h>
 
@@ -21,6 +22,7 @@
 #include <cstdio>
 #include <fstream>
 #include <memory>
+#include <thread>
 
 namespace tsvdb {
 namespace render {
@@ -90,6 +92,10 @@ void writeExr(const std::string& path, const Image& img, const ExrOptions& opts)
         plane("samples", img.samples);
         plane("transmittance", img.transmittance);
     }
+    // Compress scanline blocks on all cores (as vdb_render does); the file does not depend
+    // on the thread count.
+    const int threads = opts.threads > 0 ? opts.threads : int(std::max(1u, std::thread::hardware_concurrency()));
+    Imf::setGlobalThreadCount(threads > 1 ? threads : 0);
     io::writeAtomicVia(path, [&](const std::string& tmp) {
         try {
             Imf::OutputFile file(tmp.c_str(), header);

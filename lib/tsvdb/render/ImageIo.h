@@ -21,6 +21,7 @@ struct ExrOptions {
     bool half = false;      ///< RGBA as half floats (Z and AOVs stay float)
     bool writeDepth = true; ///< a Z channel
     bool writeAovs = false; ///< "samples" and "transmittance" channels (when the image has them)
+    int threads = 0;        ///< compression threads (0 = all cores, 1 = none)
     /// String attributes for the header (e.g. the command line, the model checksum).
     std::vector<std::pair<std::string, std::string>> attributes;
 };

@@ -271,18 +271,29 @@ struct Renderer::Impl {
         double t = (std::abs(fhi - flo) > 0.0) ? lo + (hi - lo) * (-flo) / (fhi - flo) : 0.5 * (lo + hi);
         if (!(t > lo && t < hi)) t = 0.5 * (lo + hi);
         bool converged = false;
+        double vLast = 0.0; // scalar value at the last iterate
         for (int it = 0; it < s.newtonMaxIterations; ++it) {
             ++c.newtonIterations;
             EvalResult r;
             const Vec3d p = org + dir * t;
             scalarAt(p, 1, r, c);
+            vLast = r.value[0];
             double dodv = 1.0;
             const double f = boundary(r.value[0], &dodv) - s0;
             const double df = dodv * (r.grad[0][0] * dir[0] + r.grad[0][1] * dir[1] + r.grad[0][2] * dir[2]);
-            if ((f >= 0.0) == loInside) lo = t;
-            else hi = t;
-            double tn = (df != 0.0 && std::isfinite(df)) ? t - f / df : 0.5 * (lo + hi);
-            if (!(tn > lo && tn < hi)) tn = 0.5 * (lo + hi); // left the bracket: bisect
+            if ((f >= 0.0) == loInside) {
+                lo = t;
+                flo = f;
+            } else {
+                hi = t;
+                fhi = f;
+            }
+            double tn = (df != 0.0 && std::isfinite(df)) ? t - f / df : lo - 1.0;
+            if (!(tn > lo && tn < hi)) {
+                // Newton left the bracket: a secant step inside it (regula falsi), else bisect.
+                tn = (fhi != flo) ? lo + (hi - lo) * (-flo) / (fhi - flo) : 0.5 * (lo + hi);
+                if (!(tn > lo && tn < hi)) tn = 0.5 * (lo + hi);
+            }
             const double moved = std::abs(tn - t);
             t = tn;
             if (moved < s.newtonTolerance || hi - lo < s.newtonTolerance) {
@@ -293,12 +304,12 @@ struct Renderer::Impl {
         if (!converged) ++c.newtonFailures; // give up: the last iterate, still bracketed
         Node n;
         n.t = t;
-        EvalResult r;
-        const Vec3d p = org + dir * t;
-        scalarAt(p, 0, r, c);
         n.o = s0;
         n.medium = true;
-        shade(p, r.value[0], n, c);
+        // The boundary field equals s0 here: for opacity / density shading that is the value;
+        // a transfer function's input is the last iterate's (within the tolerance).
+        const double v = choice.shading == Shading::Transfer ? vLast : s0;
+        shade(org + dir * t, v, n, c);
         return n;
     }
 
