@@ -5,8 +5,10 @@
 #pragma once
 
 #include <CLI/CLI.hpp>
+#include <tbb/global_control.h>
 
 #include <iostream>
+#include <memory>
 #include <string>
 
 namespace tsvdb {
@@ -28,6 +30,13 @@ inline int parse(CLI::App& app, int argc, char** argv, const std::string& prog)
         return app.exit(e); // --help / --version
     }
     return -1;
+}
+
+/// Cap TBB at @a threads workers while the returned object lives (0 = no cap: all cores).
+inline std::unique_ptr<tbb::global_control> limitThreads(int threads)
+{
+    if (threads <= 0) return nullptr;
+    return std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(threads));
 }
 
 } // namespace tool

@@ -90,15 +90,7 @@ int main(int argc, char** argv)
                 std::cerr << kProg << ": warning: feature '" << features[k].name << "': seed " << s
                           << " is outside the grid or its value is outside [" << features[k].lo << ", " << features[k].hi
                           << "]\n";
-        io::writeAtomicVia(output, [&](const std::string& tmp) {
-            try {
-                openvdb::io::File f(tmp);
-                f.write({c.labels});
-                f.close();
-            } catch (const std::exception& e) {
-                throw IoError(output + ": cannot write: " + e.what());
-            }
-        });
+        io::writeVdbGrids(output, {c.labels});
         std::ostringstream j;
         j << "{\n  \"input\": \"" << util::jsonEscape(input) << "\",\n  \"grid\": \"" << util::jsonEscape(grid->getName())
           << "\",\n  \"overlap_voxels\": " << c.overlapVoxels << ",\n  \"labels\": [\n";

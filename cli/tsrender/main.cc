@@ -17,6 +17,7 @@
 #include <tsvdb/render/ImageIo.h>
 #include <tsvdb/render/Renderer.h>
 #include <tsvdb/util/Json.h>
+#include <tsvdb/util/Parse.h>
 
 #include "ToolMain.h"
 
@@ -45,26 +46,7 @@ namespace {
 
 const char* kProg = "tsrender";
 
-std::vector<double> parseList(const std::string& s, const std::string& flag)
-{
-    std::vector<double> out;
-    std::stringstream is(s);
-    std::string item;
-    while (std::getline(is, item, ',')) {
-        size_t used = 0;
-        double v = 0;
-        try {
-            v = std::stod(item, &used);
-        } catch (const std::exception&) {
-            used = 0;
-        }
-        if (used == 0 || used != item.size() || !std::isfinite(v))
-            throw ValueError(flag + ": expected comma-separated numbers, got '" + s + "'");
-        out.push_back(v);
-    }
-    if (out.empty()) throw ValueError(flag + ": expected comma-separated numbers, got '" + s + "'");
-    return out;
-}
+std::vector<double> parseList(const std::string& s, const std::string& flag) { return util::parseNumbers(s, flag); }
 
 /// vdb_render's rule: one value broadcasts to all three, missing trailing ones stay 0.
 Vec3d parseVec3(const std::string& s, const std::string& flag)
@@ -327,9 +309,7 @@ int main(int argc, char** argv)
 
     try {
         const auto t0 = Clock::now();
-        std::unique_ptr<tbb::global_control> threads;
-        if (o.cpus > 0)
-            threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(o.cpus));
+        const auto threads = tool::limitThreads(o.cpus);
         openvdb::initialize();
         const std::vector<uint8_t> bytes = io::readFileBytes(o.input);
         const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input);

@@ -8,6 +8,7 @@
 
 #include <tsvdb/Version.h>
 #include <tsvdb/io/TsFile.h>
+#include <tsvdb/io/VdbIo.h>
 #include <tsvdb/sample/ProceduralVolume.h>
 
 #include "ToolMain.h"
@@ -33,11 +34,7 @@ int main(int argc, char** argv)
     try {
         openvdb::initialize();
         const openvdb::GridPtrVec grids = pv.makeGrids();
-        tsvdb::io::writeAtomicVia(out, [&](const std::string& tmp) {
-            openvdb::io::File f(tmp);
-            f.write(grids);
-            f.close();
-        });
+        tsvdb::io::writeVdbGrids(out, openvdb::GridCPtrVec(grids.begin(), grids.end()));
     } catch (const std::exception& e) {
         std::cerr << prog << ": " << e.what() << "\n";
         return 1;

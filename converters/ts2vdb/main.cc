@@ -134,9 +134,7 @@ int main(int argc, char** argv)
 
     try {
         const auto t0 = Clock::now();
-        std::unique_ptr<tbb::global_control> threads;
-        if (o.threads > 0)
-            threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(o.threads));
+        const auto threads = tool::limitThreads(o.threads);
         openvdb::initialize();
         const model::TSplineVolume m = io::readModel(o.input);
         std::vector<size_t> which;
@@ -182,17 +180,7 @@ int main(int argc, char** argv)
         }
         std::string cmd;
         for (int i = 0; i < argc; ++i) cmd += (i ? " " : "") + std::string(argv[i]);
-        io::writeAtomicVia(o.output, [&](const std::string& tmp) {
-            try {
-                openvdb::io::File f(tmp);
-                openvdb::MetaMap meta;
-                meta.insertMeta("creator", openvdb::StringMetadata(cmd));
-                f.write(out, meta);
-                f.close();
-            } catch (const std::exception& e) {
-                throw IoError(o.output + ": cannot write: " + e.what());
-            }
-        });
+        io::writeVdbGrids(o.output, openvdb::GridCPtrVec(out.begin(), out.end()), cmd);
         if (o.verbose)
             std::fprintf(stderr, "%s: %zu grid(s) in %.3f s\n", kProg, out.size(),
                          std::chrono::duration<double>(Clock::now() - t0).count());

@@ -159,9 +159,7 @@ int main(int argc, char** argv)
 
     try {
         const auto t0 = Clock::now();
-        std::unique_ptr<tbb::global_control> threads;
-        if (o.threads > 0)
-            threads = std::make_unique<tbb::global_control>(tbb::global_control::max_allowed_parallelism, size_t(o.threads));
+        const auto threads = tool::limitThreads(o.threads);
         if (o.verbose) o.print(std::cerr);
         const bool progress = o.progress || o.verbose || ::isatty(2);
 
@@ -245,12 +243,7 @@ int main(int argc, char** argv)
         m.setMeta("fit_seconds", std::to_string(seconds));
         const auto tw = Clock::now();
         io::writeModel(m, o.output);
-        if (!o.errorGrid.empty())
-            io::writeAtomicVia(o.errorGrid, [&](const std::string& tmp) {
-                openvdb::io::File f(tmp);
-                f.write(errGrids);
-                f.close();
-            });
+        if (!o.errorGrid.empty()) io::writeVdbGrids(o.errorGrid, openvdb::GridCPtrVec(errGrids.begin(), errGrids.end()));
 
         // Summary in the form of the thesis's Table 1.
         std::ostringstream tab;

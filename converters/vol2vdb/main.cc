@@ -8,7 +8,9 @@
 #include <tsvdb/Exception.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/io/TsFile.h>
+#include <tsvdb/io/VdbIo.h>
 #include <tsvdb/io/VolumeFile.h>
+#include <tsvdb/util/Parse.h>
 
 #include "ToolMain.h"
 
@@ -27,25 +29,7 @@ namespace {
 
 const char* kProg = "vol2vdb";
 
-std::vector<double> parseList(const std::string& s, const char* flag)
-{
-    std::vector<double> out;
-    std::stringstream is(s);
-    std::string item;
-    while (std::getline(is, item, ',')) {
-        size_t used = 0;
-        double v = 0;
-        try {
-            v = std::stod(item, &used);
-        } catch (const std::exception&) {
-            used = 0;
-        }
-        if (used == 0 || used != item.size() || !std::isfinite(v))
-            throw ValueError(std::string(flag) + ": expected comma-separated numbers, got '" + s + "'");
-        out.push_back(v);
-    }
-    return out;
-}
+std::vector<double> parseList(const std::string& s, const char* flag) { return util::parseNumbers(s, flag); }
 
 } // namespace
 
@@ -135,15 +119,7 @@ int main(int argc, char** argv)
         }
         g->setSaveFloatAsHalf(half);
         g->insertMeta("source", openvdb::StringMetadata(input));
-        io::writeAtomicVia(output, [&](const std::string& tmp) {
-            try {
-                openvdb::io::File f(tmp);
-                f.write({g});
-                f.close();
-            } catch (const std::exception& e) {
-                throw IoError(output + ": cannot write: " + e.what());
-            }
-        });
+        io::writeVdbGrids(output, {g});
         if (verbose) {
             const openvdb::Vec3d vs = g->voxelSize();
             std::fprintf(stderr, "%s: %lldx%lldx%lld samples, voxel size %g %g %g, %llu active voxels, %.3f s\n", kProg,

@@ -76,6 +76,18 @@ render::CameraSettings orthoCamera(int w, int h, const Vec3d& eye, double frame)
     return cs;
 }
 
+/// A perspective camera (vdb_render's lens) at @a eye looking at @a target.
+render::CameraSettings lookAtCamera(int w, int h, const Vec3d& eye, const Vec3d& target)
+{
+    render::CameraSettings cs;
+    cs.width = w;
+    cs.height = h;
+    cs.translate = eye;
+    cs.lookat = true;
+    cs.target = target;
+    return cs;
+}
+
 double psnr(const render::Image& a, const render::Image& b)
 {
     double se = 0;
@@ -125,12 +137,7 @@ TEST(TestRender, StepHalvingKeepsTheImage)
     render::RenderSettings rs;
     rs.threshold = 0.0;
     rs.step = 1.0;
-    render::CameraSettings cs;
-    cs.width = 64;
-    cs.height = 48;
-    cs.translate = Vec3d(68, 58, 98);
-    cs.lookat = true;
-    cs.target = c;
+    render::CameraSettings cs = lookAtCamera(64, 48, Vec3d(68, 58, 98), c);
     const render::Camera cam(cs);
     render::Renderer coarse(m, rs, false);
     rs.step = 0.5;
@@ -166,12 +173,7 @@ TEST(TestRender, SkippingChangesNothingAndSavesEvaluations)
             }
     EXPECT_LT(double(active) / 4096.0, 0.10);
     render::RenderSettings rs;
-    render::CameraSettings cs;
-    cs.width = 48;
-    cs.height = 48;
-    cs.translate = Vec3d(64, 200, 200);
-    cs.lookat = true;
-    cs.target = c;
+    render::CameraSettings cs = lookAtCamera(48, 48, Vec3d(64, 200, 200), c);
     cs.focal = 120;
     const render::Camera cam(cs);
     render::RenderStats s1, s2;
@@ -199,12 +201,7 @@ TEST(TestRender, NewtonDepthMatchesAnalyticSphere)
     render::RenderSettings rs;
     rs.threshold = s;
     rs.step = 2.0; // coarse steps: the boundary comes from Newton, not from the samples
-    render::CameraSettings cs;
-    cs.width = 64;
-    cs.height = 64;
-    cs.translate = Vec3d(82, 57, 72);
-    cs.lookat = true;
-    cs.target = c;
+    render::CameraSettings cs = lookAtCamera(64, 64, Vec3d(82, 57, 72), c);
     const render::Camera cam(cs);
     render::RenderStats st;
     const render::Image img = render::Renderer(m, rs, false).render(cam, &st, false);
@@ -238,12 +235,7 @@ TEST(TestRender, ThreadsAndCropsGiveIdenticalPixels)
         64, 4, [&](const lattice::Anchor& an) { return quadraticBlossom(an, 0.2, Vec3d(-0.2 / 400.0), c); },
         [&](const Vec3d& g) { return Vec3d(g[0] / 64.0, 0.3, g[2] / 64.0); });
     render::RenderSettings rs;
-    render::CameraSettings cs;
-    cs.width = 50;
-    cs.height = 38;
-    cs.translate = Vec3d(-22, 68, 88);
-    cs.lookat = true;
-    cs.target = c;
+    render::CameraSettings cs = lookAtCamera(50, 38, Vec3d(-22, 68, 88), c);
     const render::Camera cam(cs);
     const render::Image serial = render::Renderer(m, rs, false).render(cam, nullptr, false);
     const render::Image threaded = render::Renderer(m, rs, true).render(cam, nullptr, true);

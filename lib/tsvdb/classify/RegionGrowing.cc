@@ -3,6 +3,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/util/Parallel.h>
+#include <tsvdb/util/Parse.h>
 
 #include <cmath>
 #include <deque>
@@ -15,16 +16,7 @@ namespace {
 
 double number(const std::string& s, const std::string& spec)
 {
-    size_t used = 0;
-    double v = 0;
-    try {
-        v = std::stod(s, &used);
-    } catch (const std::exception&) {
-        used = 0;
-    }
-    if (used == 0 || used != s.size() || !std::isfinite(v))
-        throw ValueError("feature '" + spec + "': expected a number, got '" + s + "'");
-    return v;
+    return util::parseNumber(s, "feature '" + spec + "'");
 }
 
 const openvdb::Coord kNeighbours[6] = {openvdb::Coord(1, 0, 0), openvdb::Coord(-1, 0, 0), openvdb::Coord(0, 1, 0),

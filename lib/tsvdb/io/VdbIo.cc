@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/io/VdbIo.h>
+#include <tsvdb/io/TsFile.h>
 
 #include <tsvdb/Exception.h>
 
@@ -41,6 +42,21 @@ openvdb::GridBase::Ptr findGrid(const openvdb::GridPtrVec& grids, const std::str
     for (const auto& g : grids)
         if (g) have += (have.empty() ? "" : ", ") + g->getName() + " (" + g->valueType() + ")";
     throw LookupError(path + ": no grid '" + name + "' (the file has: " + (have.empty() ? "no grids" : have) + ")");
+}
+
+void writeVdbGrids(const std::string& path, const openvdb::GridCPtrVec& grids, const std::string& creator)
+{
+    writeAtomicVia(path, [&](const std::string& tmp) {
+        try {
+            openvdb::io::File f(tmp);
+            openvdb::MetaMap meta;
+            if (!creator.empty()) meta.insertMeta("creator", openvdb::StringMetadata(creator));
+            f.write(grids, meta);
+            f.close();
+        } catch (const std::exception& e) {
+            throw IoError(path + ": cannot write: " + e.what());
+        }
+    });
 }
 
 } // namespace io

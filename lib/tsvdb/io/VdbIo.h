@@ -19,5 +19,9 @@ openvdb::GridPtrVec readVdbGrids(const std::string& path);
 openvdb::GridBase::Ptr findGrid(const openvdb::GridPtrVec& grids, const std::string& name,
                                 const std::string& path);
 
+/// Write @a grids to @a path through a temporary file renamed into place, with the file
+/// metadata "creator" = @a creator when given. @throw IoError naming the file.
+void writeVdbGrids(const std::string& path, const openvdb::GridCPtrVec& grids, const std::string& creator = "");
+
 } // namespace io
 } // namespace tsvdb

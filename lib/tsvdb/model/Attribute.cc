@@ -17,15 +17,20 @@ const char* typeName(AttributeType t)
     return "unknown";
 }
 
-Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
-                     std::vector<double> background, Precision precision)
-    : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
+void Attribute::checkHeader() const
 {
     if (mName.empty()) throw ValueError("attribute name is empty");
     if (int(mBackground.size()) != channels())
         throw ValueError("attribute '" + mName + "': background has " +
                          std::to_string(mBackground.size()) + " channels, expected " +
                          std::to_string(channels()));
+}
+
+Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
+                     std::vector<double> background, Precision precision)
+    : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
+{
+    checkHeader();
     lat.build();
     std::vector<double> values(lat.anchorCount() * size_t(channels()));
     for (size_t a = 0; a < lat.anchorCount(); ++a)
@@ -38,11 +43,7 @@ Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat
                      Precision precision, bool threaded)
     : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
 {
-    if (mName.empty()) throw ValueError("attribute name is empty");
-    if (int(mBackground.size()) != channels())
-        throw ValueError("attribute '" + mName + "': background has " +
-                         std::to_string(mBackground.size()) + " channels, expected " +
-                         std::to_string(channels()));
+    checkHeader();
     setLattice(std::move(lat), std::move(controlValues), threaded);
 }
 

@@ -70,6 +70,9 @@ public:
     const BezierField& field() const { return mField; }
 
 private:
+    /// @throw ValueError for an empty name or a background of the wrong channel count.
+    void checkHeader() const;
+
     std::string mName;
     AttributeType mType;
     Precision mPrecision;

@@ -2,6 +2,7 @@
 #include <tsvdb/render/TransferFunction.h>
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/util/Parse.h>
 
 #include <algorithm>
 #include <cmath>
@@ -13,20 +14,7 @@ namespace render {
 
 namespace {
 
-double parseNumber(const std::string& s, const std::string& what)
-{
-    size_t used = 0;
-    double v = 0.0;
-    try {
-        v = std::stod(s, &used);
-    } catch (const std::exception&) {
-        used = 0;
-    }
-    while (used < s.size() && std::isspace(static_cast<unsigned char>(s[used]))) ++used;
-    if (used == 0 || used != s.size() || !std::isfinite(v))
-        throw ValueError(what + ": expected a number, got '" + s + "'");
-    return v;
-}
+using util::parseNumber;
 
 std::vector<std::string> split(const std::string& s, char sep)
 {
