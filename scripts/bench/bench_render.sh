@@ -7,6 +7,8 @@
 # vdb_render's, samples per ray, evaluations per second per core, the 1-vs-2 thread speed-up,
 # and the --no-skip evaluation ratio.
 #   scripts/bench/bench_render.sh [sphere-diameter=256] [WxH=1920x1080]
+# FIT_ARGS passes options to vdb2ts; from d=256 on it defaults to --min-cell 2, because the
+# default 1-voxel cells need about 30 GB there (the vdb2ts issue).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 build=${BUILD_DIR:-$root/build}
@@ -17,13 +19,20 @@ cache=${BENCH_CACHE:-$root/out/bench}
 mkdir -p "$cache"
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
+if [ -z "${FIT_ARGS+x}" ]; then
+  FIT_ARGS=""
+  [ "$diam" -ge 256 ] && FIT_ARGS="--min-cell 2"
+fi
+tag=$(echo "$FIT_ARGS" | tr -c 'a-zA-Z0-9\n' '_')
 vdb="$cache/fog$diam.vdb"
-model="$cache/fog$diam.ts"
+model="$cache/fog$diam$tag.ts"
 [ -s "$vdb" ] || vdb_tool -sphere d="$diam" r=1 -ls2fog -write "$vdb" >/dev/null 2>&1
 if [ ! -s "$model" ] || [ "$model" -ot "$build/converters/vdb2ts" ]; then
-  echo "fitting $vdb (once; cached as $model) ..."
-  "$build/converters/vdb2ts" "$vdb" "$model" --stats "$cache/fog$diam.fit.json" | tail -2
+  echo "fitting $vdb with vdb2ts $FIT_ARGS (once; cached as $model) ..."
+  # shellcheck disable=SC2086
+  "$build/converters/vdb2ts" "$vdb" "$model" $FIT_ARGS --stats "$cache/fog$diam$tag.fit.json" | tail -2
 fi
+echo "model: $model (vdb2ts $FIT_ARGS)"
 cam=(-translate 0,0,3 -res "$res")
 median() { sort -g | awk '{ a[NR] = $1 } END { print (NR % 2) ? a[(NR + 1) / 2] : (a[NR / 2] + a[NR / 2 + 1]) / 2 }'; }
 seconds() { /usr/bin/time -f %e "$@" 2>&1 >/dev/null | tail -1; }
