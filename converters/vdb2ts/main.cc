@@ -64,6 +64,8 @@ struct Options {
           << ", max-iterations " << fit.maxIterations << ", initial-cell " << fit.initialCell << ", min-cell "
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
+          << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
+          << fit.localRings
           << "\n";
     }
 };
@@ -143,6 +145,14 @@ int main(int argc, char** argv)
     app.add_option("--max-iterations", o.fit.maxIterations, "fit + refine rounds")->capture_default_str();
     app.add_option("--initial-cell", o.fit.initialCell, "initial cell edge in voxels (power of two)")->capture_default_str();
     app.add_option("--min-cell", o.fit.minCell, "smallest cell edge refinement may reach, in voxels")->capture_default_str();
+    app.add_flag("!--no-local-refinement", o.fit.localRefinement,
+                 "start from the initial lattice instead of refining first where the data are not "
+                 "locally smooth at the cell's scale");
+    app.add_option("--local-rings", o.fit.localRings,
+                   "after a refinement re-solve the changed anchors and this many rings of neighbours "
+                   "(0: re-solve every anchor)")
+        ->capture_default_str()
+        ->check(CLI::Range(0, 16));
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();

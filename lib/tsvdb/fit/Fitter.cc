@@ -14,6 +14,10 @@
 #include <cmath>
 #include <cstdio>
 #include <map>
+#include <string>
+#include <unordered_map>
+
+#include <tbb/enumerable_thread_specific.h>
 
 namespace tsvdb {
 namespace fit {
@@ -42,7 +46,8 @@ const double kGaussW[4] = {0.1739274225687269, 0.3260725774312731, 0.32607257743
 
 struct ElementSystem {
     std::vector<uint32_t> anchors;
-    Eigen::MatrixXd G; // data Gram + sigma * thin-plate
+    Eigen::MatrixXd G; // data Gram + sigma * thin-plate (when not cached)
+    const Eigen::MatrixXd* Gp = nullptr; // the element's matrix: &G or a cache entry
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
 
@@ -72,9 +77,18 @@ struct AxisFunctions {
     size_t size() const { return knots.size(); }
 };
 
+/// Local matrices of fully sampled polynomial elements by configuration: such a matrix depends
+/// only on the element's extent, its sample counts and its anchors' knots relative to it, and
+/// in uniformly refined regions most elements share one configuration. A cached matrix is the
+/// one the computation gives, so results do not depend on which thread filled the cache.
+struct ElementCache {
+    std::unordered_map<std::string, Eigen::MatrixXd> map;
+    std::string key;
+};
+
 /// Local normal equations of element e.
 void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int ch, double sigma,
-                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q)
+                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q, ElementCache* cache)
 {
     const IntBox eb = lat.elementBox(e);
     const IntBox dom = lat.domain();
@@ -134,6 +148,29 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
     out.b.noalias() = P.transpose() * q.topRows(Eigen::Index(ns));
     // Fully sampled and polynomial: the data Gram is the product of 1-D Grams (separable).
     const bool separable = ns == full && unity;
+    std::string* key = nullptr;
+    if (separable && cache) {
+        std::string& k = cache->key;
+        k.clear();
+        auto put = [&k](int32_t v) { k.append(reinterpret_cast<const char*>(&v), sizeof(v)); };
+        for (int a = 0; a < 3; ++a) {
+            put(eb.hi[a] - eb.lo[a]);
+            put(int32_t(pos[a].size()));
+        }
+        // The matrix is a function of the distinct 1-D functions and which one each anchor uses.
+        for (int a = 0; a < 3; ++a) {
+            put(int32_t(fn[a].size()));
+            for (const auto& kv : fn[a].knots)
+                for (int32_t t : kv) put(t - eb.lo[a]);
+            for (int i = 0; i < nA; ++i) k.push_back(char(fn[a].of[size_t(i)]));
+        }
+        const auto it = cache->map.find(k);
+        if (it != cache->map.end()) {
+            out.Gp = &it->second;
+            return;
+        }
+        key = &k;
+    }
     Eigen::MatrixXd D[3];
     if (separable)
         for (int a = 0; a < 3; ++a) D[a] = T[a] * T[a].transpose();
@@ -180,22 +217,133 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
             out.G(i, j) = v;
             out.G(j, i) = v;
         }
+    out.Gp = &out.G;
+    if (key) {
+        if (cache->map.size() >= 256) cache->map.clear();
+        out.Gp = &cache->map.emplace(*key, out.G).first->second;
+    }
+}
+
+/// Per-axis operators of a local least-squares fit by uniform cubic B-splines of knot spacing
+/// h over a window of the cell and a margin of r samples on either side (m = h + 2r + 1
+/// samples). The six basis functions centred at -2h .. 3h (cell coordinates) cover it for
+/// r <= h.
+struct WindowOperator {
+    int h = 0, r = 0, m = 0;
+    Eigen::MatrixXd W;  ///< 6 x m: coefficients from window samples, (V^T V)^-1 V^T
+    Eigen::MatrixXd Vc; ///< (h + 1) x 6: values at the cell's own samples (window r..r+h)
+    WindowOperator(int cell, int margin) : h(cell), r(margin), m(cell + 2 * margin + 1)
+    {
+        Eigen::MatrixXd V(m, 6);
+        for (int i = 0; i < m; ++i)
+            for (int j = 0; j < 6; ++j) {
+                const double c = double(j - 2);
+                V(i, j) = math::evalCubicBasis({c - 2, c - 1, c, c + 1, c + 2}, double(i - r) / double(h)).value;
+            }
+        const Eigen::MatrixXd G = V.transpose() * V;
+        W = G.ldlt().solve(V.transpose());
+        Vc = V.middleRows(r, h + 1);
+    }
+};
+
+/// Largest deviation, over the samples of the cell at @a lo and channels, of the data from
+/// the window fit of @a op. Non-samples in the window count as the background (the model is
+/// the background there). Returns -1 when the cell holds no sample.
+double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::Cursor& cur, int ch,
+                      const std::vector<double>& background, std::vector<double>& q, std::vector<double>& t1,
+                      std::vector<double>& t2)
+{
+    const int h = op.h, m = op.m, r = op.r;
+    const size_t m3 = size_t(m) * size_t(m) * size_t(m);
+    q.resize(m3 * size_t(ch));
+    double v[3];
+    bool any = false;
+    size_t idx = 0;
+    for (int k = 0; k < m; ++k)
+        for (int j = 0; j < m; ++j)
+            for (int i = 0; i < m; ++i, ++idx) {
+                const bool s = cur.at(Coord(lo[0] - r + i, lo[1] - r + j, lo[2] - r + k), v);
+                if (s && i >= r && i <= r + h && j >= r && j <= r + h && k >= r && k <= r + h) any = true;
+                for (int c = 0; c < ch; ++c) q[size_t(c) * m3 + idx] = s ? v[c] : background[size_t(c)];
+            }
+    if (!any) return -1.0;
+    double worst = 0.0;
+    const Eigen::MatrixXd& W = op.W;
+    const Eigen::MatrixXd& Vc = op.Vc;
+    t1.resize(size_t(m) * size_t(m) * 6);
+    t2.resize(size_t(m) * 36);
+    for (int c = 0; c < ch; ++c) {
+        const double* Q = q.data() + size_t(c) * m3;
+        // Coefficients: contract x, then y, then z with W.
+        for (int kj = 0; kj < m * m; ++kj)
+            for (int a = 0; a < 6; ++a) {
+                double s = 0.0;
+                for (int i = 0; i < m; ++i) s += W(a, i) * Q[size_t(kj) * size_t(m) + size_t(i)];
+                t1[size_t(kj) * 6 + size_t(a)] = s;
+            }
+        for (int k = 0; k < m; ++k)
+            for (int b = 0; b < 6; ++b)
+                for (int a = 0; a < 6; ++a) {
+                    double s = 0.0;
+                    for (int j = 0; j < m; ++j) s += W(b, j) * t1[(size_t(k) * size_t(m) + size_t(j)) * 6 + size_t(a)];
+                    t2[(size_t(k) * 6 + size_t(b)) * 6 + size_t(a)] = s;
+                }
+        double C[216];
+        for (int g = 0; g < 6; ++g)
+            for (int ba = 0; ba < 36; ++ba) {
+                double s = 0.0;
+                for (int k = 0; k < m; ++k) s += W(g, k) * t2[size_t(k) * 36 + size_t(ba)];
+                C[g * 36 + ba] = s;
+            }
+        // Values at the cell's samples: expand z, then y, then x with Vc.
+        const int n = h + 1;
+        std::vector<double> e1(size_t(n) * 36), e2(size_t(n) * size_t(n) * 6);
+        for (int z = 0; z < n; ++z)
+            for (int ba = 0; ba < 36; ++ba) {
+                double s = 0.0;
+                for (int g = 0; g < 6; ++g) s += Vc(z, g) * C[g * 36 + ba];
+                e1[size_t(z) * 36 + size_t(ba)] = s;
+            }
+        for (int z = 0; z < n; ++z)
+            for (int y = 0; y < n; ++y)
+                for (int a = 0; a < 6; ++a) {
+                    double s = 0.0;
+                    for (int b = 0; b < 6; ++b) s += Vc(y, b) * e1[size_t(z) * 36 + size_t(b) * 6 + size_t(a)];
+                    e2[(size_t(z) * size_t(n) + size_t(y)) * 6 + size_t(a)] = s;
+                }
+        for (int z = 0; z < n; ++z)
+            for (int y = 0; y < n; ++y)
+                for (int x = 0; x < n; ++x) {
+                    double s = 0.0;
+                    for (int a = 0; a < 6; ++a) s += Vc(x, a) * e2[(size_t(z) * size_t(n) + size_t(y)) * 6 + size_t(a)];
+                    const size_t qi = (size_t(z + r) * size_t(m) + size_t(y + r)) * size_t(m) + size_t(x + r);
+                    worst = std::max(worst, std::abs(Q[qi] - s));
+                }
+    }
+    return worst;
 }
 
 /// Sparsity pattern of the normal matrix: anchors a, b are coupled when an element holds both.
-void buildPattern(const TLattice& lat, bool threaded, SpMat& A)
+/// With @a free, only the free anchors are unknowns: rows and columns are their positions in
+/// @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
+void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vector<uint32_t>* free,
+                  const std::vector<int32_t>& loc)
 {
-    const size_t n = lat.anchorCount();
+    const size_t n = free ? free->size() : lat.anchorCount();
     std::vector<std::vector<int32_t>> rows(n);
+    tbb::enumerable_thread_specific<std::vector<uint32_t>> seenTls;
     forRange(n, threaded, 64, [&](size_t b, size_t e) {
-        std::vector<uint32_t> seen(n, 0); // last row that saw each anchor, + 1
-        for (size_t a = b; a < e; ++a) {
-            std::vector<int32_t>& r = rows[a];
+        std::vector<uint32_t>& seen = seenTls.local(); // last row that saw each anchor, + 1
+        if (seen.empty()) seen.assign(lat.anchorCount(), 0);
+        for (size_t i = b; i < e; ++i) {
+            const size_t a = free ? (*free)[i] : i;
+            std::vector<int32_t>& r = rows[i];
             for (uint32_t el : lat.elementsInSupport(a))
                 for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el); ++it)
                     if (seen[*it] != uint32_t(a + 1)) {
                         seen[*it] = uint32_t(a + 1);
-                        r.push_back(*it);
+                        const int32_t c = free ? loc[*it] : int32_t(*it);
+                        if (c >= 0) r.push_back(c);
                     }
             std::sort(r.begin(), r.end());
         }
@@ -216,22 +364,65 @@ void buildPattern(const TLattice& lat, bool threaded, SpMat& A)
     std::fill(A.valuePtr(), A.valuePtr() + nnz, 0.0);
 }
 
-void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B)
+/// Add an element's system to the lower triangle of A (mirrored later by fillUpper) and to B.
+/// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
+/// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
+void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B, const int32_t* loc,
+             const std::vector<double>* fixedValues)
 {
     const int nA = int(es.anchors.size());
+    const Eigen::MatrixXd& G = *es.Gp;
+    const Eigen::Index ch = es.b.cols();
     for (int i = 0; i < nA; ++i) {
-        const int64_t r = es.anchors[size_t(i)];
+        const int64_t r = loc ? loc[es.anchors[size_t(i)]] : int64_t(es.anchors[size_t(i)]);
+        if (r < 0) continue;
         const int32_t* cols = A.innerIndexPtr() + A.outerIndexPtr()[r];
         const int32_t* end = A.innerIndexPtr() + A.outerIndexPtr()[r + 1];
         double* vals = A.valuePtr() + A.outerIndexPtr()[r];
+        // Both lists are sorted (positions in the free list keep the anchor order): gallop
+        // through the row, which is about five times longer.
         const int32_t* c = cols;
-        for (int j = 0; j < nA; ++j) {
-            const int64_t col = es.anchors[size_t(j)];
-            while (c != end && *c < col) ++c;
-            vals[c - cols] += es.G(i, j);
+        for (int j = 0; j < (loc ? nA : i + 1); ++j) {
+            const uint32_t aj = es.anchors[size_t(j)];
+            const int32_t col = loc ? loc[aj] : int32_t(aj);
+            if (col < 0) {
+                for (Eigen::Index k = 0; k < ch; ++k) B(r, k) -= G(j, i) * (*fixedValues)[size_t(aj) * size_t(ch) + size_t(k)];
+                continue;
+            }
+            if (col > r) continue;
+            if (*c < col) {
+                ptrdiff_t step = 1;
+                const int32_t* lo = c;
+                while (lo + step < end && lo[step] < col) {
+                    lo += step;
+                    step *= 2;
+                }
+                c = std::lower_bound(lo + 1, std::min(lo + step + 1, end), col);
+            }
+            vals[c - cols] += G(j, i);
         }
-        for (Eigen::Index k = 0; k < es.b.cols(); ++k) B(r, k) += es.b(i, k);
+        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += es.b(i, k);
     }
+}
+
+/// Mirror the lower triangle of a symmetric-pattern matrix into its upper triangle, in
+/// parallel over rows (each row writes only its own entries).
+void fillUpper(SpMat& A, bool threaded)
+{
+    const int32_t* outer = A.outerIndexPtr();
+    const int32_t* inner = A.innerIndexPtr();
+    double* val = A.valuePtr();
+    forRange(size_t(A.rows()), threaded, 1024, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            const int32_t* first = inner + outer[r];
+            const int32_t* last = inner + outer[r + 1];
+            for (const int32_t* k = std::upper_bound(first, last, int32_t(r)); k != last; ++k) {
+                const int32_t* cb = inner + outer[*k];
+                const int32_t* ce = inner + outer[*k + 1];
+                val[k - inner] = val[std::lower_bound(cb, ce, int32_t(r)) - inner];
+            }
+        }
+    });
 }
 
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
@@ -261,6 +452,74 @@ private:
     IC mIC;
     double mTau = 0.0;
 };
+
+/// Y = A X for a row-major matrix and several columns at once (one pass over the matrix), in
+/// parallel over rows. Each row's sum runs in a fixed order: the result does not depend on the
+/// thread count.
+void multiplyRows(const SpMat& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, bool threaded)
+{
+    const int ch = int(X.cols());
+    Y.resize(X.rows(), X.cols());
+    const int32_t* outer = A.outerIndexPtr();
+    const int32_t* inner = A.innerIndexPtr();
+    const double* val = A.valuePtr();
+    forRange(size_t(A.rows()), threaded, 2048, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            double acc[3] = {0.0, 0.0, 0.0};
+            for (int32_t k = outer[r]; k < outer[r + 1]; ++k) {
+                const double v = val[k];
+                const Eigen::Index c = inner[k];
+                for (int j = 0; j < ch; ++j) acc[j] += v * X(c, j);
+            }
+            for (int j = 0; j < ch; ++j) Y(Eigen::Index(r), j) = acc[j];
+        }
+    });
+}
+
+/// Preconditioned conjugate gradients for the columns of B together: every column runs its own
+/// recurrence (the same iterates as a solve per column), but each iteration reads the matrix
+/// once for all of them, and the product runs on all threads. A column stops when the largest
+/// entry of its preconditioned residual M^-1 r, an estimate of the largest control-value
+/// correction still to come, is at most @a stepTol. Unlike ||r|| / ||b||, this does not loosen
+/// with the size of the lattice, so a warm start after a local refinement still resolves the
+/// change. Returns the largest iteration count.
+int solveMultiCG(const SpMat& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
+                 double stepTol, int maxIter, bool threaded)
+{
+    const int ch = int(B.cols());
+    Eigen::MatrixXd R, Z, P, Q;
+    multiplyRows(A, X, Q, threaded);
+    R = B - Q;
+    std::vector<double> rz(B.cols());
+    std::vector<bool> active(B.cols(), true);
+    Z.resize(R.rows(), ch);
+    for (int c = 0; c < ch; ++c) {
+        Z.col(c) = M.solve(R.col(c));
+        rz[size_t(c)] = R.col(c).dot(Z.col(c));
+        if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) active[size_t(c)] = false;
+    }
+    P = Z;
+    int iters = 0;
+    while (iters < maxIter && std::find(active.begin(), active.end(), true) != active.end()) {
+        multiplyRows(A, P, Q, threaded);
+        ++iters;
+        for (int c = 0; c < ch; ++c) {
+            if (!active[size_t(c)]) continue;
+            const double alpha = rz[size_t(c)] / P.col(c).dot(Q.col(c));
+            X.col(c) += alpha * P.col(c);
+            R.col(c) -= alpha * Q.col(c);
+            Z.col(c) = M.solve(R.col(c));
+            if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) {
+                active[size_t(c)] = false;
+                continue;
+            }
+            const double rzNew = R.col(c).dot(Z.col(c));
+            P.col(c) = Z.col(c) + (rzNew / rz[size_t(c)]) * P.col(c);
+            rz[size_t(c)] = rzNew;
+        }
+    }
+    return iters;
+}
 
 } // namespace
 
@@ -367,84 +626,165 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
     return out;
 }
 
-std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
-                                   const std::vector<double>* guess, const FitOptions& opts, int* cgIterations)
+namespace {
+
+/// The least-squares solve on all anchors, or (@a free non-null, sorted) on the free anchors
+/// only with every other anchor held at its value in @a guess.
+std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, double sigma,
+                                const std::vector<double>* guess, const FitOptions& opts, int* cgIterations,
+                                double valueRange, const std::vector<uint32_t>* free)
 {
     const int ch = src.channels();
-    const size_t n = lat.anchorCount();
+    const size_t nAll = lat.anchorCount();
+    const size_t n = free ? free->size() : nAll;
+    const bool hasGuess = guess && guess->size() == nAll * size_t(ch);
+    if (free && !hasGuess) throw ValueError("a local solve needs values for every anchor");
+    std::vector<int32_t> loc;
+    if (free) {
+        loc.assign(nAll, -1);
+        for (size_t i = 0; i < n; ++i) loc[(*free)[i]] = int32_t(i);
+    }
     const auto tPattern = Clock::now();
     SpMat A;
-    buildPattern(lat, opts.threaded, A);
+    buildPattern(lat, opts.threaded, A, free, loc);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
-    // Elements by spatial block of width 4 * root size; blocks of one colour share no anchor.
-    const int64_t bw = 4 * int64_t(lat.rootSize());
+    // The elements to assemble: all, or those in the support of a free anchor.
+    std::vector<uint32_t> elements;
+    if (free) {
+        for (size_t e = 0; e < lat.elementCount(); ++e)
+            for (const uint32_t* it = lat.elementAnchorsBegin(e); it != lat.elementAnchorsEnd(e); ++it)
+                if (loc[*it] >= 0) {
+                    elements.push_back(uint32_t(e));
+                    break;
+                }
+    } else {
+        elements.resize(lat.elementCount());
+        for (size_t e = 0; e < elements.size(); ++e) elements[e] = uint32_t(e);
+    }
+
+    // Elements by spatial block of one root cell. A basis function's support is at most four
+    // root cells wide, so blocks of one colour (block coordinates equal modulo 5) share no
+    // anchor and are assembled in parallel; every matrix entry still sums its contributions
+    // in a fixed order (colours in turn, a block's elements in order).
+    const int64_t bw = int64_t(lat.rootSize());
+    constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
     std::map<std::array<int64_t, 3>, std::vector<uint32_t>> blocks;
-    for (size_t e = 0; e < lat.elementCount(); ++e) {
+    for (uint32_t e : elements) {
         const IntBox& eb = lat.elementBox(e);
         std::array<int64_t, 3> key;
         for (int a = 0; a < 3; ++a) key[a] = (int64_t(eb.lo[a]) - lat.origin()[a]) / bw;
-        blocks[key].push_back(uint32_t(e));
+        blocks[key].push_back(e);
     }
-    std::vector<const std::vector<uint32_t>*> byColour[8];
+    std::vector<const std::vector<uint32_t>*> byColour[kColours];
     for (const auto& kv : blocks) {
-        const int colour = int(kv.first[0] & 1) | int(kv.first[1] & 1) << 1 | int(kv.first[2] & 1) << 2;
+        const int colour = int(kv.first[0] % kPeriod) + kPeriod * int(kv.first[1] % kPeriod) +
+                           kPeriod * kPeriod * int(kv.first[2] % kPeriod);
         byColour[colour].push_back(&kv.second);
     }
-    for (int colour = 0; colour < 8; ++colour) {
+    tbb::enumerable_thread_specific<ElementCache> caches;
+    for (int colour = 0; colour < kColours; ++colour) {
         const auto& list = byColour[colour];
         forRange(list.size(), opts.threaded, 1, [&](size_t b, size_t e) {
             auto cur = src.cursor();
             ElementSystem es;
             Eigen::MatrixXd phi, q;
+            ElementCache& cache = caches.local();
             for (size_t i = b; i < e; ++i)
                 for (uint32_t el : *list[i]) {
-                    elementSystem(lat, el, *cur, ch, sigma, es, phi, q);
-                    scatter(es, A, B);
+                    elementSystem(lat, el, *cur, ch, sigma, es, phi, q, &cache);
+                    scatter(es, A, B, free ? loc.data() : nullptr, guess);
                 }
         });
     }
+    fillUpper(A, opts.threaded);
     // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
     double diag = 0.0;
     for (int64_t r = 0; r < int64_t(n); ++r) diag += A.coeff(r, r);
     const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
     for (int64_t r = 0; r < int64_t(n); ++r) A.coeffRef(r, r) += ridge;
 
-    Eigen::ConjugateGradient<SpMat, Eigen::Lower | Eigen::Upper, PrunedIncompleteCholesky> cg;
-    cg.preconditioner().setDropTolerance(opts.preconditionerDropTolerance);
-    cg.setTolerance(opts.solverTolerance);
-    cg.setMaxIterations(opts.solverMaxIterations);
+    PrunedIncompleteCholesky ic;
+    ic.setDropTolerance(opts.preconditionerDropTolerance);
     const auto tFactor = Clock::now();
-    cg.compute(A);
-    Eigen::MatrixXd X0 = Eigen::MatrixXd::Zero(int64_t(n), ch);
-    if (guess && guess->size() == n * size_t(ch))
-        for (size_t a = 0; a < n; ++a)
-            for (int c = 0; c < ch; ++c) X0(int64_t(a), c) = (*guess)[a * size_t(ch) + size_t(c)];
-    int iters = 0;
-    Eigen::MatrixXd X(int64_t(n), ch);
+    ic.compute(A);
+    Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
+    if (hasGuess)
+        for (size_t i = 0; i < n; ++i) {
+            const size_t a = free ? (*free)[i] : i;
+            for (int c = 0; c < ch; ++c) X(int64_t(i), c) = (*guess)[a * size_t(ch) + size_t(c)];
+        }
     const auto tSolve = Clock::now();
-    for (int c = 0; c < ch; ++c) {
-        X.col(c) = cg.solveWithGuess(B.col(c), X0.col(c));
-        iters = std::max<int>(iters, int(cg.iterations()));
-    }
+    const int iters = solveMultiCG(A, ic, B, X, opts.solverTolerance * opts.tolerance * valueRange,
+                                   opts.solverMaxIterations, opts.threaded);
     if (cgIterations) *cgIterations = iters;
     if (opts.log) {
         char line[256];
         std::snprintf(line, sizeof(line),
-                      "solve: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
+                      "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
                       "preconditioner %.2f s, %d CG iterations %.2f s, relative residual %.2g",
-                      n, long(A.nonZeros()), std::chrono::duration<double>(tAssemble - tPattern).count(),
+                      free ? "local solve" : "solve", n, long(A.nonZeros()),
+                      std::chrono::duration<double>(tAssemble - tPattern).count(),
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(),
-                      (B - A.selfadjointView<Eigen::Lower>() * X).norm() / std::max(B.norm(), 1e-300));
+                      (B - A * X).norm() / std::max(B.norm(), 1e-300));
         opts.log(line);
     }
-    std::vector<double> out(n * size_t(ch));
-    for (size_t a = 0; a < n; ++a)
-        for (int c = 0; c < ch; ++c) out[a * size_t(ch) + size_t(c)] = X(int64_t(a), c);
+    std::vector<double> out = free ? *guess : std::vector<double>(n * size_t(ch));
+    for (size_t i = 0; i < n; ++i) {
+        const size_t a = free ? (*free)[i] : i;
+        for (int c = 0; c < ch; ++c) out[a * size_t(ch) + size_t(c)] = X(int64_t(i), c);
+    }
     return out;
+}
+
+} // namespace
+
+std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
+                                   const std::vector<double>* guess, const FitOptions& opts, int* cgIterations,
+                                   double valueRange)
+{
+    return solveSystem(lat, src, sigma, guess, opts, cgIterations, valueRange, nullptr);
+}
+
+std::vector<double> solveLocally(const TLattice& lat, const SampleSource& src, double sigma,
+                                 const std::vector<double>& values, const std::vector<uint32_t>& free,
+                                 const FitOptions& opts, int* cgIterations, double valueRange)
+{
+    return solveSystem(lat, src, sigma, &values, opts, cgIterations, valueRange, &free);
+}
+
+size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vector<double>& background,
+                        double absTolerance, int minCell, bool threaded)
+{
+    const int ch = src.channels();
+    size_t splits = 0;
+    int h = 0;
+    for (const auto& nd : lat.nodes())
+        if (nd.isLeaf()) h = std::max(h, nd.size);
+    for (; h > std::max(minCell, 1); h /= 2) {
+        std::vector<int32_t> cand;
+        for (size_t i = 0; i < lat.nodes().size(); ++i)
+            if (lat.nodes()[i].isLeaf() && lat.nodes()[i].size == h) cand.push_back(int32_t(i));
+        if (cand.empty()) continue;
+        const WindowOperator op(h, h); // margins below h change little once the octree is graded
+        std::vector<uint8_t> split(cand.size(), 0);
+        forRange(cand.size(), threaded, 8, [&](size_t b, size_t e) {
+            auto cur = src.cursor();
+            std::vector<double> q, t1, t2;
+            for (size_t i = b; i < e; ++i)
+                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background, q, t1, t2) >
+                           absTolerance;
+        });
+        for (size_t i = 0; i < cand.size(); ++i)
+            if (split[i]) {
+                lat.split(cand[i]);
+                ++splits;
+            }
+    }
+    return splits;
 }
 
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
@@ -468,11 +808,30 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
 
     lattice::TLattice lat = domainModel.makeLattice();
     lat.refineUniform(opts.initialCell);
+    const auto tLocal = Clock::now();
+    if (opts.localRefinement) {
+        const size_t n = refineByLocalFit(lat, src, background, opts.tolerance * range, opts.minCell, opts.threaded);
+        if (opts.graded) lat.balance();
+        if (opts.log) {
+            char line[128];
+            std::snprintf(line, sizeof(line), "local refinement: %zu cells split in %.2f s", n,
+                          std::chrono::duration<double>(Clock::now() - tLocal).count());
+            opts.log(line);
+        }
+    }
     lat.build();
     model::Attribute attr(name, type, lat, background);
     std::vector<double> guess(lat.anchorCount() * size_t(ch));
-    for (size_t a = 0; a < lat.anchorCount(); ++a)
-        for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = 0.5 * (ss.vmin[c] + ss.vmax[c]);
+    {
+        // Start from the data at the Greville points (the nearest sample; mid-range elsewhere).
+        auto cur = src.cursor();
+        double v[3];
+        for (size_t a = 0; a < lat.anchorCount(); ++a) {
+            const openvdb::Vec3d g = lat.greville(a);
+            const bool s = cur->at(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])), int32_t(std::lround(g[2]))), v);
+            for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = s ? v[c] : 0.5 * (ss.vmin[c] + ss.vmax[c]);
+        }
+    }
 
     model::FitStats stats;
     stats.valid = true;
@@ -484,9 +843,12 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
 
     std::unique_ptr<model::Attribute> best;
     ErrorStats bestErr;
+    std::vector<uint32_t> freeAnchors; // after a refinement: the anchors a local solve updates
     for (int it = 1; it <= std::max(1, opts.maxIterations); ++it) {
         const auto ti = Clock::now();
-        std::vector<double> values = solveOnLattice(lat, src, opts.smoothing, &guess, opts);
+        std::vector<double> values = freeAnchors.empty()
+                                         ? solveOnLattice(lat, src, opts.smoothing, &guess, opts, nullptr, range)
+                                         : solveLocally(lat, src, opts.smoothing, guess, freeAnchors, opts, nullptr, range);
         const auto tExtract = Clock::now();
         attr.setLattice(lat, std::move(values), opts.threaded);
         const auto tMeasure = Clock::now();
@@ -511,13 +873,26 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
         if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
 
-        // Refine: split every cell whose error exceeds the tolerance.
+        // Refine: split every cell whose error exceeds the tolerance. A cell already at the
+        // minimum size cannot improve by itself: split instead the coarser cells within four
+        // of its widths (a 2-voxel neighbour's basis functions reach 4 voxels).
         std::vector<int32_t> marked;
         const lattice::TLattice& cur = attr.lattice();
-        const double threshold = std::max(opts.tolerance, opts.markFraction * err.maxError);
-        for (size_t c = 0; c < cur.cellCount(); ++c)
-            if (err.cellMaxError[c] > threshold && cur.cellBox(c).extent()[0] > opts.minCell)
+        const double threshold = std::max(opts.markThreshold * opts.tolerance, opts.markFraction * err.maxError);
+        for (size_t c = 0; c < cur.cellCount(); ++c) {
+            if (!(err.cellMaxError[c] > threshold)) continue;
+            const IntBox cb = cur.cellBox(c);
+            const int32_t w = cb.extent()[0];
+            if (w > opts.minCell) {
                 marked.push_back(cur.cellNode(c));
+                continue;
+            }
+            const IntBox around{cb.lo - Coord(4 * w), cb.hi + Coord(4 * w)};
+            for (int32_t o : cur.cellsOverlapping(around))
+                if (cur.cellBox(size_t(o)).extent()[0] > opts.minCell) marked.push_back(cur.cellNode(size_t(o)));
+        }
+        std::sort(marked.begin(), marked.end());
+        marked.erase(std::unique(marked.begin(), marked.end()), marked.end());
         if (marked.empty()) break;
         const auto tRefine = Clock::now();
         lat = cur;
@@ -540,12 +915,39 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         attr.field().evalBatch(g.data(), g.size(), 0, r.data(), inside.data());
         guess.assign(g.size() * size_t(ch), 0.0);
         const std::vector<double>& solved = attr.controlValues();
+        std::vector<uint8_t> isFree(g.size(), 0);
+        std::vector<uint32_t> frontier;
         for (size_t a = 0; a < g.size(); ++a) {
             const lattice::Anchor& an = lat.anchors()[a];
             const int64_t o = cur.findAnchor(an.position, an.phantom);
             const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
             for (int c = 0; c < ch; ++c)
                 guess[a * size_t(ch) + size_t(c)] = same ? solved[size_t(o) * size_t(ch) + size_t(c)] : r[a].value[c];
+            if (!same) {
+                isFree[a] = 1;
+                frontier.push_back(uint32_t(a));
+            }
+        }
+        // The refit changes the model mostly near the refinement: solve for the new and
+        // changed anchors and localRings rings of neighbours (anchors sharing an element)
+        // around them, the rest held. Each ring spans about three knot intervals, over which a
+        // least-squares spline's response to a local change decays about 50-fold.
+        freeAnchors.clear();
+        if (opts.localRings > 0) {
+            for (int ring = 0; ring < opts.localRings && !frontier.empty(); ++ring) {
+                std::vector<uint32_t> next;
+                for (uint32_t a : frontier)
+                    for (uint32_t el : lat.elementsInSupport(a))
+                        for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el); ++it)
+                            if (!isFree[*it]) {
+                                isFree[*it] = 1;
+                                next.push_back(*it);
+                            }
+                frontier.swap(next);
+            }
+            for (size_t a = 0; a < g.size(); ++a)
+                if (isFree[a]) freeAnchors.push_back(uint32_t(a));
+            if (freeAnchors.size() * 5 > g.size() * 4) freeAnchors.clear(); // most of it: solve globally
         }
     }
     stats.controlPoints = best->lattice().anchorCount();

@@ -15,10 +15,14 @@
 /// still gives every control point (also those without samples) a well-posed value.
 ///
 /// Normal equations (A^T A + sigma S) p = A^T Q are assembled element by element into a
-/// precomputed sparse pattern, in parallel over spatial blocks of 8 colours that cannot share
-/// an anchor, so sums happen in a fixed order: results are bit-identical for any thread
-/// count. They are solved by Eigen's conjugate gradients (incomplete Cholesky of the pruned matrix as preconditioner), warm-started
-/// after each refinement; the channels of a vector attribute share one matrix.
+/// precomputed sparse pattern, in parallel over spatial blocks of 125 colours that cannot
+/// share an anchor, so sums happen in a fixed order: results are bit-identical for any thread
+/// count. They are solved by conjugate gradients preconditioned with an incomplete Cholesky
+/// factor of the pruned matrix; the channels of a vector attribute share each matrix pass.
+///
+/// fitAttribute first refines the lattice from the data (refineByLocalFit), solves once
+/// globally, then splits the cells above the tolerance and re-solves locally around them
+/// (FitOptions::localRings), measuring the error of the whole model after every solve.
 #pragma once
 
 #include <tsvdb/fit/SampleSource.h>
@@ -33,18 +37,36 @@ namespace fit {
 
 struct FitOptions {
     double tolerance = 0.01;    ///< target max error as a fraction of the value range
-    double smoothing = 1e-4;    ///< sigma (see file comment)
+    double smoothing = 1e-5;    ///< sigma (see file comment)
     int maxIterations = 8;      ///< fit + refine rounds
     int initialCell = 8;        ///< initial cell edge in voxels (power of two)
     int minCell = 1;            ///< cells are not split below this edge (voxels)
-    /// Mark cells whose max error exceeds max(tolerance, markFraction * current max error):
+    /// Cells are split when their max error exceeds markThreshold * tolerance. Below 1, the
+    /// cells just under the tolerance next to those above it split in the same round: along a
+    /// sharp interface the error is nearly the same everywhere, and splitting only the cells
+    /// above the tolerance moves the maximum to their neighbours, round after round.
+    double markThreshold = 0.8;
+    /// Mark cells whose max error exceeds max(markThreshold * tolerance, markFraction * max error):
     /// 0 splits every cell above the tolerance; larger values concentrate refinement where the
     /// error is largest (at interfaces) and leave cells that only ring near them.
     double markFraction = 0.0;
+    /// Before the first global solve, refine where the data is not locally smooth at the cell's
+    /// scale (see refineByLocalFit): the lattice starts near its final shape, so the global
+    /// solves are few and refinement does not follow the ringing of coarse fits.
+    bool localRefinement = true;
+    /// After a refinement, re-solve only for the new and changed anchors and this many rings
+    /// of neighbours around them (anchors sharing an element; each ring is about three knot
+    /// intervals), holding the others; 0 re-solves globally. The error is always measured on
+    /// the whole model afterwards. A local solve over more than 80% of the anchors runs globally.
+    int localRings = 2;
     /// Keep the octree 2:1 graded after each refinement (no cell next to one more than twice
     /// its size), which avoids large errors where fine cells meet coarse ones.
     bool graded = true;
-    double solverTolerance = 1e-7; ///< CG relative residual ||A p - b|| / ||b||
+    /// CG stops when the preconditioned residual's largest entry (the estimated largest
+    /// control-value correction still to come) is at most solverTolerance * tolerance * the
+    /// value range: by default a tenth of the error allowed (tighter solves were measured to
+    /// change no error figure).
+    double solverTolerance = 0.1;
     int solverMaxIterations = 5000;
     /// The incomplete-Cholesky preconditioner factorises a copy of the normal matrix without
     /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
@@ -85,11 +107,30 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
 std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource& src, double range,
                                const model::ActiveBlocks& blocks, bool threaded = true);
 
+/// Data-driven refinement, coarse to fine: a leaf of edge h (> @a minCell) is split when the
+/// data deviate by more than @a absTolerance, at some sample of the leaf, from the local
+/// least-squares fit by uniform cubic B-splines of knot spacing h over the leaf and one leaf
+/// width around it (non-samples count as @a background). Smooth regions stay coarse; cells
+/// within about one cell width of a sharp feature are split, level by level, so refinement
+/// concentrates at interfaces instead of following the ringing of a coarse global fit.
+/// Leaves without samples are not split. Deterministic; returns the number of splits. The
+/// lattice needs build() (and balance(), if graded) afterwards.
+size_t refineByLocalFit(lattice::TLattice& lat, const SampleSource& src, const std::vector<double>& background,
+                        double absTolerance, int minCell, bool threaded = true);
+
 /// Least-squares solve on a fixed lattice (built). @a guess (anchors x channels) warm-starts
-/// the solver. Returns control values, anchor-major.
+/// the solver; @a valueRange scales FitOptions::solverTolerance. Returns control values,
+/// anchor-major.
 std::vector<double> solveOnLattice(const lattice::TLattice& lat, const SampleSource& src,
                                    double sigma, const std::vector<double>* guess,
-                                   const FitOptions& opts, int* cgIterations = nullptr);
+                                   const FitOptions& opts, int* cgIterations = nullptr,
+                                   double valueRange = 1.0);
+
+/// The least-squares solve for the anchors in @a free (sorted) only, every other anchor held at
+/// its value in @a values (anchors x channels). Returns all control values.
+std::vector<double> solveLocally(const lattice::TLattice& lat, const SampleSource& src, double sigma,
+                                 const std::vector<double>& values, const std::vector<uint32_t>& free,
+                                 const FitOptions& opts, int* cgIterations = nullptr, double valueRange = 1.0);
 
 /// Adaptive fit of one attribute over the domain of @a domainModel: returns the attribute
 /// (lattice, control values, fit statistics). The best model found is returned even when the
