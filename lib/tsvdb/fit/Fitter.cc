@@ -433,16 +433,39 @@ public:
     using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
-    template <typename M> explicit PrunedIncompleteCholesky(const M& m) { compute(m); }
-    template <typename M> PrunedIncompleteCholesky& analyzePattern(const M&) { return *this; }
-    template <typename M> PrunedIncompleteCholesky& factorize(const M& m) { return compute(m); }
-    template <typename M> PrunedIncompleteCholesky& compute(const M& m)
+    /// @a A: the full symmetric matrix, row-major. Only its pruned lower triangle is copied:
+    /// column j of the lower triangle is the upper part of row j, so no transposed copy of the
+    /// whole matrix is ever made.
+    PrunedIncompleteCholesky& compute(const SpMat& A)
     {
-        Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t> P = m;
-        Eigen::VectorXd d = P.diagonal().cwiseAbs().cwiseSqrt();
+        const int32_t n = int32_t(A.rows());
+        const int32_t* outer = A.outerIndexPtr();
+        const int32_t* inner = A.innerIndexPtr();
+        const double* val = A.valuePtr();
+        Eigen::VectorXd d(n);
+        for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(A.coeff(r, r)));
         const double t = mTau;
-        if (t > 0.0) P.prune([&](int32_t i, int32_t j, double v) { return i == j || std::abs(v) >= t * d[i] * d[j]; });
-        mIC.compute(P);
+        auto keep = [&](int32_t r, int32_t k) {
+            const int32_t c = inner[k];
+            return c >= r && (c == r || std::abs(val[k]) >= t * d[r] * d[c]);
+        };
+        Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t> L(n, n);
+        int64_t nnz = 0;
+        for (int32_t r = 0; r < n; ++r)
+            for (int32_t k = outer[r]; k < outer[r + 1]; ++k) nnz += keep(r, k);
+        L.resizeNonZeros(Eigen::Index(nnz));
+        int32_t o = 0;
+        L.outerIndexPtr()[0] = 0;
+        for (int32_t r = 0; r < n; ++r) {
+            for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
+                if (keep(r, k)) {
+                    L.innerIndexPtr()[o] = inner[k];
+                    L.valuePtr()[o] = val[k];
+                    ++o;
+                }
+            L.outerIndexPtr()[r + 1] = o;
+        }
+        mIC.compute(L);
         return *this;
     }
     template <typename Rhs> auto solve(const Rhs& b) const { return mIC.solve(b); }
@@ -823,14 +846,41 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     model::Attribute attr(name, type, lat, background);
     std::vector<double> guess(lat.anchorCount() * size_t(ch));
     {
-        // Start from the data at the Greville points (the nearest sample; mid-range elsewhere).
-        auto cur = src.cursor();
-        double v[3];
-        for (size_t a = 0; a < lat.anchorCount(); ++a) {
-            const openvdb::Vec3d g = lat.greville(a);
-            const bool s = cur->at(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])), int32_t(std::lround(g[2]))), v);
-            for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = s ? v[c] : 0.5 * (ss.vmin[c] + ss.vmax[c]);
-        }
+        // Start from a quasi-interpolant of the data: per axis (-f(t1) + 8 f(t2) - f(t3)) / 6
+        // at the anchor's inner knots, which reproduces cubics on uniform knots, so CG mostly
+        // has the interfaces left to resolve. Where a knot repeats (domain boundary) or a
+        // sample is missing: the nearest sample to the Greville point, or mid-range.
+        const double wq[3] = {-1.0 / 6.0, 8.0 / 6.0, -1.0 / 6.0};
+        forRange(lat.anchorCount(), opts.threaded, 1024, [&](size_t b, size_t e) {
+            auto cur = src.cursor();
+            double v[3], acc[3];
+            for (size_t a = b; a < e; ++a) {
+                const lattice::Anchor& an = lat.anchors()[a];
+                bool ok = true;
+                for (int ax = 0; ax < 3; ++ax)
+                    ok = ok && an.knots[ax][1] < an.knots[ax][2] && an.knots[ax][2] < an.knots[ax][3];
+                if (ok) {
+                    acc[0] = acc[1] = acc[2] = 0.0;
+                    for (int k = 0; k < 3 && ok; ++k)
+                        for (int j = 0; j < 3 && ok; ++j)
+                            for (int i = 0; i < 3; ++i) {
+                                if (!cur->at(Coord(an.knots[0][1 + i], an.knots[1][1 + j], an.knots[2][1 + k]), v)) {
+                                    ok = false;
+                                    break;
+                                }
+                                const double w = wq[i] * wq[j] * wq[k];
+                                for (int c = 0; c < ch; ++c) acc[c] += w * v[c];
+                            }
+                }
+                if (!ok) {
+                    const openvdb::Vec3d g = lat.greville(a);
+                    const bool s = cur->at(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])),
+                                                 int32_t(std::lround(g[2]))), v);
+                    for (int c = 0; c < ch; ++c) acc[c] = s ? v[c] : 0.5 * (ss.vmin[c] + ss.vmax[c]);
+                }
+                for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = acc[c];
+            }
+        });
     }
 
     model::FitStats stats;
