@@ -7,8 +7,8 @@
 # vdb_render's, samples per ray, evaluations per second per core, the 1-vs-2 thread speed-up,
 # and the --no-skip evaluation ratio.
 #   scripts/bench/bench_render.sh [sphere-diameter=256] [WxH=1920x1080]
-# FIT_ARGS passes options to vdb2ts; from d=256 on it defaults to --min-cell 2, because the
-# default 1-voxel cells need about 30 GB there (the vdb2ts issue).
+# FIT_ARGS passes options to vdb2ts; from d=256 on it defaults to --min-cell 2: the default
+# fit there takes about 7 minutes and 19 GB on 2 cores (1.9M control points; the vdb2ts issue).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 build=${BUILD_DIR:-$root/build}
