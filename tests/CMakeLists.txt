@@ -34,6 +34,10 @@ if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.tsrender
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_tsrender.sh $<TARGET_FILE:tsrender> $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:tssample> $<TARGET_FILE:exrdiff>)
+  if(TSVDB_SANITIZE)
+    set_property(TEST cli.tsinfo cli.vdb2ts cli.ts2vdb cli.vol2vdb cli.tsclassify cli.tsrender APPEND PROPERTY
+                 ENVIRONMENT "LSAN_OPTIONS=suppressions=${CMAKE_CURRENT_SOURCE_DIR}/lsan.supp:print_suppressions=0")
+  endif()
 endif()
 
 if(NOT TSVDB_SANITIZE) # an uninstrumented consumer cannot load the instrumented library
