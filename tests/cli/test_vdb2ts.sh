@@ -47,8 +47,13 @@ grep -q "^Cd " both.txt && grep -q "^opacity " both.txt || fail "both attributes
 grep -q "^Cd " one.txt && fail "--grids opacity fitted Cd too"
 "$vdb2ts" vol.vdb one1.ts --grids opacity --tolerance 0.05 --max-iterations 3 --threads 1 > /dev/null 2>&1
 # Same inputs and flags, any thread count: identical model content (metadata holds the command).
-"$tsinfo" one2.ts --json | grep -v '"command"\|fit_seconds\|"seconds"\|"file"' > a.json
-"$tsinfo" one1.ts --json | grep -v '"command"\|fit_seconds\|"seconds"\|"file"' > b.json
+# Timings, the command line and the file size (which holds both as text) are left out; the
+# per-attribute figures (control points, cells, errors to 10 digits) are compared.
+strip() { "$tsinfo" "$1" --json | grep -v '"command"\|"file"\|"file_bytes"\|"bits_per_active_voxel"' |
+          sed -e 's/"seconds": [0-9.e+-]*//g' -e 's/"fit_seconds": "[0-9.]*"//g'; }
+strip one2.ts > a.json
+strip one1.ts > b.json
+grep -q '"max_error_pct"' a.json || fail "tsinfo --json lost the attribute figures"
 cmp -s a.json b.json || fail "models differ between --threads 1 and 2"
 
 # --- bad input
