@@ -249,10 +249,18 @@ struct WindowOperator {
 /// Largest deviation, over the samples of the cell at @a lo and channels, of the data from
 /// the window fit of @a op. Non-samples in the window count as the background (the model is
 /// the background there). Returns -1 when the cell holds no sample.
+struct WindowScratch {
+    std::vector<double> q, t1, t2, e1, e2;
+};
+
 double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::Cursor& cur, int ch,
-                      const std::vector<double>& background, std::vector<double>& q, std::vector<double>& t1,
-                      std::vector<double>& t2)
+                      const std::vector<double>& background, WindowScratch& ws)
 {
+    std::vector<double>& q = ws.q;
+    std::vector<double>& t1 = ws.t1;
+    std::vector<double>& t2 = ws.t2;
+    std::vector<double>& e1 = ws.e1;
+    std::vector<double>& e2 = ws.e2;
     const int h = op.h, m = op.m, r = op.r;
     const size_t m3 = size_t(m) * size_t(m) * size_t(m);
     q.resize(m3 * size_t(ch));
@@ -270,8 +278,11 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
     double worst = 0.0;
     const Eigen::MatrixXd& W = op.W;
     const Eigen::MatrixXd& Vc = op.Vc;
+    const int n = h + 1;
     t1.resize(size_t(m) * size_t(m) * 6);
     t2.resize(size_t(m) * 36);
+    e1.resize(size_t(n) * 36);
+    e2.resize(size_t(n) * size_t(n) * 6);
     for (int c = 0; c < ch; ++c) {
         const double* Q = q.data() + size_t(c) * m3;
         // Coefficients: contract x, then y, then z with W.
@@ -296,8 +307,6 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
                 C[g * 36 + ba] = s;
             }
         // Values at the cell's samples: expand z, then y, then x with Vc.
-        const int n = h + 1;
-        std::vector<double> e1(size_t(n) * 36), e2(size_t(n) * size_t(n) * 6);
         for (int z = 0; z < n; ++z)
             for (int ba = 0; ba < 36; ++ba) {
                 double s = 0.0;
@@ -796,9 +805,9 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
         std::vector<uint8_t> split(cand.size(), 0);
         forRange(cand.size(), threaded, 8, [&](size_t b, size_t e) {
             auto cur = src.cursor();
-            std::vector<double> q, t1, t2;
+            WindowScratch ws;
             for (size_t i = b; i < e; ++i)
-                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background, q, t1, t2) >
+                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background, ws) >
                            absTolerance;
         });
         for (size_t i = 0; i < cand.size(); ++i)
