@@ -252,3 +252,71 @@ TEST(TestFitter, SharpInterfacesRefineLocally)
         EXPECT_NEAR(r.value[0], 0.0, 0.01);
     }
 }
+
+TEST(TestFitter, MixedPrecisionAndMultiChannelSolvesAgree)
+{
+    // Three channels (smooth, sharp, noisy) solved together, with the float matrix and with
+    // the double one, against each channel solved alone in double: the multi-column CG and
+    // preconditioner must give every column its own solve, and float rounding of the matrix
+    // must stay far below the requested accuracy.
+    const int n = 24;
+    auto f = [](int c, double x, double y, double z) {
+        if (c == 0) return 0.3 + 0.02 * x - 0.01 * y + 0.0005 * x * z;
+        if (c == 1) return (x - 12) * (x - 12) + (y - 11) * (y - 11) + (z - 12) * (z - 12) < 50 ? 0.9 : 0.1;
+        return 0.5 + 0.3 * std::sin(0.7 * x + 0.3 * y) * std::cos(0.5 * z);
+    };
+    openvdb::Vec3SGrid::Ptr g = openvdb::Vec3SGrid::create(openvdb::Vec3s(0.0f));
+    std::array<openvdb::FloatGrid::Ptr, 3> single;
+    for (int c = 0; c < 3; ++c) single[size_t(c)] = denseGrid(n, [&](double x, double y, double z) { return f(c, x, y, z); });
+    {
+        auto acc = g->getAccessor();
+        for (int i = 0; i < n; ++i)
+            for (int j = 0; j < n; ++j)
+                for (int k = 0; k < n; ++k)
+                    acc.setValue(openvdb::Coord(i, j, k), openvdb::Vec3s(float(f(0, i, j, k)), float(f(1, i, j, k)), float(f(2, i, j, k))));
+    }
+    std::mt19937_64 rng(11);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(3, 3, 3), 60, 2);
+    lat.build();
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.solverTolerance = 1e-3; // step 1e-5 of the range: the float matrix still applies
+    std::string lastLog;
+    opts.log = [&](const std::string& s) { lastLog = s; };
+    const std::vector<double> mixed = fit::solveOnLattice(lat, *src, 1e-5, nullptr, opts, nullptr, 1.0);
+    EXPECT_NE(lastLog.find("float matrix"), std::string::npos) << lastLog;
+    opts.mixedPrecision = false;
+    const std::vector<double> full = fit::solveOnLattice(lat, *src, 1e-5, nullptr, opts, nullptr, 1.0);
+    EXPECT_NE(lastLog.find("double matrix"), std::string::npos) << lastLog;
+    ASSERT_EQ(mixed.size(), lat.anchorCount() * 3);
+    ASSERT_EQ(full.size(), mixed.size());
+    // Compare the models where the data is: control values of weakly determined anchors may
+    // differ more without changing the fit.
+    model::Attribute am("c", model::AttributeType::Vec3, lat, {0.0, 0.0, 0.0}, mixed, model::Precision::Float64);
+    model::Attribute af("c", model::AttributeType::Vec3, lat, {0.0, 0.0, 0.0}, full, model::Precision::Float64);
+    double worstMixed = 0.0, worstSingle = 0.0;
+    for (int c = 0; c < 3; ++c) {
+        auto s1 = fit::makeGridSource(single[size_t(c)]);
+        const std::vector<double> one = fit::solveOnLattice(lat, *s1, 1e-5, nullptr, opts, nullptr, 1.0);
+        model::Attribute a1("s", model::AttributeType::Float, lat, {0.0}, one, model::Precision::Float64);
+        for (int i = 0; i < n; ++i)
+            for (int j = 0; j < n; ++j)
+                for (int k = 0; k < n; ++k) {
+                    model::EvalResult rm, rf, r1;
+                    const openvdb::Vec3d p(i, j, k);
+                    am.field().eval(p, 0, rm);
+                    af.field().eval(p, 0, rf);
+                    a1.field().eval(p, 0, r1);
+                    worstMixed = std::max(worstMixed, std::abs(rm.value[c] - rf.value[c]));
+                    worstSingle = std::max(worstSingle, std::abs(r1.value[0] - rf.value[c]));
+                }
+    }
+    // All solves stop within a control-value step of 1e-5 of the range.
+    EXPECT_LT(worstMixed, 1e-5);
+    EXPECT_LT(worstSingle, 1e-5);
+    // A tight solve never uses the float matrix.
+    opts.mixedPrecision = true;
+    opts.solverTolerance = 1e-6;
+    fit::solveOnLattice(lat, *src, 1e-5, nullptr, opts, nullptr, 1.0);
+    EXPECT_NE(lastLog.find("double matrix"), std::string::npos) << lastLog;
+}

@@ -13,6 +13,8 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
+#include <iterator>
 #include <map>
 #include <string>
 #include <unordered_map>
@@ -31,6 +33,11 @@ using lattice::TLattice;
 using SpMat = Eigen::SparseMatrix<double, Eigen::RowMajor, int32_t>;
 
 using util::forRange;
+
+/// Mixed precision (FitOptions::mixedPrecision) applies when the requested CG step accuracy,
+/// as a fraction of the value range, is at least this: float's relative rounding of the matrix
+/// entries (6e-8) then stays orders of magnitude below the accuracy asked of the solve.
+constexpr double kMixedPrecisionStep = 1e-5;
 
 /// Integer sample positions of a box along one axis: lo..hi-1, plus hi on the domain's upper face.
 void axisPositions(int32_t lo, int32_t hi, int32_t domainHi, std::vector<int32_t>& out)
@@ -373,29 +380,65 @@ void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vecto
     std::fill(A.valuePtr(), A.valuePtr() + nnz, 0.0);
 }
 
-/// Add an element's system to the lower triangle of A (mirrored later by fillUpper) and to B.
+/// The summed systems of a few neighbouring elements over the union of their anchors, so that
+/// the sparse matrix is searched once per group entry instead of once per element entry:
+/// neighbouring elements share most anchors (eight 1-voxel elements have 125 anchors between
+/// them, 512 entries of their 64 x 64 matrices).
+struct GroupSystem {
+    std::vector<uint32_t> anchors; ///< sorted union
+    Eigen::MatrixXd G;             ///< lower triangle (i >= j) used
+    Eigen::MatrixXd b;             ///< anchors x channels
+    std::vector<int32_t> at;       ///< scratch: element anchor -> union position
+
+    void reset(const std::vector<uint32_t>& sortedUnion, Eigen::Index ch)
+    {
+        anchors = sortedUnion;
+        const Eigen::Index m = Eigen::Index(anchors.size());
+        G.setZero(m, m);
+        b.setZero(m, ch);
+    }
+    void add(const ElementSystem& es)
+    {
+        const int nA = int(es.anchors.size());
+        at.resize(size_t(nA));
+        size_t u = 0;
+        for (int i = 0; i < nA; ++i) { // both lists sorted
+            while (anchors[u] != es.anchors[size_t(i)]) ++u;
+            at[size_t(i)] = int32_t(u);
+        }
+        const Eigen::MatrixXd& E = *es.Gp;
+        for (int j = 0; j < nA; ++j) {
+            const Eigen::Index cj = at[size_t(j)];
+            for (int i = j; i < nA; ++i) G(at[size_t(i)], cj) += E(i, j);
+        }
+        for (int i = 0; i < nA; ++i) b.row(at[size_t(i)]) += es.b.row(i);
+    }
+};
+
+/// Add a group's system to the lower triangle of A (mirrored later by fillUpper) and to B.
 /// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
 /// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
-void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B, const int32_t* loc,
+void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t* loc,
              const std::vector<double>* fixedValues)
 {
-    const int nA = int(es.anchors.size());
-    const Eigen::MatrixXd& G = *es.Gp;
-    const Eigen::Index ch = es.b.cols();
+    const int nA = int(gs.anchors.size());
+    const Eigen::MatrixXd& G = gs.G;
+    const Eigen::Index ch = gs.b.cols();
     for (int i = 0; i < nA; ++i) {
-        const int64_t r = loc ? loc[es.anchors[size_t(i)]] : int64_t(es.anchors[size_t(i)]);
+        const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
         if (r < 0) continue;
         const int32_t* cols = A.innerIndexPtr() + A.outerIndexPtr()[r];
         const int32_t* end = A.innerIndexPtr() + A.outerIndexPtr()[r + 1];
         double* vals = A.valuePtr() + A.outerIndexPtr()[r];
         // Both lists are sorted (positions in the free list keep the anchor order): gallop
-        // through the row, which is about five times longer.
+        // through the row, which is a few times longer.
         const int32_t* c = cols;
         for (int j = 0; j < (loc ? nA : i + 1); ++j) {
-            const uint32_t aj = es.anchors[size_t(j)];
+            const uint32_t aj = gs.anchors[size_t(j)];
             const int32_t col = loc ? loc[aj] : int32_t(aj);
+            const double g = j <= i ? G(i, j) : G(j, i);
             if (col < 0) {
-                for (Eigen::Index k = 0; k < ch; ++k) B(r, k) -= G(j, i) * (*fixedValues)[size_t(aj) * size_t(ch) + size_t(k)];
+                for (Eigen::Index k = 0; k < ch; ++k) B(r, k) -= g * (*fixedValues)[size_t(aj) * size_t(ch) + size_t(k)];
                 continue;
             }
             if (col > r) continue;
@@ -408,9 +451,9 @@ void scatter(const ElementSystem& es, SpMat& A, Eigen::MatrixXd& B, const int32_
                 }
                 c = std::lower_bound(lo + 1, std::min(lo + step + 1, end), col);
             }
-            vals[c - cols] += G(j, i);
+            vals[c - cols] += g;
         }
-        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += es.b(i, k);
+        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
     }
 }
 
@@ -477,45 +520,139 @@ public:
         mIC.compute(L);
         return *this;
     }
-    template <typename Rhs> auto solve(const Rhs& b) const { return mIC.solve(b); }
     Eigen::ComputationInfo info() const { return mIC.info(); }
+    /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
+    /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
+    const IC::FactorType& factor() const { return mIC.matrixL(); }
+    const Eigen::VectorXd& scaling() const { return mIC.scalingS(); }
 
 private:
     IC mIC;
     double mTau = 0.0;
 };
 
-/// Y = A X for a row-major matrix and several columns at once (one pass over the matrix), in
-/// parallel over rows. Each row's sum runs in a fixed order: the result does not depend on the
-/// thread count.
-void multiplyRows(const SpMat& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, bool threaded)
+/// The normal matrix as CG reads it: row-major, values in double or (mixed precision) float.
+/// Products accumulate in double either way.
+struct RowOperator {
+    size_t n = 0;
+    const int32_t* outer = nullptr;
+    const int32_t* inner = nullptr;
+    const double* vd = nullptr; ///< double values, or null
+    const float* vf = nullptr;  ///< float values when vd is null
+
+    explicit RowOperator(const SpMat& A)
+        : n(size_t(A.rows())), outer(A.outerIndexPtr()), inner(A.innerIndexPtr()), vd(A.valuePtr())
+    {
+    }
+    /// Round A's values to float in place (in the first half of its value buffer): CG then
+    /// reads 8 instead of 12 bytes per non-zero. A's values are unusable afterwards.
+    static RowOperator toFloat(SpMat& A)
+    {
+        RowOperator op(A);
+        char* raw = reinterpret_cast<char*>(A.valuePtr());
+        const int64_t nnz = A.nonZeros();
+        // Sequential and safe: float k occupies bytes [4k, 4k + 4), which belong to doubles
+        // already read (k / 2 <= k).
+        for (int64_t k = 0; k < nnz; ++k) {
+            double d;
+            std::memcpy(&d, raw + 8 * k, sizeof d);
+            const float f = float(d);
+            std::memcpy(raw + 4 * k, &f, sizeof f);
+        }
+        op.vd = nullptr;
+        op.vf = reinterpret_cast<const float*>(raw);
+        return op;
+    }
+};
+
+/// Y = A X for several columns at once (one pass over the matrix), in parallel over rows.
+/// The columns are interleaved first so that each non-zero reads one cache line of X. Each
+/// row's sum runs in a fixed order: the result does not depend on the thread count.
+void multiplyRows(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, bool threaded)
 {
     const int ch = int(X.cols());
+    const size_t n = A.n;
     Y.resize(X.rows(), X.cols());
-    const int32_t* outer = A.outerIndexPtr();
-    const int32_t* inner = A.innerIndexPtr();
-    const double* val = A.valuePtr();
-    forRange(size_t(A.rows()), threaded, 2048, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r) {
-            double acc[3] = {0.0, 0.0, 0.0};
-            for (int32_t k = outer[r]; k < outer[r + 1]; ++k) {
-                const double v = val[k];
-                const Eigen::Index c = inner[k];
-                for (int j = 0; j < ch; ++j) acc[j] += v * X(c, j);
-            }
-            for (int j = 0; j < ch; ++j) Y(Eigen::Index(r), j) = acc[j];
-        }
+    thread_local std::vector<double> buffer;
+    std::vector<double>& xi = buffer; // this thread's buffer, shared with the workers below
+    xi.resize(n * size_t(ch));
+    forRange(n, threaded, 8192, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (int j = 0; j < ch; ++j) xi[r * size_t(ch) + size_t(j)] = X(Eigen::Index(r), j);
     });
+    auto rows = [&](auto* val) {
+        forRange(n, threaded, 2048, [&](size_t b, size_t e) {
+            for (size_t r = b; r < e; ++r) {
+                double acc[3] = {0.0, 0.0, 0.0};
+                for (int32_t k = A.outer[r]; k < A.outer[r + 1]; ++k) {
+                    const double v = double(val[k]);
+                    const double* x = xi.data() + size_t(A.inner[k]) * size_t(ch);
+                    for (int j = 0; j < ch; ++j) acc[j] += v * x[j];
+                }
+                for (int j = 0; j < ch; ++j) Y(Eigen::Index(r), j) = acc[j];
+            }
+        });
+    };
+    if (A.vd)
+        rows(A.vd);
+    else
+        rows(A.vf);
+}
+
+/// Z(:, c) = M^-1 R(:, c) for the columns listed, with the incomplete-Cholesky factor
+/// M = S^-1 L L^T S^-1 (Eigen's factor and scaling), reading L once for all columns instead
+/// of once per column. Same operations per column as Eigen's own solve.
+void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& R, Eigen::MatrixXd& Z,
+                         const std::vector<int>& cols)
+{
+    const auto& L = M.factor();
+    const Eigen::VectorXd& S = M.scaling();
+    const int32_t n = int32_t(L.rows());
+    const int m = int(cols.size());
+    if (m == 0) return;
+    const int32_t* outer = L.outerIndexPtr();
+    const int32_t* inner = L.innerIndexPtr();
+    const double* val = L.valuePtr();
+    thread_local std::vector<double> t;
+    t.resize(size_t(n) * size_t(m));
+    for (int32_t i = 0; i < n; ++i)
+        for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
+    // L y = x, column by column of L (the diagonal entry comes first in each column).
+    for (int32_t j = 0; j < n; ++j) {
+        double* tj = t.data() + size_t(j) * size_t(m);
+        const double d = val[outer[j]];
+        for (int q = 0; q < m; ++q) tj[q] /= d;
+        for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
+            double* ti = t.data() + size_t(inner[k]) * size_t(m);
+            const double l = val[k];
+            for (int q = 0; q < m; ++q) ti[q] -= tj[q] * l;
+        }
+    }
+    // L^T z = y, row by row of L^T (= column of L), last first.
+    for (int32_t j = n - 1; j >= 0; --j) {
+        double acc[3];
+        double* tj = t.data() + size_t(j) * size_t(m);
+        for (int q = 0; q < m; ++q) acc[q] = tj[q];
+        for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
+            const double* ti = t.data() + size_t(inner[k]) * size_t(m);
+            const double l = val[k];
+            for (int q = 0; q < m; ++q) acc[q] -= l * ti[q];
+        }
+        const double d = val[outer[j]];
+        for (int q = 0; q < m; ++q) tj[q] = acc[q] / d;
+    }
+    for (int32_t i = 0; i < n; ++i)
+        for (int q = 0; q < m; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * size_t(m) + size_t(q)];
 }
 
 /// Preconditioned conjugate gradients for the columns of B together: every column runs its own
 /// recurrence (the same iterates as a solve per column), but each iteration reads the matrix
-/// once for all of them, and the product runs on all threads. A column stops when the largest
-/// entry of its preconditioned residual M^-1 r, an estimate of the largest control-value
-/// correction still to come, is at most @a stepTol. Unlike ||r|| / ||b||, this does not loosen
-/// with the size of the lattice, so a warm start after a local refinement still resolves the
-/// change. Returns the largest iteration count.
-int solveMultiCG(const SpMat& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
+/// and the preconditioner once for all of them, and the product runs on all threads. A column
+/// stops when the largest entry of its preconditioned residual M^-1 r, an estimate of the
+/// largest control-value correction still to come, is at most @a stepTol. Unlike
+/// ||r|| / ||b||, this does not loosen with the size of the lattice, so a warm start after a
+/// local refinement still resolves the change. Returns the largest iteration count.
+int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
                  double stepTol, int maxIter, bool threaded)
 {
     const int ch = int(B.cols());
@@ -525,8 +662,10 @@ int solveMultiCG(const SpMat& A, const PrunedIncompleteCholesky& M, const Eigen:
     std::vector<double> rz(B.cols());
     std::vector<bool> active(B.cols(), true);
     Z.resize(R.rows(), ch);
+    std::vector<int> cols;
+    for (int c = 0; c < ch; ++c) cols.push_back(c);
+    applyPreconditioner(M, R, Z, cols);
     for (int c = 0; c < ch; ++c) {
-        Z.col(c) = M.solve(R.col(c));
         rz[size_t(c)] = R.col(c).dot(Z.col(c));
         if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) active[size_t(c)] = false;
     }
@@ -535,12 +674,16 @@ int solveMultiCG(const SpMat& A, const PrunedIncompleteCholesky& M, const Eigen:
     while (iters < maxIter && std::find(active.begin(), active.end(), true) != active.end()) {
         multiplyRows(A, P, Q, threaded);
         ++iters;
+        cols.clear();
         for (int c = 0; c < ch; ++c) {
             if (!active[size_t(c)]) continue;
             const double alpha = rz[size_t(c)] / P.col(c).dot(Q.col(c));
             X.col(c) += alpha * P.col(c);
             R.col(c) -= alpha * Q.col(c);
-            Z.col(c) = M.solve(R.col(c));
+            cols.push_back(c);
+        }
+        applyPreconditioner(M, R, Z, cols);
+        for (int c : cols) {
             if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) {
                 active[size_t(c)] = false;
                 continue;
@@ -660,6 +803,14 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
 
 namespace {
 
+/// The cell of the 2-voxel grid that holds an element's lowest corner: elements of up to one
+/// voxel are summed in groups of up to eight before they are scattered (GroupSystem), larger
+/// ones one by one.
+std::array<int32_t, 3> groupCell(const IntBox& eb)
+{
+    return {eb.lo[0] >> 1, eb.lo[1] >> 1, eb.lo[2] >> 1};
+}
+
 /// The least-squares solve on all anchors, or (@a free non-null, sorted) on the free anchors
 /// only with every other anchor held at its value in @a guess.
 std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, double sigma,
@@ -709,6 +860,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         for (int a = 0; a < 3; ++a) key[a] = (int64_t(eb.lo[a]) - lat.origin()[a]) / bw;
         blocks[key].push_back(e);
     }
+    // Within a block, elements by group cell (then by index), so that groups are consecutive.
+    for (auto& kv : blocks)
+        std::stable_sort(kv.second.begin(), kv.second.end(), [&](uint32_t a, uint32_t b) {
+            return groupCell(lat.elementBox(a)) < groupCell(lat.elementBox(b));
+        });
     std::vector<const std::vector<uint32_t>*> byColour[kColours];
     for (const auto& kv : blocks) {
         const int colour = int(kv.first[0] % kPeriod) + kPeriod * int(kv.first[1] % kPeriod) +
@@ -721,13 +877,31 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         forRange(list.size(), opts.threaded, 1, [&](size_t b, size_t e) {
             auto cur = src.cursor();
             ElementSystem es;
+            GroupSystem gs;
+            std::vector<uint32_t> un, tmp;
             Eigen::MatrixXd phi, q;
             ElementCache& cache = caches.local();
-            for (size_t i = b; i < e; ++i)
-                for (uint32_t el : *list[i]) {
-                    elementSystem(lat, el, *cur, ch, sigma, es, phi, q, &cache);
-                    scatter(es, A, B, free ? loc.data() : nullptr, guess);
+            for (size_t i = b; i < e; ++i) {
+                const std::vector<uint32_t>& els = *list[i];
+                for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
+                    // A group: consecutive elements (sorted by group cell) of one group cell.
+                    const auto key = groupCell(lat.elementBox(els[g0]));
+                    for (g1 = g0 + 1; g1 < els.size() && groupCell(lat.elementBox(els[g1])) == key; ++g1) {}
+                    un.clear();
+                    for (size_t k = g0; k < g1; ++k) {
+                        tmp.clear();
+                        std::set_union(un.begin(), un.end(), lat.elementAnchorsBegin(els[k]),
+                                       lat.elementAnchorsEnd(els[k]), std::back_inserter(tmp));
+                        un.swap(tmp);
+                    }
+                    gs.reset(un, ch);
+                    for (size_t k = g0; k < g1; ++k) {
+                        elementSystem(lat, els[k], *cur, ch, sigma, es, phi, q, &cache);
+                        gs.add(es);
+                    }
+                    scatter(gs, A, B, free ? loc.data() : nullptr, guess);
                 }
+            }
         });
     }
     fillUpper(A, opts.threaded);
@@ -748,20 +922,24 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             for (int c = 0; c < ch; ++c) X(int64_t(i), c) = (*guess)[a * size_t(ch) + size_t(c)];
         }
     const auto tSolve = Clock::now();
-    const int iters = solveMultiCG(A, ic, B, X, opts.solverTolerance * opts.tolerance * valueRange,
-                                   opts.solverMaxIterations, opts.threaded);
+    const double stepTol = opts.solverTolerance * opts.tolerance * valueRange;
+    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
+    const RowOperator op = mixed ? RowOperator::toFloat(A) : RowOperator(A);
+    const int iters = solveMultiCG(op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded);
     if (cgIterations) *cgIterations = iters;
     if (opts.log) {
+        Eigen::MatrixXd AX;
+        multiplyRows(op, X, AX, opts.threaded);
         char line[256];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
-                      "preconditioner %.2f s, %d CG iterations %.2f s, relative residual %.2g",
+                      "preconditioner %.2f s, %d CG iterations %.2f s (%s matrix), relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), iters,
-                      std::chrono::duration<double>(Clock::now() - tSolve).count(),
-                      (B - A * X).norm() / std::max(B.norm(), 1e-300));
+                      std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
+                      (B - AX).norm() / std::max(B.norm(), 1e-300));
         opts.log(line);
     }
     std::vector<double> out = free ? *guess : std::vector<double>(n * size_t(ch));
