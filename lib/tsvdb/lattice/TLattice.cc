@@ -370,6 +370,8 @@ void TLattice::buildAnchors()
     const uint64_t mask = (uint64_t(1) << kKeyBits) - 1;
     mAnchors.clear();
     mAnchorKeys.clear();
+    mAnchors.reserve(vertexKeys.size() + vertexKeys.size() / 8);
+    mAnchorKeys.reserve(mAnchors.capacity());
     for (uint64_t vk : vertexKeys) {
         const Coord pos(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)),
                         mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
@@ -384,14 +386,16 @@ void TLattice::buildAnchors()
             else if (pos[a] == dom.hi[a]) opts[a][nopt[a]++] = 1;
         }
         // Codes ascend with (p0, p1, p2) in this order, so keys stay sorted.
-        std::vector<std::array<int8_t, 3>> phs;
+        std::array<std::array<int8_t, 3>, 8> phs;
+        int nph = 0;
         for (int i = 0; i < nopt[0]; ++i)
             for (int j = 0; j < nopt[1]; ++j)
-                for (int k = 0; k < nopt[2]; ++k) phs.push_back({opts[0][i], opts[1][j], opts[2][k]});
-        std::sort(phs.begin(), phs.end(), [](const auto& x, const auto& y) {
+                for (int k = 0; k < nopt[2]; ++k) phs[size_t(nph++)] = {opts[0][i], opts[1][j], opts[2][k]};
+        std::sort(phs.begin(), phs.begin() + nph, [](const auto& x, const auto& y) {
             return phantomCode(x) < phantomCode(y);
         });
-        for (const auto& ph : phs) {
+        for (int q = 0; q < nph; ++q) {
+            const auto& ph = phs[size_t(q)];
             Anchor an;
             an.position = pos;
             an.phantom = ph;
@@ -507,6 +511,12 @@ void TLattice::buildElements()
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t ci = b; ci < e; ++ci) {
             Chunk& ch = chunks[ci];
+            const size_t c0 = ci * kChunk, c1 = std::min(ncell, (ci + 1) * kChunk);
+            // Most cells are one element of every anchor overlapping them: reserve that much.
+            ch.anchors.reserve(size_t(cellOffsets[c1] - cellOffsets[c0]));
+            ch.cells.reserve(c1 - c0);
+            ch.boxes.reserve(c1 - c0);
+            ch.anchorCounts.reserve(c1 - c0);
             for (size_t c = ci * kChunk; c < std::min(ncell, (ci + 1) * kChunk); ++c) {
                 const IntBox cb = mNodes[size_t(mLeaves[c])].box();
                 const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
@@ -566,8 +576,11 @@ void TLattice::buildElements()
     mCellElements.assign(cellAt.back(), CellElements());
     mBreaks.assign(breakAt.back(), 0);
     mElementBoxes.assign(boxAt.back(), IntBox());
-    mElemAnchors.assign(anchorAt.back(), 0);
-    mElemAnchorOffsets.assign(boxAt.back() + 1, 0);
+    mElemAnchors.clear();
+    mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
+    mElemAnchorOffsets.clear();
+    mElemAnchorOffsets.resize(boxAt.back() + 1);
+    mElemAnchorOffsets[0] = 0;
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             Chunk& ch = chunks[i];

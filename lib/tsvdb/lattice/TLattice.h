@@ -28,7 +28,10 @@
 
 #include <array>
 #include <cstdint>
+#include <memory>
 #include <string>
+#include <type_traits>
+#include <utility>
 #include <vector>
 
 namespace tsvdb {
@@ -36,6 +39,22 @@ namespace lattice {
 
 using Coord = openvdb::math::Coord;
 using Vec3d = openvdb::math::Vec3d;
+
+/// std::allocator whose value-initialisation leaves trivial types uninitialised, so that
+/// resize() of an array about to be overwritten in parallel neither zero-fills it serially nor
+/// faults its pages in on one thread.
+template <typename T> struct DefaultInitAllocator : std::allocator<T> {
+    template <typename U> struct rebind { using other = DefaultInitAllocator<U>; };
+    using std::allocator<T>::allocator;
+    template <typename U> void construct(U* p) noexcept(std::is_nothrow_default_constructible<U>::value)
+    {
+        ::new (static_cast<void*>(p)) U;
+    }
+    template <typename U, typename... Args> void construct(U* p, Args&&... args)
+    {
+        ::new (static_cast<void*>(p)) U(std::forward<Args>(args)...);
+    }
+};
 
 /// Component-wise c * s (openvdb::Coord has no scalar product).
 inline Coord scaled(const Coord& c, int32_t s) { return Coord(c[0] * s, c[1] * s, c[2] * s); }
@@ -208,8 +227,8 @@ private:
     std::vector<CellElements> mCellElements;
     std::vector<int32_t> mBreaks;
     std::vector<IntBox> mElementBoxes;
-    std::vector<uint64_t> mElemAnchorOffsets;
-    std::vector<uint32_t> mElemAnchors;
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mElemAnchorOffsets;
+    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mElemAnchors;
 };
 
 /// Knot vector as doubles.

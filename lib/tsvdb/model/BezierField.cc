@@ -5,6 +5,8 @@
 
 #include <tsvdb/util/Parallel.h>
 
+#include <tbb/enumerable_thread_specific.h>
+
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
@@ -63,19 +65,20 @@ KnotIds knotIds(const lattice::TLattice& lat, bool threaded)
 /// knots relative to e0 (translation invariance), and octree lattices repeat a few hundred
 /// relative patterns over and over: a small per-thread cache keyed by the pattern replaces
 /// most Cox-de Boor evaluations.
-std::array<double, 4> cachedPiece(const lattice::IntKnots& k, int32_t e0, int32_t e1)
+struct PieceEntry {
+    int32_t key[6];
+    bool used = false;
+    std::array<double, 4> piece;
+};
+constexpr size_t kPieceTableSize = 4096; // power of two
+
+std::array<double, 4> cachedPiece(std::vector<PieceEntry>& table, const lattice::IntKnots& k, int32_t e0, int32_t e1)
 {
-    struct Entry {
-        int32_t key[6];
-        bool used = false;
-        std::array<double, 4> piece;
-    };
-    constexpr size_t kSize = 4096; // power of two
-    thread_local std::vector<Entry> table(kSize);
+    constexpr size_t kSize = kPieceTableSize;
     int32_t key[6] = {k[0] - e0, k[1] - e0, k[2] - e0, k[3] - e0, k[4] - e0, e1 - e0};
     uint64_t h = 1469598103934665603ull;
     for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
-    Entry& en = table[size_t(h ^ (h >> 31)) & (kSize - 1)];
+    PieceEntry& en = table[size_t(h ^ (h >> 31)) & (kSize - 1)];
     if (en.used && std::equal(key, key + 6, en.key)) return en.piece;
     en.piece = math::cubicPieceBernstein(lattice::toDouble(k), e0, e1);
     std::copy(key, key + 6, en.key);
@@ -83,41 +86,42 @@ std::array<double, 4> cachedPiece(const lattice::IntKnots& k, int32_t e0, int32_
     return en.piece;
 }
 
-void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
-                    const KnotIds& ids, double* w, double* n)
-{
-    struct Scratch {
-        std::vector<std::array<double, 4>> piece[3];
-        std::vector<uint32_t> pieceId[3];           // knot id of each piece
-        std::vector<std::array<uint16_t, 3>> which; // per anchor: piece index per axis
-        std::vector<double> acc;                    // per z piece: (1 + channels) x 16
-    };
-    thread_local Scratch sc;
-    for (int ax = 0; ax < 3; ++ax) {
-        sc.piece[ax].clear();
-        sc.pieceId[ax].clear();
+/// Per-thread scratch of extractElement: pieces of the element being extracted, and per axis
+/// a slot per global knot id (stamped with the element, so it is never cleared) giving the
+/// id's piece index in O(1).
+struct ExtractScratch {
+    std::vector<std::array<double, 4>> piece[3];
+    std::vector<std::array<uint16_t, 3>> which; // per anchor: piece index per axis
+    std::vector<double> acc;                    // per z piece: (1 + channels) x 16
+    std::vector<uint64_t> slot[3];              // per knot id: (element + 1) << 16 | piece index
+    std::vector<PieceEntry> table;              // cachedPiece's cache
+    explicit ExtractScratch(const KnotIds& ids) : table(kPieceTableSize)
+    {
+        for (int ax = 0; ax < 3; ++ax) slot[ax].assign(ids.count[ax], 0);
     }
+};
+
+void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
+                    const KnotIds& ids, ExtractScratch& sc, double* w, double* n)
+{
+    for (int ax = 0; ax < 3; ++ax) sc.piece[ax].clear();
     sc.which.clear();
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
     const uint32_t* first = lat.elementAnchorsBegin(e);
     const uint32_t* last = lat.elementAnchorsEnd(e);
+    const uint64_t stamp = uint64_t(e + 1) << 16;
     for (const uint32_t* it = first; it != last; ++it) {
         std::array<uint16_t, 3> u3;
         const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
         for (int ax = 0; ax < 3; ++ax) {
-            // An element has about ten distinct knot vectors per axis: a linear scan of their
-            // ids (contiguous, no hashing) is the cheapest lookup.
-            const uint32_t id = idp[ax];
-            const std::vector<uint32_t>& seen = sc.pieceId[ax];
-            size_t u = 0;
-            while (u < seen.size() && seen[u] != id) ++u;
-            if (u == seen.size()) {
-                sc.pieceId[ax].push_back(id);
-                sc.piece[ax].push_back(cachedPiece(lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
+            uint64_t& slot = sc.slot[ax][idp[ax]];
+            if ((slot & ~uint64_t(0xffff)) != stamp) {
+                slot = stamp | uint64_t(sc.piece[ax].size());
+                sc.piece[ax].push_back(cachedPiece(sc.table, lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
             }
-            u3[size_t(ax)] = uint16_t(u);
+            u3[size_t(ax)] = uint16_t(slot & 0xffff);
         }
         sc.which.push_back(u3);
     }
@@ -323,8 +327,10 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     Buffer stage;
     stage.allocate(size_t(std::max<uint64_t>(stageOffset[ncell], 64)), /*zero=*/false); // fully written
     std::vector<uint8_t> rational(ncell, 0);
+    tbb::enumerable_thread_specific<ExtractScratch> scratch([&ids] { return ExtractScratch(ids); });
     auto extractRange = [&](size_t b, size_t e) {
         std::vector<double> tmp(size_t(channels + 1) * 64);
+        ExtractScratch& sc = scratch.local();
         const size_t bs = blockSize(true);
         for (size_t c = b; c < e; ++c) {
             const lattice::CellElements& ce = lat.cellElements(c);
@@ -332,7 +338,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
             bool rat = false;
             for (size_t k = 0; k < n; ++k) {
-                extractElement(lat, ce.firstElement + k, control, channels, ids, tmp.data() + 64 * channels, tmp.data());
+                extractElement(lat, ce.firstElement + k, control, channels, ids, sc, tmp.data() + 64 * channels, tmp.data());
                 rat = rat || !isUnity(tmp.data() + 64 * channels);
                 if (mDouble) {
                     double* dst = reinterpret_cast<double*>(blk) + k * bs;
@@ -363,19 +369,32 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         if (rational[c]) mRationalElements += n;
     }
     if (lines >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
-    mBlocks.allocate(size_t(lines) * 64, /*zero=*/false); // every byte is written below
-    util::forRange(ncell, threaded, 256, [&](size_t b, size_t e) {
-        for (size_t c = b; c < e; ++c) {
-            const lattice::CellElements& ce = lat.cellElements(c);
-            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-            const uint8_t* src = stage.data.get() + stageOffset[c];
-            uint8_t* dst = mBlocks.data.get() + mCells[c].offset;
-            const size_t want = blockSize(rational[c] != 0) * tsize, have = blockSize(true) * tsize;
-            for (size_t k = 0; k < n; ++k) std::memcpy(dst + k * want, src + k * have, want);
-            const uint64_t end = c + 1 < ncell ? mCells[c + 1].offset : uint64_t(mBlocks.bytes);
-            std::memset(dst + n * want, 0, size_t(end - mCells[c].offset - n * want)); // padding
-        }
-    });
+    // Compact the staging buffer in place, front to back: a cell's final offset never exceeds
+    // its staging offset and a final block is never longer than a staging one, so a move only
+    // overwrites data already moved. No second buffer is allocated and faulted in.
+    uint8_t* base = stage.data.get();
+    for (size_t c = 0; c < ncell; ++c) {
+        const lattice::CellElements& ce = lat.cellElements(c);
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        const uint8_t* src = base + stageOffset[c];
+        uint8_t* dst = base + mCells[c].offset;
+        const size_t want = blockSize(rational[c] != 0) * tsize, have = blockSize(true) * tsize;
+        if (dst != src || want != have)
+            for (size_t k = 0; k < n; ++k) std::memmove(dst + k * want, src + k * have, want);
+        const uint64_t end = c + 1 < ncell ? mCells[c + 1].offset : lines * 64;
+        std::memset(dst + n * want, 0, size_t(end - mCells[c].offset - n * want)); // padding
+    }
+    mBlocks = stage;
+    mBlocks.bytes = size_t(lines) * 64;
+#ifdef MADV_DONTNEED
+    {
+        // Give the unused tail's pages back (the allocation itself is freed as a whole later).
+        const uintptr_t page = 4096;
+        const uintptr_t from = (reinterpret_cast<uintptr_t>(base) + mBlocks.bytes + page - 1) / page * page;
+        const uintptr_t to = reinterpret_cast<uintptr_t>(base) + stage.bytes;
+        if (to > from + (uintptr_t(2) << 20)) ::madvise(reinterpret_cast<void*>(from), size_t(to - from), MADV_DONTNEED);
+    }
+#endif
 
     const auto& nodes = lat.nodes();
     mTree.resize(nodes.size());
