@@ -7,8 +7,8 @@
 # vdb_render's, samples per ray, evaluations per second per core, the 1-vs-2 thread speed-up,
 # and the --no-skip evaluation ratio.
 #   scripts/bench/bench_render.sh [sphere-diameter=256] [WxH=1920x1080]
-# FIT_ARGS passes options to vdb2ts; from d=256 on it defaults to --min-cell 2: the default
-# fit there takes about 7 minutes and 19 GB on 2 cores (1.9M control points; the vdb2ts issue).
+# FIT_ARGS passes options to vdb2ts (default none: the 1% fit). At d=256 that fit takes about
+# 6 minutes and 18 GB on 2 cores, once (1.9M control points; the vdb2ts issue).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 build=${BUILD_DIR:-$root/build}
@@ -19,10 +19,7 @@ cache=${BENCH_CACHE:-$root/out/bench}
 mkdir -p "$cache"
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-if [ -z "${FIT_ARGS+x}" ]; then
-  FIT_ARGS=""
-  [ "$diam" -ge 256 ] && FIT_ARGS="--min-cell 2"
-fi
+FIT_ARGS=${FIT_ARGS:-}
 tag=$(echo "$FIT_ARGS" | tr -c 'a-zA-Z0-9\n' '_')
 vdb="$cache/fog$diam.vdb"
 model="$cache/fog$diam$tag.ts"
