@@ -287,21 +287,26 @@ void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32
     for (int c = 0; c < 8; ++c) overlapRecurse(nd.firstChild + c, box, out);
 }
 
-std::vector<int32_t> TLattice::cellsOverlapping(const IntBox& box) const
+void TLattice::appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const
 {
-    std::vector<int32_t> out;
     Coord r0, r1;
     for (int a = 0; a < 3; ++a) {
         const int64_t lo = std::max<int64_t>(0, (int64_t(box.lo[a]) - mOrigin[a]) / mRootSize - 1);
         const int64_t hi = std::min<int64_t>(mRootCounts[a] - 1,
                                              (int64_t(box.hi[a]) - mOrigin[a]) / mRootSize);
-        if (hi < lo) return out;
+        if (hi < lo) return;
         r0[a] = int32_t(lo);
         r1[a] = int32_t(hi);
     }
     for (int32_t k = r0[2]; k <= r1[2]; ++k)
         for (int32_t j = r0[1]; j <= r1[1]; ++j)
             for (int32_t i = r0[0]; i <= r1[0]; ++i) overlapRecurse(rootIndex(Coord(i, j, k)), box, out);
+}
+
+std::vector<int32_t> TLattice::cellsOverlapping(const IntBox& box) const
+{
+    std::vector<int32_t> out;
+    appendCellsOverlapping(box, out);
     std::sort(out.begin(), out.end());
     return out;
 }
@@ -460,19 +465,43 @@ void TLattice::buildElements()
     const size_t ncell = mLeaves.size();
     // Cell -> overlapping anchors (CSR), anchors ascending within each cell.
     std::vector<uint64_t> cellOffsets(ncell + 1, 0);
-    std::vector<std::vector<int32_t>> supportCells(mAnchors.size());
-    util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
-        for (size_t a = b; a < e; ++a) supportCells[a] = cellsInSupport(a);
+    // Cells in each anchor's support, in flat per-chunk arrays (no allocation per anchor).
+    constexpr size_t kAnchorChunk = 4096;
+    struct SupportChunk {
+        std::vector<int32_t> cells;
+        std::vector<uint32_t> end; // per anchor of the chunk: end of its cells
+    };
+    const size_t na = mAnchors.size();
+    std::vector<SupportChunk> support((na + kAnchorChunk - 1) / kAnchorChunk);
+    util::forRange(support.size(), true, 1, [&](size_t b, size_t e) {
+        for (size_t ci = b; ci < e; ++ci) {
+            SupportChunk& sc = support[ci];
+            const size_t a0 = ci * kAnchorChunk, a1 = std::min(na, a0 + kAnchorChunk);
+            sc.end.reserve(a1 - a0);
+            sc.cells.reserve((a1 - a0) * 64);
+            for (size_t a = a0; a < a1; ++a) {
+                appendCellsOverlapping({mAnchors[a].supportMin(), mAnchors[a].supportMax()}, sc.cells);
+                sc.end.push_back(uint32_t(sc.cells.size()));
+            }
+        }
     });
+    auto cellsOf = [&](size_t a, const int32_t*& first, const int32_t*& last) {
+        const SupportChunk& sc = support[a / kAnchorChunk];
+        const size_t i = a % kAnchorChunk;
+        first = sc.cells.data() + (i ? sc.end[i - 1] : 0);
+        last = sc.cells.data() + sc.end[i];
+    };
     // Transpose in R fixed anchor ranges: per-range counts, then each range fills its own
     // slots; ranges fill in anchor order, so every cell's anchors stay ascending.
     constexpr size_t R = 8;
-    const size_t na = mAnchors.size();
     std::vector<std::vector<uint32_t>> rangeCount(R, std::vector<uint32_t>(ncell, 0));
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
-            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a)
-                for (int32_t c : supportCells[a]) ++rangeCount[r][size_t(c)];
+            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a) {
+                const int32_t *first, *last;
+                cellsOf(a, first, last);
+                for (const int32_t* c = first; c != last; ++c) ++rangeCount[r][size_t(*c)];
+            }
     });
     for (size_t c = 0; c < ncell; ++c) {
         uint64_t n = 0;
@@ -490,11 +519,13 @@ void TLattice::buildElements()
                 fill[c] = o;
             }
             for (size_t a = na * r / R; a < na * (r + 1) / R; ++a) {
-                for (int32_t c : supportCells[a]) cellAnchors[fill[size_t(c)]++] = uint32_t(a);
-                std::vector<int32_t>().swap(supportCells[a]);
+                const int32_t *first, *last;
+                cellsOf(a, first, last);
+                for (const int32_t* c = first; c != last; ++c) cellAnchors[fill[size_t(*c)]++] = uint32_t(a);
             }
         }
     });
+    std::vector<SupportChunk>().swap(support);
     std::vector<std::vector<uint32_t>>().swap(rangeCount);
 
     // Elements per cell, in fixed chunks of cells (computed in parallel, concatenated in

@@ -214,6 +214,8 @@ private:
     void buildAnchors();
     void buildElements();
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
+    /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
+    void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
 
     Coord mOrigin;
     int32_t mRootSize;
