@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 #include <openvdb/tools/LevelSetSphere.h>
 #include <openvdb/tools/LevelSetUtil.h>
+#include <openvdb/tools/Count.h>
 
 #include <cmath>
 #include <functional>
@@ -130,8 +131,8 @@ TEST(TestFitter, StatisticsAgreeWithIndependentRecomputation)
     const auto& st = a.fitStats();
     ASSERT_TRUE(st.valid);
     EXPECT_EQ(st.sampleCount, g->activeVoxelCount());
-    float lo, hi;
-    g->evalMinMax(lo, hi);
+    const openvdb::math::MinMax<float> mm = openvdb::tools::minMax(g->tree());
+    const float lo = mm.min(), hi = mm.max();
     EXPECT_EQ(st.valueMin, double(lo));
     EXPECT_EQ(st.valueMax, double(hi));
     const double range = double(hi) - lo;
