@@ -16,6 +16,7 @@
 #include <cstring>
 #include <iterator>
 #include <map>
+#include <optional>
 #include <string>
 #include <unordered_map>
 
@@ -1030,7 +1031,9 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
     }
     lat.build();
-    model::Attribute attr(name, type, lat, background);
+    // Made with the first solve's values: a constant attribute here would be extracted once for
+    // nothing (about 5 s at 1.9M control points).
+    std::optional<model::Attribute> current;
     std::vector<double> guess(lat.anchorCount() * size_t(ch));
     {
         // Start from a quasi-interpolant of the data: per axis (-f(t1) + 8 f(t2) - f(t3)) / 6
@@ -1087,7 +1090,11 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                                          ? solveOnLattice(lat, src, opts.smoothing, &guess, opts, nullptr, range)
                                          : solveLocally(lat, src, opts.smoothing, guess, freeAnchors, opts, nullptr, range);
         const auto tExtract = Clock::now();
-        attr.setLattice(lat, std::move(values), opts.threaded);
+        if (current)
+            current->setLattice(lat, std::move(values), opts.threaded);
+        else
+            current.emplace(name, type, lat, background, std::move(values), model::Precision::Float32, opts.threaded);
+        model::Attribute& attr = *current;
         const auto tMeasure = Clock::now();
         const ErrorStats err = measureError(attr, src, range, opts.threaded);
         if (opts.log) {
