@@ -391,9 +391,10 @@ struct GroupSystem {
     Eigen::MatrixXd b;             ///< anchors x channels
     std::vector<int32_t> at;       ///< scratch: element anchor -> union position
 
-    void reset(const std::vector<uint32_t>& sortedUnion, Eigen::Index ch)
+    /// Start a group over @a sortedUnion (taken; the caller gets the previous union back).
+    void reset(std::vector<uint32_t>& sortedUnion, Eigen::Index ch)
     {
-        anchors = sortedUnion;
+        anchors.swap(sortedUnion);
         const Eigen::Index m = Eigen::Index(anchors.size());
         G.setZero(m, m);
         b.setZero(m, ch);
@@ -568,14 +569,14 @@ struct RowOperator {
 
 /// Y = A X for several columns at once (one pass over the matrix), in parallel over rows.
 /// The columns are interleaved first so that each non-zero reads one cache line of X. Each
-/// row's sum runs in a fixed order: the result does not depend on the thread count.
-void multiplyRows(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, bool threaded)
+/// row's sum runs in a fixed order: the result does not depend on the thread count. @a xi is
+/// the caller's scratch for the interleaved columns.
+void multiplyRows(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, std::vector<double>& xi,
+                  bool threaded)
 {
     const int ch = int(X.cols());
     const size_t n = A.n;
     Y.resize(X.rows(), X.cols());
-    thread_local std::vector<double> buffer;
-    std::vector<double>& xi = buffer; // this thread's buffer, shared with the workers below
     xi.resize(n * size_t(ch));
     forRange(n, threaded, 8192, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
@@ -602,9 +603,9 @@ void multiplyRows(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixX
 
 /// Z(:, c) = M^-1 R(:, c) for the columns listed, with the incomplete-Cholesky factor
 /// M = S^-1 L L^T S^-1 (Eigen's factor and scaling), reading L once for all columns instead
-/// of once per column. Same operations per column as Eigen's own solve.
+/// of once per column. Same operations per column as Eigen's own solve. @a t: scratch.
 void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& R, Eigen::MatrixXd& Z,
-                         const std::vector<int>& cols)
+                         const std::vector<int>& cols, std::vector<double>& t)
 {
     const auto& L = M.factor();
     const Eigen::VectorXd& S = M.scaling();
@@ -614,7 +615,6 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
     const int32_t* outer = L.outerIndexPtr();
     const int32_t* inner = L.innerIndexPtr();
     const double* val = L.valuePtr();
-    thread_local std::vector<double> t;
     t.resize(size_t(n) * size_t(m));
     for (int32_t i = 0; i < n; ++i)
         for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
@@ -658,14 +658,15 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
 {
     const int ch = int(B.cols());
     Eigen::MatrixXd R, Z, P, Q;
-    multiplyRows(A, X, Q, threaded);
+    std::vector<double> scratch; // interleaved columns, reused by every product and solve
+    multiplyRows(A, X, Q, scratch, threaded);
     R = B - Q;
     std::vector<double> rz(B.cols());
     std::vector<bool> active(B.cols(), true);
     Z.resize(R.rows(), ch);
     std::vector<int> cols;
     for (int c = 0; c < ch; ++c) cols.push_back(c);
-    applyPreconditioner(M, R, Z, cols);
+    applyPreconditioner(M, R, Z, cols, scratch);
     for (int c = 0; c < ch; ++c) {
         rz[size_t(c)] = R.col(c).dot(Z.col(c));
         if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) active[size_t(c)] = false;
@@ -673,7 +674,7 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
     P = Z;
     int iters = 0;
     while (iters < maxIter && std::find(active.begin(), active.end(), true) != active.end()) {
-        multiplyRows(A, P, Q, threaded);
+        multiplyRows(A, P, Q, scratch, threaded);
         ++iters;
         cols.clear();
         for (int c = 0; c < ch; ++c) {
@@ -683,7 +684,7 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
             R.col(c) -= alpha * Q.col(c);
             cols.push_back(c);
         }
-        applyPreconditioner(M, R, Z, cols);
+        applyPreconditioner(M, R, Z, cols, scratch);
         for (int c : cols) {
             if (!(Z.col(c).lpNorm<Eigen::Infinity>() > stepTol)) {
                 active[size_t(c)] = false;
@@ -930,7 +931,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     if (cgIterations) *cgIterations = iters;
     if (opts.log) {
         Eigen::MatrixXd AX;
-        multiplyRows(op, X, AX, opts.threaded);
+        std::vector<double> scratch;
+        multiplyRows(op, X, AX, scratch, opts.threaded);
         char line[256];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
