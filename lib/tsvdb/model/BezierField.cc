@@ -287,14 +287,12 @@ template <typename T> void basisAt(const double s[3], int order, Basis<T>& B)
 
 void BezierField::Buffer::allocate(size_t n, bool zero)
 {
-    constexpr size_t kHuge = size_t(2) << 20;
-    const size_t align = n >= kHuge ? kHuge : 64;
-    const size_t rounded = (std::max<size_t>(n, 1) + align - 1) / align * align;
-    void* p = std::aligned_alloc(align, rounded);
+    // No transparent-huge-page advice: on a machine whose free memory is fragmented, huge
+    // page faults stall on compaction (measured: 2 GB faulted in 0.3-5.8 s with the advice,
+    // 0.8-0.9 s without), and the render phase was not faster with it (fog d=128 and d=256).
+    const size_t rounded = (std::max<size_t>(n, 1) + 63) / 64 * 64;
+    void* p = std::aligned_alloc(64, rounded);
     if (!p) throw std::bad_alloc();
-#ifdef MADV_HUGEPAGE
-    if (align == kHuge) ::madvise(p, rounded, MADV_HUGEPAGE); // advice only: failure is harmless
-#endif
     if (zero) std::memset(p, 0, rounded);
     data.reset(static_cast<uint8_t*>(p), [](uint8_t* q) { std::free(q); });
     bytes = rounded;

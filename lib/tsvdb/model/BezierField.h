@@ -110,9 +110,8 @@ private:
     std::vector<TreeEntry> mTree;
     std::vector<CellRecord> mCells;
     std::vector<int32_t> mBreaks;
-    /// Coefficients, each cell starting on a cache line. Large buffers are 2 MB aligned and
-    /// advised for transparent huge pages: lookups are random, and on 4 KB pages nearly every
-    /// one would also miss the TLB.
+    /// Coefficients, each cell starting on a cache line (64-byte aligned; no huge-page advice,
+    /// see Buffer::allocate).
     struct Buffer {
         std::shared_ptr<uint8_t> data;
         size_t bytes = 0;
