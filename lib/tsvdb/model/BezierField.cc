@@ -389,7 +389,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
         // Give the unused tail's pages back (the allocation itself is freed as a whole later).
         const uintptr_t page = 4096;
         const uintptr_t from = (reinterpret_cast<uintptr_t>(base) + mBlocks.bytes + page - 1) / page * page;
-        const uintptr_t to = reinterpret_cast<uintptr_t>(base) + stage.bytes;
+        const uintptr_t to = (reinterpret_cast<uintptr_t>(base) + stage.bytes) / page * page; // whole pages of ours only
         if (to > from + (uintptr_t(2) << 20)) ::madvise(reinterpret_cast<void*>(from), size_t(to - from), MADV_DONTNEED);
     }
 #endif
