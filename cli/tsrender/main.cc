@@ -312,7 +312,10 @@ int main(int argc, char** argv)
         const auto threads = tool::limitThreads(o.cpus);
         openvdb::initialize();
         const std::vector<uint8_t> bytes = io::readFileBytes(o.input);
-        const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input);
+        // Lazy extraction: rays of an opaque volume touch a fraction of the model's cells.
+        io::ReadOptions ro;
+        ro.extraction = model::Extraction::Lazy;
+        const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input, ro);
         const uint32_t checksum = uint32_t(crc32(0L, bytes.data(), uInt(bytes.size())));
         if (!o.labels.empty()) {
             const openvdb::GridPtrVec lg = io::readVdbGrids(o.labels);
@@ -381,6 +384,13 @@ int main(int argc, char** argv)
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
                          (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
                          (unsigned long long)st.newtonFailures);
+            for (size_t i = 0; i < m.attributeCount(); ++i) {
+                const model::BezierField& f = m.attribute(i).field();
+                std::fprintf(stderr, "%s: attribute '%s': %zu of %zu Bezier elements extracted (%.1f%%), %.0f MB\n", kProg,
+                             m.attribute(i).name().c_str(), f.extractedElementCount(), f.elementCount(),
+                             f.elementCount() ? 100.0 * double(f.extractedElementCount()) / double(f.elementCount()) : 0.0,
+                             1e-6 * double(f.memoryBytes()));
+            }
         }
         if (!o.statsPath.empty()) {
             std::ostringstream j;
@@ -392,6 +402,8 @@ int main(int argc, char** argv)
               << ",\n  \"newton_iterations\": " << st.newtonIterations << ",\n  \"newton_failures\": "
               << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"skip_boxes\": "
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
+              << ",\n  \"extracted_elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().extractedElementCount()
+              << ",\n  \"elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().elementCount()
               << ",\n  \"setup_seconds\": " << st.setupSeconds << ",\n  \"render_seconds\": " << st.renderSeconds
               << ",\n  \"seconds\": " << total << "\n}\n";
             const std::string s = j.str();

@@ -208,3 +208,56 @@ TEST(TestTLattice, BadArguments)
     EXPECT_THROW(lat.split(1), ValueError); // one voxel
     EXPECT_THROW(lat.split(99), ValueError);
 }
+
+TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
+{
+    std::mt19937_64 rng(5);
+    for (int trial = 0; trial < 3; ++trial) {
+        const TLattice eager = randomLattice(rng, Coord(0), 8, Coord(2, 1, 2), 30);
+        TLattice cells = unbuiltCopy(eager), completed = unbuiltCopy(eager);
+        ASSERT_FALSE(cells.isBuilt());
+        cells.build(/*elementAnchors=*/false);
+        ASSERT_TRUE(eager.hasElementAnchors());
+        ASSERT_FALSE(cells.hasElementAnchors());
+        ASSERT_EQ(cells.cellCount(), eager.cellCount());
+        ASSERT_EQ(cells.elementCount(), eager.elementCount());
+        ASSERT_EQ(cells.breakpoints(), eager.breakpoints());
+        std::vector<uint32_t> got;
+        size_t cut = 0;
+        for (size_t c = 0; c < eager.cellCount(); ++c) {
+            const auto& ce = eager.cellElements(c);
+            const auto& cc = cells.cellElements(c);
+            ASSERT_EQ(cc.firstElement, ce.firstElement);
+            ASSERT_EQ(cc.firstBreak, ce.firstBreak);
+            const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+            cut += n > 1 ? 1 : 0;
+            for (int a = 0; a < 3; ++a) ASSERT_EQ(cc.count[a], ce.count[a]);
+            // Cell anchors: sorted, the union of the cell's element anchors.
+            std::vector<uint32_t> cellList(cells.cellAnchorsBegin(c), cells.cellAnchorsEnd(c));
+            ASSERT_TRUE(std::is_sorted(cellList.begin(), cellList.end()));
+            EXPECT_EQ(cellList, eager.anchorsCoveringCell(c));
+            EXPECT_EQ(cells.anchorsCoveringCell(c), eager.anchorsCoveringCell(c));
+            for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
+                ASSERT_EQ(cells.elementBox(e).lo, eager.elementBox(e).lo);
+                ASSERT_EQ(cells.elementBox(e).hi, eager.elementBox(e).hi);
+                cells.elementAnchors(c, e, got);
+                EXPECT_EQ(got, std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
+                eager.elementAnchors(c, e, got);
+                EXPECT_EQ(got, std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
+            }
+        }
+        EXPECT_GT(cut, 0u) << "the lattice must have cells cut into several elements";
+        for (int i = 0; i < 200; ++i) {
+            const Vec3d p = randomPoint(rng, eager.domain());
+            EXPECT_EQ(cells.anchorsCovering(p), eager.anchorsCovering(p));
+        }
+        // A later full build completes the element lists.
+        completed.build(false);
+        completed.build(true);
+        ASSERT_TRUE(completed.hasElementAnchors());
+        EXPECT_EQ(completed.cellAnchorsBegin(0), nullptr);
+        for (size_t e = 0; e < eager.elementCount(); ++e)
+            ASSERT_EQ(std::vector<uint32_t>(completed.elementAnchorsBegin(e), completed.elementAnchorsEnd(e)),
+                      std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
+    }
+}

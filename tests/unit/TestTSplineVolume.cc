@@ -5,6 +5,7 @@
 #include <tsvdb/model/TSplineVolume.h>
 
 #include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
 
 #include <cmath>
 #include <cstring>
@@ -412,4 +413,96 @@ TEST(TestTSplineVolume, FloatCoefficientsAndBatchedEvaluation)
     EXPECT_LT(maxV, 2e-6); // float coefficients: relative error near 1e-7 of values of order 1
     EXPECT_LT(maxG, 2e-5);
     EXPECT_GT(maxV, 0.0);
+}
+
+TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
+{
+    std::mt19937_64 rng(91);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
+    lat.build();
+    size_t multi = 0;
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        const auto& ce = lat.cellElements(c);
+        multi += size_t(ce.count[0]) * ce.count[1] * ce.count[2] > 1 ? 1 : 0;
+    }
+    ASSERT_GT(multi, 0u) << "the lattice must have cells cut into several elements";
+    std::vector<double> cv(lat.anchorCount() * 3);
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (double& v : cv) v = uni(rng);
+    for (Precision prec : {Precision::Float64, Precision::Float32}) {
+        const Attribute eager("e", AttributeType::Vec3, lat, {0, 0, 0}, cv, prec);
+        const Attribute lazy("l", AttributeType::Vec3, lat, {0, 0, 0}, cv, prec, true, model::Extraction::Lazy);
+        const Attribute lazy2("l2", AttributeType::Vec3, lat, {0, 0, 0}, cv, prec, true, model::Extraction::Lazy);
+        const Attribute lazyCopy = lazy2; // shares what either extracts
+        TLattice cellsOnly = unbuiltCopy(lat);
+        cellsOnly.build(/*elementAnchors=*/false);
+        const Attribute lazy3("l3", AttributeType::Vec3, cellsOnly, {0, 0, 0}, cv, prec, true,
+                              model::Extraction::Lazy);
+        ASSERT_FALSE(lazy3.lattice().hasElementAnchors()) << "lazy extraction keeps the cell-anchor lattice";
+        ASSERT_TRUE(lazy.field().isLazy());
+        ASSERT_FALSE(eager.field().isLazy());
+        EXPECT_EQ(lazy.field().extractedElementCount(), 0u);
+        EXPECT_EQ(lazy.field().elementCount(), eager.field().elementCount());
+
+        // Value bounds neither extract nor depend on extraction, and contain the eager ones.
+        for (int i = 0; i < 50; ++i) {
+            const Vec3d a = randomPoint(rng, lat.domain()), b = randomPoint(rng, lat.domain());
+            const Vec3d lo(std::min(a[0], b[0]), std::min(a[1], b[1]), std::min(a[2], b[2]));
+            const Vec3d hi(std::max(a[0], b[0]), std::max(a[1], b[1]), std::max(a[2], b[2]));
+            double emin[3], emax[3], lmin[3], lmax[3];
+            ASSERT_TRUE(eager.field().valueBounds(lo, hi, emin, emax));
+            ASSERT_TRUE(lazy.field().valueBounds(lo, hi, lmin, lmax));
+            for (int c = 0; c < 3; ++c) {
+                EXPECT_LE(lmin[c], emin[c] + 1e-12);
+                EXPECT_GE(lmax[c], emax[c] - 1e-12);
+            }
+        }
+        EXPECT_EQ(lazy.field().extractedElementCount(), 0u);
+
+        // Lazy field 1: parallel, points in reverse; lazy field 2 (through a copy): serial, in
+        // order. Both must give the same bits, and agree with the eager field and with brute
+        // force (the eager field divides by the denominator in every element of a rational
+        // cell, the lazy one per element, so those two agree to rounding).
+        std::vector<Vec3d> pts(20000);
+        for (auto& p : pts) p = randomPoint(rng, lat.domain());
+        std::vector<EvalResult> r1(pts.size()), r2(pts.size());
+        tbb::parallel_for(size_t(0), pts.size(), [&](size_t i) {
+            const size_t j = pts.size() - 1 - i;
+            ASSERT_TRUE(lazy.field().eval(pts[j], 2, r1[j]));
+        });
+        for (size_t i = 0; i < pts.size(); ++i) ASSERT_TRUE(lazyCopy.field().eval(pts[i], 2, r2[i]));
+        for (size_t i = 0; i < pts.size(); i += 3) { // from the lattice without element anchors
+            EvalResult r3;
+            ASSERT_TRUE(lazy3.field().eval(pts[i], 2, r3));
+            ASSERT_EQ(std::memcmp(&r3, &r2[i], sizeof(EvalResult)), 0) << "point " << i;
+        }
+        EXPECT_THROW(model::BezierField().build(cellsOnly, cv.data(), 3), std::invalid_argument);
+        EXPECT_GT(lazy2.field().extractedElementCount(), 0u) << "the copy's extraction is shared";
+        EXPECT_EQ(lazy2.field().extractedElementCount(), lazyCopy.field().extractedElementCount());
+        EXPECT_LE(lazy.field().extractedElementCount(), lazy.field().elementCount());
+        EXPECT_LE(lazy.field().rationalElementCount(), lazy.field().extractedElementCount());
+        const double tol = prec == Precision::Float64 ? 1e-12 : 2e-6;
+        double maxDiff = 0;
+        for (size_t i = 0; i < pts.size(); ++i) {
+            ASSERT_EQ(std::memcmp(&r1[i], &r2[i], sizeof(EvalResult)), 0) << "point " << i;
+            EvalResult e;
+            ASSERT_TRUE(eager.field().eval(pts[i], 2, e));
+            for (int c = 0; c < 3; ++c) {
+                maxDiff = std::max(maxDiff, std::abs(e.value[c] - r1[i].value[c]));
+                for (int a = 0; a < 3; ++a) EXPECT_NEAR(e.grad[c][a], r1[i].grad[c][a], 100 * tol);
+                for (int h = 0; h < 6; ++h) EXPECT_NEAR(e.hess[c][h], r1[i].hess[c][h], 1e4 * tol);
+            }
+            if (i % 20 == 0) {
+                const BruteSums s = bruteSums(lazy.lattice(), lazy.controlValues(), 3, pts[i]);
+                for (int c = 0; c < 3; ++c) EXPECT_NEAR(r1[i].value[c], s.n[c][0] / s.w[0], tol);
+            }
+        }
+        EXPECT_LT(maxDiff, tol);
+        // Points in cells cut into several elements were evaluated: the batch path too.
+        std::vector<EvalResult> rb(pts.size());
+        std::vector<uint8_t> inside(pts.size());
+        lazy2.field().evalBatch(pts.data(), pts.size(), 2, rb.data(), inside.data());
+        for (size_t i = 0; i < pts.size(); ++i)
+            ASSERT_EQ(std::memcmp(&rb[i], &r2[i], sizeof(EvalResult)), 0) << "point " << i;
+    }
 }

@@ -107,6 +107,26 @@ TEST(TestTsFile, RoundTripIsBitExact)
         r.evalIndex(1, p, 1, b, false);
         EXPECT_EQ(std::memcmp(&a, &b, sizeof(a)), 0);
     }
+    // Read for lazy extraction: same model and file bytes, values to rounding (see
+    // TestTSplineVolume.LazyExtraction...), and nothing extracted before the first evaluation.
+    io::ReadOptions lazy;
+    lazy.extraction = model::Extraction::Lazy;
+    const model::TSplineVolume l = io::deserializeModel(bytes.data(), bytes.size(), "mem", lazy);
+    expectSameModel(m, l);
+    EXPECT_EQ(io::serializeModel(l), bytes);
+    for (size_t i = 0; i < l.attributeCount(); ++i) {
+        EXPECT_TRUE(l.attribute(i).field().isLazy());
+        EXPECT_FALSE(l.attribute(i).lattice().hasElementAnchors());
+        EXPECT_EQ(l.attribute(i).field().extractedElementCount(), 0u);
+    }
+    for (int i = 0; i < 500; ++i) {
+        const auto p = randomPoint(rng, m.attribute(0).lattice().domain());
+        model::EvalResult a, b;
+        m.evalIndex(1, p, 1, a, false);
+        l.evalIndex(1, p, 1, b, false);
+        for (int c = 0; c < 3; ++c) EXPECT_NEAR(a.value[c], b.value[c], 1e-6);
+    }
+    EXPECT_GT(l.attribute(1).field().extractedElementCount(), 0u);
     // And through the file system.
     const fs::path dir = fs::temp_directory_path() / ("tsvdb_test_" + std::to_string(::getpid()));
     fs::create_directories(dir);

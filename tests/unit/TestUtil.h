@@ -33,6 +33,14 @@ inline TLattice randomLattice(std::mt19937_64& rng, const Coord& origin, int roo
     return lat;
 }
 
+/// The same octree as @a lat, not built (to build it another way).
+inline TLattice unbuiltCopy(const TLattice& lat)
+{
+    TLattice u(lat.origin(), lat.rootSize(), lat.rootCounts());
+    u.setStructureBits(lat.structureBits());
+    return u;
+}
+
 inline Vec3d randomPoint(std::mt19937_64& rng, const lattice::IntBox& box)
 {
     Vec3d p;

@@ -248,7 +248,7 @@ void writeAttribute(Writer& w, const model::Attribute& a)
     writeStats(w, a.fitStats());
 }
 
-model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m)
+model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, model::Extraction extraction)
 {
     std::string name = r.str("attribute name");
     if (name.empty()) r.fail("empty attribute name");
@@ -278,7 +278,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m)
     const size_t vsize = prec == 0 ? 4 : 8;
     if (nanchor > r.remaining() / (vsize * size_t(nc)))
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points exceed the section");
-    lat.build();
+    lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
     if (nanchor != lat.anchorCount())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points stored, the lattice has " +
                std::to_string(lat.anchorCount()));
@@ -288,7 +288,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m)
         if (!std::isfinite(v)) r.fail("attribute '" + name + "' has a non-finite control value");
     }
     model::Attribute attr(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
-                          model::Precision(prec));
+                          model::Precision(prec), /*threaded=*/true, extraction);
     attr.setFitStats(readStats(r));
     return attr;
 }
@@ -358,7 +358,8 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
     return std::move(out.buf);
 }
 
-model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source)
+model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source,
+                                      const ReadOptions& options)
 {
     Reader r(data, size, source);
     const uint32_t version = formatVersion(data, size, source);
@@ -427,7 +428,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 m->activeBlocks() = std::move(blocks);
             } else if (t == "ATTR") {
                 if (m->attributeCount() >= expectAttrs) r.fail("more attributes than HEAD declares");
-                model::Attribute a = readAttribute(s, *m);
+                model::Attribute a = readAttribute(s, *m, options.extraction);
                 if (m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
                 m->addAttribute(std::move(a));
             } else if (t == "BERR") {
@@ -525,10 +526,10 @@ void writeModel(const model::TSplineVolume& m, const std::string& path)
     writeFileAtomic(path, bytes.data(), bytes.size());
 }
 
-model::TSplineVolume readModel(const std::string& path)
+model::TSplineVolume readModel(const std::string& path, const ReadOptions& options)
 {
     const std::vector<uint8_t> bytes = readFileBytes(path);
-    return deserializeModel(bytes.data(), bytes.size(), path);
+    return deserializeModel(bytes.data(), bytes.size(), path, options);
 }
 
 } // namespace io

@@ -41,16 +41,24 @@ uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& sour
 /// Serialise a model to bytes.
 std::vector<uint8_t> serializeModel(const model::TSplineVolume& model);
 
+/// How a model is read.
+struct ReadOptions {
+    /// Bezier extraction of the attributes: Eager (all at load) or Lazy (per cell at the first
+    /// evaluation; cheaper for consumers that evaluate part of the model, such as a renderer).
+    model::Extraction extraction = model::Extraction::Eager;
+};
+
 /// Parse a model from bytes. @a source names the data in error messages (a file name).
 /// @throw FormatError naming @a source and the problem.
-model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source);
+model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const std::string& source,
+                                      const ReadOptions& options = ReadOptions());
 
 /// Write a model to @a path via a temporary file in the same folder, renamed into place.
 /// @throw IoError if the file cannot be written.
 void writeModel(const model::TSplineVolume& model, const std::string& path);
 
 /// Read a model. @throw IoError (unreadable) or FormatError (malformed), naming @a path.
-model::TSplineVolume readModel(const std::string& path);
+model::TSplineVolume readModel(const std::string& path, const ReadOptions& options = ReadOptions());
 
 /// Read a whole file into memory. @throw IoError naming the file.
 std::vector<uint8_t> readFileBytes(const std::string& path);

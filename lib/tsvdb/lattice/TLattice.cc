@@ -160,13 +160,15 @@ void TLattice::collectLeaves(int32_t node)
     for (int c = 0; c < 8; ++c) collectLeaves(first + c);
 }
 
-void TLattice::build()
+void TLattice::build(bool elementAnchors)
 {
-    if (mBuilt) return;
-    mLeaves.clear();
-    for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
-    buildAnchors();
-    buildElements();
+    if (mBuilt && (!elementAnchors || !mCellAnchorsOnly)) return;
+    if (!mBuilt) {
+        mLeaves.clear();
+        for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
+        buildAnchors();
+    }
+    buildElements(elementAnchors);
     mBuilt = true;
 }
 
@@ -460,7 +462,7 @@ Vec3d TLattice::greville(size_t a) const
     return g;
 }
 
-void TLattice::buildElements()
+void TLattice::buildElements(bool withAnchors)
 {
     const size_t ncell = mLeaves.size();
     // Cell -> overlapping anchors (CSR), anchors ascending within each cell.
@@ -508,7 +510,7 @@ void TLattice::buildElements()
         for (size_t r = 0; r < R; ++r) n += rangeCount[r][c];
         cellOffsets[c + 1] = cellOffsets[c] + n;
     }
-    std::vector<uint32_t> cellAnchors(cellOffsets[ncell]);
+    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> cellAnchors(cellOffsets[ncell]); // all filled below
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r) {
             // This range's first slot in each cell: after the earlier ranges' anchors.
@@ -544,7 +546,7 @@ void TLattice::buildElements()
             Chunk& ch = chunks[ci];
             const size_t c0 = ci * kChunk, c1 = std::min(ncell, (ci + 1) * kChunk);
             // Most cells are one element of every anchor overlapping them: reserve that much.
-            ch.anchors.reserve(size_t(cellOffsets[c1] - cellOffsets[c0]));
+            if (withAnchors) ch.anchors.reserve(size_t(cellOffsets[c1] - cellOffsets[c0]));
             ch.cells.reserve(c1 - c0);
             ch.boxes.reserve(c1 - c0);
             ch.anchorCounts.reserve(c1 - c0);
@@ -577,6 +579,8 @@ void TLattice::buildElements()
                         for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
                             IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
                                       Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                            ch.boxes.push_back(eb);
+                            if (!withAnchors) continue;
                             uint64_t n = 0;
                             for (const uint32_t* it = abeg; it != aend; ++it) {
                                 const Anchor& an = mAnchors[*it];
@@ -589,7 +593,6 @@ void TLattice::buildElements()
                                 }
                             }
                             ch.anchorCounts.push_back(n);
-                            ch.boxes.push_back(eb);
                         }
             }
         }
@@ -608,10 +611,20 @@ void TLattice::buildElements()
     mBreaks.assign(breakAt.back(), 0);
     mElementBoxes.assign(boxAt.back(), IntBox());
     mElemAnchors.clear();
-    mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
     mElemAnchorOffsets.clear();
-    mElemAnchorOffsets.resize(boxAt.back() + 1);
-    mElemAnchorOffsets[0] = 0;
+    mCellAnchorsOnly = !withAnchors;
+    if (withAnchors) {
+        mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
+        mElemAnchorOffsets.resize(boxAt.back() + 1);
+        mElemAnchorOffsets[0] = 0;
+        std::vector<uint64_t>().swap(mCellAnchorOffsets);
+        decltype(mCellAnchors)().swap(mCellAnchors);
+    } else {
+        mElemAnchors.shrink_to_fit();
+        mElemAnchorOffsets.shrink_to_fit();
+        mCellAnchorOffsets = std::move(cellOffsets);
+        mCellAnchors = std::move(cellAnchors);
+    }
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             Chunk& ch = chunks[i];
@@ -624,6 +637,7 @@ void TLattice::buildElements()
             std::copy(ch.breaks.begin(), ch.breaks.end(), mBreaks.begin() + ptrdiff_t(breakAt[i]));
             std::copy(ch.boxes.begin(), ch.boxes.end(), mElementBoxes.begin() + ptrdiff_t(boxAt[i]));
             std::copy(ch.anchors.begin(), ch.anchors.end(), mElemAnchors.begin() + ptrdiff_t(anchorAt[i]));
+            if (!withAnchors) continue;
             uint64_t o = anchorAt[i];
             for (size_t k = 0; k < ch.anchorCounts.size(); ++k) {
                 o += ch.anchorCounts[k];
@@ -656,15 +670,34 @@ int64_t TLattice::elementAt(const Vec3d& p) const
     return elementInCell(size_t(c), p);
 }
 
+void TLattice::elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const
+{
+    out.clear();
+    if (!mCellAnchorsOnly) {
+        out.assign(elementAnchorsBegin(e), elementAnchorsEnd(e));
+        return;
+    }
+    const IntBox& eb = mElementBoxes[e];
+    for (const uint32_t* it = cellAnchorsBegin(cell); it != cellAnchorsEnd(cell); ++it) {
+        const Anchor& an = mAnchors[*it];
+        bool in = true;
+        for (int ax = 0; ax < 3 && in; ++ax) in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
+        if (in) out.push_back(*it);
+    }
+}
+
 std::vector<uint32_t> TLattice::anchorsCovering(const Vec3d& p) const
 {
-    const int64_t e = elementAt(p);
-    if (e < 0) return {};
-    return std::vector<uint32_t>(elementAnchorsBegin(size_t(e)), elementAnchorsEnd(size_t(e)));
+    const int32_t c = cellAt(p);
+    if (c < 0) return {};
+    std::vector<uint32_t> out;
+    elementAnchors(size_t(c), elementInCell(size_t(c), p), out);
+    return out;
 }
 
 std::vector<uint32_t> TLattice::anchorsCoveringCell(size_t cell) const
 {
+    if (mCellAnchorsOnly) return std::vector<uint32_t>(cellAnchorsBegin(cell), cellAnchorsEnd(cell));
     const CellElements& ce = mCellElements[cell];
     const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
     std::vector<uint32_t> out;

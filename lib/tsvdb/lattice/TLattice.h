@@ -136,8 +136,14 @@ public:
     /// @}
 
     /// Compute leaves, anchors, knot vectors and Bezier elements. Cheap to call when current.
-    void build();
+    /// With @a elementAnchors false, the anchors of each element are not listed (the largest
+    /// and slowest part of the build); the anchors of each cell are kept instead and
+    /// elementAnchors() filters them on demand: for consumers that visit few elements, such
+    /// as lazy Bezier extraction. A later build(true) completes the lists.
+    void build(bool elementAnchors = true);
     bool isBuilt() const { return mBuilt; }
+    /// Whether elementAnchorsBegin/End are available (built with element anchors).
+    bool hasElementAnchors() const { return mBuilt && !mCellAnchorsOnly; }
 
     /// @name Cells (leaves); valid after build()
     /// @{
@@ -185,10 +191,23 @@ public:
     int64_t elementAt(const Vec3d& p) const;
     /// Element containing @a p inside cell @a cell (p must lie in the cell's closed box).
     uint32_t elementInCell(size_t cell, const Vec3d& p) const;
-    /// Anchors whose basis function is non-zero on element @a e (CSR range).
+    /// Anchors whose basis function is non-zero on element @a e (CSR range, ascending);
+    /// requires hasElementAnchors().
     const uint32_t* elementAnchorsBegin(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e]; }
     const uint32_t* elementAnchorsEnd(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e + 1]; }
     size_t elementAnchorCount(size_t e) const { return mElemAnchorOffsets[e + 1] - mElemAnchorOffsets[e]; }
+    /// The same anchors into @a out, in either build mode; @a cell is the element's cell.
+    void elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const;
+    /// Anchors whose support overlaps cell @a cell (ascending); only without element anchors
+    /// (empty ranges otherwise: use anchorsCoveringCell).
+    const uint32_t* cellAnchorsBegin(size_t cell) const
+    {
+        return mCellAnchorsOnly ? mCellAnchors.data() + mCellAnchorOffsets[cell] : nullptr;
+    }
+    const uint32_t* cellAnchorsEnd(size_t cell) const
+    {
+        return mCellAnchorsOnly ? mCellAnchors.data() + mCellAnchorOffsets[cell + 1] : nullptr;
+    }
     /// @}
 
     /// Check the T-lattice rules (leaves tile the domain, faces are covered by neighbours,
@@ -212,7 +231,7 @@ private:
     }
     void collectLeaves(int32_t node);
     void buildAnchors();
-    void buildElements();
+    void buildElements(bool elementAnchors);
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
@@ -231,6 +250,9 @@ private:
     std::vector<IntBox> mElementBoxes;
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mElemAnchorOffsets;
     std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mElemAnchors;
+    bool mCellAnchorsOnly = false; ///< built without element anchors: cell anchors kept
+    std::vector<uint64_t> mCellAnchorOffsets;
+    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mCellAnchors;
 };
 
 /// Knot vector as doubles.

@@ -40,8 +40,9 @@ Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat
 
 Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
                      std::vector<double> background, std::vector<double> controlValues,
-                     Precision precision, bool threaded)
-    : mName(std::move(name)), mType(type), mPrecision(precision), mBackground(std::move(background))
+                     Precision precision, bool threaded, Extraction extraction)
+    : mName(std::move(name)), mType(type), mPrecision(precision), mExtraction(extraction),
+      mBackground(std::move(background))
 {
     checkHeader();
     setLattice(std::move(lat), std::move(controlValues), threaded);
@@ -60,12 +61,15 @@ void Attribute::setControlValues(std::vector<double> values, bool threaded)
                              (mPrecision == Precision::Float32 ? " in float precision" : ""));
     }
     mControl = std::move(values);
-    mField.build(*mLattice, mControl.data(), channels(), mPrecision == Precision::Float64, threaded);
+    if (mExtraction == Extraction::Lazy)
+        mField.buildLazy(mLattice, mControl.data(), channels(), mPrecision == Precision::Float64);
+    else
+        mField.build(*mLattice, mControl.data(), channels(), mPrecision == Precision::Float64, threaded);
 }
 
 void Attribute::setLattice(lattice::TLattice lat, std::vector<double> values, bool threaded)
 {
-    lat.build();
+    lat.build(/*elementAnchors=*/mExtraction == Extraction::Eager); // lazy extraction filters cell anchors
     mLattice = std::make_shared<const lattice::TLattice>(std::move(lat));
     setControlValues(std::move(values), threaded);
 }

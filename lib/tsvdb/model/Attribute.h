@@ -38,9 +38,12 @@ public:
               std::vector<double> background, Precision precision = Precision::Float32);
     /// Same with the control values given (anchor-major): the evaluation structures are
     /// built once. @throw ValueError as setControlValues.
+    /// @a extraction: when the evaluation structures compute their Bezier coefficients (see
+    /// BezierField; later setControlValues / setLattice calls keep the choice).
     Attribute(std::string name, AttributeType type, lattice::TLattice lattice,
               std::vector<double> background, std::vector<double> controlValues,
-              Precision precision = Precision::Float32, bool threaded = true);
+              Precision precision = Precision::Float32, bool threaded = true,
+              Extraction extraction = Extraction::Eager);
 
     const std::string& name() const { return mName; }
     AttributeType type() const { return mType; }
@@ -76,6 +79,7 @@ private:
     std::string mName;
     AttributeType mType;
     Precision mPrecision;
+    Extraction mExtraction = Extraction::Eager;
     std::shared_ptr<const lattice::TLattice> mLattice;
     std::vector<double> mBackground;
     std::vector<double> mControl;

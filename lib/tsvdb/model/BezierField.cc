@@ -7,7 +7,9 @@
 
 #include <tbb/enumerable_thread_specific.h>
 
+#include <atomic>
 #include <cmath>
+#include <thread>
 #include <cstdlib>
 #include <cstring>
 #include <unordered_map>
@@ -95,22 +97,22 @@ struct ExtractScratch {
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     std::vector<uint64_t> slot[3];              // per knot id: (element + 1) << 16 | piece index
     std::vector<PieceEntry> table;              // cachedPiece's cache
+    std::vector<uint32_t> anchors;              // an element's anchors, when the lattice lists none
     explicit ExtractScratch(const KnotIds& ids) : table(kPieceTableSize)
     {
         for (int ax = 0; ax < 3; ++ax) slot[ax].assign(ids.count[ax], 0);
     }
 };
 
-void extractElement(const lattice::TLattice& lat, size_t e, const double* control, int channels,
-                    const KnotIds& ids, ExtractScratch& sc, double* w, double* n)
+void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* first, const uint32_t* last,
+                    const double* control, int channels, const KnotIds& ids, ExtractScratch& sc, double* w,
+                    double* n)
 {
     for (int ax = 0; ax < 3; ++ax) sc.piece[ax].clear();
     sc.which.clear();
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
-    const uint32_t* first = lat.elementAnchorsBegin(e);
-    const uint32_t* last = lat.elementAnchorsEnd(e);
     const uint64_t stamp = uint64_t(e + 1) << 16;
     for (const uint32_t* it = first; it != last; ++it) {
         std::array<uint16_t, 3> u3;
@@ -169,6 +171,38 @@ bool isUnity(const double* w)
     for (int q = 0; q < 64; ++q)
         if (std::abs(w[q] - 1.0) > 1e-13) return false;
     return true;
+}
+
+/// Extract the elements of cell @a c into @a tmp, one block of (channels + 1) x 64 doubles
+/// per element (numerators, then the denominator). @return whether any element is rational.
+bool extractCell(const lattice::TLattice& lat, size_t c, const double* control, int channels,
+                 const KnotIds& ids, ExtractScratch& sc, std::vector<double>& tmp)
+{
+    const lattice::CellElements& ce = lat.cellElements(c);
+    const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+    const size_t stride = size_t(channels + 1) * 64;
+    if (tmp.size() < n * stride) tmp.resize(n * stride);
+    bool rat = false;
+    for (size_t k = 0; k < n; ++k) {
+        double* blk = tmp.data() + k * stride;
+        const size_t e = ce.firstElement + k;
+        extractElement(lat, e, lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e), control, channels, ids, sc,
+                       blk + 64 * channels, blk);
+        rat = rat || !isUnity(blk + 64 * channels);
+    }
+    return rat;
+}
+
+/// Store @a n element blocks of @a tmp (as extractCell lays them out) at @a dst, @a values
+/// coefficients per element (the numerators, plus the denominator if it is stored) every
+/// @a stride coefficients, as T.
+template <typename T>
+void storeElements(const std::vector<double>& tmp, size_t n, int channels, size_t values, size_t stride, uint8_t* dst)
+{
+    const size_t src = size_t(channels + 1) * 64;
+    T* out = reinterpret_cast<T*>(dst);
+    for (size_t k = 0; k < n; ++k)
+        for (size_t q = 0; q < values; ++q) out[k * stride + q] = T(tmp[k * src + q]);
 }
 
 template <typename T> struct Basis {
@@ -301,6 +335,9 @@ void BezierField::Buffer::allocate(size_t n, bool zero)
 void BezierField::build(const lattice::TLattice& lat, const double* control, int channels,
                         bool doublePrecision, bool threaded)
 {
+    if (!lat.hasElementAnchors())
+        throw std::invalid_argument("BezierField::build: the lattice must be built with element anchors");
+    mLazy.reset();
     mChannels = channels;
     mDouble = doublePrecision;
     mOrigin = lat.origin();
@@ -327,26 +364,16 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     std::vector<uint8_t> rational(ncell, 0);
     tbb::enumerable_thread_specific<ExtractScratch> scratch([&ids] { return ExtractScratch(ids); });
     auto extractRange = [&](size_t b, size_t e) {
-        std::vector<double> tmp(size_t(channels + 1) * 64);
+        std::vector<double> tmp;
         ExtractScratch& sc = scratch.local();
         const size_t bs = blockSize(true);
         for (size_t c = b; c < e; ++c) {
             const lattice::CellElements& ce = lat.cellElements(c);
-            uint8_t* blk = stage.data.get() + stageOffset[c];
             const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-            bool rat = false;
-            for (size_t k = 0; k < n; ++k) {
-                extractElement(lat, ce.firstElement + k, control, channels, ids, sc, tmp.data() + 64 * channels, tmp.data());
-                rat = rat || !isUnity(tmp.data() + 64 * channels);
-                if (mDouble) {
-                    double* dst = reinterpret_cast<double*>(blk) + k * bs;
-                    for (size_t q = 0; q < bs; ++q) dst[q] = tmp[q];
-                } else {
-                    float* dst = reinterpret_cast<float*>(blk) + k * bs;
-                    for (size_t q = 0; q < bs; ++q) dst[q] = float(tmp[q]);
-                }
-            }
-            rational[c] = rat ? 1 : 0;
+            rational[c] = extractCell(lat, c, control, channels, ids, sc, tmp) ? 1 : 0;
+            uint8_t* blk = stage.data.get() + stageOffset[c];
+            if (mDouble) storeElements<double>(tmp, n, channels, bs, bs, blk);
+            else storeElements<float>(tmp, n, channels, bs, bs, blk);
         }
     };
     util::forRange(ncell, threaded, 128, extractRange);
@@ -410,6 +437,135 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     }
 }
 
+struct BezierField::LazyState {
+    enum : uint8_t { kPending = 0, kBusy = 1, kReady = 2, kReadyRational = 3 };
+    std::shared_ptr<const lattice::TLattice> lattice;
+    std::vector<double> control;
+    KnotIds ids;
+    std::unique_ptr<std::atomic<uint8_t>[]> state; ///< per element
+    tbb::enumerable_thread_specific<ExtractScratch> scratch;
+    tbb::enumerable_thread_specific<std::vector<double>> tmp;
+    std::atomic<size_t> elements{0}, rationalElements{0}, bytes{0};
+    LazyState() : scratch([this] { return ExtractScratch(ids); }) {}
+};
+
+void BezierField::buildLazy(std::shared_ptr<const lattice::TLattice> latPtr, const double* control, int channels,
+                            bool doublePrecision)
+{
+    const lattice::TLattice& lat = *latPtr;
+    auto lz = std::make_shared<LazyState>();
+    lz->lattice = std::move(latPtr);
+    lz->control.assign(control, control + lat.anchorCount() * size_t(channels));
+    lz->ids = knotIds(lat, true);
+    mChannels = channels;
+    mDouble = doublePrecision;
+    mOrigin = lat.origin();
+    mRootSize = lat.rootSize();
+    mRootCounts = lat.rootCounts();
+    mBreaks = lat.breakpoints();
+    const size_t ncell = lat.cellCount();
+    mElementCount = lat.elementCount();
+    mRationalElements = 0;
+    const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
+    lz->state.reset(new std::atomic<uint8_t>[mElementCount]);
+    for (size_t e = 0; e < mElementCount; ++e) lz->state[e].store(LazyState::kPending, std::memory_order_relaxed);
+
+    // Every cell gets room for rational elements; the pages of cells never extracted are
+    // never touched, so they cost address space, not memory.
+    mCells.assign(ncell, CellRecord());
+    uint64_t offset = 0;
+    for (size_t c = 0; c < ncell; ++c) {
+        const lattice::CellElements& ce = lat.cellElements(c);
+        CellRecord& rec = mCells[c];
+        for (int a = 0; a < 3; ++a) rec.count[a] = ce.count[a];
+        rec.firstBreak = ce.firstBreak;
+        rec.offset = offset;
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        offset += (n * blockSize(true) * tsize + 63) / 64 * 64;
+    }
+    if (offset / 64 >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
+    mBlocks = Buffer();
+    mBlocks.allocate(size_t(std::max<uint64_t>(offset, 64)), /*zero=*/false);
+
+    const auto& nodes = lat.nodes();
+    mTree.resize(nodes.size());
+    for (size_t n = 0; n < nodes.size(); ++n) {
+        TreeEntry& t = mTree[n];
+        if (!nodes[n].isLeaf()) {
+            t = {nodes[n].firstChild, 0};
+            continue;
+        }
+        const CellRecord& rec = mCells[size_t(nodes[n].leaf)];
+        const bool single = rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1;
+        t = {single ? kLeafLazy : kLeafMulti, uint32_t(nodes[n].leaf)};
+    }
+    mLazy = std::move(lz);
+}
+
+bool BezierField::ensureElement(size_t cell, size_t local) const
+{
+    LazyState& lz = *mLazy;
+    const lattice::TLattice& lat = *lz.lattice;
+    const size_t e = lat.cellElements(cell).firstElement + local;
+    std::atomic<uint8_t>& st = lz.state[e];
+    uint8_t s = st.load(std::memory_order_acquire);
+    if (s >= LazyState::kReady) return s == LazyState::kReadyRational;
+    uint8_t expected = LazyState::kPending;
+    if (s == LazyState::kPending &&
+        st.compare_exchange_strong(expected, LazyState::kBusy, std::memory_order_acquire)) {
+        bool rat = false;
+        size_t bytes = 0;
+        try {
+            std::vector<double>& tmp = lz.tmp.local();
+            tmp.resize(size_t(mChannels + 1) * 64);
+            ExtractScratch& sc = lz.scratch.local();
+            const uint32_t *first, *last;
+            if (lat.hasElementAnchors()) {
+                first = lat.elementAnchorsBegin(e);
+                last = lat.elementAnchorsEnd(e);
+            } else { // filter the cell's anchors
+                lat.elementAnchors(cell, e, sc.anchors);
+                first = sc.anchors.data();
+                last = first + sc.anchors.size();
+            }
+            extractElement(lat, e, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
+                           tmp.data());
+            rat = !isUnity(tmp.data() + 64 * mChannels);
+            const size_t tsize = mDouble ? 8 : 4;
+            // Elements of a cell sit at the rational stride (any of them may be rational).
+            uint8_t* dst = mBlocks.data.get() + mCells[cell].offset + local * blockSize(true) * tsize;
+            const size_t bs = blockSize(rat);
+            if (mDouble) storeElements<double>(tmp, 1, mChannels, bs, bs, dst);
+            else storeElements<float>(tmp, 1, mChannels, bs, bs, dst);
+            bytes = bs * tsize;
+        } catch (...) {
+            st.store(LazyState::kPending, std::memory_order_release); // others may retry
+            throw;
+        }
+        lz.elements.fetch_add(1, std::memory_order_relaxed);
+        if (rat) lz.rationalElements.fetch_add(1, std::memory_order_relaxed);
+        lz.bytes.fetch_add(bytes, std::memory_order_relaxed);
+        st.store(rat ? LazyState::kReadyRational : LazyState::kReady, std::memory_order_release);
+        return rat;
+    }
+    // Another thread extracts this element (about a microsecond): wait for it.
+    while ((s = st.load(std::memory_order_acquire)) < LazyState::kReady) {
+        if (s == LazyState::kPending) return ensureElement(cell, local); // it failed: try ourselves
+        std::this_thread::yield();
+    }
+    return s == LazyState::kReadyRational;
+}
+
+size_t BezierField::rationalElementCount() const
+{
+    return mLazy ? mLazy->rationalElements.load(std::memory_order_relaxed) : mRationalElements;
+}
+
+size_t BezierField::extractedElementCount() const
+{
+    return mLazy ? mLazy->elements.load(std::memory_order_relaxed) : mElementCount;
+}
+
 bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const
 {
     if (mTree.empty()) return false;
@@ -454,7 +610,7 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
     while (!stack.empty()) {
         const Item it = stack.back();
         stack.pop_back();
-        const TreeEntry t = mTree[size_t(it.node)];
+        const TreeEntry t = entryAt(size_t(it.node));
         if (t.child >= 0) {
             const int32_t h = it.size / 2;
             for (int c = 0; c < 8; ++c) {
@@ -465,6 +621,27 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
                     overlap = overlap && double(ch.lo[a]) <= bhi[a] && double(ch.lo[a] + h) >= blo[a];
                 }
                 if (overlap) stack.push_back(ch);
+            }
+        } else if (mLazy) {
+            // The field is a convex combination of the control values of the anchors whose
+            // support meets the cell (those of its elements).
+            const lattice::TLattice& lat = *mLazy->lattice;
+            const size_t cell = size_t(lat.nodes()[size_t(it.node)].leaf);
+            auto range = [&](const uint32_t* first, const uint32_t* last) {
+                for (const uint32_t* a = first; a != last; ++a)
+                    for (int c = 0; c < mChannels; ++c) {
+                        const double v = mLazy->control[size_t(*a) * size_t(mChannels) + size_t(c)];
+                        mn[c] = std::min(mn[c], v);
+                        mx[c] = std::max(mx[c], v);
+                    }
+            };
+            if (lat.hasElementAnchors()) {
+                const lattice::CellElements& ce = lat.cellElements(cell);
+                const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+                for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e)
+                    range(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
+            } else {
+                range(lat.cellAnchorsBegin(cell), lat.cellAnchorsEnd(cell));
             }
         } else if (t.child != kLeafMulti) {
             elementRange(mBlocks.data.get() + uint64_t(t.info) * 64, t.child == kLeafSingleRational);
@@ -485,8 +662,8 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
 
 size_t BezierField::memoryBytes() const
 {
-    return mBlocks.bytes + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) +
-           mBreaks.size() * 4;
+    const size_t coeffs = mLazy ? mLazy->bytes.load(std::memory_order_relaxed) + mCells.size() : mBlocks.bytes;
+    return coeffs + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) + mBreaks.size() * 4;
 }
 
 bool BezierField::locate(const Vec3d& p, Location& loc) const
@@ -501,7 +678,8 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
     }
     int32_t n = (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     int32_t size = mRootSize;
-    while (mTree[size_t(n)].child >= 0) {
+    TreeEntry t;
+    while ((t = entryAt(size_t(n))).child >= 0) {
         size >>= 1;
         int c = 0;
         for (int a = 0; a < 3; ++a)
@@ -509,9 +687,13 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
                 c |= (1 << a);
                 lo[a] += size;
             }
-        n = mTree[size_t(n)].child + c;
+        n = t.child + c;
     }
-    const TreeEntry t = mTree[size_t(n)];
+    if (t.child == kLeafLazy) { // extract, then point the leaf at the coefficients
+        const size_t cell = t.info;
+        t = {ensureElement(cell, 0) ? kLeafSingleRational : kLeafSingle, uint32_t(mCells[cell].offset / 64)};
+        __atomic_store(&mTree[size_t(n)], &t, __ATOMIC_RELEASE);
+    }
     if (t.child != kLeafMulti) {
         loc.rational = t.child == kLeafSingleRational;
         loc.coeffs = mBlocks.data.get() + uint64_t(t.info) * 64;
@@ -537,6 +719,11 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
         br += nb;
     }
     const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
+    if (mLazy) {
+        loc.rational = ensureElement(t.info, local);
+        loc.coeffs = mBlocks.data.get() + rec.offset + local * blockSize(true) * (mDouble ? 8 : 4);
+        return true;
+    }
     loc.rational = rec.rational != 0;
     loc.coeffs = mBlocks.data.get() + rec.offset + local * blockSize(loc.rational) * (mDouble ? 8 : 4);
     return true;

@@ -14,6 +14,11 @@
 ///
 /// Coefficients are stored as float or double (Precision); float halves memory and memory
 /// traffic at a relative error near 1e-7, matching float32 control values.
+///
+/// Extraction is eager (every element, in parallel, when built) or lazy (each cell on its
+/// first evaluation inside it): a renderer looking at an opaque volume touches a fraction of
+/// the elements, and loading then costs only the cell records. Lazy results are bit-identical to eager ones; only the value bounds differ
+/// (see valueBounds).
 #pragma once
 
 #include <tsvdb/lattice/TLattice.h>
@@ -29,6 +34,10 @@ using Vec3d = openvdb::math::Vec3d;
 
 /// Maximum channels of one attribute (scalar or RGB/vector).
 constexpr int kMaxChannels = 3;
+
+/// When the Bezier coefficients are computed: all when the field is built (Eager), or per
+/// element on the first evaluation inside it (Lazy; evaluation stays thread-safe).
+enum class Extraction : uint8_t { Eager = 0, Lazy = 1 };
 
 /// Value and derivatives of all channels of an attribute at one point, in the coordinates
 /// the evaluation was asked in (index or world). Hessian order: xx, yy, zz, xy, xz, yz.
@@ -46,13 +55,23 @@ public:
     /// (control[a * channels + c]); coefficients kept as double or float.
     void build(const lattice::TLattice& lattice, const double* control, int channels,
                bool doublePrecision = true, bool threaded = true);
+    /// Prepare lazy extraction: cell records now, each element's coefficients on the first
+    /// evaluation inside it. The field keeps @a lattice and a copy of @a control. Copies of
+    /// the field share what has been extracted.
+    void buildLazy(std::shared_ptr<const lattice::TLattice> lattice, const double* control, int channels,
+                   bool doublePrecision = true);
+    bool isLazy() const { return bool(mLazy); }
 
     int channels() const { return mChannels; }
     bool isDoublePrecision() const { return mDouble; }
     size_t elementCount() const { return mElementCount; }
-    /// Number of elements that carry a denominator (all elements of a cell do if one does).
-    size_t rationalElementCount() const { return mRationalElements; }
-    /// Bytes held by the evaluation structures.
+    /// Number of elements that carry a denominator (all elements of a cell do if one does);
+    /// with lazy extraction, of the elements extracted so far.
+    size_t rationalElementCount() const;
+    /// Elements whose coefficients exist: elementCount() unless extraction is lazy.
+    size_t extractedElementCount() const;
+    /// Bytes held by the evaluation structures (with lazy extraction, the coefficients of the
+    /// cells extracted so far).
     size_t memoryBytes() const;
 
     /// Evaluate at index-space point @a p. @a order: 0 values, 1 + gradient, 2 + Hessian.
@@ -67,6 +86,9 @@ public:
     /// Bounds per channel of the field over the index box [lo, hi] (clipped to the domain):
     /// the range of the Bernstein coefficients (ratios to the denominator's in rational cells)
     /// of every cell the box touches, which contain the field by the convex-hull property.
+    /// With lazy extraction (which this must not trigger, nor depend on) the range of the
+    /// control values of the anchors whose support meets those cells: wider, by the
+    /// same convex-hull property (the field is a convex combination of them there).
     /// @return false (outputs untouched) when the box misses the domain.
     bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const;
 
@@ -92,7 +114,18 @@ private:
         int32_t child;
         uint32_t info;
     };
-    static constexpr int32_t kLeafSingle = -2, kLeafSingleRational = -1, kLeafMulti = -3;
+    /// kLeafLazy: a single-element cell not yet extracted (info = cell index); it becomes
+    /// kLeafSingle(Rational) once extracted. Entries are read and written atomically.
+    static constexpr int32_t kLeafSingle = -2, kLeafSingleRational = -1, kLeafMulti = -3, kLeafLazy = -4;
+    TreeEntry entryAt(size_t n) const
+    {
+        TreeEntry t;
+        __atomic_load(&mTree[n], &t, __ATOMIC_ACQUIRE);
+        return t;
+    }
+    /// Lazy extraction: make sure element @a local of cell @a cell is extracted (elements of
+    /// a cell with several sit at the rational stride); @return whether it is rational.
+    bool ensureElement(size_t cell, size_t local) const;
     bool locate(const Vec3d& p, Location& loc) const;
     template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
     template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
@@ -107,7 +140,7 @@ private:
     lattice::Coord mOrigin;
     int32_t mRootSize = 1;
     lattice::Coord mRootCounts;
-    std::vector<TreeEntry> mTree;
+    mutable std::vector<TreeEntry> mTree; ///< lazy leaves are replaced once extracted
     std::vector<CellRecord> mCells;
     std::vector<int32_t> mBreaks;
     /// Coefficients, each cell starting on a cache line (64-byte aligned; no huge-page advice,
@@ -119,6 +152,8 @@ private:
     };
     Buffer mBlocks;
     size_t mElementCount = 0, mRationalElements = 0;
+    struct LazyState;
+    std::shared_ptr<LazyState> mLazy; ///< null when extraction was eager
 };
 
 } // namespace model
