@@ -286,7 +286,21 @@ void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32
         out.push_back(nd.leaf);
         return;
     }
-    for (int c = 0; c < 8; ++c) overlapRecurse(nd.firstChild + c, box, out);
+    // Descend only into the children the box overlaps: per axis the lower half when the box
+    // starts below the centre, the upper half when it ends above it (children in octree order).
+    int c0[3], c1[3];
+    for (int a = 0; a < 3; ++a) {
+        const int32_t mid = nd.origin[a] + nd.size / 2;
+        c0[a] = box.lo[a] < mid ? 0 : 1;
+        c1[a] = box.hi[a] > mid ? 1 : 0;
+    }
+    for (int z = c0[2]; z <= c1[2]; ++z)
+        for (int y = c0[1]; y <= c1[1]; ++y)
+            for (int x = c0[0]; x <= c1[0]; ++x) {
+                const Node& ch = mNodes[size_t(nd.firstChild + (x | (y << 1) | (z << 2)))];
+                if (ch.isLeaf()) out.push_back(ch.leaf); // overlaps: the box meets this octant
+                else overlapRecurse(nd.firstChild + (x | (y << 1) | (z << 2)), box, out);
+            }
 }
 
 void TLattice::appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const
@@ -356,6 +370,61 @@ IntKnots TLattice::inferKnots(const Coord& pos, const std::array<int8_t, 3>& pha
     return k;
 }
 
+void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const
+{
+    // inferKnots for the three axes at once. The first step of every walk starts at pos and
+    // looks at four of the eight leaves around it (those on its side along the axis, with the
+    // same tie rules as leavesAround), so the eight are found once instead of six times four.
+    const IntBox dom = domain();
+    int32_t oct[8]; // octant q: bit a set = the + side along axis a
+    for (int q = 0; q < 8; ++q)
+        oct[q] = leafNodeAt(pos, {(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1});
+    for (int axis = 0; axis < 3; ++axis) {
+        auto faceOf = [&](int32_t n, int sgn) {
+            const Node& nd = mNodes[size_t(n)];
+            return sgn > 0 ? nd.origin[axis] + nd.size : nd.origin[axis];
+        };
+        auto walk = [&](int sgn, int count, int32_t* res) {
+            const int32_t bound = sgn > 0 ? dom.hi[axis] : dom.lo[axis];
+            int32_t t = pos[axis];
+            for (int k = 0; k < count; ++k) {
+                if (t == bound) { res[k] = bound; continue; } // clamped end: repeat the boundary
+                int32_t next = bound;
+                int32_t leaves[4];
+                if (k == 0) {
+                    int m = 0;
+                    for (int q = 0; q < 8; ++q)
+                        if (((q >> axis) & 1) == (sgn > 0 ? 1 : 0)) leaves[m++] = oct[q];
+                } else {
+                    Coord p = pos;
+                    p[axis] = t;
+                    leavesAround(p, axis, sgn, leaves);
+                }
+                for (int q = 0; q < 4; ++q) {
+                    if (leaves[q] < 0) continue;
+                    const int32_t face = faceOf(leaves[q], sgn);
+                    next = sgn > 0 ? std::min(next, face) : std::max(next, face);
+                }
+                res[k] = t = next;
+            }
+        };
+        if (phantom[axis] < 0) {
+            int32_t up;
+            walk(+1, 1, &up);
+            out[axis] = {dom.lo[axis], dom.lo[axis], dom.lo[axis], dom.lo[axis], up};
+        } else if (phantom[axis] > 0) {
+            int32_t down;
+            walk(-1, 1, &down);
+            out[axis] = {down, dom.hi[axis], dom.hi[axis], dom.hi[axis], dom.hi[axis]};
+        } else {
+            int32_t up[2], down[2];
+            walk(+1, 2, up);
+            walk(-1, 2, down);
+            out[axis] = {down[1], down[0], pos[axis], up[0], up[1]};
+        }
+    }
+}
+
 void TLattice::buildAnchors()
 {
     auto key = [this](const Coord& p) {
@@ -413,7 +482,7 @@ void TLattice::buildAnchors()
     // Knot inference only reads the octree: independent per anchor.
     util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i)
-            for (int a = 0; a < 3; ++a) mAnchors[i].knots[a] = inferKnots(mAnchors[i].position, mAnchors[i].phantom, a);
+            inferAnchorKnots(mAnchors[i].position, mAnchors[i].phantom, mAnchors[i].knots.data());
     });
 }
 
@@ -550,12 +619,13 @@ void TLattice::buildElements(bool withAnchors)
             ch.cells.reserve(c1 - c0);
             ch.boxes.reserve(c1 - c0);
             ch.anchorCounts.reserve(c1 - c0);
+            std::array<std::vector<int32_t>, 3> cuts; // reused from cell to cell
             for (size_t c = ci * kChunk; c < std::min(ncell, (ci + 1) * kChunk); ++c) {
                 const IntBox cb = mNodes[size_t(mLeaves[c])].box();
                 const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
                 const uint32_t* aend = cellAnchors.data() + cellOffsets[c + 1];
-                std::array<std::vector<int32_t>, 3> cuts;
                 for (int ax = 0; ax < 3; ++ax) {
+                    cuts[ax].clear();
                     cuts[ax].push_back(cb.lo[ax]);
                     for (const uint32_t* it = abeg; it != aend; ++it)
                         for (int32_t k : mAnchors[*it].knots[ax])

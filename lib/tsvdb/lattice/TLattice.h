@@ -232,6 +232,9 @@ private:
     void collectLeaves(int32_t node);
     void buildAnchors();
     void buildElements(bool elementAnchors);
+    /// inferKnots for the three axes of one anchor (what build() stores; validate() checks it
+    /// against inferKnots).
+    void inferAnchorKnots(const Coord& position, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const;
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;

@@ -523,6 +523,9 @@ bool BezierField::ensureElement(size_t cell, size_t local) const
             if (lat.hasElementAnchors()) {
                 first = lat.elementAnchorsBegin(e);
                 last = lat.elementAnchorsEnd(e);
+            } else if (mCells[cell].count[0] == 1 && mCells[cell].count[1] == 1 && mCells[cell].count[2] == 1) { // the element is the cell: all its anchors
+                first = lat.cellAnchorsBegin(cell);
+                last = lat.cellAnchorsEnd(cell);
             } else { // filter the cell's anchors
                 lat.elementAnchors(cell, e, sc.anchors);
                 first = sc.anchors.data();
