@@ -374,12 +374,12 @@ int main(int argc, char** argv)
         const double perRay = st.rays ? double(st.samples) / double(st.rays) : 0.0;
         if (o.verbose) {
             std::fprintf(stderr,
-                         "%s: read %.3f s, setup %.3f s (%llu active blocks, %llu skipping boxes, %zu shadow grid points), "
+                         "%s: read %.3f s, setup %.3f s (%llu active blocks, %llu skipping boxes, %zu shadow grid points, %zu evaluated), "
                          "render %.3f s, write %.3f s, total %.3f s\n"
                          "%s: %llu rays, %.2f samples/ray, %llu evaluations (%.2f M/s), %llu Newton solves "
                          "(%llu iterations, %llu gave up)\n",
                          kProg, readSeconds, st.setupSeconds, (unsigned long long)st.blocks,
-                         (unsigned long long)st.visibleBlocks, st.shadowGridPoints, st.renderSeconds, writeSeconds, total, kProg,
+                         (unsigned long long)st.visibleBlocks, st.shadowGridPoints, st.shadowGridEvaluated, st.renderSeconds, writeSeconds, total, kProg,
                          (unsigned long long)st.rays, perRay, (unsigned long long)st.evaluations,
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
                          (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
@@ -402,6 +402,7 @@ int main(int argc, char** argv)
               << ",\n  \"newton_iterations\": " << st.newtonIterations << ",\n  \"newton_failures\": "
               << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"skip_boxes\": "
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
+              << ",\n  \"shadow_grid_evaluated\": " << st.shadowGridEvaluated
               << ",\n  \"extracted_elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().extractedElementCount()
               << ",\n  \"elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().elementCount()
               << ",\n  \"setup_seconds\": " << st.setupSeconds << ",\n  \"render_seconds\": " << st.renderSeconds

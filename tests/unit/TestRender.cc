@@ -10,6 +10,7 @@
 #include <tsvdb/render/TransferFunction.h>
 
 #include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
 
 #include <cmath>
 #include <cstring>
@@ -280,6 +281,50 @@ TEST(TestRender, ShadowGridMatchesMarchedShadowRays)
             ref += 0.005 * std::max(0.0, 1.0 - (p + L * t).lengthSqr() / (R * R)) / (1 + ss.gain * t);
         EXPECT_NEAR(g.opticalDepth(p), ref, 0.02 * ref + 0.05) << p;
     }
+}
+
+TEST(TestRender, LazyShadowGridIsBitIdenticalInAnyOrder)
+{
+    // A ball with a sharp shell and a smooth core; lookups in the half away from the light.
+    render::ShadowSettings ss;
+    ss.lightDir = Vec3d(0.3, 0.5, -0.2);
+    ss.spacing = 1.5;
+    auto ball = [](const Vec3d* p, size_t n, double* o) {
+        for (size_t i = 0; i < n; ++i) {
+            const double r = p[i].length();
+            o[i] = r < 15 ? 0.5 + 0.02 * p[i][0] : (r < 18 ? 1.0 : 0.0);
+        }
+    };
+    const render::Box box{Vec3d(-20), Vec3d(20)};
+    const render::ShadowGrid eager(box, ss, ball, true);
+    EXPECT_EQ(eager.evaluatedPointCount(), eager.pointCount());
+    ss.lazy = true;
+    const render::ShadowGrid lazy1(box, ss, ball), lazy2(box, ss, ball);
+    EXPECT_EQ(lazy1.evaluatedPointCount(), 0u);
+    const Vec3d L = ss.lightDir.unit();
+    std::mt19937_64 rng(8);
+    std::uniform_real_distribution<double> u(-19, 19);
+    std::vector<Vec3d> pts;
+    while (pts.size() < 4000) {
+        const Vec3d p(u(rng), u(rng), u(rng));
+        if (p.dot(L) < 0) pts.push_back(p);
+    }
+    std::vector<double> t1(pts.size()), t2(pts.size());
+    tbb::parallel_for(size_t(0), pts.size(), [&](size_t i) { t1[i] = lazy1.opticalDepth(pts[i]); });
+    for (size_t i = pts.size(); i-- > 0;) t2[i] = lazy2.opticalDepth(pts[i]);
+    size_t nonzero = 0;
+    for (size_t i = 0; i < pts.size(); ++i) {
+        const double e = eager.opticalDepth(pts[i]);
+        ASSERT_EQ(std::memcmp(&t1[i], &e, sizeof(double)), 0) << pts[i];
+        ASSERT_EQ(std::memcmp(&t2[i], &e, sizeof(double)), 0) << pts[i];
+        nonzero += e > 0 ? 1 : 0;
+    }
+    EXPECT_GT(nonzero, pts.size() / 2);
+    // Only the columns' parts between the light and the lookups were evaluated, the same
+    // amount in either order.
+    EXPECT_EQ(lazy1.evaluatedPointCount(), lazy2.evaluatedPointCount());
+    EXPECT_LT(lazy1.evaluatedPointCount(), eager.pointCount() * 3 / 4);
+    EXPECT_GT(lazy1.evaluatedPointCount(), 0u);
 }
 
 TEST(TestRender, ShadowKernelFit)

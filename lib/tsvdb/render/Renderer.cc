@@ -235,7 +235,7 @@ struct Renderer::Impl {
         case Shading::Scatter:
         default: {
             const double d = std::max(v, 0.0);
-            const double tau = shadow ? shadow->opticalDepth(p) : 0.0;
+            const double tau = shadow && d > 0.0 ? shadow->opticalDepth(p) : 0.0; // no light without density
             for (int ch = 0; ch < 3; ++ch) {
                 n.kappa[ch] = ext[ch] * d;
                 n.emit[ch] = albedo[ch] * std::exp(-ext[ch] * tau);
@@ -517,6 +517,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         ss.offset = settings.shadowStep;
         ss.spacing = settings.shadowGrid;
         ss.cutoff = settings.cutoff;
+        ss.lazy = true; // columns from the light down to the visible samples only
         const size_t attr = size_t(mChoice.scalar);
         auto density = [&model, attr](const Vec3d* p, size_t n, double* out) {
             model.valuesIndex(attr, p, n, out, /*masked=*/true, /*threaded=*/false);
@@ -648,6 +649,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->blocks = im.blocks;
         stats->visibleBlocks = im.visibleBlocks;
         stats->shadowGridPoints = im.shadowPoints;
+        stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
         stats->renderSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }

@@ -114,6 +114,7 @@ struct RenderStats {
     uint64_t blocks = 0, visibleBlocks = 0; ///< active blocks; skipping boxes in the BVH
     double setupSeconds = 0.0, renderSeconds = 0.0;
     size_t shadowGridPoints = 0;
+    size_t shadowGridEvaluated = 0; ///< of those, points whose density was evaluated (lazy columns)
 };
 
 /// Rendered pixels of the data window (row-major, top row first).

@@ -19,11 +19,18 @@
 /// the column exactly (no interpolation between columns, hence no numerical diffusion of the
 /// shadow), at one density evaluation per grid point: O(N^3), not O(N^4) for a march per
 /// point. Shading reads tau trilinearly in light space.
+///
+/// Lazy mode (ShadowSettings::lazy, what the renderer uses): a column is computed from the
+/// light down to the deepest point looked up in it, on the first lookup that needs it. Only
+/// the part of the volume between the light and the visible samples is evaluated (13% of the
+/// grid points for the fog sphere of the render benchmark). The recursion is the same, so
+/// the values are bit-identical to the eager grid's, in any lookup order and thread count.
 #pragma once
 
 #include <tsvdb/render/BlockScene.h>
 
 #include <functional>
+#include <memory>
 #include <vector>
 
 namespace tsvdb {
@@ -36,6 +43,7 @@ struct ShadowSettings {
     double spacing = 2.0;           ///< grid spacing h, voxels
     double cutoff = 0.005;          ///< densities below this are empty
     int terms = 8;                  ///< K exponentials
+    bool lazy = false;              ///< compute columns on demand (see the file comment)
 };
 
 class ShadowGrid {
@@ -44,12 +52,20 @@ public:
     /// once when @a threaded.
     using DensityFn = std::function<void(const Vec3d*, size_t, double*)>;
 
-    /// Precompute over @a bounds (index space; outside it the density is taken as zero).
+    /// Precompute over @a bounds (index space; outside it the density is taken as zero), or
+    /// with s.lazy prepare to compute on demand (@a density is then kept and called from the
+    /// threads that look up tau).
     ShadowGrid(const Box& bounds, const ShadowSettings& s, const DensityFn& density,
                bool threaded = true);
+    ~ShadowGrid();
+    ShadowGrid(const ShadowGrid&) = delete;
+    ShadowGrid& operator=(const ShadowGrid&) = delete;
 
     /// Weighted optical depth tau at index point @a p (trilinear; 0 outside the grid).
+    /// Thread-safe, also in lazy mode.
     double opticalDepth(const Vec3d& p) const;
+    /// Grid points whose density has been evaluated (pointCount() unless lazy).
+    size_t evaluatedPointCount() const;
 
     /// The exponential sum approximating w: w(s) ~ sum_j a[j] exp(-lambda[j] s).
     const std::vector<double>& weights() const { return mA; }
@@ -61,14 +77,21 @@ public:
 
 private:
     float at(int i, int j, int k) const { return mTau[(size_t(k) * mDim[1] + size_t(j)) * mDim[0] + size_t(i)]; }
+    /// Compute column @a col (i + dim0 * j) down to level @a k (levels count up toward the
+    /// light), continuing from where it stopped; callers hold the column's lock in lazy mode.
+    void extendColumn(size_t col, int k) const;
+    /// Lazy mode: make sure column @a col is computed down to level @a k.
+    void ensureColumn(size_t col, int k) const;
 
     Vec3d mAxis[3]; ///< light space: U, V across the light, W toward it
     double mLo[3];  ///< grid origin in light-space coordinates
     double mH;
     int mDim[3];
-    std::vector<float> mTau;
+    mutable std::vector<float> mTau;
     std::vector<double> mA, mLambda;
     double mKernelError = 0.0;
+    struct Columns; ///< recursion state per column (its lowest level, J and d there), locks
+    std::unique_ptr<Columns> mCols;
 };
 
 /// Fit w(s) = 1 / (1 + gain s) on [0, smax] by K exponentials (exposed for tests).
