@@ -261,3 +261,18 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
                       std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
     }
 }
+
+TEST(TestTLattice, LeavesAroundVertexMatchesLeafNodeAt)
+{
+    std::mt19937_64 rng(12);
+    for (int trial = 0; trial < 3; ++trial) {
+        const TLattice lat = randomLattice(rng, Coord(-8), 8, Coord(2, 2, 1), 40);
+        for (const auto& an : lat.anchors()) {
+            int32_t got[8];
+            lat.leavesAroundVertex(an.position, got);
+            for (int q = 0; q < 8; ++q)
+                ASSERT_EQ(got[q], lat.leafNodeAt(an.position, {(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}))
+                    << an.position << " octant " << q;
+        }
+    }
+}

@@ -370,6 +370,77 @@ IntKnots TLattice::inferKnots(const Coord& pos, const std::array<int8_t, 3>& pha
     return k;
 }
 
+void TLattice::leavesAroundVertex(const Coord& p, int32_t out[8]) const
+{
+    // out[q] = leafNodeAt(p, dir) with dir[a] = +1 where bit a of q is set. The eight share
+    // their path from the root until p lies on a splitting plane: descend once per group of
+    // octants that still share a node, and split the group there.
+    int32_t root[8];
+    for (int q = 0; q < 8; ++q) {
+        Coord rc;
+        root[q] = 0;
+        for (int a = 0; a < 3 && root[q] >= 0; ++a) {
+            const int dir = (q >> a) & 1 ? 1 : -1;
+            const int64_t rel = int64_t(p[a]) - mOrigin[a];
+            const int64_t extent = int64_t(mRootCounts[a]) * mRootSize;
+            if (rel < 0 || rel > extent || (rel == 0 && dir < 0) || (rel == extent && dir > 0)) {
+                root[q] = -1;
+                break;
+            }
+            int64_t r = rel / mRootSize;
+            if (rel % mRootSize == 0 && dir < 0) --r;
+            rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
+        }
+        if (root[q] >= 0) root[q] = rootIndex(rc);
+        out[q] = -1;
+    }
+    struct Group { int32_t node; uint8_t mask; };
+    Group stack[16];
+    int top = 0;
+    uint8_t done = 0;
+    for (int q = 0; q < 8; ++q) {
+        if (root[q] < 0 || ((done >> q) & 1)) continue;
+        uint8_t mask = 0;
+        for (int r = q; r < 8; ++r)
+            if (root[r] == root[q]) mask |= uint8_t(1u << r);
+        done |= mask;
+        stack[top++] = {root[q], mask};
+    }
+    while (top > 0) {
+        Group g = stack[--top];
+        for (;;) {
+            const Node& nd = mNodes[size_t(g.node)];
+            if (nd.isLeaf()) {
+                for (int q = 0; q < 8; ++q)
+                    if ((g.mask >> q) & 1) out[q] = g.node;
+                break;
+            }
+            const int32_t half = nd.size / 2;
+            int base = 0, tie = 0;
+            for (int a = 0; a < 3; ++a) {
+                const int32_t mid = nd.origin[a] + half;
+                if (p[a] > mid) base |= 1 << a;
+                else if (p[a] == mid) tie |= 1 << a; // the + octants go up, the - ones down
+            }
+            if (!tie) {
+                g.node = nd.firstChild + base;
+                continue;
+            }
+            // Split by the octants' signs on the tie axes; continue with one, stack the rest.
+            uint8_t sub[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+            for (int q = 0; q < 8; ++q)
+                if ((g.mask >> q) & 1) sub[q & tie] |= uint8_t(1u << q);
+            int first = -1;
+            for (int v = 0; v < 8; ++v) {
+                if (!sub[v]) continue;
+                if (first < 0) first = v;
+                else stack[top++] = {nd.firstChild + (base | v), sub[v]};
+            }
+            g = {nd.firstChild + (base | first), sub[first]};
+        }
+    }
+}
+
 void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const
 {
     // inferKnots for the three axes at once. The first step of every walk starts at pos and
@@ -377,8 +448,7 @@ void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& p
     // same tie rules as leavesAround), so the eight are found once instead of six times four.
     const IntBox dom = domain();
     int32_t oct[8]; // octant q: bit a set = the + side along axis a
-    for (int q = 0; q < 8; ++q)
-        oct[q] = leafNodeAt(pos, {(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1});
+    leavesAroundVertex(pos, oct);
     for (int axis = 0; axis < 3; ++axis) {
         auto faceOf = [&](int32_t n, int sgn) {
             const Node& nd = mNodes[size_t(n)];
@@ -627,9 +697,10 @@ void TLattice::buildElements(bool withAnchors)
                 for (int ax = 0; ax < 3; ++ax) {
                     cuts[ax].clear();
                     cuts[ax].push_back(cb.lo[ax]);
-                    for (const uint32_t* it = abeg; it != aend; ++it)
-                        for (int32_t k : mAnchors[*it].knots[ax])
-                            if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
+                    if (cb.hi[ax] - cb.lo[ax] > 1) // knots are integers: a 1-voxel cell is never cut
+                        for (const uint32_t* it = abeg; it != aend; ++it)
+                            for (int32_t k : mAnchors[*it].knots[ax])
+                                if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
                     cuts[ax].push_back(cb.hi[ax]);
                     std::sort(cuts[ax].begin(), cuts[ax].end());
                     cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
@@ -651,6 +722,12 @@ void TLattice::buildElements(bool withAnchors)
                                       Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
                             ch.boxes.push_back(eb);
                             if (!withAnchors) continue;
+                            if (cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2) {
+                                // The element is the cell: every anchor overlapping it.
+                                ch.anchors.insert(ch.anchors.end(), abeg, aend);
+                                ch.anchorCounts.push_back(uint64_t(aend - abeg));
+                                continue;
+                            }
                             uint64_t n = 0;
                             for (const uint32_t* it = abeg; it != aend; ++it) {
                                 const Anchor& an = mAnchors[*it];

@@ -159,6 +159,9 @@ public:
     /// The four leaves leafNodeAt(p, dir) with dir[axis] = sgn and both signs on the other axes
     /// (out[q]: bit 0 = +(axis+1), bit 1 = +(axis+2)), in one descent.
     void leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const;
+    /// leafNodeAt(p, dir) for the eight sign combinations (out[q]: bit a = + along axis a),
+    /// in one descent that splits only where p lies on a splitting plane.
+    void leavesAroundVertex(const Coord& p, int32_t out[8]) const;
     /// Cells whose interior overlaps the open box (lo, hi).
     std::vector<int32_t> cellsOverlapping(const IntBox& box) const;
     /// @}
