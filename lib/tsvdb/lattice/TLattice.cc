@@ -501,27 +501,25 @@ void TLattice::buildAnchors()
         return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
                (uint64_t(p[1] - mOrigin[1]) << kKeyBits) | uint64_t(p[2] - mOrigin[2]);
     };
-    std::vector<uint64_t> vertexKeys;
-    vertexKeys.reserve(mLeaves.size() * 8);
-    for (int32_t n : mLeaves) {
-        const Node& nd = mNodes[size_t(n)];
-        for (int c = 0; c < 8; ++c)
-            vertexKeys.push_back(key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
-                                                       (c & 4) ? nd.size : 0)));
-    }
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys(mLeaves.size() * 8); // all written
+    util::forRange(mLeaves.size(), true, 4096, [&](size_t b, size_t e) {
+        for (size_t l = b; l < e; ++l) {
+            const Node& nd = mNodes[size_t(mLeaves[l])];
+            for (int c = 0; c < 8; ++c)
+                vertexKeys[l * 8 + size_t(c)] = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
+                                                                      (c & 4) ? nd.size : 0));
+        }
+    });
     tbb::parallel_sort(vertexKeys.begin(), vertexKeys.end()); // integers: same result as std::sort
     vertexKeys.erase(std::unique(vertexKeys.begin(), vertexKeys.end()), vertexKeys.end());
 
     const IntBox dom = domain();
     const uint64_t mask = (uint64_t(1) << kKeyBits) - 1;
-    mAnchors.clear();
-    mAnchorKeys.clear();
-    mAnchors.reserve(vertexKeys.size() + vertexKeys.size() / 8);
-    mAnchorKeys.reserve(mAnchors.capacity());
-    for (uint64_t vk : vertexKeys) {
-        const Coord pos(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)),
-                        mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
-                        mOrigin[2] + int32_t(vk & mask));
+    // The anchors of vertex vk: the vertex, plus phantom copies on the boundary faces, in
+    // ascending phantom code (codes ascend with (p0, p1, p2) in this order, so keys stay sorted).
+    auto anchorsOf = [&](uint64_t vk, Coord& pos, std::array<std::array<int8_t, 3>, 8>& phs) {
+        pos = Coord(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)), mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
+                    mOrigin[2] + int32_t(vk & mask));
         // Phantom options per axis: 0, plus -1/+1 where the vertex is on that boundary.
         std::array<std::array<int8_t, 2>, 3> opts;
         std::array<int, 3> nopt;
@@ -531,24 +529,47 @@ void TLattice::buildAnchors()
             if (pos[a] == dom.lo[a]) opts[a][nopt[a]++] = -1;
             else if (pos[a] == dom.hi[a]) opts[a][nopt[a]++] = 1;
         }
-        // Codes ascend with (p0, p1, p2) in this order, so keys stay sorted.
-        std::array<std::array<int8_t, 3>, 8> phs;
         int nph = 0;
         for (int i = 0; i < nopt[0]; ++i)
             for (int j = 0; j < nopt[1]; ++j)
                 for (int k = 0; k < nopt[2]; ++k) phs[size_t(nph++)] = {opts[0][i], opts[1][j], opts[2][k]};
-        std::sort(phs.begin(), phs.begin() + nph, [](const auto& x, const auto& y) {
-            return phantomCode(x) < phantomCode(y);
-        });
-        for (int q = 0; q < nph; ++q) {
-            const auto& ph = phs[size_t(q)];
-            Anchor an;
-            an.position = pos;
-            an.phantom = ph;
-            mAnchors.push_back(an);
-            mAnchorKeys.push_back((vk << 5) | uint64_t(phantomCode(ph)));
+        for (int q = 1; q < nph; ++q) // insertion sort of at most eight distinct codes
+            for (int r = q; r > 0 && phantomCode(phs[size_t(r)]) < phantomCode(phs[size_t(r - 1)]); --r)
+                std::swap(phs[size_t(r)], phs[size_t(r - 1)]);
+        return nph;
+    };
+    // Two passes over fixed vertex ranges: anchor counts, then each range fills its slots.
+    const size_t nv = vertexKeys.size();
+    constexpr size_t kRange = 65536;
+    const size_t nr = (nv + kRange - 1) / kRange;
+    std::vector<size_t> rangeStart(nr + 1, 0);
+    util::forRange(nr, true, 1, [&](size_t b, size_t e) {
+        Coord pos;
+        std::array<std::array<int8_t, 3>, 8> phs;
+        for (size_t r = b; r < e; ++r)
+            for (size_t v = r * kRange; v < std::min(nv, (r + 1) * kRange); ++v)
+                rangeStart[r + 1] += size_t(anchorsOf(vertexKeys[v], pos, phs));
+    });
+    for (size_t r = 0; r < nr; ++r) rangeStart[r + 1] += rangeStart[r];
+    mAnchors.clear();
+    mAnchorKeys.clear();
+    mAnchors.resize(rangeStart[nr]);
+    mAnchorKeys.resize(rangeStart[nr]);
+    util::forRange(nr, true, 1, [&](size_t b, size_t e) {
+        Coord pos;
+        std::array<std::array<int8_t, 3>, 8> phs;
+        for (size_t r = b; r < e; ++r) {
+            size_t out = rangeStart[r];
+            for (size_t v = r * kRange; v < std::min(nv, (r + 1) * kRange); ++v) {
+                const int nph = anchorsOf(vertexKeys[v], pos, phs);
+                for (int q = 0; q < nph; ++q, ++out) {
+                    mAnchors[out].position = pos;
+                    mAnchors[out].phantom = phs[size_t(q)];
+                    mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
+                }
+            }
         }
-    }
+    });
     // Knot inference only reads the octree: independent per anchor.
     util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i)

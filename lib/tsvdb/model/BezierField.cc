@@ -93,7 +93,6 @@ std::array<double, 4> cachedPiece(std::vector<PieceEntry>& table, const lattice:
 /// id's piece index in O(1).
 struct ExtractScratch {
     std::vector<std::array<double, 4>> piece[3];
-    std::vector<std::array<uint16_t, 3>> which; // per anchor: piece index per axis
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     std::vector<uint64_t> slot[3];              // per knot id: (element + 1) << 16 | piece index
     std::vector<PieceEntry> table;              // cachedPiece's cache
@@ -109,46 +108,41 @@ void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* firs
                     double* n)
 {
     for (int ax = 0; ax < 3; ++ax) sc.piece[ax].clear();
-    sc.which.clear();
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
     const uint64_t stamp = uint64_t(e + 1) << 16;
+    // One pass: sum p_a bx (x) by into one 4x4 slab per distinct z piece (a slab is added,
+    // zeroed, when its z piece first appears), then one outer product with bz per slab: 16
+    // multiply-adds per anchor and channel plus 64 per z piece, instead of 64 per anchor.
+    const size_t slab = size_t(1 + channels) * 16; // denominator slab, then one per channel
+    sc.acc.clear();
     for (const uint32_t* it = first; it != last; ++it) {
-        std::array<uint16_t, 3> u3;
+        uint16_t u3[3];
         const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
         for (int ax = 0; ax < 3; ++ax) {
             uint64_t& slot = sc.slot[ax][idp[ax]];
             if ((slot & ~uint64_t(0xffff)) != stamp) {
                 slot = stamp | uint64_t(sc.piece[ax].size());
                 sc.piece[ax].push_back(cachedPiece(sc.table, lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
+                if (ax == 2) sc.acc.resize(sc.acc.size() + slab, 0.0);
             }
-            u3[size_t(ax)] = uint16_t(slot & 0xffff);
+            u3[ax] = uint16_t(slot & 0xffff);
         }
-        sc.which.push_back(u3);
-    }
-    // Sum p_a bx (x) by into one 4x4 slab per distinct z piece, then one outer product with
-    // bz per slab: 16 multiply-adds per anchor and channel plus 64 per z piece, instead of 64
-    // per anchor.
-    const size_t nz = sc.piece[2].size();
-    const size_t slab = size_t(1 + channels) * 16; // denominator slab, then one per channel
-    sc.acc.assign(nz * slab, 0.0);
-    for (size_t k = 0; k < sc.which.size(); ++k) {
-        const auto& u3 = sc.which[k];
         const std::array<double, 4>& bx = sc.piece[0][u3[0]];
         const std::array<double, 4>& by = sc.piece[1][u3[1]];
         double xy[16];
         for (int j = 0; j < 4; ++j)
             for (int i = 0; i < 4; ++i) xy[i + 4 * j] = bx[size_t(i)] * by[size_t(j)];
-        double* a = sc.acc.data() + size_t(u3[2]) * slab;
-        for (int q = 0; q < 16; ++q) a[q] += xy[q];
-        const uint32_t anchor = first[k];
+        double* acc = sc.acc.data() + size_t(u3[2]) * slab;
+        for (int q = 0; q < 16; ++q) acc[q] += xy[q];
         for (int c = 0; c < channels; ++c) {
-            const double p = control[size_t(anchor) * size_t(channels) + size_t(c)];
-            double* ac = a + 16 * (1 + c);
+            const double p = control[size_t(*it) * size_t(channels) + size_t(c)];
+            double* ac = acc + 16 * (1 + c);
             for (int q = 0; q < 16; ++q) ac[q] += p * xy[q];
         }
     }
+    const size_t nz = sc.piece[2].size();
     for (size_t g = 0; g < nz; ++g) {
         const std::array<double, 4>& bz = sc.piece[2][g];
         const double* a = sc.acc.data() + g * slab;
