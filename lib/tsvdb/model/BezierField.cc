@@ -332,14 +332,8 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     if (!lat.hasElementAnchors())
         throw std::invalid_argument("BezierField::build: the lattice must be built with element anchors");
     mLazy.reset();
-    mChannels = channels;
-    mDouble = doublePrecision;
-    mOrigin = lat.origin();
-    mRootSize = lat.rootSize();
-    mRootCounts = lat.rootCounts();
-    mBreaks = lat.breakpoints();
+    setHeader(lat, channels, doublePrecision);
     const size_t ncell = lat.cellCount();
-    mElementCount = lat.elementCount();
     const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
 
     const KnotIds ids = knotIds(lat, threaded);
@@ -347,12 +341,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     // One extraction pass into a staging buffer laid out as if every cell were rational;
     // then the exact layout (denominators only where the basis does not sum to one) is
     // copied out. Extraction dominates model loading, so it runs once, not twice.
-    std::vector<uint64_t> stageOffset(ncell + 1, 0);
-    for (size_t c = 0; c < ncell; ++c) {
-        const lattice::CellElements& ce = lat.cellElements(c);
-        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-        stageOffset[c + 1] = stageOffset[c] + (n * blockSize(true) * tsize + 63) / 64 * 64;
-    }
+    const std::vector<uint64_t> stageOffset = rationalLayout(lat);
     Buffer stage;
     stage.allocate(size_t(std::max<uint64_t>(stageOffset[ncell], 64)), /*zero=*/false); // fully written
     std::vector<uint8_t> rational(ncell, 0);
@@ -415,6 +404,35 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     }
 #endif
 
+    buildTree(lat, /*lazy=*/false);
+}
+
+void BezierField::setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision)
+{
+    mChannels = channels;
+    mDouble = doublePrecision;
+    mOrigin = lat.origin();
+    mRootSize = lat.rootSize();
+    mRootCounts = lat.rootCounts();
+    mBreaks = lat.breakpoints();
+    mElementCount = lat.elementCount();
+}
+
+std::vector<uint64_t> BezierField::rationalLayout(const lattice::TLattice& lat) const
+{
+    const size_t ncell = lat.cellCount();
+    const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
+    std::vector<uint64_t> offset(ncell + 1, 0);
+    for (size_t c = 0; c < ncell; ++c) {
+        const lattice::CellElements& ce = lat.cellElements(c);
+        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
+        offset[c + 1] = offset[c] + (n * blockSize(true) * tsize + 63) / 64 * 64;
+    }
+    return offset;
+}
+
+void BezierField::buildTree(const lattice::TLattice& lat, bool lazy)
+{
     const auto& nodes = lat.nodes();
     mTree.resize(nodes.size());
     for (size_t n = 0; n < nodes.size(); ++n) {
@@ -424,10 +442,12 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
             continue;
         }
         const CellRecord& rec = mCells[size_t(nodes[n].leaf)];
-        if (rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1)
-            t = {rec.rational ? kLeafSingleRational : kLeafSingle, uint32_t(rec.offset / 64)};
-        else
+        if (rec.count[0] != 1 || rec.count[1] != 1 || rec.count[2] != 1)
             t = {kLeafMulti, uint32_t(nodes[n].leaf)};
+        else if (lazy)
+            t = {kLeafLazy, uint32_t(nodes[n].leaf)};
+        else
+            t = {rec.rational ? kLeafSingleRational : kLeafSingle, uint32_t(rec.offset / 64)};
     }
 }
 
@@ -451,48 +471,27 @@ void BezierField::buildLazy(std::shared_ptr<const lattice::TLattice> latPtr, con
     lz->lattice = std::move(latPtr);
     lz->control.assign(control, control + lat.anchorCount() * size_t(channels));
     lz->ids = knotIds(lat, true);
-    mChannels = channels;
-    mDouble = doublePrecision;
-    mOrigin = lat.origin();
-    mRootSize = lat.rootSize();
-    mRootCounts = lat.rootCounts();
-    mBreaks = lat.breakpoints();
+    setHeader(lat, channels, doublePrecision);
     const size_t ncell = lat.cellCount();
-    mElementCount = lat.elementCount();
     mRationalElements = 0;
-    const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
     lz->state.reset(new std::atomic<uint8_t>[mElementCount]);
     for (size_t e = 0; e < mElementCount; ++e) lz->state[e].store(LazyState::kPending, std::memory_order_relaxed);
 
     // Every cell gets room for rational elements; the pages of cells never extracted are
     // never touched, so they cost address space, not memory.
+    const std::vector<uint64_t> offset = rationalLayout(lat);
     mCells.assign(ncell, CellRecord());
-    uint64_t offset = 0;
     for (size_t c = 0; c < ncell; ++c) {
         const lattice::CellElements& ce = lat.cellElements(c);
         CellRecord& rec = mCells[c];
         for (int a = 0; a < 3; ++a) rec.count[a] = ce.count[a];
         rec.firstBreak = ce.firstBreak;
-        rec.offset = offset;
-        const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
-        offset += (n * blockSize(true) * tsize + 63) / 64 * 64;
+        rec.offset = offset[c];
     }
-    if (offset / 64 >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
+    if (offset[ncell] / 64 >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
     mBlocks = Buffer();
-    mBlocks.allocate(size_t(std::max<uint64_t>(offset, 64)), /*zero=*/false);
-
-    const auto& nodes = lat.nodes();
-    mTree.resize(nodes.size());
-    for (size_t n = 0; n < nodes.size(); ++n) {
-        TreeEntry& t = mTree[n];
-        if (!nodes[n].isLeaf()) {
-            t = {nodes[n].firstChild, 0};
-            continue;
-        }
-        const CellRecord& rec = mCells[size_t(nodes[n].leaf)];
-        const bool single = rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1;
-        t = {single ? kLeafLazy : kLeafMulti, uint32_t(nodes[n].leaf)};
-    }
+    mBlocks.allocate(size_t(std::max<uint64_t>(offset[ncell], 64)), /*zero=*/false);
+    buildTree(lat, /*lazy=*/true);
     mLazy = std::move(lz);
 }
 

@@ -126,6 +126,13 @@ private:
     /// Lazy extraction: make sure element @a local of cell @a cell is extracted (elements of
     /// a cell with several sit at the rational stride); @return whether it is rational.
     bool ensureElement(size_t cell, size_t local) const;
+    /// Domain, channels, precision, breakpoints and element count from @a lat.
+    void setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision);
+    /// Byte offset of each cell's coefficients (ncell + 1 entries) with room for rational
+    /// elements everywhere: eager extraction's staging layout, the lazy layout.
+    std::vector<uint64_t> rationalLayout(const lattice::TLattice& lat) const;
+    /// The octree copy, from the cell records (lazy: single-element leaves start pending).
+    void buildTree(const lattice::TLattice& lat, bool lazy);
     bool locate(const Vec3d& p, Location& loc) const;
     template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
     template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
