@@ -89,14 +89,15 @@ std::array<double, 4> cachedPiece(std::vector<PieceEntry>& table, const lattice:
 }
 
 /// Per-thread scratch of extractElement: pieces of the element being extracted, and per axis
-/// a slot per global knot id (stamped with the element, so it is never cleared) giving the
+/// a slot per global knot id (stamped with the extraction call, so it is never cleared) giving the
 /// id's piece index in O(1).
 struct ExtractScratch {
     std::vector<std::array<double, 4>> piece[3];
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
-    std::vector<uint64_t> slot[3];              // per knot id: (element + 1) << 16 | piece index
+    std::vector<uint64_t> slot[3];              // per knot id: call stamp << 16 | piece index
     std::vector<PieceEntry> table;              // cachedPiece's cache
     std::vector<uint32_t> anchors;              // an element's anchors, when the lattice lists none
+    uint64_t calls = 0;                         // extractions so far: the slot stamp
     explicit ExtractScratch(const KnotIds& ids) : table(kPieceTableSize)
     {
         for (int ax = 0; ax < 3; ++ax) slot[ax].assign(ids.count[ax], 0);
@@ -111,7 +112,7 @@ void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* firs
     const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
-    const uint64_t stamp = uint64_t(e + 1) << 16;
+    const uint64_t stamp = ++sc.calls << 16; // unique per call, also if an extraction is retried
     // One pass: sum p_a bx (x) by into one 4x4 slab per distinct z piece (a slab is added,
     // zeroed, when its z piece first appears), then one outer product with bz per slab: 16
     // multiply-adds per anchor and channel plus 64 per z piece, instead of 64 per anchor.
