@@ -15,6 +15,14 @@ namespace lattice {
 
 namespace {
 
+/// Whether the support of @a an meets the interior of @a b (open boxes).
+inline bool supportMeets(const Anchor& an, const IntBox& b)
+{
+    for (int ax = 0; ax < 3; ++ax)
+        if (!(an.knots[ax][0] < b.hi[ax] && b.lo[ax] < an.knots[ax][4])) return false;
+    return true;
+}
+
 constexpr int kKeyBits = 19; // per axis: domains up to 2^19 - 1 voxels per axis
 constexpr int64_t kMaxExtent = (int64_t(1) << kKeyBits) - 1;
 
@@ -604,10 +612,7 @@ std::vector<uint32_t> TLattice::elementsInSupport(size_t a) const
         const CellElements& ce = mCellElements[size_t(c)];
         const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
         for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
-            const IntBox& eb = mElementBoxes[e];
-            bool in = true;
-            for (int ax = 0; ax < 3 && in; ++ax) in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
-            if (in) out.push_back(uint32_t(e));
+            if (supportMeets(an, mElementBoxes[e])) out.push_back(uint32_t(e));
         }
     }
     return out;
@@ -750,16 +755,11 @@ void TLattice::buildElements(bool withAnchors)
                                 continue;
                             }
                             uint64_t n = 0;
-                            for (const uint32_t* it = abeg; it != aend; ++it) {
-                                const Anchor& an = mAnchors[*it];
-                                bool in = true;
-                                for (int ax = 0; ax < 3 && in; ++ax)
-                                    in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
-                                if (in) {
+                            for (const uint32_t* it = abeg; it != aend; ++it)
+                                if (supportMeets(mAnchors[*it], eb)) {
                                     ch.anchors.push_back(*it);
                                     ++n;
                                 }
-                            }
                             ch.anchorCounts.push_back(n);
                         }
             }
@@ -838,20 +838,24 @@ int64_t TLattice::elementAt(const Vec3d& p) const
     return elementInCell(size_t(c), p);
 }
 
+std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorRange(size_t cell, size_t e,
+                                                                         std::vector<uint32_t>& scratch) const
+{
+    if (!mCellAnchorsOnly) return {elementAnchorsBegin(e), elementAnchorsEnd(e)};
+    const CellElements& ce = mCellElements[cell];
+    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) // the element is the cell
+        return {cellAnchorsBegin(cell), cellAnchorsEnd(cell)};
+    scratch.clear();
+    for (const uint32_t* it = cellAnchorsBegin(cell); it != cellAnchorsEnd(cell); ++it)
+        if (supportMeets(mAnchors[*it], mElementBoxes[e])) scratch.push_back(*it);
+    return {scratch.data(), scratch.data() + scratch.size()};
+}
+
 void TLattice::elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const
 {
-    out.clear();
-    if (!mCellAnchorsOnly) {
-        out.assign(elementAnchorsBegin(e), elementAnchorsEnd(e));
-        return;
-    }
-    const IntBox& eb = mElementBoxes[e];
-    for (const uint32_t* it = cellAnchorsBegin(cell); it != cellAnchorsEnd(cell); ++it) {
-        const Anchor& an = mAnchors[*it];
-        bool in = true;
-        for (int ax = 0; ax < 3 && in; ++ax) in = an.knots[ax][0] < eb.hi[ax] && eb.lo[ax] < an.knots[ax][4];
-        if (in) out.push_back(*it);
-    }
+    std::vector<uint32_t> scratch;
+    const auto r = elementAnchorRange(cell, e, scratch);
+    out.assign(r.first, r.second);
 }
 
 std::vector<uint32_t> TLattice::anchorsCovering(const Vec3d& p) const

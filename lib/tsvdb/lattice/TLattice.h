@@ -199,7 +199,12 @@ public:
     const uint32_t* elementAnchorsBegin(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e]; }
     const uint32_t* elementAnchorsEnd(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e + 1]; }
     size_t elementAnchorCount(size_t e) const { return mElemAnchorOffsets[e + 1] - mElemAnchorOffsets[e]; }
-    /// The same anchors into @a out, in either build mode; @a cell is the element's cell.
+    /// The same anchors in either build mode, without copying where they are stored: the
+    /// element's list, the cell's when the cell is one element, or else the cell's anchors
+    /// filtered into @a scratch. @a cell is the element's cell.
+    std::pair<const uint32_t*, const uint32_t*> elementAnchorRange(size_t cell, size_t e,
+                                                                   std::vector<uint32_t>& scratch) const;
+    /// The same anchors copied into @a out.
     void elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const;
     /// Anchors whose support overlaps cell @a cell (ascending); only without element anchors
     /// (empty ranges otherwise: use anchorsCoveringCell).

@@ -96,7 +96,7 @@ struct ExtractScratch {
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     std::vector<uint64_t> slot[3];              // per knot id: call stamp << 16 | piece index
     std::vector<PieceEntry> table;              // cachedPiece's cache
-    std::vector<uint32_t> anchors;              // an element's anchors, when the lattice lists none
+    std::vector<uint32_t> anchors;              // elementAnchorRange's scratch
     uint64_t calls = 0;                         // extractions so far: the slot stamp
     explicit ExtractScratch(const KnotIds& ids) : table(kPieceTableSize)
     {
@@ -513,19 +513,8 @@ bool BezierField::ensureElement(size_t cell, size_t local) const
             std::vector<double>& tmp = lz.tmp.local();
             tmp.resize(size_t(mChannels + 1) * 64);
             ExtractScratch& sc = lz.scratch.local();
-            const uint32_t *first, *last;
-            if (lat.hasElementAnchors()) {
-                first = lat.elementAnchorsBegin(e);
-                last = lat.elementAnchorsEnd(e);
-            } else if (mCells[cell].count[0] == 1 && mCells[cell].count[1] == 1 && mCells[cell].count[2] == 1) { // the element is the cell: all its anchors
-                first = lat.cellAnchorsBegin(cell);
-                last = lat.cellAnchorsEnd(cell);
-            } else { // filter the cell's anchors
-                lat.elementAnchors(cell, e, sc.anchors);
-                first = sc.anchors.data();
-                last = first + sc.anchors.size();
-            }
-            extractElement(lat, e, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
+            const auto anchors = lat.elementAnchorRange(cell, e, sc.anchors);
+            extractElement(lat, e, anchors.first, anchors.second, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
                            tmp.data());
             rat = !isUnity(tmp.data() + 64 * mChannels);
             const size_t tsize = mDouble ? 8 : 4;
@@ -659,7 +648,8 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
 
 size_t BezierField::memoryBytes() const
 {
-    const size_t coeffs = mLazy ? mLazy->bytes.load(std::memory_order_relaxed) + mCells.size() : mBlocks.bytes;
+    // Lazy: the coefficients extracted so far and one state byte per element.
+    const size_t coeffs = mLazy ? mLazy->bytes.load(std::memory_order_relaxed) + mElementCount : mBlocks.bytes;
     return coeffs + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) + mBreaks.size() * 4;
 }
 
