@@ -506,3 +506,45 @@ TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
             ASSERT_EQ(std::memcmp(&rb[i], &r2[i], sizeof(EvalResult)), 0) << "point " << i;
     }
 }
+
+TEST(TestTSplineVolume, CursorEvaluationIsBitIdenticalAlongRays)
+{
+    // Rays of closely spaced points (consecutive points mostly in the same element) with
+    // points exactly on cell faces and element breaks, through a T-lattice with cut cells:
+    // evaluation through a cursor gives the bits of plain evaluation, eager and lazy.
+    std::mt19937_64 rng(17);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
+    lat.build();
+    std::vector<double> cv(lat.anchorCount());
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (double& v : cv) v = uni(rng);
+    const lattice::IntBox dom = lat.domain();
+    std::vector<Vec3d> pts;
+    for (int r = 0; r < 60; ++r) {
+        Vec3d p = randomPoint(rng, dom), d = randomPoint(rng, dom) - p;
+        if (r % 3 == 0) d = Vec3d(r % 2 ? 1 : 0, 0, r % 2 ? 0 : 1); // along an axis: hits faces exactly
+        if (r % 3 == 0) p = Vec3d(std::floor(p[0]), std::floor(p[1]), 0.0);
+        for (double t = 0; t <= 1.0; t += 1.0 / 128) pts.push_back(r % 3 == 0 ? p + d * (16.0 * t) : p + d * t);
+    }
+    for (int c = 0; c < 64; ++c) pts.push_back(Vec3d(dom.hi[0], dom.hi[1], c * 0.125)); // upper domain faces
+    size_t cached = 0;
+    for (Precision prec : {Precision::Float64, Precision::Float32})
+        for (model::Extraction ex : {model::Extraction::Eager, model::Extraction::Lazy}) {
+            const Attribute a("a", AttributeType::Float, lat, {0}, cv, prec, true, ex);
+            model::BezierField::Cursor cur;
+            for (size_t i = 0; i < pts.size(); ++i)
+                for (int order = 0; order <= 2; ++order) {
+                    EvalResult plain, viaCursor;
+                    const bool in = a.field().eval(pts[i], order, plain);
+                    const bool hit = cur.coeffs && pts[i][0] >= cur.lo[0] && pts[i][0] < cur.hi[0] &&
+                                     pts[i][1] >= cur.lo[1] && pts[i][1] < cur.hi[1] && pts[i][2] >= cur.lo[2] &&
+                                     pts[i][2] < cur.hi[2];
+                    cached += hit ? 1 : 0;
+                    ASSERT_EQ(a.field().eval(pts[i], order, viaCursor, cur), in) << "point " << i;
+                    ASSERT_EQ(std::memcmp(&plain, &viaCursor, sizeof(EvalResult)), 0) << "point " << i;
+                }
+            EvalResult out;
+            EXPECT_FALSE(a.field().eval(Vec3d(-1, 0, 0), 0, out, cur)) << "outside the domain";
+        }
+    EXPECT_GT(cached, pts.size()) << "the cursor must be used";
+}

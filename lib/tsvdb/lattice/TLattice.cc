@@ -509,13 +509,33 @@ void TLattice::buildAnchors()
         return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
                (uint64_t(p[1] - mOrigin[1]) << kKeyBits) | uint64_t(p[2] - mOrigin[2]);
     };
-    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys(mLeaves.size() * 8); // all written
-    util::forRange(mLeaves.size(), true, 4096, [&](size_t b, size_t e) {
-        for (size_t l = b; l < e; ++l) {
-            const Node& nd = mNodes[size_t(mLeaves[l])];
-            for (int c = 0; c < 8; ++c)
-                vertexKeys[l * 8 + size_t(c)] = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
-                                                                      (c & 4) ? nd.size : 0));
+    // The corners of each run of leaves (octree order: a compact region, whose leaves share
+    // most corners), sorted and made unique per run in cache; then the runs' keys together.
+    constexpr size_t kLeafRun = 4096;
+    const size_t nruns = (mLeaves.size() + kLeafRun - 1) / kLeafRun;
+    std::vector<std::vector<uint64_t>> runKeys(nruns);
+    util::forRange(nruns, true, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            std::vector<uint64_t>& k = runKeys[r];
+            const size_t l0 = r * kLeafRun, l1 = std::min(mLeaves.size(), l0 + kLeafRun);
+            k.resize((l1 - l0) * 8);
+            for (size_t l = l0; l < l1; ++l) {
+                const Node& nd = mNodes[size_t(mLeaves[l])];
+                for (int c = 0; c < 8; ++c)
+                    k[(l - l0) * 8 + size_t(c)] = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
+                                                                        (c & 4) ? nd.size : 0));
+            }
+            std::sort(k.begin(), k.end());
+            k.erase(std::unique(k.begin(), k.end()), k.end());
+        }
+    });
+    std::vector<size_t> runAt(nruns + 1, 0);
+    for (size_t r = 0; r < nruns; ++r) runAt[r + 1] = runAt[r] + runKeys[r].size();
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys(runAt[nruns]); // all written
+    util::forRange(nruns, true, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            std::copy(runKeys[r].begin(), runKeys[r].end(), vertexKeys.begin() + ptrdiff_t(runAt[r]));
+            std::vector<uint64_t>().swap(runKeys[r]);
         }
     });
     tbb::parallel_sort(vertexKeys.begin(), vertexKeys.end()); // integers: same result as std::sort

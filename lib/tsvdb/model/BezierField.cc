@@ -653,7 +653,7 @@ size_t BezierField::memoryBytes() const
     return coeffs + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) + mBreaks.size() * 4;
 }
 
-bool BezierField::locate(const Vec3d& p, Location& loc) const
+bool BezierField::locate(const Vec3d& p, Location& loc, double* box) const
 {
     int32_t lo[3], rc[3];
     for (int a = 0; a < 3; ++a) {
@@ -689,6 +689,11 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
             loc.inv[a] = inv;
             loc.s[a] = (p[a] - lo[a]) * inv;
         }
+        if (box)
+            for (int a = 0; a < 3; ++a) {
+                box[a] = lo[a];
+                box[3 + a] = double(lo[a] + size);
+            }
         return true;
     }
     const CellRecord& rec = mCells[t.info];
@@ -703,6 +708,10 @@ bool BezierField::locate(const Vec3d& p, Location& loc) const
         idx[a] = i;
         loc.inv[a] = 1.0 / double(e1 - e0);
         loc.s[a] = (p[a] - e0) * loc.inv[a];
+        if (box) {
+            box[a] = e0;
+            box[3 + a] = e1;
+        }
         br += nb;
     }
     const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
@@ -754,6 +763,36 @@ void BezierField::evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* ou
         for (size_t i = 0; i < m; ++i)
             if (inside[base + i]) evalAt<T>(loc[i], order, out[base + i]);
     }
+}
+
+bool BezierField::eval(const Vec3d& p, int order, EvalResult& out, Cursor& cur) const
+{
+    Location loc;
+    // Inside the cached element's half-open box: the search would find the same element
+    // (it sends points on a splitting plane or break to the upper side), and the local
+    // parameters below are computed as it computes them.
+    if (cur.coeffs && p[0] >= cur.lo[0] && p[0] < cur.hi[0] && p[1] >= cur.lo[1] && p[1] < cur.hi[1] &&
+        p[2] >= cur.lo[2] && p[2] < cur.hi[2]) {
+        loc.coeffs = cur.coeffs;
+        loc.rational = cur.rational;
+        for (int a = 0; a < 3; ++a) {
+            loc.inv[a] = cur.inv[a];
+            loc.s[a] = (p[a] - cur.lo[a]) * cur.inv[a];
+        }
+    } else {
+        double box[6];
+        if (!locate(p, loc, box)) return false;
+        for (int a = 0; a < 3; ++a) {
+            cur.lo[a] = box[a];
+            cur.hi[a] = box[3 + a];
+            cur.inv[a] = loc.inv[a];
+        }
+        cur.coeffs = loc.coeffs;
+        cur.rational = loc.rational;
+    }
+    if (mDouble) evalAt<double>(loc, order, out);
+    else evalAt<float>(loc, order, out);
+    return true;
 }
 
 void BezierField::evalBatch(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const

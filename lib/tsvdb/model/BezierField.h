@@ -77,6 +77,17 @@ public:
     /// Evaluate at index-space point @a p. @a order: 0 values, 1 + gradient, 2 + Hessian.
     /// @return false (and @a out untouched) when @a p lies outside the domain.
     bool eval(const Vec3d& p, int order, EvalResult& out) const;
+    /// The element of the last evaluation through it (one per ray or per thread, never shared
+    /// between threads): a point inside the same element skips the search for it.
+    struct Cursor {
+        double lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0}; ///< element box, hi exclusive
+        double inv[3] = {0, 0, 0};
+        const uint8_t* coeffs = nullptr; ///< null: nothing cached
+        bool rational = false;
+    };
+    /// As eval(p, order, out), bit for bit, through @a cursor (which it updates). The cursor
+    /// belongs to this field (and its copies).
+    bool eval(const Vec3d& p, int order, EvalResult& out, Cursor& cursor) const;
     /// Evaluate @a n points: out[i] as eval(p[i]); inside[i] = whether p[i] is in the domain.
     /// Processes chunks of points, prefetching each chunk's coefficients before contracting
     /// them, which hides most of the memory latency of incoherent queries.
@@ -133,7 +144,8 @@ private:
     std::vector<uint64_t> rationalLayout(const lattice::TLattice& lat) const;
     /// The octree copy, from the cell records (lazy: single-element leaves start pending).
     void buildTree(const lattice::TLattice& lat, bool lazy);
-    bool locate(const Vec3d& p, Location& loc) const;
+    /// @a box (when given): the element's box, lo in [0..2], hi (exclusive) in [3..5].
+    bool locate(const Vec3d& p, Location& loc, double* box = nullptr) const;
     template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
     template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
     template <typename T> void evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* out,

@@ -103,8 +103,11 @@ struct Node {
     double emit[3] = {0, 0, 0};
 };
 
+/// Per-task statistics, and the task's evaluation cursors (consecutive samples of a ray, and
+/// of neighbouring rays, mostly fall in the element of the previous one).
 struct Counters {
     uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
+    model::BezierField::Cursor scalarCursor, colorCursor;
 };
 
 } // namespace
@@ -157,7 +160,7 @@ struct Renderer::Impl {
     {
         ++c.evaluations;
         if (s.skip) {
-            if (!scalar->field().eval(p, order, r)) {
+            if (!scalar->field().eval(p, order, r, c.scalarCursor)) {
                 r = EvalResult();
                 r.value[0] = scalar->background()[0];
             }
@@ -213,7 +216,7 @@ struct Renderer::Impl {
             const double k = opacityToKappa(v) * s.opacityScale;
             EvalResult col;
             ++c.evaluations;
-            bool in = s.skip ? color->field().eval(p, 0, col)
+            bool in = s.skip ? color->field().eval(p, 0, col, c.colorCursor)
                              : model.evalIndex(size_t(choice.color), p, 0, col, true);
             if (!in)
                 for (int ch = 0; ch < 3; ++ch) col.value[ch] = color->background()[size_t(ch)];
