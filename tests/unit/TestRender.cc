@@ -188,6 +188,18 @@ TEST(TestRender, SkippingChangesNothingAndSavesEvaluations)
     EXPECT_LE(maxDiff, 1e-6);
     EXPECT_GE(double(s2.evaluations), 3.0 * double(s1.evaluations))
         << "skip " << s1.evaluations << " vs no-skip " << s2.evaluations;
+    // Visible boxes merge (2x2x2 into one) into fewer BVH primitives, 2-voxel sub-boxes too;
+    // the union and so the image stay the same.
+    EXPECT_LT(s1.visibleBlocks, active) << "interior blocks merge into larger boxes";
+    rs.skip = true;
+    rs.skipBoxSize = 2;
+    render::RenderStats s3;
+    const render::Image c2 = render::Renderer(m, rs, false).render(cam, &s3, false);
+    double maxDiff2 = 0;
+    for (size_t i = 0; i < c2.rgba.size(); ++i)
+        maxDiff2 = std::max(maxDiff2, std::abs(double(c2.rgba[i]) - b.rgba[i]));
+    EXPECT_LE(maxDiff2, 1e-6);
+    EXPECT_LE(s3.evaluations, s1.evaluations);
 }
 
 TEST(TestRender, NewtonDepthMatchesAnalyticSphere)

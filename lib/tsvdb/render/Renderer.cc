@@ -489,24 +489,58 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
             }
         }
     });
+    // Visible sub-boxes on the integer grid of sub-box edges; groups of 2x2x2 present boxes
+    // merge into one box of twice the edge, up to three times (fewer, larger primitives: a ray
+    // through a dense interior meets a few boxes instead of one per block; the union, and so
+    // the merged intervals, are the same).
+    struct GridBox {
+        openvdb::Coord c; // lower corner in units of the box edge
+        int level;        // edge = sub << level
+    };
+    std::vector<openvdb::Coord> cur;
+    for (size_t i = 0; i < blocks.size(); ++i)
+        for (int q = 0; q < perBlock; ++q)
+            if (visible[i * size_t(perBlock) + size_t(q)])
+                cur.emplace_back(blocks[i][0] * per + q % per, blocks[i][1] * per + (q / per) % per,
+                                 blocks[i][2] * per + q / (per * per));
+    std::vector<GridBox> grid;
+    auto parentOf = [](const openvdb::Coord& c) { return openvdb::Coord(c[0] >> 1, c[1] >> 1, c[2] >> 1); };
+    auto less = [](const openvdb::Coord& a, const openvdb::Coord& b) {
+        return a[2] < b[2] || (a[2] == b[2] && (a[1] < b[1] || (a[1] == b[1] && a[0] < b[0])));
+    };
+    for (int level = 0; level < 3 && !cur.empty(); ++level) {
+        std::sort(cur.begin(), cur.end(), [&](const openvdb::Coord& a, const openvdb::Coord& b) {
+            const openvdb::Coord pa = parentOf(a), pb = parentOf(b);
+            return less(pa, pb) || (pa == pb && less(a, b));
+        });
+        std::vector<openvdb::Coord> next;
+        for (size_t i = 0; i < cur.size();) {
+            size_t j = i;
+            while (j < cur.size() && parentOf(cur[j]) == parentOf(cur[i])) ++j;
+            if (j - i == 8) next.push_back(parentOf(cur[i]));
+            else
+                for (size_t k = i; k < j; ++k) grid.push_back({cur[k], level});
+            i = j;
+        }
+        cur.swap(next);
+    }
+    for (const openvdb::Coord& c : cur) grid.push_back({c, 3});
     std::vector<Box> boxes;
     Box bounds{Vec3d(std::numeric_limits<double>::max()), Vec3d(-std::numeric_limits<double>::max())};
-    for (size_t i = 0; i < blocks.size(); ++i) {
-        const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
-        for (int q = 0; q < perBlock; ++q) {
-            if (!visible[i * size_t(perBlock) + size_t(q)]) continue;
-            Box b{Vec3d(vb.min()[0] - 0.5 + sub * (q % per), vb.min()[1] - 0.5 + sub * ((q / per) % per),
-                        vb.min()[2] - 0.5 + sub * (q / (per * per))),
-                  Vec3d()};
-            b.hi = b.lo + Vec3d(sub);
-            for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
-                b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
-                b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
-                bounds.lo[a] = std::min(bounds.lo[a], b.lo[a]);
-                bounds.hi[a] = std::max(bounds.hi[a], b.hi[a]);
-            }
-            if (b.lo[0] < b.hi[0] && b.lo[1] < b.hi[1] && b.lo[2] < b.hi[2]) boxes.push_back(b);
+    for (const GridBox& g : grid) {
+        const int32_t edge = sub << g.level;
+        Box b{Vec3d(g.c[0] * double(edge) - 0.5, g.c[1] * double(edge) - 0.5, g.c[2] * double(edge) - 0.5), Vec3d()};
+        b.hi = b.lo + Vec3d(edge);
+        for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
+            b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
+            b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
         }
+        if (!(b.lo[0] < b.hi[0] && b.lo[1] < b.hi[1] && b.lo[2] < b.hi[2])) continue;
+        for (int a = 0; a < 3; ++a) {
+            bounds.lo[a] = std::min(bounds.lo[a], b.lo[a]);
+            bounds.hi[a] = std::max(bounds.hi[a], b.hi[a]);
+        }
+        boxes.push_back(b);
     }
     im.visibleBlocks = boxes.size();
     im.scene.reset(new BlockScene(std::move(boxes)));
