@@ -206,6 +206,36 @@ int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) cons
     return n;
 }
 
+int32_t TLattice::leafFrom(int32_t start, const Coord& p, const std::array<int, 3>& dir) const
+{
+    // Climb while the node does not hold p + eps dir (half-open on the side dir points to),
+    // then descend as leafNodeAt does: the leaf holding it is unique, so the result is the
+    // same; near start the climb is short and the nodes are in cache.
+    auto holds = [&](const Node& nd) {
+        for (int a = 0; a < 3; ++a) {
+            const int32_t lo = nd.origin[a], hi = nd.origin[a] + nd.size;
+            if (p[a] < lo || p[a] > hi || (p[a] == lo && dir[a] < 0) || (p[a] == hi && dir[a] > 0)) return false;
+        }
+        return true;
+    };
+    int32_t n = start;
+    while (!holds(mNodes[size_t(n)])) {
+        n = mNodes[size_t(n)].parent;
+        if (n < 0) return leafNodeAt(p, dir); // another root (or outside the domain)
+    }
+    while (!mNodes[size_t(n)].isLeaf()) {
+        const Node& nd = mNodes[size_t(n)];
+        const int32_t half = nd.size / 2;
+        int c = 0;
+        for (int a = 0; a < 3; ++a) {
+            const int32_t mid = nd.origin[a] + half;
+            if (p[a] > mid || (p[a] == mid && dir[a] > 0)) c |= (1 << a);
+        }
+        n = nd.firstChild + c;
+    }
+    return n;
+}
+
 void TLattice::leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const
 {
     // The four leaves leafNodeAt(p, dir) for dir[axis] = sgn and dir[b], dir[c] = +-1 share
@@ -469,10 +499,21 @@ void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& p
                 if (t == bound) { res[k] = bound; continue; } // clamped end: repeat the boundary
                 int32_t next = bound;
                 int32_t leaves[4];
+                int m = 0;
                 if (k == 0) {
-                    int m = 0;
                     for (int q = 0; q < 8; ++q)
                         if (((q >> axis) & 1) == (sgn > 0 ? 1 : 0)) leaves[m++] = oct[q];
+                } else if (k == 1) {
+                    // From the first step's leaf of each octant (the next leaves along the
+                    // line are its neighbours); none there (outside the domain across b or
+                    // c), none here.
+                    Coord p = pos;
+                    p[axis] = t;
+                    for (int q = 0; q < 8; ++q) {
+                        if (((q >> axis) & 1) != (sgn > 0 ? 1 : 0)) continue;
+                        const std::array<int, 3> dir{{(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}};
+                        leaves[m++] = oct[q] < 0 ? -1 : leafFrom(oct[q], p, dir);
+                    }
                 } else {
                     Coord p = pos;
                     p[axis] = t;
@@ -515,18 +556,35 @@ void TLattice::buildAnchors()
     const size_t nruns = (mLeaves.size() + kLeafRun - 1) / kLeafRun;
     std::vector<std::vector<uint64_t>> runKeys(nruns);
     util::forRange(nruns, true, 1, [&](size_t b, size_t e) {
+        // Open-addressing set of the run's keys (at most half full; keys < 2^63, so all ones
+        // marks an empty slot): each corner once, sorted afterwards.
+        constexpr size_t kSlots = size_t(1) << 16;
+        static_assert(kSlots >= 2 * 8 * kLeafRun, "set at most half full");
+        constexpr uint64_t kEmpty = ~uint64_t(0);
+        std::vector<uint64_t> set(kSlots, kEmpty);
         for (size_t r = b; r < e; ++r) {
             std::vector<uint64_t>& k = runKeys[r];
             const size_t l0 = r * kLeafRun, l1 = std::min(mLeaves.size(), l0 + kLeafRun);
-            k.resize((l1 - l0) * 8);
+            k.clear();
             for (size_t l = l0; l < l1; ++l) {
                 const Node& nd = mNodes[size_t(mLeaves[l])];
-                for (int c = 0; c < 8; ++c)
-                    k[(l - l0) * 8 + size_t(c)] = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
-                                                                        (c & 4) ? nd.size : 0));
+                for (int c = 0; c < 8; ++c) {
+                    const uint64_t v = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
+                                                             (c & 4) ? nd.size : 0));
+                    size_t h = size_t((v * 0x9E3779B97F4A7C15ull) >> 48);
+                    while (set[h] != kEmpty && set[h] != v) h = (h + 1) & (kSlots - 1);
+                    if (set[h] == kEmpty) {
+                        set[h] = v;
+                        k.push_back(v);
+                    }
+                }
+            }
+            for (uint64_t v : k) { // empty the set again
+                size_t h = size_t((v * 0x9E3779B97F4A7C15ull) >> 48);
+                while (set[h] != v) h = (h + 1) & (kSlots - 1);
+                set[h] = kEmpty;
             }
             std::sort(k.begin(), k.end());
-            k.erase(std::unique(k.begin(), k.end()), k.end());
         }
     });
     std::vector<size_t> runAt(nruns + 1, 0);
@@ -650,141 +708,199 @@ Vec3d TLattice::greville(size_t a) const
 void TLattice::buildElements(bool withAnchors)
 {
     const size_t ncell = mLeaves.size();
-    // Cell -> overlapping anchors (CSR), anchors ascending within each cell.
-    std::vector<uint64_t> cellOffsets(ncell + 1, 0);
-    // Cells in each anchor's support, in flat per-chunk arrays (no allocation per anchor).
-    constexpr size_t kAnchorChunk = 4096;
-    struct SupportChunk {
-        std::vector<int32_t> cells;
-        std::vector<uint32_t> end; // per anchor of the chunk: end of its cells
-    };
     const size_t na = mAnchors.size();
-    std::vector<SupportChunk> support((na + kAnchorChunk - 1) / kAnchorChunk);
-    util::forRange(support.size(), true, 1, [&](size_t b, size_t e) {
-        for (size_t ci = b; ci < e; ++ci) {
-            SupportChunk& sc = support[ci];
-            const size_t a0 = ci * kAnchorChunk, a1 = std::min(na, a0 + kAnchorChunk);
-            sc.end.reserve(a1 - a0);
-            sc.cells.reserve((a1 - a0) * 64);
-            for (size_t a = a0; a < a1; ++a) {
-                appendCellsOverlapping({mAnchors[a].supportMin(), mAnchors[a].supportMax()}, sc.cells);
-                sc.end.push_back(uint32_t(sc.cells.size()));
-            }
-        }
-    });
-    auto cellsOf = [&](size_t a, const int32_t*& first, const int32_t*& last) {
-        const SupportChunk& sc = support[a / kAnchorChunk];
-        const size_t i = a % kAnchorChunk;
-        first = sc.cells.data() + (i ? sc.end[i - 1] : 0);
-        last = sc.cells.data() + sc.end[i];
-    };
-    // Transpose in R fixed anchor ranges: per-range counts, then each range fills its own
-    // slots; ranges fill in anchor order, so every cell's anchors stay ascending.
-    constexpr size_t R = 8;
-    std::vector<std::vector<uint32_t>> rangeCount(R, std::vector<uint32_t>(ncell, 0));
-    util::forRange(R, true, 1, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r)
-            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a) {
-                const int32_t *first, *last;
-                cellsOf(a, first, last);
-                for (const int32_t* c = first; c != last; ++c) ++rangeCount[r][size_t(*c)];
-            }
-    });
-    for (size_t c = 0; c < ncell; ++c) {
-        uint64_t n = 0;
-        for (size_t r = 0; r < R; ++r) n += rangeCount[r][c];
-        cellOffsets[c + 1] = cellOffsets[c] + n;
+    const size_t nroot = size_t(rootCount());
+    // Leaves are collected root by root: root r's cells are [rootCells[r], rootCells[r + 1]).
+    std::vector<size_t> rootCells(nroot + 1, ncell);
+    for (size_t r = 0; r < nroot; ++r) {
+        int32_t n = int32_t(r);
+        while (!mNodes[size_t(n)].isLeaf()) n = mNodes[size_t(n)].firstChild;
+        rootCells[r] = size_t(mNodes[size_t(n)].leaf);
     }
-    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> cellAnchors(cellOffsets[ncell]); // all filled below
+    // Roots an anchor's support meets (supports lie in the domain; overlaps are strict).
+    auto rootRange = [&](const Anchor& an, int32_t r0[3], int32_t r1[3]) {
+        for (int ax = 0; ax < 3; ++ax) {
+            const int32_t lo = an.knots[ax][0] - mOrigin[ax], hi = an.knots[ax][4] - mOrigin[ax];
+            r0[ax] = std::min(lo / mRootSize, mRootCounts[ax] - 1);
+            r1[ax] = std::min((std::max(hi, lo + 1) - 1) / mRootSize, mRootCounts[ax] - 1);
+        }
+    };
+    // Anchors per root (those whose support meets it), ascending: counts per fixed anchor
+    // range, then each range fills its slots (ranges in anchor order).
+    constexpr size_t R = 8;
+    std::vector<std::vector<uint32_t>> rangeCount(R, std::vector<uint32_t>(nroot, 0));
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r) {
-            // This range's first slot in each cell: after the earlier ranges' anchors.
-            std::vector<uint64_t> fill(ncell);
-            for (size_t c = 0; c < ncell; ++c) {
-                uint64_t o = cellOffsets[c];
-                for (size_t q = 0; q < r; ++q) o += rangeCount[q][c];
-                fill[c] = o;
+        for (size_t q = b; q < e; ++q)
+            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a) {
+                int32_t r0[3], r1[3];
+                rootRange(mAnchors[a], r0, r1);
+                for (int32_t z = r0[2]; z <= r1[2]; ++z)
+                    for (int32_t y = r0[1]; y <= r1[1]; ++y)
+                        for (int32_t x = r0[0]; x <= r1[0]; ++x) ++rangeCount[q][size_t(rootIndex(Coord(x, y, z)))];
             }
-            for (size_t a = na * r / R; a < na * (r + 1) / R; ++a) {
-                const int32_t *first, *last;
-                cellsOf(a, first, last);
-                for (const int32_t* c = first; c != last; ++c) cellAnchors[fill[size_t(*c)]++] = uint32_t(a);
+    });
+    std::vector<uint64_t> rootAnchorAt(nroot + 1, 0);
+    for (size_t r = 0; r < nroot; ++r) {
+        uint64_t n = 0;
+        for (size_t q = 0; q < R; ++q) n += rangeCount[q][r];
+        rootAnchorAt[r + 1] = rootAnchorAt[r] + n;
+    }
+    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> rootAnchors(rootAnchorAt[nroot]); // all filled below
+    util::forRange(R, true, 1, [&](size_t b, size_t e) {
+        std::vector<uint64_t> fill(nroot);
+        for (size_t q = b; q < e; ++q) {
+            for (size_t r = 0; r < nroot; ++r) { // after the earlier ranges' anchors
+                uint64_t o = rootAnchorAt[r];
+                for (size_t k = 0; k < q; ++k) o += rangeCount[k][r];
+                fill[r] = o;
+            }
+            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a) {
+                int32_t r0[3], r1[3];
+                rootRange(mAnchors[a], r0, r1);
+                for (int32_t z = r0[2]; z <= r1[2]; ++z)
+                    for (int32_t y = r0[1]; y <= r1[1]; ++y)
+                        for (int32_t x = r0[0]; x <= r1[0]; ++x)
+                            rootAnchors[fill[size_t(rootIndex(Coord(x, y, z)))]++] = uint32_t(a);
             }
         }
     });
-    std::vector<SupportChunk>().swap(support);
     std::vector<std::vector<uint32_t>>().swap(rangeCount);
 
-    // Elements per cell, in fixed chunks of cells (computed in parallel, concatenated in
-    // order: the result does not depend on the thread count).
+    // Chunks of consecutive roots (at least kChunk cells each, fixed by the lattice: the
+    // result does not depend on the thread count). Per root, in cache: the cells each of its
+    // anchors' supports meets, transposed into the cells' anchor lists (ascending), then each
+    // cell's elements.
     struct Chunk {
+        size_t root0 = 0, root1 = 0;
         std::vector<CellElements> cells;
         std::vector<int32_t> breaks;
         std::vector<IntBox> boxes;
-        std::vector<uint32_t> anchors;
-        std::vector<uint64_t> anchorCounts;
+        std::vector<uint32_t> anchors;       // per element (withAnchors), else per cell
+        std::vector<uint64_t> anchorCounts;  // per element (withAnchors), else per cell
     };
     constexpr size_t kChunk = 512;
-    std::vector<Chunk> chunks((ncell + kChunk - 1) / kChunk);
+    std::vector<Chunk> chunks;
+    for (size_t r = 0; r < nroot;) {
+        Chunk ch;
+        ch.root0 = r;
+        while (r < nroot && rootCells[r] - rootCells[ch.root0] < kChunk) ++r;
+        ch.root1 = r;
+        chunks.push_back(std::move(ch));
+    }
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
+        std::vector<int32_t> hit;            // cells of one anchor's support in the root
+        std::vector<int32_t> pairCells;      // per (anchor, cell) pair of the root: the cell
+        std::vector<uint32_t> pairAnchor;    // and the anchor
+        std::vector<uint32_t> count, local;  // the root's cell lists (CSR)
+        std::vector<uint64_t> offset;
+        std::array<std::vector<int32_t>, 3> cuts; // reused from cell to cell
         for (size_t ci = b; ci < e; ++ci) {
             Chunk& ch = chunks[ci];
-            const size_t c0 = ci * kChunk, c1 = std::min(ncell, (ci + 1) * kChunk);
-            // Most cells are one element of every anchor overlapping them: reserve that much.
-            if (withAnchors) ch.anchors.reserve(size_t(cellOffsets[c1] - cellOffsets[c0]));
+            const size_t c0 = rootCells[ch.root0], c1 = rootCells[ch.root1];
             ch.cells.reserve(c1 - c0);
             ch.boxes.reserve(c1 - c0);
             ch.anchorCounts.reserve(c1 - c0);
-            std::array<std::vector<int32_t>, 3> cuts; // reused from cell to cell
-            for (size_t c = ci * kChunk; c < std::min(ncell, (ci + 1) * kChunk); ++c) {
-                const IntBox cb = mNodes[size_t(mLeaves[c])].box();
-                const uint32_t* abeg = cellAnchors.data() + cellOffsets[c];
-                const uint32_t* aend = cellAnchors.data() + cellOffsets[c + 1];
-                for (int ax = 0; ax < 3; ++ax) {
-                    cuts[ax].clear();
-                    cuts[ax].push_back(cb.lo[ax]);
-                    if (cb.hi[ax] - cb.lo[ax] > 1) // knots are integers: a 1-voxel cell is never cut
-                        for (const uint32_t* it = abeg; it != aend; ++it)
-                            for (int32_t k : mAnchors[*it].knots[ax])
-                                if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
-                    cuts[ax].push_back(cb.hi[ax]);
-                    std::sort(cuts[ax].begin(), cuts[ax].end());
-                    cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
+            for (size_t r = ch.root0; r < ch.root1; ++r) {
+                const size_t base = rootCells[r], nc = rootCells[r + 1] - base;
+                pairCells.clear();
+                pairAnchor.clear();
+                for (uint64_t k = rootAnchorAt[r]; k < rootAnchorAt[r + 1]; ++k) {
+                    const Anchor& an = mAnchors[rootAnchors[k]];
+                    hit.clear();
+                    overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, hit);
+                    for (int32_t c : hit) {
+                        pairCells.push_back(c);
+                        pairAnchor.push_back(rootAnchors[k]);
+                    }
                 }
-                CellElements ce;
-                ce.firstElement = uint32_t(ch.boxes.size()); // chunk-relative for now
-                ce.firstBreak = uint32_t(ch.breaks.size());
-                for (int ax = 0; ax < 3; ++ax) {
-                    if (cuts[ax].size() - 1 > 255)
-                        throw ValueError("cell at " + str(cb.lo) + " has more than 255 elements per axis");
-                    ce.count[ax] = uint8_t(cuts[ax].size() - 1);
-                    for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) ch.breaks.push_back(cuts[ax][i]);
+                count.assign(nc, 0);
+                for (int32_t c : pairCells) ++count[size_t(c) - base];
+                offset.assign(nc + 1, 0);
+                for (size_t c = 0; c < nc; ++c) offset[c + 1] = offset[c] + count[c];
+                local.resize(pairCells.size());
+                for (size_t c = 0; c < nc; ++c) count[c] = 0;
+                for (size_t k = 0; k < pairCells.size(); ++k) { // anchors ascending: lists ascending
+                    const size_t c = size_t(pairCells[k]) - base;
+                    local[offset[c] + count[c]++] = pairAnchor[k];
                 }
-                ch.cells.push_back(ce);
-                for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
-                    for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
-                        for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
-                            IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
-                                      Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
-                            ch.boxes.push_back(eb);
-                            if (!withAnchors) continue;
-                            if (cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2) {
-                                // The element is the cell: every anchor overlapping it.
-                                ch.anchors.insert(ch.anchors.end(), abeg, aend);
-                                ch.anchorCounts.push_back(uint64_t(aend - abeg));
-                                continue;
-                            }
-                            uint64_t n = 0;
-                            for (const uint32_t* it = abeg; it != aend; ++it)
-                                if (supportMeets(mAnchors[*it], eb)) {
-                                    ch.anchors.push_back(*it);
-                                    ++n;
+                for (size_t lc = 0; lc < nc; ++lc) {
+                    const size_t c = base + lc;
+                    const IntBox cb = mNodes[size_t(mLeaves[c])].box();
+                    const uint32_t* abeg = local.data() + offset[lc];
+                    const uint32_t* aend = local.data() + offset[lc + 1];
+                    // Knots strictly inside the cell cut it. Knots are integers: a 1-voxel
+                    // cell is never cut; up to 64 voxels the cuts are bits of a mask (in order).
+                    const int32_t edge = cb.hi[0] - cb.lo[0];
+                    if (edge > 1 && edge <= 64) {
+                        uint64_t mask[3] = {0, 0, 0};
+                        const uint32_t span = uint32_t(edge - 1);
+                        for (const uint32_t* it = abeg; it != aend; ++it) {
+                            const auto& kn = mAnchors[*it].knots;
+                            for (int ax = 0; ax < 3; ++ax)
+                                for (int32_t k : kn[ax]) {
+                                    const uint32_t off = uint32_t(k - cb.lo[ax]);
+                                    mask[ax] |= (off - 1 < span ? uint64_t(1) : uint64_t(0)) << (off & 63);
                                 }
-                            ch.anchorCounts.push_back(n);
                         }
+                        for (int ax = 0; ax < 3; ++ax) {
+                            cuts[ax].clear();
+                            cuts[ax].push_back(cb.lo[ax]);
+                            for (uint64_t m = mask[ax]; m; m &= m - 1) cuts[ax].push_back(cb.lo[ax] + __builtin_ctzll(m));
+                            cuts[ax].push_back(cb.hi[ax]);
+                        }
+                    } else {
+                        for (int ax = 0; ax < 3; ++ax) {
+                            cuts[ax].clear();
+                            cuts[ax].push_back(cb.lo[ax]);
+                            if (edge > 1)
+                                for (const uint32_t* it = abeg; it != aend; ++it)
+                                    for (int32_t k : mAnchors[*it].knots[ax])
+                                        if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
+                            cuts[ax].push_back(cb.hi[ax]);
+                            std::sort(cuts[ax].begin(), cuts[ax].end());
+                            cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
+                        }
+                    }
+                    CellElements ce;
+                    ce.firstElement = uint32_t(ch.boxes.size()); // chunk-relative for now
+                    ce.firstBreak = uint32_t(ch.breaks.size());
+                    for (int ax = 0; ax < 3; ++ax) {
+                        if (cuts[ax].size() - 1 > 255)
+                            throw ValueError("cell at " + str(cb.lo) + " has more than 255 elements per axis");
+                        ce.count[ax] = uint8_t(cuts[ax].size() - 1);
+                        for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) ch.breaks.push_back(cuts[ax][i]);
+                    }
+                    ch.cells.push_back(ce);
+                    if (!withAnchors) { // keep the cell's list
+                        ch.anchors.insert(ch.anchors.end(), abeg, aend);
+                        ch.anchorCounts.push_back(uint64_t(aend - abeg));
+                    }
+                    const bool single = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
+                    for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
+                        for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
+                            for (size_t i = 0; i + 1 < cuts[0].size(); ++i) {
+                                IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
+                                          Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                                ch.boxes.push_back(eb);
+                                if (!withAnchors) continue;
+                                if (single) { // the element is the cell: every anchor overlapping it
+                                    ch.anchors.insert(ch.anchors.end(), abeg, aend);
+                                    ch.anchorCounts.push_back(uint64_t(aend - abeg));
+                                    continue;
+                                }
+                                uint64_t n = 0;
+                                for (const uint32_t* it = abeg; it != aend; ++it)
+                                    if (supportMeets(mAnchors[*it], eb)) {
+                                        ch.anchors.push_back(*it);
+                                        ++n;
+                                    }
+                                ch.anchorCounts.push_back(n);
+                            }
+                }
             }
         }
     });
+    decltype(rootAnchors)().swap(rootAnchors);
 
     // Concatenate the chunks: offsets by prefix sums, copies in parallel.
     std::vector<size_t> cellAt(chunks.size() + 1, 0), breakAt(chunks.size() + 1, 0), boxAt(chunks.size() + 1, 0),
@@ -800,18 +916,23 @@ void TLattice::buildElements(bool withAnchors)
     mElementBoxes.assign(boxAt.back(), IntBox());
     mElemAnchors.clear();
     mElemAnchorOffsets.clear();
+    decltype(mCellAnchorOffsets)().swap(mCellAnchorOffsets);
+    decltype(mCellAnchors)().swap(mCellAnchors);
     mCellAnchorsOnly = !withAnchors;
+    // Per element (withAnchors) or per cell: the lists and their CSR offsets.
+    auto& lists = withAnchors ? mElemAnchors : mCellAnchors;
+    auto& offsets = withAnchors ? mElemAnchorOffsets : mCellAnchorOffsets;
+    const std::vector<size_t>& listAt = withAnchors ? boxAt : cellAt;
     if (withAnchors) {
         mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
         mElemAnchorOffsets.resize(boxAt.back() + 1);
         mElemAnchorOffsets[0] = 0;
-        std::vector<uint64_t>().swap(mCellAnchorOffsets);
-        decltype(mCellAnchors)().swap(mCellAnchors);
     } else {
         mElemAnchors.shrink_to_fit();
         mElemAnchorOffsets.shrink_to_fit();
-        mCellAnchorOffsets = std::move(cellOffsets);
-        mCellAnchors = std::move(cellAnchors);
+        mCellAnchors.resize(anchorAt.back());
+        mCellAnchorOffsets.resize(cellAt.back() + 1);
+        mCellAnchorOffsets[0] = 0;
     }
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
@@ -824,12 +945,11 @@ void TLattice::buildElements(bool withAnchors)
             }
             std::copy(ch.breaks.begin(), ch.breaks.end(), mBreaks.begin() + ptrdiff_t(breakAt[i]));
             std::copy(ch.boxes.begin(), ch.boxes.end(), mElementBoxes.begin() + ptrdiff_t(boxAt[i]));
-            std::copy(ch.anchors.begin(), ch.anchors.end(), mElemAnchors.begin() + ptrdiff_t(anchorAt[i]));
-            if (!withAnchors) continue;
+            std::copy(ch.anchors.begin(), ch.anchors.end(), lists.begin() + ptrdiff_t(anchorAt[i]));
             uint64_t o = anchorAt[i];
             for (size_t k = 0; k < ch.anchorCounts.size(); ++k) {
                 o += ch.anchorCounts[k];
-                mElemAnchorOffsets[boxAt[i] + k + 1] = o;
+                offsets[listAt[i] + k + 1] = o;
             }
             Chunk().anchors.swap(ch.anchors);
         }

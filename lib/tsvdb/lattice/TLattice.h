@@ -238,6 +238,8 @@ private:
         return (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     }
     void collectLeaves(int32_t node);
+    /// leafNodeAt(p, dir), searched from node @a start upwards (fast when the leaf is near).
+    int32_t leafFrom(int32_t start, const Coord& p, const std::array<int, 3>& dir) const;
     void buildAnchors();
     void buildElements(bool elementAnchors);
     /// inferKnots for the three axes of one anchor (what build() stores; validate() checks it
@@ -262,7 +264,7 @@ private:
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mElemAnchorOffsets;
     std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mElemAnchors;
     bool mCellAnchorsOnly = false; ///< built without element anchors: cell anchors kept
-    std::vector<uint64_t> mCellAnchorOffsets;
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mCellAnchorOffsets;
     std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mCellAnchors;
 };
 
