@@ -104,9 +104,12 @@ TEST(TestTLattice, KnotsAcrossRootsWithTJunction)
 TEST(TestTLattice, RandomLatticesAreValid)
 {
     std::mt19937_64 rng(11);
-    for (int trial = 0; trial < 12; ++trial) {
+    for (int trial = 0; trial < 14; ++trial) {
         const Coord counts(1 + trial % 3, 1 + (trial / 3) % 2, 1);
-        TLattice lat = randomLattice(rng, Coord(-8, 16, 0), 8, counts, 10 + 4 * trial);
+        // The last two: cells of 256 and 128 voxels next to small ones (cuts of cells over 64
+        // voxels; supports across several roots).
+        TLattice lat = trial < 12 ? randomLattice(rng, Coord(-8, 16, 0), 8, counts, 10 + 4 * trial)
+                                  : randomLattice(rng, Coord(-8, 16, 0), 256, counts, 12, 4);
         const auto errs = lat.validate();
         EXPECT_TRUE(errs.empty()) << errs.front();
         // Every element knows exactly the anchors whose support box overlaps it.
