@@ -239,6 +239,17 @@ TEST(TestRender, NewtonDepthMatchesAnalyticSphere)
     EXPECT_GE(double(hits), 0.99 * double(analyticHits));
     EXPECT_GE(double(good), 0.99 * double(hits)) << good << " of " << hits;
     EXPECT_GT(st.newtonSolves, 0u);
+
+    // Exits (crossings after the first) take the looser later tolerance: Z is untouched, the
+    // pixels barely move, and they cost fewer iterations than at the first's tolerance.
+    rs.newtonLaterTolerance = rs.newtonTolerance;
+    render::RenderStats tight;
+    const render::Image ref = render::Renderer(m, rs, false).render(cam, &tight, false);
+    EXPECT_EQ(tight.newtonSolves, st.newtonSolves);
+    EXPECT_GT(st.newtonSolves, size_t(analyticHits)) << "rays must leave the sphere too";
+    EXPECT_LT(st.newtonIterations, tight.newtonIterations);
+    ASSERT_EQ(std::memcmp(ref.depth.data(), img.depth.data(), img.depth.size() * sizeof(float)), 0);
+    for (size_t i = 0; i < img.rgba.size(); ++i) EXPECT_NEAR(img.rgba[i], ref.rgba[i], 1e-5);
 }
 
 TEST(TestRender, ThreadsAndCropsGiveIdenticalPixels)

@@ -50,7 +50,8 @@ std::string RenderSettings::validate() const
     else if (!(cutoff >= 0.0 && cutoff < 1.0)) os << "expected 0 <= cutoff < 1, got " << cutoff;
     else if (!(threshold >= 0.0 && threshold < 1.0)) os << "expected 0 <= threshold < 1, got " << threshold;
     else if (!(opacityScale > 0.0)) os << "expected a positive opacity scale, got " << opacityScale;
-    else if (!(newtonTolerance > 0.0) || newtonMaxIterations < 1) os << "bad Newton settings";
+    else if (!(newtonTolerance > 0.0) || !(newtonLaterTolerance > 0.0) || newtonMaxIterations < 1)
+        os << "bad Newton settings";
     else if (skipBoxSize != 1 && skipBoxSize != 2 && skipBoxSize != 4 && skipBoxSize != 8)
         os << "expected a skip box size of 1, 2, 4 or 8 voxels, got " << skipBoxSize;
     else if (shading == Shading::Transfer && transfer.empty()) os << "transfer shading needs a transfer function";
@@ -264,7 +265,7 @@ struct Renderer::Impl {
     /// The crossing of the boundary field through the threshold between nodes a and b (one
     /// in the medium, one not): Newton on o(t) - s with d o/dt = grad o . dir, kept inside
     /// the shrinking bracket by bisection steps.
-    Node crossing(const Vec3d& org, const Vec3d& dir, const Node& a, const Node& b, Counters& c) const
+    Node crossing(const Vec3d& org, const Vec3d& dir, const Node& a, const Node& b, double tol, Counters& c) const
     {
         ++c.newtonSolves;
         const double s0 = boundaryThreshold;
@@ -299,7 +300,7 @@ struct Renderer::Impl {
             }
             const double moved = std::abs(tn - t);
             t = tn;
-            if (moved < s.newtonTolerance || hi - lo < s.newtonTolerance) {
+            if (moved < tol || hi - lo < tol) {
                 converged = true;
                 break;
             }
@@ -388,7 +389,7 @@ struct Renderer::Impl {
                 segment(a0, b0, px);
                 return;
             }
-            const Node m = crossing(org, dir, a0, b0, c);
+            const Node m = crossing(org, dir, a0, b0, hit ? s.newtonLaterTolerance : s.newtonTolerance, c);
             if (b0.medium) { // entering
                 if (!hit) {
                     hit = true;

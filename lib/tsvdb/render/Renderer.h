@@ -80,6 +80,10 @@ struct RenderSettings {
     bool skip = true;         ///< empty-space skipping (false: march the whole domain box)
     int skipBoxSize = 8;      ///< edge of the skipping boxes in voxels (1, 2, 4 or 8 = a block)
     double newtonTolerance = 1e-4; ///< voxels (Newton converges quadratically: the last step is far smaller)
+    /// Newton tolerance for the crossings after a ray's first (exits and re-entries): they
+    /// only end compositing segments, where an error dt changes alpha by about kappa dt, while
+    /// the first defines Z. The step taken after the test makes the error far smaller still.
+    double newtonLaterTolerance = 1e-2;
     int newtonMaxIterations = 20;
     std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
     PixelWindow window;       ///< pixels to render (data window)
