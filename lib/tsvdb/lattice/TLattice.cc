@@ -192,7 +192,11 @@ int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) cons
         if (rel % mRootSize == 0 && dir[a] < 0) --r;
         rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
     }
-    int32_t n = rootIndex(rc);
+    return descend(rootIndex(rc), p, dir);
+}
+
+int32_t TLattice::descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const
+{
     while (!mNodes[size_t(n)].isLeaf()) {
         const Node& nd = mNodes[size_t(n)];
         const int32_t half = nd.size / 2;
@@ -223,17 +227,7 @@ int32_t TLattice::leafFrom(int32_t start, const Coord& p, const std::array<int, 
         n = mNodes[size_t(n)].parent;
         if (n < 0) return leafNodeAt(p, dir); // another root (or outside the domain)
     }
-    while (!mNodes[size_t(n)].isLeaf()) {
-        const Node& nd = mNodes[size_t(n)];
-        const int32_t half = nd.size / 2;
-        int c = 0;
-        for (int a = 0; a < 3; ++a) {
-            const int32_t mid = nd.origin[a] + half;
-            if (p[a] > mid || (p[a] == mid && dir[a] > 0)) c |= (1 << a);
-        }
-        n = nd.firstChild + c;
-    }
-    return n;
+    return descend(n, p, dir);
 }
 
 void TLattice::leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const

@@ -238,6 +238,8 @@ private:
         return (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     }
     void collectLeaves(int32_t node);
+    /// The leaf under node @a n holding p + eps dir (p inside n's box, ties by dir).
+    int32_t descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const;
     /// leafNodeAt(p, dir), searched from node @a start upwards (fast when the leaf is near).
     int32_t leafFrom(int32_t start, const Coord& p, const std::array<int, 3>& dir) const;
     void buildAnchors();
