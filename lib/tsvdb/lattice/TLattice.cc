@@ -497,7 +497,7 @@ void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& p
                 if (k == 0) {
                     for (int q = 0; q < 8; ++q)
                         if (((q >> axis) & 1) == (sgn > 0 ? 1 : 0)) leaves[m++] = oct[q];
-                } else if (k == 1) {
+                } else { // k == 1: walks take at most two steps
                     // From the first step's leaf of each octant (the next leaves along the
                     // line are its neighbours); none there (outside the domain across b or
                     // c), none here.
@@ -508,10 +508,6 @@ void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& p
                         const std::array<int, 3> dir{{(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}};
                         leaves[m++] = oct[q] < 0 ? -1 : leafFrom(oct[q], p, dir);
                     }
-                } else {
-                    Coord p = pos;
-                    p[axis] = t;
-                    leavesAround(p, axis, sgn, leaves);
                 }
                 for (int q = 0; q < 4; ++q) {
                     if (leaves[q] < 0) continue;
