@@ -459,22 +459,45 @@ void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t*
     }
 }
 
-/// Mirror the lower triangle of a symmetric-pattern matrix into its upper triangle, in
-/// parallel over rows (each row writes only its own entries).
+/// Mirror the lower triangle of a symmetric-pattern matrix into its upper triangle. Going
+/// down the rows k, the lower entries (k, j) fill the upper entries (j, k) of each row j in
+/// column order, so each row's next upper slot is a cursor, not a search. In parallel over R
+/// fixed ranges of k: per range, the count of its entries in each row j gives each range its
+/// first slot there. (Pure copies: the result does not depend on the threads.)
 void fillUpper(SpMat& A, bool threaded)
 {
+    const size_t n = size_t(A.rows());
     const int32_t* outer = A.outerIndexPtr();
     const int32_t* inner = A.innerIndexPtr();
     double* val = A.valuePtr();
-    forRange(size_t(A.rows()), threaded, 1024, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r) {
-            const int32_t* first = inner + outer[r];
-            const int32_t* last = inner + outer[r + 1];
-            for (const int32_t* k = std::upper_bound(first, last, int32_t(r)); k != last; ++k) {
-                const int32_t* cb = inner + outer[*k];
-                const int32_t* ce = inner + outer[*k + 1];
-                val[k - inner] = val[std::lower_bound(cb, ce, int32_t(r)) - inner];
-            }
+    constexpr size_t R = 8;
+    std::vector<std::vector<int32_t>> count(R, std::vector<int32_t>(n, 0));
+    forRange(R, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t q = b; q < e; ++q)
+            for (size_t k = n * q / R; k < n * (q + 1) / R; ++k)
+                for (int32_t p = outer[k]; p < outer[k + 1] && size_t(inner[p]) < k; ++p) ++count[q][size_t(inner[p])];
+    });
+    // First upper slot of each row (after the diagonal), then each range's start after the
+    // earlier ranges' entries.
+    std::vector<int32_t> first(n);
+    forRange(n, threaded, 4096, [&](size_t b, size_t e) {
+        for (size_t j = b; j < e; ++j)
+            first[j] = int32_t(std::upper_bound(inner + outer[j], inner + outer[j + 1], int32_t(j)) - inner);
+    });
+    for (size_t j = 0; j < n; ++j) {
+        int32_t at = first[j];
+        for (size_t q = 0; q < R; ++q) {
+            const int32_t c = count[q][j];
+            count[q][j] = at; // now: range q's first slot in row j
+            at += c;
+        }
+    }
+    forRange(R, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t q = b; q < e; ++q) {
+            std::vector<int32_t>& next = count[q];
+            for (size_t k = n * q / R; k < n * (q + 1) / R; ++k)
+                for (int32_t p = outer[k]; p < outer[k + 1] && size_t(inner[p]) < k; ++p)
+                    val[next[size_t(inner[p])]++] = val[p];
         }
     });
 }
