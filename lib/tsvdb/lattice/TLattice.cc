@@ -182,6 +182,12 @@ void TLattice::build(bool elementAnchors)
 
 int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const
 {
+    const int32_t root = rootToward(p, dir);
+    return root < 0 ? -1 : descend(root, p, dir);
+}
+
+int32_t TLattice::rootToward(const Coord& p, const std::array<int, 3>& dir) const
+{
     Coord rc;
     for (int a = 0; a < 3; ++a) {
         const int64_t rel = int64_t(p[a]) - mOrigin[a];
@@ -192,7 +198,7 @@ int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) cons
         if (rel % mRootSize == 0 && dir[a] < 0) --r;
         rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
     }
-    return descend(rootIndex(rc), p, dir);
+    return rootIndex(rc);
 }
 
 int32_t TLattice::descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const
@@ -409,21 +415,7 @@ void TLattice::leavesAroundVertex(const Coord& p, int32_t out[8]) const
     // octants that still share a node, and split the group there.
     int32_t root[8];
     for (int q = 0; q < 8; ++q) {
-        Coord rc;
-        root[q] = 0;
-        for (int a = 0; a < 3 && root[q] >= 0; ++a) {
-            const int dir = (q >> a) & 1 ? 1 : -1;
-            const int64_t rel = int64_t(p[a]) - mOrigin[a];
-            const int64_t extent = int64_t(mRootCounts[a]) * mRootSize;
-            if (rel < 0 || rel > extent || (rel == 0 && dir < 0) || (rel == extent && dir > 0)) {
-                root[q] = -1;
-                break;
-            }
-            int64_t r = rel / mRootSize;
-            if (rel % mRootSize == 0 && dir < 0) --r;
-            rc[a] = int32_t(std::min<int64_t>(r, mRootCounts[a] - 1));
-        }
-        if (root[q] >= 0) root[q] = rootIndex(rc);
+        root[q] = rootToward(p, {{(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}});
         out[q] = -1;
     }
     struct Group { int32_t node; uint8_t mask; };
@@ -551,6 +543,7 @@ void TLattice::buildAnchors()
         constexpr size_t kSlots = size_t(1) << 16;
         static_assert(kSlots >= 2 * 8 * kLeafRun, "set at most half full");
         constexpr uint64_t kEmpty = ~uint64_t(0);
+        auto slotOf = [](uint64_t v) { return size_t((v * 0x9E3779B97F4A7C15ull) >> 48); };
         std::vector<uint64_t> set(kSlots, kEmpty);
         for (size_t r = b; r < e; ++r) {
             std::vector<uint64_t>& k = runKeys[r];
@@ -561,7 +554,7 @@ void TLattice::buildAnchors()
                 for (int c = 0; c < 8; ++c) {
                     const uint64_t v = key(nd.origin + Coord((c & 1) ? nd.size : 0, (c & 2) ? nd.size : 0,
                                                              (c & 4) ? nd.size : 0));
-                    size_t h = size_t((v * 0x9E3779B97F4A7C15ull) >> 48);
+                    size_t h = slotOf(v);
                     while (set[h] != kEmpty && set[h] != v) h = (h + 1) & (kSlots - 1);
                     if (set[h] == kEmpty) {
                         set[h] = v;
@@ -570,7 +563,7 @@ void TLattice::buildAnchors()
                 }
             }
             for (uint64_t v : k) { // empty the set again
-                size_t h = size_t((v * 0x9E3779B97F4A7C15ull) >> 48);
+                size_t h = slotOf(v);
                 while (set[h] != v) h = (h + 1) & (kSlots - 1);
                 set[h] = kEmpty;
             }
@@ -707,13 +700,18 @@ void TLattice::buildElements(bool withAnchors)
         while (!mNodes[size_t(n)].isLeaf()) n = mNodes[size_t(n)].firstChild;
         rootCells[r] = size_t(mNodes[size_t(n)].leaf);
     }
-    // Roots an anchor's support meets (supports lie in the domain; overlaps are strict).
-    auto rootRange = [&](const Anchor& an, int32_t r0[3], int32_t r1[3]) {
+    // f(root) for the roots an anchor's support meets (supports lie in the domain; overlaps
+    // are strict).
+    auto forEachRoot = [&](const Anchor& an, auto&& f) {
+        int32_t r0[3], r1[3];
         for (int ax = 0; ax < 3; ++ax) {
             const int32_t lo = an.knots[ax][0] - mOrigin[ax], hi = an.knots[ax][4] - mOrigin[ax];
             r0[ax] = std::min(lo / mRootSize, mRootCounts[ax] - 1);
             r1[ax] = std::min((std::max(hi, lo + 1) - 1) / mRootSize, mRootCounts[ax] - 1);
         }
+        for (int32_t z = r0[2]; z <= r1[2]; ++z)
+            for (int32_t y = r0[1]; y <= r1[1]; ++y)
+                for (int32_t x = r0[0]; x <= r1[0]; ++x) f(size_t(rootIndex(Coord(x, y, z))));
     };
     // Anchors per root (those whose support meets it), ascending: counts per fixed anchor
     // range, then each range fills its slots (ranges in anchor order).
@@ -721,13 +719,8 @@ void TLattice::buildElements(bool withAnchors)
     std::vector<std::vector<uint32_t>> rangeCount(R, std::vector<uint32_t>(nroot, 0));
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         for (size_t q = b; q < e; ++q)
-            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a) {
-                int32_t r0[3], r1[3];
-                rootRange(mAnchors[a], r0, r1);
-                for (int32_t z = r0[2]; z <= r1[2]; ++z)
-                    for (int32_t y = r0[1]; y <= r1[1]; ++y)
-                        for (int32_t x = r0[0]; x <= r1[0]; ++x) ++rangeCount[q][size_t(rootIndex(Coord(x, y, z)))];
-            }
+            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
+                forEachRoot(mAnchors[a], [&](size_t r) { ++rangeCount[q][r]; });
     });
     std::vector<uint64_t> rootAnchorAt(nroot + 1, 0);
     for (size_t r = 0; r < nroot; ++r) {
@@ -744,14 +737,8 @@ void TLattice::buildElements(bool withAnchors)
                 for (size_t k = 0; k < q; ++k) o += rangeCount[k][r];
                 fill[r] = o;
             }
-            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a) {
-                int32_t r0[3], r1[3];
-                rootRange(mAnchors[a], r0, r1);
-                for (int32_t z = r0[2]; z <= r1[2]; ++z)
-                    for (int32_t y = r0[1]; y <= r1[1]; ++y)
-                        for (int32_t x = r0[0]; x <= r1[0]; ++x)
-                            rootAnchors[fill[size_t(rootIndex(Coord(x, y, z)))]++] = uint32_t(a);
-            }
+            for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
+                forEachRoot(mAnchors[a], [&](size_t r) { rootAnchors[fill[r]++] = uint32_t(a); });
         }
     });
     std::vector<std::vector<uint32_t>>().swap(rangeCount);

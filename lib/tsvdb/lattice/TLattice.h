@@ -238,6 +238,8 @@ private:
         return (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     }
     void collectLeaves(int32_t node);
+    /// The root holding p + eps dir, or -1 outside the domain.
+    int32_t rootToward(const Coord& p, const std::array<int, 3>& dir) const;
     /// The leaf under node @a n holding p + eps dir (p inside n's box, ties by dir).
     int32_t descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const;
     /// leafNodeAt(p, dir), searched from node @a start upwards (fast when the leaf is near).
