@@ -67,35 +67,48 @@ double independentMaxError(const model::Attribute& a, const openvdb::FloatGrid& 
 
 TEST(TestFitter, ExactOnTheGeneratingLattice)
 {
-    // Data sampled from a known T-spline on a refined lattice is reproduced on that lattice.
-    std::mt19937_64 rng(5);
-    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 2), 30, 2);
-    model::Attribute truth("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
-    std::vector<double> cv(truth.lattice().anchorCount());
-    std::uniform_real_distribution<double> uni(0, 1);
-    for (double& v : cv) v = uni(rng);
-    truth.setControlValues(cv);
-    openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.0f);
-    {
-        auto acc = g->getAccessor();
-        for (int i = 0; i <= 16; ++i)
-            for (int j = 0; j <= 16; ++j)
-                for (int k = 0; k <= 16; ++k) {
-                    model::EvalResult r;
-                    truth.field().eval(openvdb::Vec3d(i, j, k), 0, r);
-                    acc.setValue(openvdb::Coord(i, j, k), float(r.value[0]));
-                }
+    // Data sampled from a known T-spline on a refined lattice is reproduced on that lattice:
+    // a small lattice, and one large enough that the symmetric product runs in several row
+    // blocks (counted from the solve's log line).
+    struct Case { Coord roots; int splits; size_t minBlocks; };
+    for (const Case& cs : {Case{Coord(2, 2, 2), 30, 1}, Case{Coord(6, 4, 4), 300, 4}}) {
+        std::mt19937_64 rng(5);
+        TLattice lat = randomLattice(rng, Coord(0), 8, cs.roots, cs.splits, 2);
+        model::Attribute truth("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
+        std::vector<double> cv(truth.lattice().anchorCount());
+        std::uniform_real_distribution<double> uni(0, 1);
+        for (double& v : cv) v = uni(rng);
+        truth.setControlValues(cv);
+        openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.0f);
+        {
+            auto acc = g->getAccessor();
+            for (int i = 0; i <= 8 * cs.roots[0]; ++i)
+                for (int j = 0; j <= 8 * cs.roots[1]; ++j)
+                    for (int k = 0; k <= 8 * cs.roots[2]; ++k) {
+                        model::EvalResult r;
+                        truth.field().eval(openvdb::Vec3d(i, j, k), 0, r);
+                        acc.setValue(openvdb::Coord(i, j, k), float(r.value[0]));
+                    }
+        }
+        auto src = fit::makeGridSource(g);
+        fit::FitOptions opts;
+        opts.solverTolerance = 1e-13;
+        size_t blocks = 0;
+        opts.log = [&](const std::string& line) {
+            const auto at = line.find(" product blocks");
+            if (at == std::string::npos) return;
+            const auto from = line.rfind(' ', at - 1) + 1;
+            blocks = std::stoul(line.substr(from, at - from));
+        };
+        const std::vector<double> x = fit::solveOnLattice(truth.lattice(), *src, 0.0, nullptr, opts);
+        EXPECT_GE(blocks, cs.minBlocks) << truth.lattice().anchorCount() << " anchors";
+        model::Attribute fitted("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
+        fitted.setControlValues(x);
+        const double range = fit::sampleStats(*src).range();
+        // float32 voxel data limits the achievable error to ~1e-7 of the range.
+        EXPECT_LT(fit::measureError(fitted, *src, range).maxError, 1e-6) << truth.lattice().anchorCount() << " anchors";
+        EXPECT_LT(independentMaxError(fitted, *g, range), 1e-6);
     }
-    auto src = fit::makeGridSource(g);
-    fit::FitOptions opts;
-    opts.solverTolerance = 1e-13;
-    const std::vector<double> x = fit::solveOnLattice(truth.lattice(), *src, 0.0, nullptr, opts);
-    model::Attribute fitted("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
-    fitted.setControlValues(x);
-    const double range = fit::sampleStats(*src).range();
-    // float32 voxel data limits the achievable error to ~1e-7 of the range.
-    EXPECT_LT(fit::measureError(fitted, *src, range).maxError, 1e-6);
-    EXPECT_LT(independentMaxError(fitted, *g, range), 1e-6);
 }
 
 TEST(TestFitter, SmoothFieldsNeedNoFineCells)
@@ -160,7 +173,18 @@ TEST(TestFitter, BitIdenticalForAnyThreadCount)
     fit::FitOptions opts;
     opts.maxIterations = 3;
     opts.threaded = true;
+    // The symmetric product runs its row blocks in two parallel passes: make sure there are
+    // several (the solve's log line counts them).
+    size_t blocks = 0;
+    opts.log = [&](const std::string& line) {
+        const auto at = line.find(" product blocks");
+        if (at == std::string::npos) return;
+        const auto from = line.rfind(' ', at - 1) + 1;
+        blocks = std::max<size_t>(blocks, std::stoul(line.substr(from, at - from)));
+    };
     const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    EXPECT_GE(blocks, 4u);
+    opts.log = nullptr;
     opts.threaded = false;
     const model::Attribute b = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
     EXPECT_EQ(a.controlValues(), b.controlValues());

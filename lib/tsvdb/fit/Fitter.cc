@@ -15,6 +15,7 @@
 #include <cstdio>
 #include <cstring>
 #include <iterator>
+#include <limits>
 #include <map>
 #include <optional>
 #include <string>
@@ -340,9 +341,11 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
     return worst;
 }
 
-/// Sparsity pattern of the normal matrix: anchors a, b are coupled when an element holds both.
-/// With @a free, only the free anchors are unknowns: rows and columns are their positions in
-/// @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
+/// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
+/// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
+/// triangle is ever stored: the matrix is symmetric, and products read it once
+/// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
+/// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
 void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vector<uint32_t>* free,
                   const std::vector<int32_t>& loc)
 {
@@ -360,9 +363,11 @@ void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vecto
                     if (seen[*it] != uint32_t(a + 1)) {
                         seen[*it] = uint32_t(a + 1);
                         const int32_t c = free ? loc[*it] : int32_t(*it);
-                        if (c >= 0) r.push_back(c);
+                        if (c >= 0 && size_t(c) <= i) r.push_back(c);
                     }
             std::sort(r.begin(), r.end());
+            if (r.empty() || size_t(r.back()) != i) // every anchor's support holds an element
+                throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
         }
     });
     int64_t nnz = 0;
@@ -417,7 +422,7 @@ struct GroupSystem {
     }
 };
 
-/// Add a group's system to the lower triangle of A (mirrored later by fillUpper) and to B.
+/// Add a group's system to the lower triangle of A and to B.
 /// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
 /// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
 void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t* loc,
@@ -459,49 +464,6 @@ void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t*
     }
 }
 
-/// Mirror the lower triangle of a symmetric-pattern matrix into its upper triangle. Going
-/// down the rows k, the lower entries (k, j) fill the upper entries (j, k) of each row j in
-/// column order, so each row's next upper slot is a cursor, not a search. In parallel over R
-/// fixed ranges of k: per range, the count of its entries in each row j gives each range its
-/// first slot there. (Pure copies: the result does not depend on the threads.)
-void fillUpper(SpMat& A, bool threaded)
-{
-    const size_t n = size_t(A.rows());
-    const int32_t* outer = A.outerIndexPtr();
-    const int32_t* inner = A.innerIndexPtr();
-    double* val = A.valuePtr();
-    constexpr size_t R = 8;
-    std::vector<std::vector<int32_t>> count(R, std::vector<int32_t>(n, 0));
-    forRange(R, threaded, 1, [&](size_t b, size_t e) {
-        for (size_t q = b; q < e; ++q)
-            for (size_t k = n * q / R; k < n * (q + 1) / R; ++k)
-                for (int32_t p = outer[k]; p < outer[k + 1] && size_t(inner[p]) < k; ++p) ++count[q][size_t(inner[p])];
-    });
-    // First upper slot of each row (after the diagonal), then each range's start after the
-    // earlier ranges' entries.
-    std::vector<int32_t> first(n);
-    forRange(n, threaded, 4096, [&](size_t b, size_t e) {
-        for (size_t j = b; j < e; ++j)
-            first[j] = int32_t(std::upper_bound(inner + outer[j], inner + outer[j + 1], int32_t(j)) - inner);
-    });
-    for (size_t j = 0; j < n; ++j) {
-        int32_t at = first[j];
-        for (size_t q = 0; q < R; ++q) {
-            const int32_t c = count[q][j];
-            count[q][j] = at; // now: range q's first slot in row j
-            at += c;
-        }
-    }
-    forRange(R, threaded, 1, [&](size_t b, size_t e) {
-        for (size_t q = b; q < e; ++q) {
-            std::vector<int32_t>& next = count[q];
-            for (size_t k = n * q / R; k < n * (q + 1) / R; ++k)
-                for (int32_t p = outer[k]; p < outer[k + 1] && size_t(inner[p]) < k; ++p)
-                    val[next[size_t(inner[p])]++] = val[p];
-        }
-    });
-}
-
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
 /// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the (serial) factorisation
 /// cost while CG still runs on the full matrix.
@@ -510,9 +472,8 @@ public:
     using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
-    /// @a A: the full symmetric matrix, row-major. Only its pruned lower triangle is copied:
-    /// column j of the lower triangle is the upper part of row j, so no transposed copy of the
-    /// whole matrix is ever made.
+    /// @a A: the lower triangle of the symmetric matrix, row-major (the diagonal last in each
+    /// row). Its pruned entries are copied column by column (a counting transpose).
     PrunedIncompleteCholesky& compute(const SpMat& A)
     {
         const int32_t n = int32_t(A.rows());
@@ -520,28 +481,30 @@ public:
         const int32_t* inner = A.innerIndexPtr();
         const double* val = A.valuePtr();
         Eigen::VectorXd d(n);
-        for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(A.coeff(r, r)));
+        for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(val[outer[r + 1] - 1]));
         const double t = mTau;
         auto keep = [&](int32_t r, int32_t k) {
             const int32_t c = inner[k];
-            return c >= r && (c == r || std::abs(val[k]) >= t * d[r] * d[c]);
+            return c == r || std::abs(val[k]) >= t * d[r] * d[c];
         };
         Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t> L(n, n);
-        int64_t nnz = 0;
+        // Column c of L holds the kept (r, c), r >= c: counted, then filled going down the
+        // rows, so each column's rows ascend and its diagonal comes first.
+        int32_t* start = L.outerIndexPtr();
+        std::fill(start, start + n + 1, 0);
         for (int32_t r = 0; r < n; ++r)
-            for (int32_t k = outer[r]; k < outer[r + 1]; ++k) nnz += keep(r, k);
-        L.resizeNonZeros(Eigen::Index(nnz));
-        int32_t o = 0;
-        L.outerIndexPtr()[0] = 0;
-        for (int32_t r = 0; r < n; ++r) {
+            for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
+                if (keep(r, k)) ++start[inner[k] + 1];
+        for (int32_t c = 0; c < n; ++c) start[c + 1] += start[c];
+        L.resizeNonZeros(Eigen::Index(start[n]));
+        std::vector<int32_t> next(start, start + n);
+        for (int32_t r = 0; r < n; ++r)
             for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
                 if (keep(r, k)) {
-                    L.innerIndexPtr()[o] = inner[k];
+                    const int32_t o = next[size_t(inner[k])]++;
+                    L.innerIndexPtr()[o] = r;
                     L.valuePtr()[o] = val[k];
-                    ++o;
                 }
-            L.outerIndexPtr()[r + 1] = o;
-        }
         mIC.compute(L);
         return *this;
     }
@@ -556,18 +519,34 @@ private:
     double mTau = 0.0;
 };
 
-/// The normal matrix as CG reads it: row-major, values in double or (mixed precision) float.
-/// Products accumulate in double either way.
+/// The normal matrix as CG reads it: its lower triangle, row-major, values in double or
+/// (mixed precision) float. Products accumulate in double either way.
 struct RowOperator {
     size_t n = 0;
     const int32_t* outer = nullptr;
     const int32_t* inner = nullptr;
     const double* vd = nullptr; ///< double values, or null
     const float* vf = nullptr;  ///< float values when vd is null
+    /// Row blocks for the symmetric product: the rows of block s couple only to columns in
+    /// blocks s - 1 and s (first column >= the start of block s - 1), so the even blocks can
+    /// write their products and mirrored products at once, then the odd ones. Made from the
+    /// pattern alone (independent of the thread count).
+    std::vector<size_t> blocks;
 
     explicit RowOperator(const SpMat& A)
         : n(size_t(A.rows())), outer(A.outerIndexPtr()), inner(A.innerIndexPtr()), vd(A.valuePtr())
     {
+        // g[x] = the smallest first column of rows >= x; block s + 1 starts at the first row
+        // x >= b_s + kMinRows from which on every row's columns are >= b_s.
+        constexpr size_t kMinRows = 1024;
+        std::vector<int32_t> g(n + 1, std::numeric_limits<int32_t>::max());
+        for (size_t r = n; r-- > 0;) g[r] = std::min(g[r + 1], outer[r] < outer[r + 1] ? inner[outer[r]] : int32_t(r));
+        blocks.push_back(0);
+        while (blocks.back() < n) {
+            size_t x = std::min(n, blocks.back() + kMinRows);
+            while (x < n && size_t(g[x]) < blocks.back()) ++x;
+            blocks.push_back(x);
+        }
     }
     /// Round A's values to float in place (in the first half of its value buffer): CG then
     /// reads 8 instead of 12 bytes per non-zero. A's values are unusable afterwards.
@@ -590,38 +569,64 @@ struct RowOperator {
     }
 };
 
-/// Y = A X for several columns at once (one pass over the matrix), in parallel over rows.
-/// The columns are interleaved first so that each non-zero reads one cache line of X. Each
-/// row's sum runs in a fixed order: the result does not depend on the thread count. @a xi is
-/// the caller's scratch for the interleaved columns.
-void multiplyRows(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y, std::vector<double>& xi,
-                  bool threaded)
+/// Y = A X for several columns at once, reading the stored lower triangle once: row r adds
+/// a_rc x_c to y_r and mirrors a_rc x_r into y_c (c < r). The even row blocks run in
+/// parallel, then the odd ones (RowOperator::blocks: no two blocks of a pass write the same
+/// y), each block's rows in order, so every y sums its terms in a fixed order: the result
+/// does not depend on the thread count. The columns are interleaved (one cache line of X and Y
+/// per non-zero). @a scratch: the caller's, for the interleaved X and Y.
+void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y,
+                       std::vector<double>& scratch, bool threaded)
 {
     const int ch = int(X.cols());
-    const size_t n = A.n;
+    const size_t n = A.n, w = size_t(ch);
     Y.resize(X.rows(), X.cols());
-    xi.resize(n * size_t(ch));
+    scratch.resize(2 * n * w);
+    double* xi = scratch.data();
+    double* yi = scratch.data() + n * w;
     forRange(n, threaded, 8192, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
-            for (int j = 0; j < ch; ++j) xi[r * size_t(ch) + size_t(j)] = X(Eigen::Index(r), j);
+            for (size_t j = 0; j < w; ++j) {
+                xi[r * w + j] = X(Eigen::Index(r), Eigen::Index(j));
+                yi[r * w + j] = 0.0;
+            }
     });
-    auto rows = [&](auto* val) {
-        forRange(n, threaded, 2048, [&](size_t b, size_t e) {
-            for (size_t r = b; r < e; ++r) {
-                double acc[3] = {0.0, 0.0, 0.0};
-                for (int32_t k = A.outer[r]; k < A.outer[r + 1]; ++k) {
-                    const double v = double(val[k]);
-                    const double* x = xi.data() + size_t(A.inner[k]) * size_t(ch);
-                    for (int j = 0; j < ch; ++j) acc[j] += v * x[j];
+    const size_t nb = A.blocks.size() - 1;
+    auto pass = [&](auto* val, size_t parity) {
+        forRange((nb + 1 - parity) / 2, threaded, 1, [&](size_t b, size_t e) {
+            for (size_t q = b; q < e; ++q) {
+                const size_t blk = 2 * q + parity;
+                for (size_t r = A.blocks[blk]; r < A.blocks[blk + 1]; ++r) {
+                    double acc[3] = {0.0, 0.0, 0.0};
+                    const double* xr = xi + r * w;
+                    const int32_t last = A.outer[r + 1] - 1; // the diagonal
+                    for (int32_t k = A.outer[r]; k < last; ++k) {
+                        const double v = double(val[k]);
+                        const size_t c = size_t(A.inner[k]);
+                        const double* xc = xi + c * w;
+                        double* yc = yi + c * w;
+                        for (size_t j = 0; j < w; ++j) {
+                            acc[j] += v * xc[j];
+                            yc[j] += v * xr[j];
+                        }
+                    }
+                    if (last >= A.outer[r]) {
+                        const double v = double(val[last]);
+                        for (size_t j = 0; j < w; ++j) acc[j] += v * xr[j];
+                    }
+                    for (size_t j = 0; j < w; ++j) yi[r * w + j] += acc[j];
                 }
-                for (int j = 0; j < ch; ++j) Y(Eigen::Index(r), j) = acc[j];
             }
         });
     };
-    if (A.vd)
-        rows(A.vd);
-    else
-        rows(A.vf);
+    for (size_t parity = 0; parity < 2; ++parity) {
+        if (A.vd) pass(A.vd, parity);
+        else pass(A.vf, parity);
+    }
+    forRange(n, threaded, 8192, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (size_t j = 0; j < w; ++j) Y(Eigen::Index(r), Eigen::Index(j)) = yi[r * w + j];
+    });
 }
 
 /// Z(:, c) = M^-1 R(:, c) for the columns listed, with the incomplete-Cholesky factor
@@ -682,7 +687,7 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
     const int ch = int(B.cols());
     Eigen::MatrixXd R, Z, P, Q;
     std::vector<double> scratch; // interleaved columns, reused by every product and solve
-    multiplyRows(A, X, Q, scratch, threaded);
+    multiplySymmetric(A, X, Q, scratch, threaded);
     R = B - Q;
     std::vector<double> rz(B.cols());
     std::vector<bool> active(B.cols(), true);
@@ -697,7 +702,7 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
     P = Z;
     int iters = 0;
     while (iters < maxIter && std::find(active.begin(), active.end(), true) != active.end()) {
-        multiplyRows(A, P, Q, scratch, threaded);
+        multiplySymmetric(A, P, Q, scratch, threaded);
         ++iters;
         cols.clear();
         for (int c = 0; c < ch; ++c) {
@@ -929,12 +934,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             }
         });
     }
-    fillUpper(A, opts.threaded);
     // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
-    double diag = 0.0;
-    for (int64_t r = 0; r < int64_t(n); ++r) diag += A.coeff(r, r);
+    double diag = 0.0; // the diagonal is the last entry of each row
+    for (int64_t r = 0; r < int64_t(n); ++r) diag += A.valuePtr()[A.outerIndexPtr()[r + 1] - 1];
     const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
-    for (int64_t r = 0; r < int64_t(n); ++r) A.coeffRef(r, r) += ridge;
+    for (int64_t r = 0; r < int64_t(n); ++r) A.valuePtr()[A.outerIndexPtr()[r + 1] - 1] += ridge;
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
@@ -955,16 +959,18 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     if (opts.log) {
         Eigen::MatrixXd AX;
         std::vector<double> scratch;
-        multiplyRows(op, X, AX, scratch, opts.threaded);
+        multiplySymmetric(op, X, AX, scratch, opts.threaded);
         char line[256];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
-                      "preconditioner %.2f s, %d CG iterations %.2f s (%s matrix), relative residual %.2g",
+                      "preconditioner %.2f s, %d CG iterations %.2f s (%s matrix, %zu product blocks), "
+                      "relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
+                      op.blocks.size() - 1,
                       (B - AX).norm() / std::max(B.norm(), 1e-300));
         opts.log(line);
     }
