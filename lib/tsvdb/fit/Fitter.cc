@@ -466,7 +466,7 @@ void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t*
 
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
 /// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the (serial) factorisation
-/// cost while CG still runs on the full matrix.
+/// cost while CG still runs on the unpruned matrix.
 class PrunedIncompleteCholesky {
 public:
     using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;

@@ -15,10 +15,11 @@
 /// still gives every control point (also those without samples) a well-posed value.
 ///
 /// Normal equations (A^T A + sigma S) p = A^T Q are assembled element by element into a
-/// precomputed sparse pattern, in parallel over spatial blocks of 125 colours that cannot
-/// share an anchor, so sums happen in a fixed order: results are bit-identical for any thread
-/// count. They are solved by conjugate gradients preconditioned with an incomplete Cholesky
-/// factor of the pruned matrix; the channels of a vector attribute share each matrix pass.
+/// precomputed sparse pattern of their lower triangle (the only part stored), in parallel over
+/// spatial blocks of 125 colours that cannot share an anchor, so sums happen in a fixed order:
+/// results are bit-identical for any thread count. They are solved by conjugate gradients
+/// preconditioned with an incomplete Cholesky factor of the pruned matrix; the channels of a
+/// vector attribute share each matrix pass.
 ///
 /// fitAttribute first refines the lattice from the data (refineByLocalFit), solves once
 /// globally, then splits the cells above the tolerance and re-solves locally around them
