@@ -32,7 +32,18 @@ using Clock = std::chrono::steady_clock;
 using lattice::Coord;
 using lattice::IntBox;
 using lattice::TLattice;
-using SpMat = Eigen::SparseMatrix<double, Eigen::RowMajor, int32_t>;
+/// The lower triangle (diagonal last in each row) of the symmetric normal matrix, row-major,
+/// values double while assembling; with mixed precision they move to a float array (the
+/// double one freed) before the preconditioner is factorised.
+struct LowerMatrix {
+    int32_t n = 0;
+    std::vector<int32_t> outer; ///< n + 1 row starts
+    std::vector<int32_t> inner; ///< columns, ascending per row
+    std::vector<double> values;
+    std::vector<float> floatValues;
+    int32_t rows() const { return n; }
+    int64_t nonZeros() const { return int64_t(inner.size()); }
+};
 
 using util::forRange;
 
@@ -346,7 +357,7 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
 /// triangle is ever stored: the matrix is symmetric, and products read it once
 /// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
 /// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
-void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vector<uint32_t>* free,
+void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std::vector<uint32_t>* free,
                   const std::vector<int32_t>& loc)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
@@ -373,17 +384,17 @@ void buildPattern(const TLattice& lat, bool threaded, SpMat& A, const std::vecto
     int64_t nnz = 0;
     for (const auto& r : rows) nnz += int64_t(r.size());
     if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: " + std::to_string(nnz) + " non-zeros");
-    A.resize(int32_t(n), int32_t(n));
-    A.resizeNonZeros(nnz);
+    A.n = int32_t(n);
+    A.outer.assign(n + 1, 0);
+    A.inner.resize(size_t(nnz));
     int32_t off = 0;
-    A.outerIndexPtr()[0] = 0;
     for (size_t a = 0; a < n; ++a) {
-        std::copy(rows[a].begin(), rows[a].end(), A.innerIndexPtr() + off);
+        std::copy(rows[a].begin(), rows[a].end(), A.inner.begin() + off);
         off += int32_t(rows[a].size());
-        A.outerIndexPtr()[a + 1] = off;
+        A.outer[a + 1] = off;
         std::vector<int32_t>().swap(rows[a]);
     }
-    std::fill(A.valuePtr(), A.valuePtr() + nnz, 0.0);
+    A.values.assign(size_t(nnz), 0.0); // after the rows are freed
 }
 
 /// The summed systems of a few neighbouring elements over the union of their anchors, so that
@@ -425,7 +436,7 @@ struct GroupSystem {
 /// Add a group's system to the lower triangle of A and to B.
 /// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
 /// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
-void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t* loc,
+void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
              const std::vector<double>* fixedValues)
 {
     const int nA = int(gs.anchors.size());
@@ -434,9 +445,9 @@ void scatter(const GroupSystem& gs, SpMat& A, Eigen::MatrixXd& B, const int32_t*
     for (int i = 0; i < nA; ++i) {
         const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
         if (r < 0) continue;
-        const int32_t* cols = A.innerIndexPtr() + A.outerIndexPtr()[r];
-        const int32_t* end = A.innerIndexPtr() + A.outerIndexPtr()[r + 1];
-        double* vals = A.valuePtr() + A.outerIndexPtr()[r];
+        const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
+        const int32_t* end = A.inner.data() + A.outer[size_t(r) + 1];
+        double* vals = A.values.data() + A.outer[size_t(r)];
         // Both lists are sorted (positions in the free list keep the anchor order): gallop
         // through the row, which is a few times longer.
         const int32_t* c = cols;
@@ -472,14 +483,15 @@ public:
     using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
-    /// @a A: the lower triangle of the symmetric matrix, row-major (the diagonal last in each
-    /// row). Its pruned entries are copied column by column (a counting transpose).
-    PrunedIncompleteCholesky& compute(const SpMat& A)
+    using Factorised = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
+    /// The pruned lower triangle of @a A (double values), column-major: its kept entries
+    /// copied column by column (a counting transpose). factorise() takes it.
+    Factorised prune(const LowerMatrix& A) const
     {
-        const int32_t n = int32_t(A.rows());
-        const int32_t* outer = A.outerIndexPtr();
-        const int32_t* inner = A.innerIndexPtr();
-        const double* val = A.valuePtr();
+        const int32_t n = A.rows();
+        const int32_t* outer = A.outer.data();
+        const int32_t* inner = A.inner.data();
+        const double* val = A.values.data();
         Eigen::VectorXd d(n);
         for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(val[outer[r + 1] - 1]));
         const double t = mTau;
@@ -505,9 +517,9 @@ public:
                     L.innerIndexPtr()[o] = r;
                     L.valuePtr()[o] = val[k];
                 }
-        mIC.compute(L);
-        return *this;
+        return L;
     }
+    void factorise(const Factorised& L) { mIC.compute(L); }
     Eigen::ComputationInfo info() const { return mIC.info(); }
     /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
     /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
@@ -533,8 +545,8 @@ struct RowOperator {
     /// pattern alone (independent of the thread count).
     std::vector<size_t> blocks;
 
-    explicit RowOperator(const SpMat& A)
-        : n(size_t(A.rows())), outer(A.outerIndexPtr()), inner(A.innerIndexPtr()), vd(A.valuePtr())
+    explicit RowOperator(const LowerMatrix& A)
+        : n(size_t(A.rows())), outer(A.outer.data()), inner(A.inner.data()), vd(A.values.data())
     {
         // g[x] = the smallest first column of rows >= x; block s + 1 starts at the first row
         // x >= b_s + kMinRows from which on every row's columns are >= b_s.
@@ -548,23 +560,16 @@ struct RowOperator {
             blocks.push_back(x);
         }
     }
-    /// Round A's values to float in place (in the first half of its value buffer): CG then
-    /// reads 8 instead of 12 bytes per non-zero. A's values are unusable afterwards.
-    static RowOperator toFloat(SpMat& A)
+    /// Move A's values to float (its double values freed): CG then reads 8 instead of 12 bytes
+    /// per non-zero, and the matrix takes two thirds of the memory.
+    static RowOperator toFloat(LowerMatrix& A)
     {
+        A.floatValues.resize(A.values.size());
+        std::transform(A.values.begin(), A.values.end(), A.floatValues.begin(), [](double v) { return float(v); });
+        std::vector<double>().swap(A.values);
         RowOperator op(A);
-        char* raw = reinterpret_cast<char*>(A.valuePtr());
-        const int64_t nnz = A.nonZeros();
-        // Sequential and safe: float k occupies bytes [4k, 4k + 4), which belong to doubles
-        // already read (k / 2 <= k).
-        for (int64_t k = 0; k < nnz; ++k) {
-            double d;
-            std::memcpy(&d, raw + 8 * k, sizeof d);
-            const float f = float(d);
-            std::memcpy(raw + 4 * k, &f, sizeof f);
-        }
         op.vd = nullptr;
-        op.vf = reinterpret_cast<const float*>(raw);
+        op.vf = A.floatValues.data();
         return op;
     }
 };
@@ -858,7 +863,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         for (size_t i = 0; i < n; ++i) loc[(*free)[i]] = int32_t(i);
     }
     const auto tPattern = Clock::now();
-    SpMat A;
+    LowerMatrix A;
     buildPattern(lat, opts.threaded, A, free, loc);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
@@ -936,14 +941,22 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     }
     // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
     double diag = 0.0; // the diagonal is the last entry of each row
-    for (int64_t r = 0; r < int64_t(n); ++r) diag += A.valuePtr()[A.outerIndexPtr()[r + 1] - 1];
+    for (size_t r = 0; r < n; ++r) diag += A.values[size_t(A.outer[r + 1] - 1)];
     const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
-    for (int64_t r = 0; r < int64_t(n); ++r) A.valuePtr()[A.outerIndexPtr()[r + 1] - 1] += ridge;
+    for (size_t r = 0; r < n; ++r) A.values[size_t(A.outer[r + 1] - 1)] += ridge;
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
     const auto tFactor = Clock::now();
-    ic.compute(A);
+    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
+    std::optional<RowOperator> op;
+    {
+        // The pruned copy first, then the matrix to float (the double values freed), then the
+        // factorisation, whose working memory then meets the smaller matrix.
+        const PrunedIncompleteCholesky::Factorised pruned = ic.prune(A);
+        op.emplace(mixed ? RowOperator::toFloat(A) : RowOperator(A));
+        ic.factorise(pruned);
+    }
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {
@@ -952,14 +965,12 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         }
     const auto tSolve = Clock::now();
     const double stepTol = opts.solverTolerance * opts.tolerance * valueRange;
-    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
-    const RowOperator op = mixed ? RowOperator::toFloat(A) : RowOperator(A);
-    const int iters = solveMultiCG(op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded);
+    const int iters = solveMultiCG(*op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded);
     if (cgIterations) *cgIterations = iters;
     if (opts.log) {
         Eigen::MatrixXd AX;
         std::vector<double> scratch;
-        multiplySymmetric(op, X, AX, scratch, opts.threaded);
+        multiplySymmetric(*op, X, AX, scratch, opts.threaded);
         char line[256];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
@@ -970,7 +981,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
-                      op.blocks.size() - 1,
+                      op->blocks.size() - 1,
                       (B - AX).norm() / std::max(B.norm(), 1e-300));
         opts.log(line);
     }

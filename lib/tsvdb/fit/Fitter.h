@@ -69,11 +69,11 @@ struct FitOptions {
     /// change no error figure).
     double solverTolerance = 0.1;
     int solverMaxIterations = 5000;
-    /// CG multiplies with a float copy of the assembled matrix (made in place; products and
-    /// vectors stay double) when solverTolerance * tolerance is at least 1e-5: float rounding
-    /// (6e-8 of each entry) is then far below the accuracy asked of the solve, and each CG
-    /// iteration reads 8 instead of 12 bytes per non-zero. Tighter solves (e.g. exact
-    /// reproduction tests) always use double.
+    /// CG multiplies with a float copy of the assembled matrix (the double values are freed
+    /// before the preconditioner is factorised; products and vectors stay double) when
+    /// solverTolerance * tolerance is at least 1e-5: float rounding (6e-8 of each entry) is then
+    /// far below the accuracy asked of the solve, and each CG iteration reads 8 instead of 12
+    /// bytes per non-zero. Tighter solves (e.g. exact reproduction tests) always use double.
     bool mixedPrecision = true;
     /// The incomplete-Cholesky preconditioner factorises a copy of the normal matrix without
     /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
