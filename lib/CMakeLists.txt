@@ -15,6 +15,7 @@ add_library(tsvdb
   tsvdb/io/VolumeFile.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
+  tsvdb/fit/IncompleteCholesky.cc
   tsvdb/sample/ProceduralVolume.cc
   tsvdb/classify/RegionGrowing.cc
   tsvdb/render/Camera.cc

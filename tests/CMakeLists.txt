@@ -7,6 +7,7 @@ add_executable(tsvdb_unit
   unit/TestTSplineVolume.cc
   unit/TestTsFile.cc
   unit/TestFitter.cc
+  unit/TestIncompleteCholesky.cc
   unit/TestRender.cc
   unit/TestVdbBake.cc
   unit/TestRegionGrowing.cc

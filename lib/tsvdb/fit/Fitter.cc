@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/fit/Fitter.h>
+#include <tsvdb/fit/IncompleteCholesky.h>
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/math/BSpline.h>
@@ -480,19 +481,19 @@ void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const in
 /// cost while CG still runs on the unpruned matrix.
 class PrunedIncompleteCholesky {
 public:
-    using IC = Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>;
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
     using Factorised = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
     /// The pruned lower triangle of @a A (double values), column-major: its kept entries
     /// copied column by column (a counting transpose). factorise() takes it.
-    Factorised prune(const LowerMatrix& A) const
+    Factorised prune(const LowerMatrix& A)
     {
         const int32_t n = A.rows();
         const int32_t* outer = A.outer.data();
         const int32_t* inner = A.inner.data();
         const double* val = A.values.data();
-        Eigen::VectorXd d(n);
+        Eigen::VectorXd& d = mRootDiagonal;
+        d.resize(n);
         for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(val[outer[r + 1] - 1]));
         const double t = mTau;
         auto keep = [&](int32_t r, int32_t k) {
@@ -519,15 +520,31 @@ public:
                 }
         return L;
     }
-    void factorise(const Factorised& L) { mIC.compute(L); }
-    Eigen::ComputationInfo info() const { return mIC.info(); }
+    /// Factorise the pruned copy in place (incompleteCholesky: Eigen's algorithm without its
+    /// copies). Should it break down even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2.
+    void factorise(Factorised&& L)
+    {
+        mL = std::move(L);
+        if (incompleteCholesky(mL, mScale)) return;
+        const int32_t n = int32_t(mL.rows());
+        mL.resize(n, n);
+        mL.resizeNonZeros(n);
+        for (int32_t j = 0; j < n; ++j) {
+            mL.outerIndexPtr()[j] = j;
+            mL.innerIndexPtr()[j] = j;
+            mL.valuePtr()[j] = 1.0;
+            mScale[j] = mRootDiagonal[j] > 0.0 ? 1.0 / mRootDiagonal[j] : 1.0;
+        }
+        mL.outerIndexPtr()[n] = n;
+    }
     /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
     /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
-    const IC::FactorType& factor() const { return mIC.matrixL(); }
-    const Eigen::VectorXd& scaling() const { return mIC.scalingS(); }
+    const Factorised& factor() const { return mL; }
+    const Eigen::VectorXd& scaling() const { return mScale; }
 
 private:
-    IC mIC;
+    Factorised mL;
+    Eigen::VectorXd mScale, mRootDiagonal;
     double mTau = 0.0;
 };
 
@@ -953,9 +970,9 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     {
         // The pruned copy first, then the matrix to float (the double values freed), then the
         // factorisation, whose working memory then meets the smaller matrix.
-        const PrunedIncompleteCholesky::Factorised pruned = ic.prune(A);
+        PrunedIncompleteCholesky::Factorised pruned = ic.prune(A);
         op.emplace(mixed ? RowOperator::toFloat(A) : RowOperator(A));
-        ic.factorise(pruned);
+        ic.factorise(std::move(pruned));
     }
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
