@@ -63,6 +63,18 @@ double independentMaxError(const model::Attribute& a, const openvdb::FloatGrid& 
     return mx;
 }
 
+/// A FitOptions::log that keeps in @a blocks the most row blocks of the symmetric product any
+/// solve's log line reports.
+std::function<void(const std::string&)> productBlocksLog(size_t& blocks)
+{
+    return [&blocks](const std::string& line) {
+        const auto at = line.find(" product blocks");
+        if (at == std::string::npos) return;
+        const auto from = line.rfind(' ', at - 1) + 1;
+        blocks = std::max<size_t>(blocks, std::stoul(line.substr(from, at - from)));
+    };
+}
+
 } // namespace
 
 TEST(TestFitter, ExactOnTheGeneratingLattice)
@@ -94,12 +106,7 @@ TEST(TestFitter, ExactOnTheGeneratingLattice)
         fit::FitOptions opts;
         opts.solverTolerance = 1e-13;
         size_t blocks = 0;
-        opts.log = [&](const std::string& line) {
-            const auto at = line.find(" product blocks");
-            if (at == std::string::npos) return;
-            const auto from = line.rfind(' ', at - 1) + 1;
-            blocks = std::stoul(line.substr(from, at - from));
-        };
+        opts.log = productBlocksLog(blocks);
         const std::vector<double> x = fit::solveOnLattice(truth.lattice(), *src, 0.0, nullptr, opts);
         EXPECT_GE(blocks, cs.minBlocks) << truth.lattice().anchorCount() << " anchors";
         model::Attribute fitted("f", model::AttributeType::Float, lat, {0.0}, model::Precision::Float64);
@@ -176,12 +183,7 @@ TEST(TestFitter, BitIdenticalForAnyThreadCount)
     // The symmetric product runs its row blocks in two parallel passes: make sure there are
     // several (the solve's log line counts them).
     size_t blocks = 0;
-    opts.log = [&](const std::string& line) {
-        const auto at = line.find(" product blocks");
-        if (at == std::string::npos) return;
-        const auto from = line.rfind(' ', at - 1) + 1;
-        blocks = std::max<size_t>(blocks, std::stoul(line.substr(from, at - from)));
-    };
+    opts.log = productBlocksLog(blocks);
     const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
     EXPECT_GE(blocks, 4u);
     opts.log = nullptr;

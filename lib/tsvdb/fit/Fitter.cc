@@ -569,7 +569,7 @@ struct RowOperator {
         // x >= b_s + kMinRows from which on every row's columns are >= b_s.
         constexpr size_t kMinRows = 1024;
         std::vector<int32_t> g(n + 1, std::numeric_limits<int32_t>::max());
-        for (size_t r = n; r-- > 0;) g[r] = std::min(g[r + 1], outer[r] < outer[r + 1] ? inner[outer[r]] : int32_t(r));
+        for (size_t r = n; r-- > 0;) g[r] = std::min(g[r + 1], inner[outer[r]]); // rows are never empty
         blocks.push_back(0);
         while (blocks.back() < n) {
             size_t x = std::min(n, blocks.back() + kMinRows);
@@ -632,10 +632,8 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
                             yc[j] += v * xr[j];
                         }
                     }
-                    if (last >= A.outer[r]) {
-                        const double v = double(val[last]);
-                        for (size_t j = 0; j < w; ++j) acc[j] += v * xr[j];
-                    }
+                    const double v = double(val[last]);
+                    for (size_t j = 0; j < w; ++j) acc[j] += v * xr[j];
                     for (size_t j = 0; j < w; ++j) yi[r * w + j] += acc[j];
                 }
             }
