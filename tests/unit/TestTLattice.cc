@@ -5,6 +5,8 @@
 
 #include <gtest/gtest.h>
 
+#include <tbb/parallel_for.h>
+
 #include <algorithm>
 
 using namespace tsvdb;
@@ -254,6 +256,44 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
             const Vec3d p = randomPoint(rng, eager.domain());
             EXPECT_EQ(cells.anchorsCovering(p), eager.anchorsCovering(p));
         }
+        // The cell lists are made per root on first use: from many threads at once (cells in
+        // reverse, through a copy, which shares them), they are the same lists.
+        TLattice fresh = unbuiltCopy(eager);
+        fresh.build(false);
+        const TLattice shared = fresh;
+        std::vector<std::vector<uint32_t>> lists(eager.cellCount());
+        tbb::parallel_for(size_t(0), eager.cellCount(), [&](size_t i) {
+            const size_t c = eager.cellCount() - 1 - i;
+            const TLattice& l = (c % 2) ? fresh : shared;
+            lists[c].assign(l.cellAnchorsBegin(c), l.cellAnchorsEnd(c));
+        });
+        for (size_t c = 0; c < eager.cellCount(); ++c) {
+            ASSERT_EQ(lists[c], eager.anchorsCoveringCell(c)) << "cell " << c;
+            ASSERT_EQ(fresh.cellAnchorsBegin(c), shared.cellAnchorsBegin(c)) << "copies share the lists";
+        }
+        // Root lists: exactly the anchors whose support meets the root's interior.
+        for (int32_t r = 0; r < fresh.rootCount(); ++r) {
+            std::vector<uint32_t> want;
+            const lattice::Node& root = fresh.nodes()[size_t(r)];
+            for (size_t a = 0; a < fresh.anchorCount(); ++a) {
+                const auto& an = fresh.anchors()[a];
+                bool meets = true;
+                for (int ax = 0; ax < 3; ++ax)
+                    meets = meets && an.knots[ax][0] < root.origin[ax] + root.size && root.origin[ax] < an.knots[ax][4];
+                if (meets) want.push_back(uint32_t(a));
+            }
+            EXPECT_EQ(std::vector<uint32_t>(fresh.rootAnchorsBegin(size_t(r)), fresh.rootAnchorsEnd(size_t(r))), want);
+        }
+        for (size_t c = 0; c < eager.cellCount(); ++c) {
+            const lattice::IntBox b = eager.cellBox(c);
+            const lattice::Node& root = eager.nodes()[size_t(fresh.rootOfCell(c))];
+            for (int ax = 0; ax < 3; ++ax) {
+                ASSERT_GE(b.lo[ax], root.origin[ax]);
+                ASSERT_LE(b.hi[ax], root.origin[ax] + root.size);
+            }
+        }
+        EXPECT_EQ(eager.rootAnchorsBegin(0), nullptr);
+
         // A later full build completes the element lists.
         completed.build(false);
         completed.build(true);

@@ -451,13 +451,28 @@ TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
             const Vec3d hi(std::max(a[0], b[0]), std::max(a[1], b[1]), std::max(a[2], b[2]));
             double emin[3], emax[3], lmin[3], lmax[3];
             ASSERT_TRUE(eager.field().valueBounds(lo, hi, emin, emax));
-            ASSERT_TRUE(lazy.field().valueBounds(lo, hi, lmin, lmax));
-            for (int c = 0; c < 3; ++c) {
-                EXPECT_LE(lmin[c], emin[c] + 1e-12);
-                EXPECT_GE(lmax[c], emax[c] - 1e-12);
+            for (const Attribute* l : {&lazy, &lazy3}) { // element anchors / root anchor lists
+                ASSERT_TRUE(l->field().valueBounds(lo, hi, lmin, lmax));
+                for (int c = 0; c < 3; ++c) {
+                    EXPECT_LE(lmin[c], emin[c] + 1e-12);
+                    EXPECT_GE(lmax[c], emax[c] - 1e-12);
+                }
+            }
+            // And the lazy bounds are not the trivial range of all control values.
+            if (i == 0) {
+                ASSERT_TRUE(lazy3.field().valueBounds(lo, lo + Vec3d(0.5), lmin, lmax));
+                for (int c = 0; c < 3; ++c) {
+                    double amin = cv[size_t(c)], amax = cv[size_t(c)];
+                    for (size_t a = 0; a < lat.anchorCount(); ++a) {
+                        amin = std::min(amin, cv[a * 3 + size_t(c)]);
+                        amax = std::max(amax, cv[a * 3 + size_t(c)]);
+                    }
+                    EXPECT_TRUE(lmin[c] > amin || lmax[c] < amax) << "channel " << c;
+                }
             }
         }
         EXPECT_EQ(lazy.field().extractedElementCount(), 0u);
+        EXPECT_EQ(lazy3.field().extractedElementCount(), 0u);
 
         // Lazy field 1: parallel, points in reverse; lazy field 2 (through a copy): serial, in
         // order. Both must give the same bits, and agree with the eager field and with brute

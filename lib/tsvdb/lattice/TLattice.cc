@@ -7,7 +7,9 @@
 #include <tbb/parallel_sort.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <mutex>
 #include <sstream>
 
 namespace tsvdb {
@@ -315,15 +317,16 @@ int32_t TLattice::cellAt(const Vec3d& p) const
     return mNodes[size_t(n)].leaf;
 }
 
-void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const
+void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, bool wideOnly) const
 {
     const Node& nd = mNodes[size_t(node)];
     for (int a = 0; a < 3; ++a)
         if (!(box.lo[a] < nd.origin[a] + nd.size && nd.origin[a] < box.hi[a])) return;
     if (nd.isLeaf()) {
-        out.push_back(nd.leaf);
+        if (!wideOnly || nd.size > 1) out.push_back(nd.leaf);
         return;
     }
+    if (wideOnly && nd.size == 2) return; // its children are one voxel wide
     // Descend only into the children the box overlaps: per axis the lower half when the box
     // starts below the centre, the upper half when it ends above it (children in octree order).
     int c0[3], c1[3];
@@ -336,8 +339,11 @@ void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32
         for (int y = c0[1]; y <= c1[1]; ++y)
             for (int x = c0[0]; x <= c1[0]; ++x) {
                 const Node& ch = mNodes[size_t(nd.firstChild + (x | (y << 1) | (z << 2)))];
-                if (ch.isLeaf()) out.push_back(ch.leaf); // overlaps: the box meets this octant
-                else overlapRecurse(nd.firstChild + (x | (y << 1) | (z << 2)), box, out);
+                if (ch.isLeaf()) { // overlaps: the box meets this octant
+                    if (!wideOnly || ch.size > 1) out.push_back(ch.leaf);
+                } else {
+                    overlapRecurse(nd.firstChild + (x | (y << 1) | (z << 2)), box, out, wideOnly);
+                }
             }
 }
 
@@ -694,7 +700,8 @@ void TLattice::buildElements(bool withAnchors)
     const size_t na = mAnchors.size();
     const size_t nroot = size_t(rootCount());
     // Leaves are collected root by root: root r's cells are [rootCells[r], rootCells[r + 1]).
-    std::vector<size_t> rootCells(nroot + 1, ncell);
+    std::vector<size_t>& rootCells = mRootCells;
+    rootCells.assign(nroot + 1, ncell);
     for (size_t r = 0; r < nroot; ++r) {
         int32_t n = int32_t(r);
         while (!mNodes[size_t(n)].isLeaf()) n = mNodes[size_t(n)].firstChild;
@@ -722,13 +729,16 @@ void TLattice::buildElements(bool withAnchors)
             for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
                 forEachRoot(mAnchors[a], [&](size_t r) { ++rangeCount[q][r]; });
     });
-    std::vector<uint64_t> rootAnchorAt(nroot + 1, 0);
+    std::vector<uint64_t>& rootAnchorAt = mRootAnchorAt;
+    rootAnchorAt.assign(nroot + 1, 0);
     for (size_t r = 0; r < nroot; ++r) {
         uint64_t n = 0;
         for (size_t q = 0; q < R; ++q) n += rangeCount[q][r];
         rootAnchorAt[r + 1] = rootAnchorAt[r] + n;
     }
-    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> rootAnchors(rootAnchorAt[nroot]); // all filled below
+    auto& rootAnchors = mRootAnchors;
+    rootAnchors.clear();
+    rootAnchors.resize(rootAnchorAt[nroot]); // all filled below
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         std::vector<uint64_t> fill(nroot);
         for (size_t q = b; q < e; ++q) {
@@ -752,8 +762,8 @@ void TLattice::buildElements(bool withAnchors)
         std::vector<CellElements> cells;
         std::vector<int32_t> breaks;
         std::vector<IntBox> boxes;
-        std::vector<uint32_t> anchors;       // per element (withAnchors), else per cell
-        std::vector<uint64_t> anchorCounts;  // per element (withAnchors), else per cell
+        std::vector<uint32_t> anchors;       // per element (withAnchors only)
+        std::vector<uint64_t> anchorCounts;  // per element (withAnchors only)
     };
     constexpr size_t kChunk = 512;
     std::vector<Chunk> chunks;
@@ -765,10 +775,8 @@ void TLattice::buildElements(bool withAnchors)
         chunks.push_back(std::move(ch));
     }
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
-        std::vector<int32_t> hit;            // cells of one anchor's support in the root
-        std::vector<int32_t> pairCells;      // per (anchor, cell) pair of the root: the cell
-        std::vector<uint32_t> pairAnchor;    // and the anchor
-        std::vector<uint32_t> count, local;  // the root's cell lists (CSR)
+        ListScratch scratch;
+        std::vector<uint32_t> local; // the root's cell lists (CSR)
         std::vector<uint64_t> offset;
         std::array<std::vector<int32_t>, 3> cuts; // reused from cell to cell
         for (size_t ci = b; ci < e; ++ci) {
@@ -779,27 +787,9 @@ void TLattice::buildElements(bool withAnchors)
             ch.anchorCounts.reserve(c1 - c0);
             for (size_t r = ch.root0; r < ch.root1; ++r) {
                 const size_t base = rootCells[r], nc = rootCells[r + 1] - base;
-                pairCells.clear();
-                pairAnchor.clear();
-                for (uint64_t k = rootAnchorAt[r]; k < rootAnchorAt[r + 1]; ++k) {
-                    const Anchor& an = mAnchors[rootAnchors[k]];
-                    hit.clear();
-                    overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, hit);
-                    for (int32_t c : hit) {
-                        pairCells.push_back(c);
-                        pairAnchor.push_back(rootAnchors[k]);
-                    }
-                }
-                count.assign(nc, 0);
-                for (int32_t c : pairCells) ++count[size_t(c) - base];
-                offset.assign(nc + 1, 0);
-                for (size_t c = 0; c < nc; ++c) offset[c + 1] = offset[c] + count[c];
-                local.resize(pairCells.size());
-                for (size_t c = 0; c < nc; ++c) count[c] = 0;
-                for (size_t k = 0; k < pairCells.size(); ++k) { // anchors ascending: lists ascending
-                    const size_t c = size_t(pairCells[k]) - base;
-                    local[offset[c] + count[c]++] = pairAnchor[k];
-                }
+                // Without element anchors only the cuts are needed now, and a one-voxel cell
+                // has none: its list is made when a consumer asks (cellAnchorsBegin).
+                rootCellLists(r, /*wideOnly=*/!withAnchors, scratch, offset, local);
                 for (size_t lc = 0; lc < nc; ++lc) {
                     const size_t c = base + lc;
                     const IntBox cb = mNodes[size_t(mLeaves[c])].box();
@@ -848,10 +838,6 @@ void TLattice::buildElements(bool withAnchors)
                         for (size_t i = 1; i + 1 < cuts[ax].size(); ++i) ch.breaks.push_back(cuts[ax][i]);
                     }
                     ch.cells.push_back(ce);
-                    if (!withAnchors) { // keep the cell's list
-                        ch.anchors.insert(ch.anchors.end(), abeg, aend);
-                        ch.anchorCounts.push_back(uint64_t(aend - abeg));
-                    }
                     const bool single = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
                     for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
                         for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
@@ -877,7 +863,13 @@ void TLattice::buildElements(bool withAnchors)
             }
         }
     });
-    decltype(rootAnchors)().swap(rootAnchors);
+    if (withAnchors) {
+        decltype(mRootAnchors)().swap(mRootAnchors);
+        std::vector<uint64_t>().swap(mRootAnchorAt);
+        mRootLists.reset();
+    } else {
+        mRootLists = std::make_shared<RootListCache>(nroot);
+    }
 
     // Concatenate the chunks: offsets by prefix sums, copies in parallel.
     std::vector<size_t> cellAt(chunks.size() + 1, 0), breakAt(chunks.size() + 1, 0), boxAt(chunks.size() + 1, 0),
@@ -893,23 +885,14 @@ void TLattice::buildElements(bool withAnchors)
     mElementBoxes.assign(boxAt.back(), IntBox());
     mElemAnchors.clear();
     mElemAnchorOffsets.clear();
-    decltype(mCellAnchorOffsets)().swap(mCellAnchorOffsets);
-    decltype(mCellAnchors)().swap(mCellAnchors);
     mCellAnchorsOnly = !withAnchors;
-    // Per element (withAnchors) or per cell: the lists and their CSR offsets.
-    auto& lists = withAnchors ? mElemAnchors : mCellAnchors;
-    auto& offsets = withAnchors ? mElemAnchorOffsets : mCellAnchorOffsets;
-    const std::vector<size_t>& listAt = withAnchors ? boxAt : cellAt;
-    if (withAnchors) {
+    if (withAnchors) { // the element lists and their CSR offsets
         mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
         mElemAnchorOffsets.resize(boxAt.back() + 1);
         mElemAnchorOffsets[0] = 0;
     } else {
         mElemAnchors.shrink_to_fit();
         mElemAnchorOffsets.shrink_to_fit();
-        mCellAnchors.resize(anchorAt.back());
-        mCellAnchorOffsets.resize(cellAt.back() + 1);
-        mCellAnchorOffsets[0] = 0;
     }
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
@@ -922,15 +905,95 @@ void TLattice::buildElements(bool withAnchors)
             }
             std::copy(ch.breaks.begin(), ch.breaks.end(), mBreaks.begin() + ptrdiff_t(breakAt[i]));
             std::copy(ch.boxes.begin(), ch.boxes.end(), mElementBoxes.begin() + ptrdiff_t(boxAt[i]));
-            std::copy(ch.anchors.begin(), ch.anchors.end(), lists.begin() + ptrdiff_t(anchorAt[i]));
+            std::copy(ch.anchors.begin(), ch.anchors.end(), mElemAnchors.begin() + ptrdiff_t(anchorAt[i]));
             uint64_t o = anchorAt[i];
             for (size_t k = 0; k < ch.anchorCounts.size(); ++k) {
                 o += ch.anchorCounts[k];
-                offsets[listAt[i] + k + 1] = o;
+                mElemAnchorOffsets[boxAt[i] + k + 1] = o;
             }
             Chunk().anchors.swap(ch.anchors);
         }
     });
+}
+
+void TLattice::rootCellLists(size_t r, bool wideOnly, ListScratch& s, std::vector<uint64_t>& offset,
+                             std::vector<uint32_t>& anchors) const
+{
+    // The cells each of the root's anchors' supports meets, transposed into the cells' lists
+    // (anchors ascending: lists ascending).
+    const size_t base = mRootCells[r], nc = mRootCells[r + 1] - base;
+    s.pairCells.clear();
+    s.pairAnchor.clear();
+    for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1]; ++k) {
+        const Anchor& an = mAnchors[mRootAnchors[k]];
+        s.hit.clear();
+        overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, s.hit, wideOnly);
+        for (int32_t c : s.hit) {
+            s.pairCells.push_back(c);
+            s.pairAnchor.push_back(mRootAnchors[k]);
+        }
+    }
+    s.count.assign(nc, 0);
+    for (int32_t c : s.pairCells) ++s.count[size_t(c) - base];
+    offset.assign(nc + 1, 0);
+    for (size_t c = 0; c < nc; ++c) offset[c + 1] = offset[c] + s.count[c];
+    anchors.resize(s.pairCells.size());
+    for (size_t c = 0; c < nc; ++c) s.count[c] = 0;
+    for (size_t k = 0; k < s.pairCells.size(); ++k) {
+        const size_t c = size_t(s.pairCells[k]) - base;
+        anchors[offset[c] + s.count[c]++] = s.pairAnchor[k];
+    }
+}
+
+/// One slot per root, filled once under a lock striped over the roots.
+struct TLattice::RootListCache {
+    std::vector<std::atomic<const RootLists*>> lists;
+    std::array<std::mutex, 64> locks;
+    explicit RootListCache(size_t roots) : lists(roots)
+    {
+        for (auto& p : lists) p.store(nullptr, std::memory_order_relaxed);
+    }
+    ~RootListCache()
+    {
+        for (auto& p : lists) delete p.load(std::memory_order_relaxed);
+    }
+};
+
+const TLattice::RootLists& TLattice::rootLists(size_t root) const
+{
+    std::atomic<const RootLists*>& slot = mRootLists->lists[root];
+    if (const RootLists* p = slot.load(std::memory_order_acquire)) return *p;
+    std::lock_guard<std::mutex> lock(mRootLists->locks[root % mRootLists->locks.size()]);
+    if (const RootLists* p = slot.load(std::memory_order_acquire)) return *p;
+    auto made = std::make_unique<RootLists>();
+    ListScratch scratch;
+    rootCellLists(root, /*wideOnly=*/false, scratch, made->offset, made->anchors);
+    slot.store(made.get(), std::memory_order_release);
+    return *made.release();
+}
+
+int32_t TLattice::rootOfCell(size_t cell) const
+{
+    const Node& nd = mNodes[size_t(mLeaves[cell])];
+    Coord rc;
+    for (int a = 0; a < 3; ++a) rc[a] = (nd.origin[a] - mOrigin[a]) / mRootSize;
+    return rootIndex(rc);
+}
+
+const uint32_t* TLattice::cellAnchorsBegin(size_t cell) const
+{
+    if (!mCellAnchorsOnly) return nullptr;
+    const size_t r = size_t(rootOfCell(cell));
+    const RootLists& l = rootLists(r);
+    return l.anchors.data() + l.offset[cell - mRootCells[r]];
+}
+
+const uint32_t* TLattice::cellAnchorsEnd(size_t cell) const
+{
+    if (!mCellAnchorsOnly) return nullptr;
+    const size_t r = size_t(rootOfCell(cell));
+    const RootLists& l = rootLists(r);
+    return l.anchors.data() + l.offset[cell - mRootCells[r] + 1];
 }
 
 uint32_t TLattice::elementInCell(size_t cell, const Vec3d& p) const

@@ -207,14 +207,22 @@ public:
     /// The same anchors copied into @a out.
     void elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const;
     /// Anchors whose support overlaps cell @a cell (ascending); only without element anchors
-    /// (empty ranges otherwise: use anchorsCoveringCell).
-    const uint32_t* cellAnchorsBegin(size_t cell) const
+    /// (null otherwise: use anchorsCoveringCell). The lists of a root's cells are made on the
+    /// first call for any of them (thread-safe; the pointers stay valid while the lattice
+    /// lives), so a consumer that visits a few roots never pays for the others.
+    const uint32_t* cellAnchorsBegin(size_t cell) const;
+    const uint32_t* cellAnchorsEnd(size_t cell) const;
+    /// Root cell containing cell @a cell (index as in the root grid, x fastest).
+    int32_t rootOfCell(size_t cell) const;
+    /// Anchors whose support meets the interior of root @a root (ascending); only without
+    /// element anchors (null otherwise).
+    const uint32_t* rootAnchorsBegin(size_t root) const
     {
-        return mCellAnchorsOnly ? mCellAnchors.data() + mCellAnchorOffsets[cell] : nullptr;
+        return mCellAnchorsOnly ? mRootAnchors.data() + mRootAnchorAt[root] : nullptr;
     }
-    const uint32_t* cellAnchorsEnd(size_t cell) const
+    const uint32_t* rootAnchorsEnd(size_t root) const
     {
-        return mCellAnchorsOnly ? mCellAnchors.data() + mCellAnchorOffsets[cell + 1] : nullptr;
+        return mCellAnchorsOnly ? mRootAnchors.data() + mRootAnchorAt[root + 1] : nullptr;
     }
     /// @}
 
@@ -249,7 +257,25 @@ private:
     /// inferKnots for the three axes of one anchor (what build() stores; validate() checks it
     /// against inferKnots).
     void inferAnchorKnots(const Coord& position, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const;
-    void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
+    /// Cells under @a node overlapping @a box; with @a wideOnly only those wider than a voxel.
+    void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, bool wideOnly = false) const;
+    /// Scratch of rootCellLists.
+    struct ListScratch {
+        std::vector<int32_t> hit, pairCells;
+        std::vector<uint32_t> pairAnchor, count;
+    };
+    /// Per cell of root @a root (all its cells, or with @a wideOnly only those wider than a
+    /// voxel, the others' lists left empty): the anchors whose support meets it, ascending,
+    /// as CSR lists @a offset (cells + 1 entries) into @a anchors.
+    void rootCellLists(size_t root, bool wideOnly, ListScratch& s, std::vector<uint64_t>& offset,
+                       std::vector<uint32_t>& anchors) const;
+    /// The cell lists of root @a root, made on first use.
+    struct RootLists {
+        std::vector<uint64_t> offset;
+        std::vector<uint32_t> anchors;
+    };
+    const RootLists& rootLists(size_t root) const;
+    struct RootListCache;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
 
@@ -267,9 +293,14 @@ private:
     std::vector<IntBox> mElementBoxes;
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mElemAnchorOffsets;
     std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mElemAnchors;
-    bool mCellAnchorsOnly = false; ///< built without element anchors: cell anchors kept
-    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> mCellAnchorOffsets;
-    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mCellAnchors;
+    bool mCellAnchorsOnly = false; ///< built without element anchors: cell anchors on demand
+    std::vector<size_t> mRootCells; ///< root r's cells are [mRootCells[r], mRootCells[r + 1])
+    /// Without element anchors: per root, the anchors whose support meets it (CSR).
+    std::vector<uint64_t> mRootAnchorAt;
+    std::vector<uint32_t, DefaultInitAllocator<uint32_t>> mRootAnchors;
+    /// Without element anchors: the cell lists per root, made on demand (shared by copies,
+    /// which have the same structure until they are rebuilt).
+    std::shared_ptr<RootListCache> mRootLists;
 };
 
 /// Knot vector as doubles.

@@ -584,6 +584,16 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
             }
         }
     };
+    auto anchorRange = [&](const uint32_t* first, const uint32_t* last) {
+        for (const uint32_t* a = first; a != last; ++a)
+            for (int c = 0; c < mChannels; ++c) {
+                const double v = mLazy->control[size_t(*a) * size_t(mChannels) + size_t(c)];
+                mn[c] = std::min(mn[c], v);
+                mx[c] = std::max(mx[c], v);
+            }
+    };
+    // Lazy without element anchors: the box around the cells the box touches (relative).
+    int32_t cellsLo[3] = {INT32_MAX, INT32_MAX, INT32_MAX}, cellsHi[3] = {INT32_MIN, INT32_MIN, INT32_MIN};
     const size_t tsize = mDouble ? 8 : 4;
     // Walk the octree depth first through the nodes that overlap the box (relative coords).
     struct Item { int32_t node; int32_t lo[3]; int32_t size; };
@@ -612,22 +622,17 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
             // The field is a convex combination of the control values of the anchors whose
             // support meets the cell (those of its elements).
             const lattice::TLattice& lat = *mLazy->lattice;
-            const size_t cell = size_t(lat.nodes()[size_t(it.node)].leaf);
-            auto range = [&](const uint32_t* first, const uint32_t* last) {
-                for (const uint32_t* a = first; a != last; ++a)
-                    for (int c = 0; c < mChannels; ++c) {
-                        const double v = mLazy->control[size_t(*a) * size_t(mChannels) + size_t(c)];
-                        mn[c] = std::min(mn[c], v);
-                        mx[c] = std::max(mx[c], v);
-                    }
-            };
             if (lat.hasElementAnchors()) {
+                const size_t cell = size_t(lat.nodes()[size_t(it.node)].leaf);
                 const lattice::CellElements& ce = lat.cellElements(cell);
                 const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
                 for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e)
-                    range(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
-            } else {
-                range(lat.cellAnchorsBegin(cell), lat.cellAnchorsEnd(cell));
+                    anchorRange(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
+            } else { // below, from the roots' anchor lists
+                for (int a = 0; a < 3; ++a) {
+                    cellsLo[a] = std::min(cellsLo[a], it.lo[a]);
+                    cellsHi[a] = std::max(cellsHi[a], it.lo[a] + it.size);
+                }
             }
         } else if (t.child != kLeafMulti) {
             elementRange(mBlocks.data.get() + uint64_t(t.info) * 64, t.child == kLeafSingleRational);
@@ -638,6 +643,31 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
             for (size_t k = 0; k < n; ++k)
                 elementRange(mBlocks.data.get() + rec.offset + k * bs, rec.rational != 0);
         }
+    }
+    if (cellsLo[0] <= cellsHi[0]) {
+        // The anchors whose support meets the interior of the box around those cells (a
+        // superset of those meeting the cells), from the lists of the roots it overlaps:
+        // each root's anchors are contiguous, and no cell list is made.
+        const lattice::TLattice& lat = *mLazy->lattice;
+        int32_t q0[3], q1[3];
+        for (int a = 0; a < 3; ++a) {
+            q0[a] = cellsLo[a] / mRootSize;
+            q1[a] = (cellsHi[a] - 1) / mRootSize;
+        }
+        const auto& anchors = lat.anchors();
+        for (int32_t z = q0[2]; z <= q1[2]; ++z)
+            for (int32_t y = q0[1]; y <= q1[1]; ++y)
+                for (int32_t x = q0[0]; x <= q1[0]; ++x) {
+                    const size_t r = size_t((z * mRootCounts[1] + y) * mRootCounts[0] + x);
+                    for (const uint32_t* a = lat.rootAnchorsBegin(r); a != lat.rootAnchorsEnd(r); ++a) {
+                        const lattice::Anchor& an = anchors[*a];
+                        bool meets = true;
+                        for (int ax = 0; ax < 3; ++ax)
+                            meets = meets && an.knots[ax][0] < mOrigin[ax] + cellsHi[ax] &&
+                                    mOrigin[ax] + cellsLo[ax] < an.knots[ax][4];
+                        if (meets) anchorRange(a, a + 1);
+                    }
+                }
     }
     for (int c = 0; c < mChannels; ++c) {
         vmin[c] = mn[c];

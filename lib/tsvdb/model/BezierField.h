@@ -98,8 +98,10 @@ public:
     /// the range of the Bernstein coefficients (ratios to the denominator's in rational cells)
     /// of every cell the box touches, which contain the field by the convex-hull property.
     /// With lazy extraction (which this must not trigger, nor depend on) the range of the
-    /// control values of the anchors whose support meets those cells: wider, by the
-    /// same convex-hull property (the field is a convex combination of them there).
+    /// control values of the anchors whose support meets those cells (on a lattice built
+    /// without element anchors, meets the bounding box of those cells, read from the roots'
+    /// anchor lists so that no cell list is made): wider, by the same convex-hull property
+    /// (the field is a convex combination of them there).
     /// @return false (outputs untouched) when the box misses the domain.
     bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const;
 
