@@ -218,26 +218,6 @@ int32_t TLattice::descend(int32_t n, const Coord& p, const std::array<int, 3>& d
     return n;
 }
 
-int32_t TLattice::leafFrom(int32_t start, const Coord& p, const std::array<int, 3>& dir) const
-{
-    // Climb while the node does not hold p + eps dir (half-open on the side dir points to),
-    // then descend as leafNodeAt does: the leaf holding it is unique, so the result is the
-    // same; near start the climb is short and the nodes are in cache.
-    auto holds = [&](const Node& nd) {
-        for (int a = 0; a < 3; ++a) {
-            const int32_t lo = nd.origin[a], hi = nd.origin[a] + nd.size;
-            if (p[a] < lo || p[a] > hi || (p[a] == lo && dir[a] < 0) || (p[a] == hi && dir[a] > 0)) return false;
-        }
-        return true;
-    };
-    int32_t n = start;
-    while (!holds(mNodes[size_t(n)])) {
-        n = mNodes[size_t(n)].parent;
-        if (n < 0) return leafNodeAt(p, dir); // another root (or outside the domain)
-    }
-    return descend(n, p, dir);
-}
-
 void TLattice::leavesAround(const Coord& p, int axis, int sgn, int32_t out[4]) const
 {
     // The four leaves leafNodeAt(p, dir) for dir[axis] = sgn and dir[b], dir[c] = +-1 share
@@ -471,67 +451,6 @@ void TLattice::leavesAroundVertex(const Coord& p, int32_t out[8]) const
     }
 }
 
-void TLattice::inferAnchorKnots(const Coord& pos, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const
-{
-    // inferKnots for the three axes at once. The first step of every walk starts at pos and
-    // looks at four of the eight leaves around it (those on its side along the axis, with the
-    // same tie rules as leavesAround), so the eight are found once instead of six times four.
-    const IntBox dom = domain();
-    int32_t oct[8]; // octant q: bit a set = the + side along axis a
-    leavesAroundVertex(pos, oct);
-    for (int axis = 0; axis < 3; ++axis) {
-        auto faceOf = [&](int32_t n, int sgn) {
-            const Node& nd = mNodes[size_t(n)];
-            return sgn > 0 ? nd.origin[axis] + nd.size : nd.origin[axis];
-        };
-        auto walk = [&](int sgn, int count, int32_t* res) {
-            const int32_t bound = sgn > 0 ? dom.hi[axis] : dom.lo[axis];
-            int32_t t = pos[axis];
-            for (int k = 0; k < count; ++k) {
-                if (t == bound) { res[k] = bound; continue; } // clamped end: repeat the boundary
-                int32_t next = bound;
-                int32_t leaves[4];
-                int m = 0;
-                if (k == 0) {
-                    for (int q = 0; q < 8; ++q)
-                        if (((q >> axis) & 1) == (sgn > 0 ? 1 : 0)) leaves[m++] = oct[q];
-                } else { // k == 1: walks take at most two steps
-                    // From the first step's leaf of each octant (the next leaves along the
-                    // line are its neighbours); none there (outside the domain across b or
-                    // c), none here.
-                    Coord p = pos;
-                    p[axis] = t;
-                    for (int q = 0; q < 8; ++q) {
-                        if (((q >> axis) & 1) != (sgn > 0 ? 1 : 0)) continue;
-                        const std::array<int, 3> dir{{(q & 1) ? 1 : -1, (q & 2) ? 1 : -1, (q & 4) ? 1 : -1}};
-                        leaves[m++] = oct[q] < 0 ? -1 : leafFrom(oct[q], p, dir);
-                    }
-                }
-                for (int q = 0; q < 4; ++q) {
-                    if (leaves[q] < 0) continue;
-                    const int32_t face = faceOf(leaves[q], sgn);
-                    next = sgn > 0 ? std::min(next, face) : std::max(next, face);
-                }
-                res[k] = t = next;
-            }
-        };
-        if (phantom[axis] < 0) {
-            int32_t up;
-            walk(+1, 1, &up);
-            out[axis] = {dom.lo[axis], dom.lo[axis], dom.lo[axis], dom.lo[axis], up};
-        } else if (phantom[axis] > 0) {
-            int32_t down;
-            walk(-1, 1, &down);
-            out[axis] = {down, dom.hi[axis], dom.hi[axis], dom.hi[axis], dom.hi[axis]};
-        } else {
-            int32_t up[2], down[2];
-            walk(+1, 2, up);
-            walk(-1, 2, down);
-            out[axis] = {down[1], down[0], pos[axis], up[0], up[1]};
-        }
-    }
-}
-
 void TLattice::buildAnchors()
 {
     auto key = [this](const Coord& p) {
@@ -613,8 +532,87 @@ void TLattice::buildAnchors()
                 std::swap(phs[size_t(r)], phs[size_t(r - 1)]);
         return nph;
     };
-    // Two passes over fixed vertex ranges: anchor counts, then each range fills its slots.
     const size_t nv = vertexKeys.size();
+    auto posOf = [&](uint64_t vk) {
+        return Coord(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)), mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
+                     mOrigin[2] + int32_t(vk & mask));
+    };
+    // Knots, per vertex (a boundary vertex's phantom copies share the knots of the axes they
+    // are not phantom in). near[v][2 a] / [2 a + 1]: the first knot below / above the vertex
+    // on axis a, the nearest face of the four leaves along the line there (the walk's first
+    // step: the eight leaves around the vertex serve all six).
+    std::vector<std::array<int32_t, 6>> near(nv), far(nv);
+    util::forRange(nv, true, 1024, [&](size_t b, size_t e) {
+        for (size_t v = b; v < e; ++v) {
+            const Coord pos = posOf(vertexKeys[v]);
+            int32_t oct[8]; // octant q: bit a set = the + side along axis a
+            leavesAroundVertex(pos, oct);
+            for (int axis = 0; axis < 3; ++axis)
+                for (int up = 0; up < 2; ++up) {
+                    const int32_t bound = up ? dom.hi[axis] : dom.lo[axis];
+                    int32_t next = bound; // clamped end: the boundary repeats
+                    if (pos[axis] != bound)
+                        for (int q = 0; q < 8; ++q) {
+                            if (((q >> axis) & 1) != up || oct[q] < 0) continue;
+                            const Node& nd = mNodes[size_t(oct[q])];
+                            next = up ? std::min(next, nd.origin[axis] + nd.size) : std::max(next, nd.origin[axis]);
+                        }
+                    near[v][size_t(2 * axis + up)] = next;
+                }
+        }
+    });
+    // The walk's second step from the vertex is its first step from the point q the first
+    // reached: where q is a vertex, that vertex's near knot. No vertex lies strictly between
+    // (the four leaves along the line span it), so q is the next vertex on the line in an
+    // order in which the axis varies fastest, or there is none at q (q on a leaf's face or
+    // edge only: then walk, rarely).
+    struct Keyed {
+        uint64_t key; // the line (the other two coordinates), then the axis coordinate
+        uint32_t v;
+        bool operator<(const Keyed& o) const { return key < o.key; }
+    };
+    std::vector<Keyed> order;
+    for (int axis = 2; axis >= 0; --axis) {
+        if (axis < 2) { // z is fastest in the vertex order itself
+            const int b = axis == 0 ? 1 : 0; // the line's slower coordinate; z is the middle one
+            order.resize(nv);
+            util::forRange(nv, true, 4096, [&](size_t lo, size_t hi) {
+                for (size_t v = lo; v < hi; ++v) {
+                    const uint64_t vk = vertexKeys[v];
+                    const uint64_t c[3] = {vk >> (2 * kKeyBits), (vk >> kKeyBits) & mask, vk & mask};
+                    order[v] = {(c[b] << (2 * kKeyBits)) | (c[2] << kKeyBits) | c[axis], uint32_t(v)};
+                }
+            });
+            tbb::parallel_sort(order.begin(), order.end()); // distinct keys: a unique order
+        }
+        auto keyAt = [&](size_t i) { return axis == 2 ? vertexKeys[i] : order[i].key; };
+        auto vertexAt = [&](size_t i) { return axis == 2 ? i : size_t(order[i].v); };
+        util::forRange(nv, true, 1024, [&](size_t lo, size_t hi) {
+            for (size_t i = lo; i < hi; ++i) {
+                const size_t v = vertexAt(i);
+                const uint64_t line = keyAt(i) >> kKeyBits;
+                for (int up = 0; up < 2; ++up) {
+                    const size_t slot = size_t(2 * axis + up);
+                    const int32_t t = near[v][slot];
+                    if (t == (up ? dom.hi[axis] : dom.lo[axis])) { // reached the boundary: it repeats
+                        far[v][slot] = t;
+                        continue;
+                    }
+                    const uint64_t want = (line << kKeyBits) | uint64_t(t - mOrigin[axis]);
+                    const bool found = up ? (i + 1 < nv && keyAt(i + 1) == want) : (i > 0 && keyAt(i - 1) == want);
+                    if (found) {
+                        far[v][slot] = near[vertexAt(up ? i + 1 : i - 1)][slot];
+                    } else {
+                        const IntKnots k = inferKnots(posOf(vertexKeys[v]), {{0, 0, 0}}, axis);
+                        far[v][slot] = up ? k[4] : k[0];
+                    }
+                }
+            }
+        });
+    }
+    std::vector<Keyed>().swap(order);
+
+    // Two passes over fixed vertex ranges: anchor counts, then each range fills its slots.
     constexpr size_t kRange = 65536;
     const size_t nr = (nv + kRange - 1) / kRange;
     std::vector<size_t> rangeStart(nr + 1, 0);
@@ -638,17 +636,22 @@ void TLattice::buildAnchors()
             for (size_t v = r * kRange; v < std::min(nv, (r + 1) * kRange); ++v) {
                 const int nph = anchorsOf(vertexKeys[v], pos, phs);
                 for (int q = 0; q < nph; ++q, ++out) {
-                    mAnchors[out].position = pos;
-                    mAnchors[out].phantom = phs[size_t(q)];
+                    Anchor& an = mAnchors[out];
+                    an.position = pos;
+                    an.phantom = phs[size_t(q)];
                     mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
+                    for (int a = 0; a < 3; ++a) {
+                        const int32_t dn = near[v][size_t(2 * a)], un = near[v][size_t(2 * a + 1)];
+                        if (an.phantom[size_t(a)] < 0)
+                            an.knots[size_t(a)] = {dom.lo[a], dom.lo[a], dom.lo[a], dom.lo[a], un};
+                        else if (an.phantom[size_t(a)] > 0)
+                            an.knots[size_t(a)] = {dn, dom.hi[a], dom.hi[a], dom.hi[a], dom.hi[a]};
+                        else
+                            an.knots[size_t(a)] = {far[v][size_t(2 * a)], dn, pos[a], un, far[v][size_t(2 * a + 1)]};
+                    }
                 }
             }
         }
-    });
-    // Knot inference only reads the octree: independent per anchor.
-    util::forRange(mAnchors.size(), true, 256, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i)
-            inferAnchorKnots(mAnchors[i].position, mAnchors[i].phantom, mAnchors[i].knots.data());
     });
 }
 
@@ -1022,12 +1025,19 @@ std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorRange(size_t 
                                                                          std::vector<uint32_t>& scratch) const
 {
     if (!mCellAnchorsOnly) return {elementAnchorsBegin(e), elementAnchorsEnd(e)};
+    // The root from the element's box (which the caller reads next anyway), not the cell's node.
+    const IntBox& eb = mElementBoxes[e];
+    Coord rc;
+    for (int a = 0; a < 3; ++a) rc[a] = (eb.lo[a] - mOrigin[a]) / mRootSize;
+    const size_t r = size_t(rootIndex(rc));
+    const RootLists& l = rootLists(r);
+    const uint32_t* first = l.anchors.data() + l.offset[cell - mRootCells[r]];
+    const uint32_t* last = l.anchors.data() + l.offset[cell - mRootCells[r] + 1];
     const CellElements& ce = mCellElements[cell];
-    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) // the element is the cell
-        return {cellAnchorsBegin(cell), cellAnchorsEnd(cell)};
+    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) return {first, last}; // the element is the cell
     scratch.clear();
-    for (const uint32_t* it = cellAnchorsBegin(cell); it != cellAnchorsEnd(cell); ++it)
-        if (supportMeets(mAnchors[*it], mElementBoxes[e])) scratch.push_back(*it);
+    for (const uint32_t* it = first; it != last; ++it)
+        if (supportMeets(mAnchors[*it], eb)) scratch.push_back(*it);
     return {scratch.data(), scratch.data() + scratch.size()};
 }
 

@@ -250,13 +250,8 @@ private:
     int32_t rootToward(const Coord& p, const std::array<int, 3>& dir) const;
     /// The leaf under node @a n holding p + eps dir (p inside n's box, ties by dir).
     int32_t descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const;
-    /// leafNodeAt(p, dir), searched from node @a start upwards (fast when the leaf is near).
-    int32_t leafFrom(int32_t start, const Coord& p, const std::array<int, 3>& dir) const;
     void buildAnchors();
     void buildElements(bool elementAnchors);
-    /// inferKnots for the three axes of one anchor (what build() stores; validate() checks it
-    /// against inferKnots).
-    void inferAnchorKnots(const Coord& position, const std::array<int8_t, 3>& phantom, IntKnots out[3]) const;
     /// Cells under @a node overlapping @a box; with @a wideOnly only those wider than a voxel.
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, bool wideOnly = false) const;
     /// Scratch of rootCellLists.
