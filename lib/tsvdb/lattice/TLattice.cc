@@ -602,9 +602,18 @@ void TLattice::buildAnchors()
                     const bool found = up ? (i + 1 < nv && keyAt(i + 1) == want) : (i > 0 && keyAt(i - 1) == want);
                     if (found) {
                         far[v][slot] = near[vertexAt(up ? i + 1 : i - 1)][slot];
-                    } else {
-                        const IntKnots k = inferKnots(posOf(vertexKeys[v]), {{0, 0, 0}}, axis);
-                        far[v][slot] = up ? k[4] : k[0];
+                    } else { // q is no vertex: the four leaves along the line beyond it
+                        Coord q = posOf(vertexKeys[v]);
+                        q[axis] = t;
+                        int32_t leaves[4];
+                        leavesAround(q, axis, up ? 1 : -1, leaves);
+                        int32_t next = up ? dom.hi[axis] : dom.lo[axis];
+                        for (int32_t n : leaves) {
+                            if (n < 0) continue;
+                            const Node& nd = mNodes[size_t(n)];
+                            next = up ? std::min(next, nd.origin[axis] + nd.size) : std::max(next, nd.origin[axis]);
+                        }
+                        far[v][slot] = next;
                     }
                 }
             }
