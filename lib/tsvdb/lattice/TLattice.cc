@@ -297,16 +297,16 @@ int32_t TLattice::cellAt(const Vec3d& p) const
     return mNodes[size_t(n)].leaf;
 }
 
-void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, bool wideOnly) const
+void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, const uint8_t* wide) const
 {
     const Node& nd = mNodes[size_t(node)];
+    if (wide && !wide[node]) return; // only one-voxel cells below
     for (int a = 0; a < 3; ++a)
         if (!(box.lo[a] < nd.origin[a] + nd.size && nd.origin[a] < box.hi[a])) return;
     if (nd.isLeaf()) {
-        if (!wideOnly || nd.size > 1) out.push_back(nd.leaf);
+        out.push_back(nd.leaf);
         return;
     }
-    if (wideOnly && nd.size == 2) return; // its children are one voxel wide
     // Descend only into the children the box overlaps: per axis the lower half when the box
     // starts below the centre, the upper half when it ends above it (children in octree order).
     int c0[3], c1[3];
@@ -318,12 +318,11 @@ void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32
     for (int z = c0[2]; z <= c1[2]; ++z)
         for (int y = c0[1]; y <= c1[1]; ++y)
             for (int x = c0[0]; x <= c1[0]; ++x) {
-                const Node& ch = mNodes[size_t(nd.firstChild + (x | (y << 1) | (z << 2)))];
-                if (ch.isLeaf()) { // overlaps: the box meets this octant
-                    if (!wideOnly || ch.size > 1) out.push_back(ch.leaf);
-                } else {
-                    overlapRecurse(nd.firstChild + (x | (y << 1) | (z << 2)), box, out, wideOnly);
-                }
+                const int32_t child = nd.firstChild + (x | (y << 1) | (z << 2));
+                const Node& ch = mNodes[size_t(child)];
+                if (wide && !wide[child]) continue;
+                if (ch.isLeaf()) out.push_back(ch.leaf); // overlaps: the box meets this octant
+                else overlapRecurse(child, box, out, wide);
             }
 }
 
@@ -777,6 +776,20 @@ void TLattice::buildElements(bool withAnchors)
         std::vector<uint32_t> anchors;       // per element (withAnchors only)
         std::vector<uint64_t> anchorCounts;  // per element (withAnchors only)
     };
+    // Without element anchors only cells wider than a voxel need their lists now (for the
+    // cuts): per node, whether its subtree holds one (children follow their parents).
+    std::vector<uint8_t> wide;
+    if (!withAnchors) {
+        wide.assign(mNodes.size(), 0);
+        for (size_t n = mNodes.size(); n-- > 0;) {
+            const Node& nd = mNodes[n];
+            if (nd.isLeaf()) {
+                wide[n] = nd.size > 1 ? 1 : 0;
+                continue;
+            }
+            for (int c = 0; c < 8; ++c) wide[n] = uint8_t(wide[n] | wide[size_t(nd.firstChild + c)]);
+        }
+    }
     constexpr size_t kChunk = 512;
     std::vector<Chunk> chunks;
     for (size_t r = 0; r < nroot;) {
@@ -801,7 +814,7 @@ void TLattice::buildElements(bool withAnchors)
                 const size_t base = rootCells[r], nc = rootCells[r + 1] - base;
                 // Without element anchors only the cuts are needed now, and a one-voxel cell
                 // has none: its list is made when a consumer asks (cellAnchorsBegin).
-                rootCellLists(r, /*wideOnly=*/!withAnchors, scratch, offset, local);
+                rootCellLists(r, withAnchors ? nullptr : wide.data(), scratch, offset, local);
                 for (size_t lc = 0; lc < nc; ++lc) {
                     const size_t c = base + lc;
                     const IntBox cb = mNodes[size_t(mLeaves[c])].box();
@@ -928,7 +941,7 @@ void TLattice::buildElements(bool withAnchors)
     });
 }
 
-void TLattice::rootCellLists(size_t r, bool wideOnly, ListScratch& s, std::vector<uint64_t>& offset,
+void TLattice::rootCellLists(size_t r, const uint8_t* wide, ListScratch& s, std::vector<uint64_t>& offset,
                              std::vector<uint32_t>& anchors) const
 {
     // The cells each of the root's anchors' supports meets, transposed into the cells' lists
@@ -936,10 +949,10 @@ void TLattice::rootCellLists(size_t r, bool wideOnly, ListScratch& s, std::vecto
     const size_t base = mRootCells[r], nc = mRootCells[r + 1] - base;
     s.pairCells.clear();
     s.pairAnchor.clear();
-    for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1]; ++k) {
+    for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1] && (!wide || wide[r]); ++k) {
         const Anchor& an = mAnchors[mRootAnchors[k]];
         s.hit.clear();
-        overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, s.hit, wideOnly);
+        overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, s.hit, wide);
         for (int32_t c : s.hit) {
             s.pairCells.push_back(c);
             s.pairAnchor.push_back(mRootAnchors[k]);
@@ -979,7 +992,7 @@ const TLattice::RootLists& TLattice::rootLists(size_t root) const
     if (const RootLists* p = slot.load(std::memory_order_acquire)) return *p;
     auto made = std::make_unique<RootLists>();
     ListScratch scratch;
-    rootCellLists(root, /*wideOnly=*/false, scratch, made->offset, made->anchors);
+    rootCellLists(root, nullptr, scratch, made->offset, made->anchors);
     slot.store(made.get(), std::memory_order_release);
     return *made.release();
 }
