@@ -206,42 +206,41 @@ template <typename T> struct Basis {
 
 // Sum_{ijk} c_ijk Bx_d(i) By_e(j) Bz_f(k) for all d+e+f <= Order.
 // out: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz (derivatives in local s).
+// Coefficients are x fastest (c[i + 4 j + 16 k]): z is contracted first, over contiguous
+// layers of 16 (which vectorises), then y over rows of 4, then x.
 template <int Order, typename T>
 inline void contract(const T* c, const Basis<T>& B, T* out)
 {
     const auto& bx = B.b[0];
     const auto& by = B.b[1];
     const auto& bz = B.b[2];
-    T tx[Order + 1][16];
-    for (int d = 0; d <= Order; ++d)
-        for (int jk = 0; jk < 16; ++jk) {
-            const T* r = c + 4 * jk;
-            tx[d][jk] = r[0] * bx[d][0] + r[1] * bx[d][1] + r[2] * bx[d][2] + r[3] * bx[d][3];
-        }
-    T ty[Order + 1][Order + 1][4];
-    for (int d = 0; d <= Order; ++d)
-        for (int e = 0; d + e <= Order; ++e)
-            for (int k = 0; k < 4; ++k) {
-                const T* r = tx[d] + 4 * k;
-                ty[d][e][k] = r[0] * by[e][0] + r[1] * by[e][1] + r[2] * by[e][2] + r[3] * by[e][3];
-            }
-    auto z = [&](int d, int e, int f) {
-        const T* r = ty[d][e];
-        return r[0] * bz[f][0] + r[1] * bz[f][1] + r[2] * bz[f][2] + r[3] * bz[f][3];
+    T tz[Order + 1][16];
+    for (int f = 0; f <= Order; ++f)
+        for (int q = 0; q < 16; ++q)
+            tz[f][q] = c[q] * bz[f][0] + c[16 + q] * bz[f][1] + c[32 + q] * bz[f][2] + c[48 + q] * bz[f][3];
+    T ty[Order + 1][Order + 1][4]; // [f][e][i]
+    for (int f = 0; f <= Order; ++f)
+        for (int e = 0; e + f <= Order; ++e)
+            for (int i = 0; i < 4; ++i)
+                ty[f][e][i] = tz[f][i] * by[e][0] + tz[f][4 + i] * by[e][1] + tz[f][8 + i] * by[e][2] +
+                              tz[f][12 + i] * by[e][3];
+    auto x = [&](int d, int e, int f) {
+        const T* r = ty[f][e];
+        return r[0] * bx[d][0] + r[1] * bx[d][1] + r[2] * bx[d][2] + r[3] * bx[d][3];
     };
-    out[0] = z(0, 0, 0);
+    out[0] = x(0, 0, 0);
     if (Order >= 1) {
-        out[1] = z(1, 0, 0);
-        out[2] = z(0, 1, 0);
-        out[3] = z(0, 0, 1);
+        out[1] = x(1, 0, 0);
+        out[2] = x(0, 1, 0);
+        out[3] = x(0, 0, 1);
     }
     if (Order >= 2) {
-        out[4] = z(2, 0, 0);
-        out[5] = z(0, 2, 0);
-        out[6] = z(0, 0, 2);
-        out[7] = z(1, 1, 0);
-        out[8] = z(1, 0, 1);
-        out[9] = z(0, 1, 1);
+        out[4] = x(2, 0, 0);
+        out[5] = x(0, 2, 0);
+        out[6] = x(0, 0, 2);
+        out[7] = x(1, 1, 0);
+        out[8] = x(1, 0, 1);
+        out[9] = x(0, 1, 1);
     }
 }
 
@@ -304,11 +303,27 @@ void evalElement(const T* coeffs, int channels, bool rational, const Basis<T>& B
 
 template <typename T> void basisAt(const double s[3], int order, Basis<T>& B)
 {
+    // math::bernstein3's formulas, each value converted as it is computed: a double array
+    // converted afterwards is stored as scalars and reloaded as pairs, and those loads stall
+    // on store forwarding (a third of the evaluation's time, measured).
     for (int a = 0; a < 3; ++a) {
-        double b[3][4];
-        math::bernstein3(s[a], b[0], order >= 1 ? b[1] : nullptr, order >= 2 ? b[2] : nullptr);
-        for (int d = 0; d <= order; ++d)
-            for (int i = 0; i < 4; ++i) B.b[a][d][i] = T(b[d][i]);
+        const double x = s[a], r = 1.0 - x;
+        B.b[a][0][0] = T(r * r * r);
+        B.b[a][0][1] = T(3.0 * x * r * r);
+        B.b[a][0][2] = T(3.0 * x * x * r);
+        B.b[a][0][3] = T(x * x * x);
+        if (order >= 1) {
+            B.b[a][1][0] = T(-3.0 * r * r);
+            B.b[a][1][1] = T(3.0 * r * r - 6.0 * x * r);
+            B.b[a][1][2] = T(6.0 * x * r - 3.0 * x * x);
+            B.b[a][1][3] = T(3.0 * x * x);
+        }
+        if (order >= 2) {
+            B.b[a][2][0] = T(6.0 * r);
+            B.b[a][2][1] = T(18.0 * x - 12.0);
+            B.b[a][2][2] = T(6.0 - 18.0 * x);
+            B.b[a][2][3] = T(6.0 * x);
+        }
     }
 }
 
