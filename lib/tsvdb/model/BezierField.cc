@@ -698,21 +698,26 @@ size_t BezierField::memoryBytes() const
     return coeffs + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) + mBreaks.size() * 4;
 }
 
-bool BezierField::locate(const Vec3d& p, Location& loc, double* box) const
+bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* boxHi) const
 {
     int32_t lo[3], rc[3];
+    // Root sizes and cell sizes are powers of two: their reciprocals, and the products with
+    // them, are exact (no divisions on this path).
+    const double invRoot = 1.0 / mRootSize;
     for (int a = 0; a < 3; ++a) {
         const double rel = p[a] - mOrigin[a];
         const double extent = double(mRootCounts[a]) * mRootSize;
         if (!(rel >= 0.0 && rel <= extent)) return false; // also rejects NaN
-        rc[a] = std::min<int32_t>(int32_t(rel / mRootSize), mRootCounts[a] - 1);
+        rc[a] = std::min<int32_t>(int32_t(rel * invRoot), mRootCounts[a] - 1);
         lo[a] = mOrigin[a] + rc[a] * mRootSize;
     }
     int32_t n = (rc[2] * mRootCounts[1] + rc[1]) * mRootCounts[0] + rc[0];
     int32_t size = mRootSize;
+    double invSize = invRoot;
     TreeEntry t;
     while ((t = entryAt(size_t(n))).child >= 0) {
         size >>= 1;
+        invSize *= 2.0;
         int c = 0;
         for (int a = 0; a < 3; ++a)
             if (p[a] >= lo[a] + size) {
@@ -729,15 +734,15 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* box) const
     if (t.child != kLeafMulti) {
         loc.rational = t.child == kLeafSingleRational;
         loc.coeffs = mBlocks.data.get() + uint64_t(t.info) * 64;
-        const double inv = 1.0 / size;
+        const double inv = invSize;
         for (int a = 0; a < 3; ++a) {
             loc.inv[a] = inv;
             loc.s[a] = (p[a] - lo[a]) * inv;
         }
-        if (box)
+        if (boxLo)
             for (int a = 0; a < 3; ++a) {
-                box[a] = lo[a];
-                box[3 + a] = double(lo[a] + size);
+                boxLo[a] = lo[a];
+                boxHi[a] = double(lo[a] + size);
             }
         return true;
     }
@@ -753,9 +758,9 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* box) const
         idx[a] = i;
         loc.inv[a] = 1.0 / double(e1 - e0);
         loc.s[a] = (p[a] - e0) * loc.inv[a];
-        if (box) {
-            box[a] = e0;
-            box[3 + a] = e1;
+        if (boxLo) {
+            boxLo[a] = e0;
+            boxHi[a] = e1;
         }
         br += nb;
     }
@@ -825,13 +830,10 @@ bool BezierField::eval(const Vec3d& p, int order, EvalResult& out, Cursor& cur) 
             loc.s[a] = (p[a] - cur.lo[a]) * cur.inv[a];
         }
     } else {
-        double box[6];
-        if (!locate(p, loc, box)) return false;
-        for (int a = 0; a < 3; ++a) {
-            cur.lo[a] = box[a];
-            cur.hi[a] = box[3 + a];
-            cur.inv[a] = loc.inv[a];
-        }
+        // The box straight into the cursor (a local array copied over would be written as
+        // scalars and read back as pairs, which stalls on store forwarding).
+        if (!locate(p, loc, cur.lo, cur.hi)) return false;
+        for (int a = 0; a < 3; ++a) cur.inv[a] = loc.inv[a];
         cur.coeffs = loc.coeffs;
         cur.rational = loc.rational;
     }

@@ -146,8 +146,8 @@ private:
     std::vector<uint64_t> rationalLayout(const lattice::TLattice& lat) const;
     /// The octree copy, from the cell records (lazy: single-element leaves start pending).
     void buildTree(const lattice::TLattice& lat, bool lazy);
-    /// @a box (when given): the element's box, lo in [0..2], hi (exclusive) in [3..5].
-    bool locate(const Vec3d& p, Location& loc, double* box = nullptr) const;
+    /// @a boxLo, @a boxHi (when given): the element's box, hi exclusive.
+    bool locate(const Vec3d& p, Location& loc, double* boxLo = nullptr, double* boxHi = nullptr) const;
     template <typename T> bool evalT(const Vec3d& p, int order, EvalResult& out) const;
     template <typename T> void evalAt(const Location& loc, int order, EvalResult& out) const;
     template <typename T> void evalBatchT(const Vec3d* p, size_t n, int order, EvalResult* out,
