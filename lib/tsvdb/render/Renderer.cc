@@ -109,6 +109,9 @@ struct Node {
 struct Counters {
     uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
     model::BezierField::Cursor scalarCursor, colorCursor;
+    /// Evaluation output reused sample after sample (a fresh EvalResult zero-fills 30
+    /// doubles: measurable at tens of millions of samples).
+    EvalResult result;
 };
 
 } // namespace
@@ -240,9 +243,11 @@ struct Renderer::Impl {
         default: {
             const double d = std::max(v, 0.0);
             const double tau = shadow && d > 0.0 ? shadow->opticalDepth(p) : 0.0; // no light without density
+            const bool grey = ext[0] == ext[1] && ext[1] == ext[2]; // one exponential for the three
+            const double e0 = std::exp(-ext[0] * tau);
             for (int ch = 0; ch < 3; ++ch) {
                 n.kappa[ch] = ext[ch] * d;
-                n.emit[ch] = albedo[ch] * std::exp(-ext[ch] * tau);
+                n.emit[ch] = albedo[ch] * (grey ? e0 : std::exp(-ext[ch] * tau));
             }
             break;
         }
@@ -254,7 +259,7 @@ struct Renderer::Impl {
         Node n;
         n.t = t;
         const Vec3d p = org + dir * t;
-        EvalResult r;
+        EvalResult& r = c.result;
         scalarAt(p, 0, r, c);
         n.o = boundary(r.value[0]);
         n.medium = n.o >= boundaryThreshold;
@@ -278,7 +283,7 @@ struct Renderer::Impl {
         double vLast = 0.0; // scalar value at the last iterate
         for (int it = 0; it < s.newtonMaxIterations; ++it) {
             ++c.newtonIterations;
-            EvalResult r;
+            EvalResult& r = c.result;
             const Vec3d p = org + dir * t;
             scalarAt(p, 1, r, c);
             vLast = r.value[0];
@@ -349,10 +354,13 @@ struct Renderer::Impl {
         if (!(a.medium && b.medium)) return;
         const double dt = b.t - a.t;
         if (!(dt > 0.0)) return;
+        double lastKs = std::numeric_limits<double>::quiet_NaN(), lastAlpha = 0.0; // grey media: one expm1
         for (int ch = 0; ch < 3; ++ch) {
             const double ks = a.kappa[ch] + b.kappa[ch];
             if (!(ks > 0.0)) continue;
-            const double alpha = -std::expm1(-0.5 * ks * dt);
+            const double alpha = ks == lastKs ? lastAlpha : -std::expm1(-0.5 * ks * dt);
+            lastKs = ks;
+            lastAlpha = alpha;
             const double e = (a.kappa[ch] * a.emit[ch] + b.kappa[ch] * b.emit[ch]) / ks;
             px.rgb[ch] += px.T[ch] * alpha * e;
             px.T[ch] *= 1.0 - alpha;
