@@ -9,6 +9,7 @@
 #pragma once
 
 #include <array>
+#include <type_traits>
 
 namespace tsvdb {
 namespace math {
@@ -36,25 +37,30 @@ BasisValue evalCubicBasis(const KnotVector& t, double u);
 /// s = (u - e0) / (e1 - e0), then converting from the power to the Bernstein basis.
 std::array<double, 4> cubicPieceBernstein(const KnotVector& t, double e0, double e1);
 
-/// Cubic Bernstein basis B_i(s), i = 0..3, and its first and second derivatives in s.
-inline void bernstein3(double s, double b[4], double db[4], double ddb[4])
+/// Cubic Bernstein basis B_i(s), i = 0..3, and its first and second derivatives in s,
+/// computed in double and stored as T value by value (converting a double array afterwards
+/// compiles to scalar stores reloaded as pairs, which stall on store forwarding: measured at
+/// a third of an evaluation's time).
+template <typename T>
+inline void bernstein3(double s, T b[4], typename std::common_type<T>::type db[4],
+                       typename std::common_type<T>::type ddb[4]) // T from b alone
 {
     const double r = 1.0 - s;
-    b[0] = r * r * r;
-    b[1] = 3.0 * s * r * r;
-    b[2] = 3.0 * s * s * r;
-    b[3] = s * s * s;
+    b[0] = T(r * r * r);
+    b[1] = T(3.0 * s * r * r);
+    b[2] = T(3.0 * s * s * r);
+    b[3] = T(s * s * s);
     if (db) {
-        db[0] = -3.0 * r * r;
-        db[1] = 3.0 * r * r - 6.0 * s * r;
-        db[2] = 6.0 * s * r - 3.0 * s * s;
-        db[3] = 3.0 * s * s;
+        db[0] = T(-3.0 * r * r);
+        db[1] = T(3.0 * r * r - 6.0 * s * r);
+        db[2] = T(6.0 * s * r - 3.0 * s * s);
+        db[3] = T(3.0 * s * s);
     }
     if (ddb) {
-        ddb[0] = 6.0 * r;
-        ddb[1] = 18.0 * s - 12.0;
-        ddb[2] = 6.0 - 18.0 * s;
-        ddb[3] = 6.0 * s;
+        ddb[0] = T(6.0 * r);
+        ddb[1] = T(18.0 * s - 12.0);
+        ddb[2] = T(6.0 - 18.0 * s);
+        ddb[3] = T(6.0 * s);
     }
 }
 

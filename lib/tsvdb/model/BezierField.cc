@@ -301,30 +301,10 @@ void evalElement(const T* coeffs, int channels, bool rational, const Basis<T>& B
     }
 }
 
-template <typename T> void basisAt(const double s[3], int order, Basis<T>& B)
+template <int Order, typename T> void basisAt(const double s[3], Basis<T>& B)
 {
-    // math::bernstein3's formulas, each value converted as it is computed: a double array
-    // converted afterwards is stored as scalars and reloaded as pairs, and those loads stall
-    // on store forwarding (a third of the evaluation's time, measured).
-    for (int a = 0; a < 3; ++a) {
-        const double x = s[a], r = 1.0 - x;
-        B.b[a][0][0] = T(r * r * r);
-        B.b[a][0][1] = T(3.0 * x * r * r);
-        B.b[a][0][2] = T(3.0 * x * x * r);
-        B.b[a][0][3] = T(x * x * x);
-        if (order >= 1) {
-            B.b[a][1][0] = T(-3.0 * r * r);
-            B.b[a][1][1] = T(3.0 * r * r - 6.0 * x * r);
-            B.b[a][1][2] = T(6.0 * x * r - 3.0 * x * x);
-            B.b[a][1][3] = T(3.0 * x * x);
-        }
-        if (order >= 2) {
-            B.b[a][2][0] = T(6.0 * r);
-            B.b[a][2][1] = T(18.0 * x - 12.0);
-            B.b[a][2][2] = T(6.0 - 18.0 * x);
-            B.b[a][2][3] = T(6.0 * x);
-        }
-    }
+    for (int a = 0; a < 3; ++a)
+        math::bernstein3<T>(s[a], B.b[a][0], Order >= 1 ? B.b[a][1] : nullptr, Order >= 2 ? B.b[a][2] : nullptr);
 }
 
 } // namespace
@@ -788,11 +768,19 @@ template <typename T> void BezierField::evalAt(const Location& loc, int order, E
     const T* coeffs = reinterpret_cast<const T*>(loc.coeffs);
     const bool rational = loc.rational;
     Basis<T> B;
-    basisAt<T>(loc.s, order, B);
     switch (order) {
-    case 0: evalElement<0, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
-    case 1: evalElement<1, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
-    default: evalElement<2, T>(coeffs, mChannels, rational, B, loc.inv, out); break;
+    case 0:
+        basisAt<0>(loc.s, B);
+        evalElement<0, T>(coeffs, mChannels, rational, B, loc.inv, out);
+        break;
+    case 1:
+        basisAt<1>(loc.s, B);
+        evalElement<1, T>(coeffs, mChannels, rational, B, loc.inv, out);
+        break;
+    default:
+        basisAt<2>(loc.s, B);
+        evalElement<2, T>(coeffs, mChannels, rational, B, loc.inv, out);
+        break;
     }
 }
 
@@ -861,13 +849,13 @@ double BezierField::basisSum(const Vec3d& p) const
     const size_t off = 64 * size_t(mChannels);
     if (mDouble) {
         Basis<double> B;
-        basisAt<double>(loc.s, 0, B);
+        basisAt<0>(loc.s, B);
         double r[10];
         contract<0>(reinterpret_cast<const double*>(loc.coeffs) + off, B, r);
         return r[0];
     }
     Basis<float> B;
-    basisAt<float>(loc.s, 0, B);
+    basisAt<0>(loc.s, B);
     float r[10];
     contract<0>(reinterpret_cast<const float*>(loc.coeffs) + off, B, r);
     return double(r[0]);
