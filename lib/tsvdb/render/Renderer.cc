@@ -109,8 +109,8 @@ struct Node {
 struct Counters {
     uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
     model::BezierField::Cursor scalarCursor, colorCursor;
-    /// Evaluation output reused sample after sample (a fresh EvalResult zero-fills 30
-    /// doubles: measurable at tens of millions of samples).
+    /// Evaluation output reused sample after sample (a fresh EvalResult zero-fills its 30
+    /// doubles each time; not measurable on its own against this machine's noise).
     EvalResult result;
 };
 
