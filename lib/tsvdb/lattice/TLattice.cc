@@ -1005,20 +1005,21 @@ int32_t TLattice::rootOfCell(size_t cell) const
     return rootIndex(rc);
 }
 
+std::pair<const uint32_t*, const uint32_t*> TLattice::cellAnchorSpan(size_t cell, size_t root) const
+{
+    const RootLists& l = rootLists(root);
+    const size_t local = cell - mRootCells[root];
+    return {l.anchors.data() + l.offset[local], l.anchors.data() + l.offset[local + 1]};
+}
+
 const uint32_t* TLattice::cellAnchorsBegin(size_t cell) const
 {
-    if (!mCellAnchorsOnly) return nullptr;
-    const size_t r = size_t(rootOfCell(cell));
-    const RootLists& l = rootLists(r);
-    return l.anchors.data() + l.offset[cell - mRootCells[r]];
+    return mCellAnchorsOnly ? cellAnchorSpan(cell, size_t(rootOfCell(cell))).first : nullptr;
 }
 
 const uint32_t* TLattice::cellAnchorsEnd(size_t cell) const
 {
-    if (!mCellAnchorsOnly) return nullptr;
-    const size_t r = size_t(rootOfCell(cell));
-    const RootLists& l = rootLists(r);
-    return l.anchors.data() + l.offset[cell - mRootCells[r] + 1];
+    return mCellAnchorsOnly ? cellAnchorSpan(cell, size_t(rootOfCell(cell))).second : nullptr;
 }
 
 uint32_t TLattice::elementInCell(size_t cell, const Vec3d& p) const
@@ -1051,12 +1052,10 @@ std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorRange(size_t 
     const IntBox& eb = mElementBoxes[e];
     Coord rc;
     for (int a = 0; a < 3; ++a) rc[a] = (eb.lo[a] - mOrigin[a]) / mRootSize;
-    const size_t r = size_t(rootIndex(rc));
-    const RootLists& l = rootLists(r);
-    const uint32_t* first = l.anchors.data() + l.offset[cell - mRootCells[r]];
-    const uint32_t* last = l.anchors.data() + l.offset[cell - mRootCells[r] + 1];
+    const auto span = cellAnchorSpan(cell, size_t(rootIndex(rc)));
+    const uint32_t *first = span.first, *last = span.second;
     const CellElements& ce = mCellElements[cell];
-    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) return {first, last}; // the element is the cell
+    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) return span; // the element is the cell
     scratch.clear();
     for (const uint32_t* it = first; it != last; ++it)
         if (supportMeets(mAnchors[*it], eb)) scratch.push_back(*it);

@@ -271,6 +271,8 @@ private:
         std::vector<uint32_t> anchors;
     };
     const RootLists& rootLists(size_t root) const;
+    /// Cell @a cell's anchor list in root @a root's lists (made on first use).
+    std::pair<const uint32_t*, const uint32_t*> cellAnchorSpan(size_t cell, size_t root) const;
     struct RootListCache;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
