@@ -20,6 +20,7 @@
 #include <map>
 #include <optional>
 #include <string>
+#include <type_traits>
 #include <unordered_map>
 
 #include <tbb/enumerable_thread_specific.h>
@@ -614,34 +615,48 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
             }
     });
     const size_t nb = A.blocks.size() - 1;
-    auto pass = [&](auto* val, size_t parity) {
+    // The channel count is a compile-time constant in the row loop: the sums stay in
+    // registers and the channel loops unroll (same operations in the same order).
+    auto pass = [&](auto* val, size_t parity, auto width) {
+        constexpr size_t W = decltype(width)::value;
         forRange((nb + 1 - parity) / 2, threaded, 1, [&](size_t b, size_t e) {
             for (size_t q = b; q < e; ++q) {
                 const size_t blk = 2 * q + parity;
                 for (size_t r = A.blocks[blk]; r < A.blocks[blk + 1]; ++r) {
-                    double acc[3] = {0.0, 0.0, 0.0};
-                    const double* xr = xi + r * w;
+                    double acc[W], xr[W];
+                    for (size_t j = 0; j < W; ++j) {
+                        acc[j] = 0.0;
+                        xr[j] = xi[r * W + j];
+                    }
                     const int32_t last = A.outer[r + 1] - 1; // the diagonal
                     for (int32_t k = A.outer[r]; k < last; ++k) {
                         const double v = double(val[k]);
                         const size_t c = size_t(A.inner[k]);
-                        const double* xc = xi + c * w;
-                        double* yc = yi + c * w;
-                        for (size_t j = 0; j < w; ++j) {
+                        const double* xc = xi + c * W;
+                        double* yc = yi + c * W;
+                        for (size_t j = 0; j < W; ++j) {
                             acc[j] += v * xc[j];
                             yc[j] += v * xr[j];
                         }
                     }
                     const double v = double(val[last]);
-                    for (size_t j = 0; j < w; ++j) acc[j] += v * xr[j];
-                    for (size_t j = 0; j < w; ++j) yi[r * w + j] += acc[j];
+                    for (size_t j = 0; j < W; ++j) acc[j] += v * xr[j];
+                    for (size_t j = 0; j < W; ++j) yi[r * W + j] += acc[j];
                 }
             }
         });
     };
-    for (size_t parity = 0; parity < 2; ++parity) {
-        if (A.vd) pass(A.vd, parity);
-        else pass(A.vf, parity);
+    auto passes = [&](auto width) {
+        for (size_t parity = 0; parity < 2; ++parity) {
+            if (A.vd) pass(A.vd, parity, width);
+            else pass(A.vf, parity, width);
+        }
+    };
+    switch (w) {
+    case 1: passes(std::integral_constant<size_t, 1>()); break;
+    case 2: passes(std::integral_constant<size_t, 2>()); break;
+    case 3: passes(std::integral_constant<size_t, 3>()); break;
+    default: throw ValueError("internal error: " + std::to_string(w) + " channels in a product");
     }
     forRange(n, threaded, 8192, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
@@ -666,29 +681,41 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
     t.resize(size_t(n) * size_t(m));
     for (int32_t i = 0; i < n; ++i)
         for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
-    // L y = x, column by column of L (the diagonal entry comes first in each column).
-    for (int32_t j = 0; j < n; ++j) {
-        double* tj = t.data() + size_t(j) * size_t(m);
-        const double d = val[outer[j]];
-        for (int q = 0; q < m; ++q) tj[q] /= d;
-        for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
-            double* ti = t.data() + size_t(inner[k]) * size_t(m);
-            const double l = val[k];
-            for (int q = 0; q < m; ++q) ti[q] -= tj[q] * l;
+    // The two triangular sweeps, with the column count a compile-time constant (the sums stay
+    // in registers; same operations in the same order).
+    auto sweeps = [&](auto count) {
+        constexpr int M = decltype(count)::value;
+        // L y = x, column by column of L (the diagonal entry comes first in each column).
+        for (int32_t j = 0; j < n; ++j) {
+            double* tj = t.data() + size_t(j) * size_t(M);
+            const double d = val[outer[j]];
+            double y[M];
+            for (int q = 0; q < M; ++q) y[q] = tj[q] = tj[q] / d;
+            for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
+                double* ti = t.data() + size_t(inner[k]) * size_t(M);
+                const double l = val[k];
+                for (int q = 0; q < M; ++q) ti[q] -= y[q] * l;
+            }
         }
-    }
-    // L^T z = y, row by row of L^T (= column of L), last first.
-    for (int32_t j = n - 1; j >= 0; --j) {
-        double acc[3];
-        double* tj = t.data() + size_t(j) * size_t(m);
-        for (int q = 0; q < m; ++q) acc[q] = tj[q];
-        for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
-            const double* ti = t.data() + size_t(inner[k]) * size_t(m);
-            const double l = val[k];
-            for (int q = 0; q < m; ++q) acc[q] -= l * ti[q];
+        // L^T z = y, row by row of L^T (= column of L), last first.
+        for (int32_t j = n - 1; j >= 0; --j) {
+            double acc[M];
+            double* tj = t.data() + size_t(j) * size_t(M);
+            for (int q = 0; q < M; ++q) acc[q] = tj[q];
+            for (int32_t k = outer[j] + 1; k < outer[j + 1]; ++k) {
+                const double* ti = t.data() + size_t(inner[k]) * size_t(M);
+                const double l = val[k];
+                for (int q = 0; q < M; ++q) acc[q] -= l * ti[q];
+            }
+            const double d = val[outer[j]];
+            for (int q = 0; q < M; ++q) tj[q] = acc[q] / d;
         }
-        const double d = val[outer[j]];
-        for (int q = 0; q < m; ++q) tj[q] = acc[q] / d;
+    };
+    switch (m) {
+    case 1: sweeps(std::integral_constant<int, 1>()); break;
+    case 2: sweeps(std::integral_constant<int, 2>()); break;
+    case 3: sweeps(std::integral_constant<int, 3>()); break;
+    default: throw ValueError("internal error: " + std::to_string(m) + " columns in a preconditioner solve");
     }
     for (int32_t i = 0; i < n; ++i)
         for (int q = 0; q < m; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * size_t(m) + size_t(q)];
