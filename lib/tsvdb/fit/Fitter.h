@@ -65,9 +65,11 @@ struct FitOptions {
     bool graded = true;
     /// CG stops when the preconditioned residual's largest entry (the estimated largest
     /// control-value correction still to come) is at most solverTolerance * tolerance * the
-    /// value range: by default a tenth of the error allowed (tighter solves were measured to
-    /// change no error figure).
-    double solverTolerance = 0.1;
+    /// value range: by default 0.3 of the error allowed. The estimate is pessimistic: against
+    /// 0.1, fog sphere d=128 needs 60 instead of 98 iterations for the same max and mean error
+    /// (0.787%, 0.0185%), and procedural 64^3 ends within 0.006 percentage points of the same
+    /// errors; tighter solves were measured to change no error figure.
+    double solverTolerance = 0.3;
     int solverMaxIterations = 5000;
     /// CG multiplies with a float copy of the assembled matrix (the double values are freed
     /// before the preconditioner is factorised; products and vectors stay double) when
