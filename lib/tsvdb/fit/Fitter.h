@@ -59,7 +59,11 @@ struct FitOptions {
     /// of neighbours around them (anchors sharing an element; each ring is about three knot
     /// intervals), holding the others; 0 re-solves globally. The error is always measured on
     /// the whole model afterwards. A local solve over more than 80% of the anchors runs globally.
-    int localRings = 2;
+    /// One ring by default: against two, procedural 128^3 fits in 100 instead of 112 s at 2.8
+    /// instead of 3.5 GB with the same iterations and max errors within 0.02 points (64^3: the
+    /// same or lower errors); the second ring mostly made the free set large enough for a
+    /// global solve.
+    int localRings = 1;
     /// Keep the octree 2:1 graded after each refinement (no cell next to one more than twice
     /// its size), which avoids large errors where fine cells meet coarse ones.
     bool graded = true;
