@@ -73,6 +73,37 @@ struct ElementSystem {
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
 
+/// Bernstein pieces of cubic B-splines on an element by knots relative to the element's lower
+/// end (cubicPieceBernstein uses only differences of the integer knots, which are exact: the
+/// piece is the same bit for bit wherever the pattern occurs). Octree lattices repeat a few
+/// hundred relative patterns, so a small per-thread table replaces most Cox-de Boor runs.
+class PieceCache {
+public:
+    PieceCache() : mTable(kSize) {}
+    const std::array<double, 4>& piece(const lattice::IntKnots& k, int32_t lo, int32_t hi)
+    {
+        const int32_t key[6] = {k[0] - lo, k[1] - lo, k[2] - lo, k[3] - lo, k[4] - lo, hi - lo};
+        uint64_t h = 1469598103934665603ull;
+        for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
+        Entry& en = mTable[size_t(h ^ (h >> 31)) & (kSize - 1)];
+        if (!en.used || !std::equal(key, key + 6, en.key)) {
+            en.piece = math::cubicPieceBernstein(lattice::toDouble(k), lo, hi);
+            std::copy(key, key + 6, en.key);
+            en.used = true;
+        }
+        return en.piece;
+    }
+
+private:
+    static constexpr size_t kSize = 4096; // power of two
+    struct Entry {
+        int32_t key[6];
+        bool used = false;
+        std::array<double, 4> piece;
+    };
+    std::vector<Entry> mTable;
+};
+
 /// Distinct 1-D functions of an element's anchors along one axis: within an element most
 /// anchors share their knot vectors, so pieces, tables and moments are computed per distinct
 /// function and looked up per anchor.
@@ -80,18 +111,23 @@ struct AxisFunctions {
     std::vector<lattice::IntKnots> knots;       // distinct knot vectors
     std::vector<std::array<double, 4>> bern;    // their Bernstein pieces on the element
     std::vector<int> of;                        // anchor -> distinct index
-    void build(const TLattice& lat, const std::vector<uint32_t>& anchors, int axis, int32_t lo, int32_t hi)
+    void build(const TLattice& lat, const std::vector<uint32_t>& anchors, int axis, int32_t lo, int32_t hi,
+               PieceCache& pieces)
     {
         knots.clear();
         bern.clear();
         of.resize(anchors.size());
         for (size_t i = 0; i < anchors.size(); ++i) {
             const lattice::IntKnots& k = lat.anchors()[anchors[i]].knots[axis];
+            // Inline comparison: std::array's operator!= becomes a memcmp call per candidate.
+            auto same = [&k](const lattice::IntKnots& o) {
+                return o[0] == k[0] && o[1] == k[1] && o[2] == k[2] && o[3] == k[3] && o[4] == k[4];
+            };
             size_t u = 0;
-            while (u < knots.size() && knots[u] != k) ++u;
+            while (u < knots.size() && !same(knots[u])) ++u;
             if (u == knots.size()) {
                 knots.push_back(k);
-                bern.push_back(math::cubicPieceBernstein(lattice::toDouble(k), lo, hi));
+                bern.push_back(pieces.piece(k, lo, hi));
             }
             of[i] = int(u);
         }
@@ -108,22 +144,39 @@ struct ElementCache {
     std::string key;
 };
 
+/// elementSystem's working storage, kept from element to element by its caller: fresh
+/// vectors and matrices would cost dozens of allocations per element.
+struct ElementScratch {
+    std::vector<int32_t> pos[3];
+    AxisFunctions fn[3];
+    PieceCache pieces;
+    Eigen::MatrixXd T[3], D[3], M[3][3], F[3];
+};
+
 /// Local normal equations of element e.
 void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int ch, double sigma,
-                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q, ElementCache* cache)
+                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q, ElementCache* cache,
+                   ElementScratch& sc)
 {
     const IntBox eb = lat.elementBox(e);
     const IntBox dom = lat.domain();
     out.anchors.assign(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
     const int nA = int(out.anchors.size());
-    std::vector<int32_t> pos[3];
-    AxisFunctions fn[3];
+    // The anchors lie in runs scattered over the anchor array: request their knots at once,
+    // so that the misses overlap.
+    for (uint32_t a : out.anchors) __builtin_prefetch(&lat.anchors()[a].knots);
+    auto& pos = sc.pos;
+    auto& fn = sc.fn;
+    PieceCache& pieces = sc.pieces;
+    auto& T = sc.T;
+    auto& D = sc.D;
+    auto& M = sc.M;
+    auto& F = sc.F;
     for (int a = 0; a < 3; ++a) {
         axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
-        fn[a].build(lat, out.anchors, a, eb.lo[a], eb.hi[a]);
+        fn[a].build(lat, out.anchors, a, eb.lo[a], eb.hi[a], pieces);
     }
     // 1-D basis values of the distinct functions at the sample positions: T[a](u, x).
-    Eigen::MatrixXd T[3];
     for (int a = 0; a < 3; ++a) {
         const double w = double(eb.hi[a] - eb.lo[a]);
         T[a].resize(Eigen::Index(fn[a].size()), Eigen::Index(pos[a].size()));
@@ -193,9 +246,20 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
         }
         key = &k;
     }
-    Eigen::MatrixXd D[3];
+    // Symmetric Gram X X^T of the rows of a small matrix, summed in column order.
+    auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
+        const Eigen::Index n = X.rows(), m = X.cols();
+        out.resize(n, n);
+        for (Eigen::Index v = 0; v < n; ++v)
+            for (Eigen::Index u = v; u < n; ++u) {
+                double acc = 0.0;
+                for (Eigen::Index g = 0; g < m; ++g) acc += X(u, g) * X(v, g);
+                out(u, v) = acc;
+                out(v, u) = acc;
+            }
+    };
     if (separable)
-        for (int a = 0; a < 3; ++a) D[a] = T[a] * T[a].transpose();
+        for (int a = 0; a < 3; ++a) gram(T[a], D[a]);
     out.G.resize(nA, nA);
     if (!separable && ns > 0) {
         out.G.setZero();
@@ -203,12 +267,11 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
     }
 
     // Exact thin-plate integral of the numerator: 1-D moments of the distinct functions.
-    Eigen::MatrixXd M[3][3]; // axis, derivative order: int f^(d)_u f^(d)_v
+    // M[axis][derivative order] = int f^(d)_u f^(d)_v
     if (sigma > 0.0)
         for (int a = 0; a < 3; ++a) {
             const double h = double(eb.hi[a] - eb.lo[a]);
             const Eigen::Index nu = Eigen::Index(fn[a].size());
-            Eigen::MatrixXd F[3];
             for (int d = 0; d < 3; ++d) F[d].resize(nu, 4);
             for (int g = 0; g < 4; ++g) {
                 double bb[4], db[4], ddb[4];
@@ -221,7 +284,7 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
                     F[2](u, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
                 }
             }
-            for (int d = 0; d < 3; ++d) M[a][d] = F[d] * F[d].transpose();
+            for (int d = 0; d < 3; ++d) gram(F[d], M[a][d]);
         }
 
     // One pass over the lower triangle: data Gram (separable case) + sigma * thin-plate.
@@ -949,6 +1012,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         byColour[colour].push_back(&kv.second);
     }
     tbb::enumerable_thread_specific<ElementCache> caches;
+    tbb::enumerable_thread_specific<ElementScratch> scratches;
     for (int colour = 0; colour < kColours; ++colour) {
         const auto& list = byColour[colour];
         forRange(list.size(), opts.threaded, 1, [&](size_t b, size_t e) {
@@ -958,6 +1022,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             std::vector<uint32_t> un, tmp;
             Eigen::MatrixXd phi, q;
             ElementCache& cache = caches.local();
+            ElementScratch& scratch = scratches.local();
             for (size_t i = b; i < e; ++i) {
                 const std::vector<uint32_t>& els = *list[i];
                 for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
@@ -973,7 +1038,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                     }
                     gs.reset(un, ch);
                     for (size_t k = g0; k < g1; ++k) {
-                        elementSystem(lat, els[k], *cur, ch, sigma, es, phi, q, &cache);
+                        elementSystem(lat, els[k], *cur, ch, sigma, es, phi, q, &cache, scratch);
                         gs.add(es);
                     }
                     scatter(gs, A, B, free ? loc.data() : nullptr, guess);
