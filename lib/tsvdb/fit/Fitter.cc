@@ -287,21 +287,36 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
             for (int d = 0; d < 3; ++d) gram(F[d], M[a][d]);
         }
 
-    // One pass over the lower triangle: data Gram (separable case) + sigma * thin-plate.
-    for (int j = 0; j < nA; ++j)
+    // One pass over the lower triangle (the only part read): data Gram (separable case) +
+    // sigma * thin-plate. Per column j, the columns of the 1-D tables it reads are contiguous
+    // (column-major), so the row loop indexes short arrays directly.
+    const bool tp = sigma > 0.0;
+    for (int j = 0; j < nA; ++j) {
+        const int xj = ux[j], yj = uy[j], zj = uz[j];
+        const double* dx = separable ? D[0].col(xj).data() : nullptr;
+        const double* dy = separable ? D[1].col(yj).data() : nullptr;
+        const double* dz = separable ? D[2].col(zj).data() : nullptr;
+        const double *mx0 = nullptr, *mx1 = nullptr, *mx2 = nullptr, *my0 = nullptr, *my1 = nullptr, *my2 = nullptr,
+                     *mz0 = nullptr, *mz1 = nullptr, *mz2 = nullptr;
+        if (tp) {
+            mx0 = M[0][0].col(xj).data(), mx1 = M[0][1].col(xj).data(), mx2 = M[0][2].col(xj).data();
+            my0 = M[1][0].col(yj).data(), my1 = M[1][1].col(yj).data(), my2 = M[1][2].col(yj).data();
+            mz0 = M[2][0].col(zj).data(), mz1 = M[2][1].col(zj).data(), mz2 = M[2][2].col(zj).data();
+        }
+        double* col = out.G.data() + size_t(j) * size_t(nA);
         for (int i = j; i < nA; ++i) {
-            const int xi = ux[i], xj = ux[j], yi = uy[i], yj = uy[j], zi = uz[i], zj = uz[j];
-            double v = separable ? D[0](xi, xj) * D[1](yi, yj) * D[2](zi, zj) : (ns > 0 ? out.G(i, j) : 0.0);
-            if (sigma > 0.0) {
-                const double x0 = M[0][0](xi, xj), x1 = M[0][1](xi, xj), x2 = M[0][2](xi, xj);
-                const double y0 = M[1][0](yi, yj), y1 = M[1][1](yi, yj), y2 = M[1][2](yi, yj);
-                const double z0 = M[2][0](zi, zj), z1 = M[2][1](zi, zj), z2 = M[2][2](zi, zj);
+            const int xi = ux[i], yi = uy[i], zi = uz[i];
+            double v = separable ? dx[xi] * dy[yi] * dz[zi] : (ns > 0 ? col[i] : 0.0);
+            if (tp) {
+                const double x0 = mx0[xi], x1 = mx1[xi], x2 = mx2[xi];
+                const double y0 = my0[yi], y1 = my1[yi], y2 = my2[yi];
+                const double z0 = mz0[zi], z1 = mz1[zi], z2 = mz2[zi];
                 v += sigma * (x2 * y0 * z0 + x0 * y2 * z0 + x0 * y0 * z2 +
                               2.0 * (x1 * y1 * z0 + x1 * y0 * z1 + x0 * y1 * z1));
             }
-            out.G(i, j) = v;
-            out.G(j, i) = v;
+            col[i] = v;
         }
+    }
     out.Gp = &out.G;
     if (key) {
         if (cache->map.size() >= 256) cache->map.clear();
