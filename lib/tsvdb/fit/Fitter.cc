@@ -34,9 +34,10 @@ using Clock = std::chrono::steady_clock;
 using lattice::Coord;
 using lattice::IntBox;
 using lattice::TLattice;
-/// The lower triangle (diagonal last in each row) of the symmetric normal matrix, row-major,
-/// values double while assembling; with mixed precision they move to a float array (the
-/// double one freed) before the preconditioner is factorised.
+/// The lower triangle (diagonal last in each row) of the symmetric normal matrix, row-major.
+/// Its values are double, or with mixed precision float from the start: the assembly sums
+/// each entry's element contributions into float (in a fixed order), which holds the matrix at
+/// half the memory and leaves no transient double copy.
 struct LowerMatrix {
     int32_t n = 0;
     std::vector<int32_t> outer; ///< n + 1 row starts
@@ -438,7 +439,7 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
 /// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
 /// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
 void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std::vector<uint32_t>* free,
-                  const std::vector<int32_t>& loc)
+                  const std::vector<int32_t>& loc, bool floatValues)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
     std::vector<std::vector<int32_t>> rows(n);
@@ -474,7 +475,8 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         A.outer[a + 1] = off;
         std::vector<int32_t>().swap(rows[a]);
     }
-    A.values.assign(size_t(nnz), 0.0); // after the rows are freed
+    if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
+    else A.values.assign(size_t(nnz), 0.0);
 }
 
 /// The summed systems of a few neighbouring elements over the union of their anchors, so that
@@ -516,8 +518,9 @@ struct GroupSystem {
 /// Add a group's system to the lower triangle of A and to B.
 /// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
 /// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
-void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
-             const std::vector<double>* fixedValues)
+template <typename T>
+void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd& B, const int32_t* loc,
+              const std::vector<double>* fixedValues)
 {
     const int nA = int(gs.anchors.size());
     const Eigen::MatrixXd& G = gs.G;
@@ -527,7 +530,7 @@ void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const in
         if (r < 0) continue;
         const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
         const int32_t* end = A.inner.data() + A.outer[size_t(r) + 1];
-        double* vals = A.values.data() + A.outer[size_t(r)];
+        T* vals = values + A.outer[size_t(r)];
         // Both lists are sorted (positions in the free list keep the anchor order): gallop
         // through the row, which is a few times longer.
         const int32_t* c = cols;
@@ -549,10 +552,17 @@ void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const in
                 }
                 c = std::lower_bound(lo + 1, std::min(lo + step + 1, end), col);
             }
-            vals[c - cols] += g;
+            vals[c - cols] = T(vals[c - cols] + g);
         }
         for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
     }
+}
+
+void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
+             const std::vector<double>* fixedValues)
+{
+    if (A.values.empty()) scatterT(gs, A, A.floatValues.data(), B, loc, fixedValues);
+    else scatterT(gs, A, A.values.data(), B, loc, fixedValues);
 }
 
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
@@ -567,10 +577,13 @@ public:
     /// copied column by column (a counting transpose). factorise() takes it.
     Factorised prune(const LowerMatrix& A)
     {
+        return A.values.empty() ? pruneT(A, A.floatValues.data()) : pruneT(A, A.values.data());
+    }
+    template <typename V> Factorised pruneT(const LowerMatrix& A, const V* val)
+    {
         const int32_t n = A.rows();
         const int32_t* outer = A.outer.data();
         const int32_t* inner = A.inner.data();
-        const double* val = A.values.data();
         Eigen::VectorXd& d = mRootDiagonal;
         d.resize(n);
         for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(val[outer[r + 1] - 1]));
@@ -595,7 +608,7 @@ public:
                 if (keep(r, k)) {
                     const int32_t o = next[size_t(inner[k])]++;
                     L.innerIndexPtr()[o] = r;
-                    L.valuePtr()[o] = val[k];
+                    L.valuePtr()[o] = double(val[k]);
                 }
         return L;
     }
@@ -656,13 +669,10 @@ struct RowOperator {
             blocks.push_back(x);
         }
     }
-    /// Move A's values to float (its double values freed): CG then reads 8 instead of 12 bytes
-    /// per non-zero, and the matrix takes two thirds of the memory.
-    static RowOperator toFloat(LowerMatrix& A)
+    /// The operator of a matrix assembled in float: CG then reads 8 instead of 12 bytes per
+    /// non-zero (value and column).
+    static RowOperator ofFloat(const LowerMatrix& A)
     {
-        A.floatValues.resize(A.values.size());
-        std::transform(A.values.begin(), A.values.end(), A.floatValues.begin(), [](double v) { return float(v); });
-        std::vector<double>().swap(A.values);
         RowOperator op(A);
         op.vd = nullptr;
         op.vf = A.floatValues.data();
@@ -983,8 +993,9 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         for (size_t i = 0; i < n; ++i) loc[(*free)[i]] = int32_t(i);
     }
     const auto tPattern = Clock::now();
+    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
     LowerMatrix A;
-    buildPattern(lat, opts.threaded, A, free, loc);
+    buildPattern(lat, opts.threaded, A, free, loc, mixed);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
@@ -1062,23 +1073,26 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         });
     }
     // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
-    double diag = 0.0; // the diagonal is the last entry of each row
-    for (size_t r = 0; r < n; ++r) diag += A.values[size_t(A.outer[r + 1] - 1)];
-    const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
-    for (size_t r = 0; r < n; ++r) A.values[size_t(A.outer[r + 1] - 1)] += ridge;
+    // (In float it only survives where the diagonal is zero, which is where it is needed.)
+    auto addRidge = [&](auto* vals) {
+        using T = std::remove_pointer_t<decltype(vals)>;
+        double diag = 0.0; // the diagonal is the last entry of each row
+        for (size_t r = 0; r < n; ++r) diag += double(vals[size_t(A.outer[r + 1] - 1)]);
+        const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
+        for (size_t r = 0; r < n; ++r) {
+            T& d = vals[size_t(A.outer[r + 1] - 1)];
+            d = T(d + ridge);
+        }
+    };
+    if (mixed) addRidge(A.floatValues.data());
+    else addRidge(A.values.data());
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
     const auto tFactor = Clock::now();
-    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
     std::optional<RowOperator> op;
-    {
-        // The pruned copy first, then the matrix to float (the double values freed), then the
-        // factorisation, whose working memory then meets the smaller matrix.
-        PrunedIncompleteCholesky::Factorised pruned = ic.prune(A);
-        op.emplace(mixed ? RowOperator::toFloat(A) : RowOperator(A));
-        ic.factorise(std::move(pruned));
-    }
+    op.emplace(mixed ? RowOperator::ofFloat(A) : RowOperator(A));
+    ic.factorise(ic.prune(A));
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {

@@ -75,11 +75,14 @@ struct FitOptions {
     /// errors; tighter solves were measured to change no error figure.
     double solverTolerance = 0.3;
     int solverMaxIterations = 5000;
-    /// CG multiplies with a float copy of the assembled matrix (the double values are freed
-    /// before the preconditioner is factorised; products and vectors stay double) when
-    /// solverTolerance * tolerance is at least 1e-5: float rounding (6e-8 of each entry) is then
-    /// far below the accuracy asked of the solve, and each CG iteration reads 8 instead of 12
-    /// bytes per non-zero. Tighter solves (e.g. exact reproduction tests) always use double.
+    /// The normal matrix is assembled and stored in float (each entry sums its element
+    /// contributions in float, in a fixed order; element matrices, products, vectors and the
+    /// preconditioner stay double) when solverTolerance * tolerance is at least 1e-5: float
+    /// rounding (about 1e-7 of each entry) is then far below the accuracy asked of the solve,
+    /// the matrix takes half the memory, and each CG iteration reads 8 instead of 12 bytes per
+    /// non-zero. Measured on fog d=128: the model changes by at most 9e-6 at the samples
+    /// against double assembly, the same errors. Tighter solves (e.g. exact reproduction
+    /// tests) always use double.
     bool mixedPrecision = true;
     /// The incomplete-Cholesky preconditioner factorises a copy of the normal matrix without
     /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
