@@ -44,6 +44,7 @@ struct LowerMatrix {
     std::vector<int32_t> inner; ///< columns, ascending per row
     std::vector<double> values;
     std::vector<float> floatValues;
+    bool single = false; ///< the values are floatValues (else values)
     int32_t rows() const { return n; }
     int64_t nonZeros() const { return int64_t(inner.size()); }
 };
@@ -475,6 +476,7 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         A.outer[a + 1] = off;
         std::vector<int32_t>().swap(rows[a]);
     }
+    A.single = floatValues;
     if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
     else A.values.assign(size_t(nnz), 0.0);
 }
@@ -561,7 +563,7 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
 void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
              const std::vector<double>* fixedValues)
 {
-    if (A.values.empty()) scatterT(gs, A, A.floatValues.data(), B, loc, fixedValues);
+    if (A.single) scatterT(gs, A, A.floatValues.data(), B, loc, fixedValues);
     else scatterT(gs, A, A.values.data(), B, loc, fixedValues);
 }
 
@@ -577,7 +579,7 @@ public:
     /// copied column by column (a counting transpose). factorise() takes it.
     Factorised prune(const LowerMatrix& A)
     {
-        return A.values.empty() ? pruneT(A, A.floatValues.data()) : pruneT(A, A.values.data());
+        return A.single ? pruneT(A, A.floatValues.data()) : pruneT(A, A.values.data());
     }
     template <typename V> Factorised pruneT(const LowerMatrix& A, const V* val)
     {
@@ -1084,14 +1086,14 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             d = T(d + ridge);
         }
     };
-    if (mixed) addRidge(A.floatValues.data());
+    if (A.single) addRidge(A.floatValues.data());
     else addRidge(A.values.data());
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
     const auto tFactor = Clock::now();
     std::optional<RowOperator> op;
-    op.emplace(mixed ? RowOperator::ofFloat(A) : RowOperator(A));
+    op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
     ic.factorise(ic.prune(A));
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
