@@ -451,8 +451,10 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         for (size_t i = b; i < e; ++i) {
             const size_t a = free ? (*free)[i] : i;
             std::vector<int32_t>& r = rows[i];
+            // Element lists ascend, and free positions keep the anchor order: the lower
+            // triangle's columns are the list's prefix up to a.
             for (uint32_t el : lat.elementsInSupport(a))
-                for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el); ++it)
+                for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el) && *it <= a; ++it)
                     if (seen[*it] != uint32_t(a + 1)) {
                         seen[*it] = uint32_t(a + 1);
                         const int32_t c = free ? loc[*it] : int32_t(*it);
