@@ -75,37 +75,6 @@ struct ElementSystem {
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
 
-/// Bernstein pieces of cubic B-splines on an element by knots relative to the element's lower
-/// end (cubicPieceBernstein uses only differences of the integer knots, which are exact: the
-/// piece is the same bit for bit wherever the pattern occurs). Octree lattices repeat a few
-/// hundred relative patterns, so a small per-thread table replaces most Cox-de Boor runs.
-class PieceCache {
-public:
-    PieceCache() : mTable(kSize) {}
-    const std::array<double, 4>& piece(const lattice::IntKnots& k, int32_t lo, int32_t hi)
-    {
-        const int32_t key[6] = {k[0] - lo, k[1] - lo, k[2] - lo, k[3] - lo, k[4] - lo, hi - lo};
-        uint64_t h = 1469598103934665603ull;
-        for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
-        Entry& en = mTable[size_t(h ^ (h >> 31)) & (kSize - 1)];
-        if (!en.used || !std::equal(key, key + 6, en.key)) {
-            en.piece = math::cubicPieceBernstein(lattice::toDouble(k), lo, hi);
-            std::copy(key, key + 6, en.key);
-            en.used = true;
-        }
-        return en.piece;
-    }
-
-private:
-    static constexpr size_t kSize = 4096; // power of two
-    struct Entry {
-        int32_t key[6];
-        bool used = false;
-        std::array<double, 4> piece;
-    };
-    std::vector<Entry> mTable;
-};
-
 /// Distinct 1-D functions of an element's anchors along one axis: within an element most
 /// anchors share their knot vectors, so pieces, tables and moments are computed per distinct
 /// function and looked up per anchor.
@@ -114,7 +83,7 @@ struct AxisFunctions {
     std::vector<std::array<double, 4>> bern;    // their Bernstein pieces on the element
     std::vector<int> of;                        // anchor -> distinct index
     void build(const TLattice& lat, const std::vector<uint32_t>& anchors, int axis, int32_t lo, int32_t hi,
-               PieceCache& pieces)
+               math::CubicPieceCache& pieces)
     {
         knots.clear();
         bern.clear();
@@ -151,7 +120,7 @@ struct ElementCache {
 struct ElementScratch {
     std::vector<int32_t> pos[3];
     AxisFunctions fn[3];
-    PieceCache pieces;
+    math::CubicPieceCache pieces;
     Eigen::MatrixXd T[3], D[3], M[3][3], F[3];
 };
 
@@ -169,7 +138,7 @@ void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int
     for (uint32_t a : out.anchors) __builtin_prefetch(&lat.anchors()[a].knots);
     auto& pos = sc.pos;
     auto& fn = sc.fn;
-    PieceCache& pieces = sc.pieces;
+    math::CubicPieceCache& pieces = sc.pieces;
     auto& T = sc.T;
     auto& D = sc.D;
     auto& M = sc.M;

@@ -8,8 +8,11 @@
 /// coefficients, which is what fast (Bezier-element) evaluation is built from.
 #pragma once
 
+#include <algorithm>
 #include <array>
+#include <cstdint>
 #include <type_traits>
+#include <vector>
 
 namespace tsvdb {
 namespace math {
@@ -36,6 +39,39 @@ BasisValue evalCubicBasis(const KnotVector& t, double u);
 /// by running the Cox-de Boor recursion on polynomials in the local parameter
 /// s = (u - e0) / (e1 - e0), then converting from the power to the Bernstein basis.
 std::array<double, 4> cubicPieceBernstein(const KnotVector& t, double e0, double e1);
+
+/// cubicPieceBernstein for integer knots, through a table keyed by the knots relative to e0.
+/// The piece depends only on that pattern, bit for bit: the recursion uses only differences
+/// of the knots and ends, which are exact for integers. Octree lattices repeat a few hundred
+/// relative patterns, so a small table (one per thread; not thread-safe) replaces most
+/// Cox-de Boor runs, and its contents never change a result.
+class CubicPieceCache {
+public:
+    CubicPieceCache() : mTable(kSize) {}
+    const std::array<double, 4>& piece(const std::array<int32_t, 5>& k, int32_t e0, int32_t e1)
+    {
+        const int32_t key[6] = {k[0] - e0, k[1] - e0, k[2] - e0, k[3] - e0, k[4] - e0, e1 - e0};
+        uint64_t h = 1469598103934665603ull;
+        for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
+        Entry& en = mTable[size_t(h ^ (h >> 31)) & (kSize - 1)];
+        if (!en.used || !std::equal(key, key + 6, en.key)) {
+            en.piece = cubicPieceBernstein({double(k[0]), double(k[1]), double(k[2]), double(k[3]), double(k[4])},
+                                           double(e0), double(e1));
+            std::copy(key, key + 6, en.key);
+            en.used = true;
+        }
+        return en.piece;
+    }
+
+private:
+    static constexpr size_t kSize = 4096; // power of two
+    struct Entry {
+        int32_t key[6];
+        bool used = false;
+        std::array<double, 4> piece;
+    };
+    std::vector<Entry> mTable;
+};
 
 /// Cubic Bernstein basis B_i(s), i = 0..3, and its first and second derivatives in s,
 /// computed in double and stored as T value by value (converting a double array afterwards

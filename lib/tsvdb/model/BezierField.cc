@@ -63,31 +63,6 @@ KnotIds knotIds(const lattice::TLattice& lat, bool threaded)
     return out;
 }
 
-/// The Bernstein coefficients of a cubic B-spline's piece over [e0, e1] depend only on the
-/// knots relative to e0 (translation invariance), and octree lattices repeat a few hundred
-/// relative patterns over and over: a small per-thread cache keyed by the pattern replaces
-/// most Cox-de Boor evaluations.
-struct PieceEntry {
-    int32_t key[6];
-    bool used = false;
-    std::array<double, 4> piece;
-};
-constexpr size_t kPieceTableSize = 4096; // power of two
-
-std::array<double, 4> cachedPiece(std::vector<PieceEntry>& table, const lattice::IntKnots& k, int32_t e0, int32_t e1)
-{
-    constexpr size_t kSize = kPieceTableSize;
-    int32_t key[6] = {k[0] - e0, k[1] - e0, k[2] - e0, k[3] - e0, k[4] - e0, e1 - e0};
-    uint64_t h = 1469598103934665603ull;
-    for (int32_t v : key) h = (h ^ uint32_t(v)) * 1099511628211ull;
-    PieceEntry& en = table[size_t(h ^ (h >> 31)) & (kSize - 1)];
-    if (en.used && std::equal(key, key + 6, en.key)) return en.piece;
-    en.piece = math::cubicPieceBernstein(lattice::toDouble(k), e0, e1);
-    std::copy(key, key + 6, en.key);
-    en.used = true;
-    return en.piece;
-}
-
 /// Per-thread scratch of extractElement: pieces of the element being extracted, and per axis
 /// a slot per global knot id (stamped with the extraction call, so it is never cleared) giving the
 /// id's piece index in O(1).
@@ -95,10 +70,10 @@ struct ExtractScratch {
     std::vector<std::array<double, 4>> piece[3];
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     std::vector<uint64_t> slot[3];              // per knot id: call stamp << 16 | piece index
-    std::vector<PieceEntry> table;              // cachedPiece's cache
+    math::CubicPieceCache pieces;               // the elements' Bernstein pieces
     std::vector<uint32_t> anchors;              // elementAnchorRange's scratch
     uint64_t calls = 0;                         // extractions so far: the slot stamp
-    explicit ExtractScratch(const KnotIds& ids) : table(kPieceTableSize)
+    explicit ExtractScratch(const KnotIds& ids)
     {
         for (int ax = 0; ax < 3; ++ax) slot[ax].assign(ids.count[ax], 0);
     }
@@ -125,7 +100,7 @@ void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* firs
             uint64_t& slot = sc.slot[ax][idp[ax]];
             if ((slot & ~uint64_t(0xffff)) != stamp) {
                 slot = stamp | uint64_t(sc.piece[ax].size());
-                sc.piece[ax].push_back(cachedPiece(sc.table, lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
+                sc.piece[ax].push_back(sc.pieces.piece(lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
                 if (ax == 2) sc.acc.resize(sc.acc.size() + slab, 0.0);
             }
             u3[ax] = uint16_t(slot & 0xffff);
