@@ -12,7 +12,6 @@
 #include <thread>
 #include <cstdlib>
 #include <cstring>
-#include <unordered_map>
 #include <limits>
 
 #include <sys/mman.h>
@@ -36,30 +35,79 @@ namespace {
 struct KnotIds {
     std::vector<uint32_t> id; // anchor * 3 + axis
     uint32_t count[3] = {0, 0, 0};
+    std::vector<lattice::IntKnots> knots[3]; // per axis, by id: a small table (the anchors are large)
+};
+
+/// Knot vectors of one axis numbered in order of first appearance, through an open-addressing
+/// table of id + 1 (0: empty), at most half full (lattices have a few thousand distinct knot
+/// vectors per axis, so it stays in cache).
+class KnotTable {
+public:
+    KnotTable() : mSlots(1024, 0) {}
+    /// The id of @a k, numbered next if it is new.
+    uint32_t id(const lattice::IntKnots& k)
+    {
+        size_t i = hash(k) & (mSlots.size() - 1);
+        while (mSlots[i] != 0 && mKnots[mSlots[i] - 1] != k) i = (i + 1) & (mSlots.size() - 1);
+        if (mSlots[i] != 0) return mSlots[i] - 1;
+        mKnots.push_back(k);
+        mSlots[i] = uint32_t(mKnots.size());
+        if (2 * mKnots.size() > mSlots.size()) { // grow: reinsert every id
+            mSlots.assign(2 * mSlots.size(), 0);
+            for (size_t t = 0; t < mKnots.size(); ++t) {
+                size_t j = hash(mKnots[t]) & (mSlots.size() - 1);
+                while (mSlots[j] != 0) j = (j + 1) & (mSlots.size() - 1);
+                mSlots[j] = uint32_t(t + 1);
+            }
+        }
+        return uint32_t(mKnots.size() - 1);
+    }
+    /// The knot vectors by id.
+    const std::vector<lattice::IntKnots>& knots() const { return mKnots; }
+
+private:
+    static size_t hash(const lattice::IntKnots& k)
+    {
+        uint64_t h = 1469598103934665603ull;
+        for (int32_t v : k) h = (h ^ uint32_t(v)) * 1099511628211ull;
+        return size_t(h ^ (h >> 29));
+    }
+    std::vector<uint32_t> mSlots;
+    std::vector<lattice::IntKnots> mKnots;
 };
 
 KnotIds knotIds(const lattice::TLattice& lat, bool threaded)
 {
-    struct Hash {
-        size_t operator()(const lattice::IntKnots& k) const
-        {
-            uint64_t h = 1469598103934665603ull;
-            for (int32_t v : k) h = (h ^ uint32_t(v)) * 1099511628211ull;
-            return size_t(h ^ (h >> 29));
-        }
-    };
-    KnotIds out;
     const auto& anchors = lat.anchors();
-    out.id.resize(anchors.size() * 3);
-    util::forRange(3, threaded, 1, [&](size_t b, size_t e) {
-        for (size_t ax = b; ax < e; ++ax) {
-            std::unordered_map<lattice::IntKnots, uint32_t, Hash> map;
-            map.reserve(anchors.size() / 4 + 16);
-            for (size_t a = 0; a < anchors.size(); ++a)
-                out.id[a * 3 + ax] = map.emplace(anchors[a].knots[ax], uint32_t(map.size())).first->second;
-            out.count[ax] = uint32_t(map.size());
-        }
+    const size_t na = anchors.size();
+    KnotIds out;
+    out.id.resize(na * 3);
+    // Ids in order of first appearance, as one pass over the anchors would number them: fixed
+    // anchor ranges number their knot vectors locally (in parallel, one read of the large
+    // anchor array), then the ranges' tables are merged in range order, which meets every knot
+    // vector first where that pass would, and the local ids are renumbered.
+    constexpr size_t kRange = 131072;
+    const size_t nr = (na + kRange - 1) / kRange;
+    std::vector<std::array<KnotTable, 3>> local(nr);
+    util::forRange(nr, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (size_t a = r * kRange; a < std::min(na, (r + 1) * kRange); ++a)
+                for (int ax = 0; ax < 3; ++ax) out.id[a * 3 + size_t(ax)] = local[r][size_t(ax)].id(anchors[a].knots[ax]);
     });
+    std::array<KnotTable, 3> global;
+    std::vector<std::array<std::vector<uint32_t>, 3>> renumber(nr);
+    for (size_t r = 0; r < nr; ++r)
+        for (size_t ax = 0; ax < 3; ++ax)
+            for (const lattice::IntKnots& k : local[r][ax].knots()) renumber[r][ax].push_back(global[ax].id(k));
+    util::forRange(nr, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (size_t a = r * kRange; a < std::min(na, (r + 1) * kRange); ++a)
+                for (size_t ax = 0; ax < 3; ++ax) out.id[a * 3 + ax] = renumber[r][ax][out.id[a * 3 + ax]];
+    });
+    for (size_t ax = 0; ax < 3; ++ax) {
+        out.knots[ax] = global[ax].knots();
+        out.count[ax] = uint32_t(out.knots[ax].size());
+    }
     return out;
 }
 
@@ -100,7 +148,7 @@ void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* firs
             uint64_t& slot = sc.slot[ax][idp[ax]];
             if ((slot & ~uint64_t(0xffff)) != stamp) {
                 slot = stamp | uint64_t(sc.piece[ax].size());
-                sc.piece[ax].push_back(sc.pieces.piece(lat.anchors()[*it].knots[ax], eb.lo[ax], eb.hi[ax]));
+                sc.piece[ax].push_back(sc.pieces.piece(ids.knots[ax][idp[ax]], eb.lo[ax], eb.hi[ax]));
                 if (ax == 2) sc.acc.resize(sc.acc.size() + slab, 0.0);
             }
             u3[ax] = uint16_t(slot & 0xffff);
