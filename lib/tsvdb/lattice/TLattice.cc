@@ -25,6 +25,14 @@ inline bool supportMeets(const Anchor& an, const IntBox& b)
     return true;
 }
 
+/// Whether the open boxes @a s and @a b overlap.
+inline bool boxesMeet(const IntBox& s, const IntBox& b)
+{
+    for (int ax = 0; ax < 3; ++ax)
+        if (!(s.lo[ax] < b.hi[ax] && b.lo[ax] < s.hi[ax])) return false;
+    return true;
+}
+
 constexpr int kKeyBits = 19; // per axis: domains up to 2^19 - 1 voxels per axis
 constexpr int64_t kMaxExtent = (int64_t(1) << kKeyBits) - 1;
 
@@ -636,6 +644,7 @@ void TLattice::buildAnchors()
     mAnchorKeys.clear();
     mAnchors.resize(rangeStart[nr]);
     mAnchorKeys.resize(rangeStart[nr]);
+    mSupports.resize(rangeStart[nr]); // all written below
     util::forRange(nr, true, 1, [&](size_t b, size_t e) {
         Coord pos;
         std::array<std::array<int8_t, 3>, 8> phs;
@@ -657,6 +666,7 @@ void TLattice::buildAnchors()
                         else
                             an.knots[size_t(a)] = {far[v][size_t(2 * a)], dn, pos[a], un, far[v][size_t(2 * a + 1)]};
                     }
+                    mSupports[out] = {an.supportMin(), an.supportMax()};
                 }
             }
         }
@@ -720,10 +730,10 @@ void TLattice::buildElements(bool withAnchors)
     }
     // f(root) for the roots an anchor's support meets (supports lie in the domain; overlaps
     // are strict).
-    auto forEachRoot = [&](const Anchor& an, auto&& f) {
+    auto forEachRoot = [&](const IntBox& sb, auto&& f) {
         int32_t r0[3], r1[3];
         for (int ax = 0; ax < 3; ++ax) {
-            const int32_t lo = an.knots[ax][0] - mOrigin[ax], hi = an.knots[ax][4] - mOrigin[ax];
+            const int32_t lo = sb.lo[ax] - mOrigin[ax], hi = sb.hi[ax] - mOrigin[ax];
             r0[ax] = std::min(lo / mRootSize, mRootCounts[ax] - 1);
             r1[ax] = std::min((std::max(hi, lo + 1) - 1) / mRootSize, mRootCounts[ax] - 1);
         }
@@ -738,7 +748,7 @@ void TLattice::buildElements(bool withAnchors)
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         for (size_t q = b; q < e; ++q)
             for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
-                forEachRoot(mAnchors[a], [&](size_t r) { ++rangeCount[q][r]; });
+                forEachRoot(mSupports[a], [&](size_t r) { ++rangeCount[q][r]; });
     });
     std::vector<uint64_t>& rootAnchorAt = mRootAnchorAt;
     rootAnchorAt.assign(nroot + 1, 0);
@@ -759,7 +769,7 @@ void TLattice::buildElements(bool withAnchors)
                 fill[r] = o;
             }
             for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
-                forEachRoot(mAnchors[a], [&](size_t r) { rootAnchors[fill[r]++] = uint32_t(a); });
+                forEachRoot(mSupports[a], [&](size_t r) { rootAnchors[fill[r]++] = uint32_t(a); });
         }
     });
     std::vector<std::vector<uint32_t>>().swap(rangeCount);
@@ -878,7 +888,7 @@ void TLattice::buildElements(bool withAnchors)
                                 }
                                 uint64_t n = 0;
                                 for (const uint32_t* it = abeg; it != aend; ++it)
-                                    if (supportMeets(mAnchors[*it], eb)) {
+                                    if (boxesMeet(mSupports[*it], eb)) {
                                         ch.anchors.push_back(*it);
                                         ++n;
                                     }
@@ -950,9 +960,8 @@ void TLattice::rootCellLists(size_t r, const uint8_t* wide, ListScratch& s, std:
     s.pairCells.clear();
     s.pairAnchor.clear();
     for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1] && (!wide || wide[r]); ++k) {
-        const Anchor& an = mAnchors[mRootAnchors[k]];
         s.hit.clear();
-        overlapRecurse(int32_t(r), {an.supportMin(), an.supportMax()}, s.hit, wide);
+        overlapRecurse(int32_t(r), mSupports[mRootAnchors[k]], s.hit, wide);
         for (int32_t c : s.hit) {
             s.pairCells.push_back(c);
             s.pairAnchor.push_back(mRootAnchors[k]);
@@ -991,7 +1000,7 @@ const TLattice::RootLists& TLattice::rootLists(size_t root) const
     std::lock_guard<std::mutex> lock(mRootLists->locks[root % mRootLists->locks.size()]);
     if (const RootLists* p = slot.load(std::memory_order_acquire)) return *p;
     auto made = std::make_unique<RootLists>();
-    ListScratch scratch;
+    static thread_local ListScratch scratch; // kept: its arrays reach their size in a few roots
     rootCellLists(root, nullptr, scratch, made->offset, made->anchors);
     slot.store(made.get(), std::memory_order_release);
     return *made.release();
@@ -1058,7 +1067,7 @@ std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorRange(size_t 
     if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) return span; // the element is the cell
     scratch.clear();
     for (const uint32_t* it = first; it != last; ++it)
-        if (supportMeets(mAnchors[*it], eb)) scratch.push_back(*it);
+        if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
     return {scratch.data(), scratch.data() + scratch.size()};
 }
 

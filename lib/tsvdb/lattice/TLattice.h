@@ -286,6 +286,8 @@ private:
     std::vector<int32_t> mLeaves;
     std::vector<Anchor> mAnchors;
     std::vector<uint64_t> mAnchorKeys; ///< sorted, parallel to mAnchors
+    /// Support boxes, parallel to mAnchors: the overlap tests read 24 bytes, not the anchor's 76.
+    std::vector<IntBox> mSupports;
     std::vector<CellElements> mCellElements;
     std::vector<int32_t> mBreaks;
     std::vector<IntBox> mElementBoxes;
