@@ -386,9 +386,10 @@ int main(int argc, char** argv)
                          (unsigned long long)st.newtonFailures);
             for (size_t i = 0; i < m.attributeCount(); ++i) {
                 const model::BezierField& f = m.attribute(i).field();
-                std::fprintf(stderr, "%s: attribute '%s': %zu of %zu Bezier elements extracted (%.1f%%), %.0f MB\n", kProg,
-                             m.attribute(i).name().c_str(), f.extractedElementCount(), f.elementCount(),
-                             f.elementCount() ? 100.0 * double(f.extractedElementCount()) / double(f.elementCount()) : 0.0,
+                std::fprintf(stderr,
+                             "%s: attribute '%s': %zu Bezier elements extracted, in %zu of %zu cells (%.1f%%), %.0f MB\n",
+                             kProg, m.attribute(i).name().c_str(), f.extractedElementCount(), f.cutCellCount(),
+                             f.cellCount(), f.cellCount() ? 100.0 * double(f.cutCellCount()) / double(f.cellCount()) : 0.0,
                              1e-6 * double(f.memoryBytes()));
             }
         }
@@ -404,7 +405,8 @@ int main(int argc, char** argv)
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
               << ",\n  \"shadow_grid_evaluated\": " << st.shadowGridEvaluated
               << ",\n  \"extracted_elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().extractedElementCount()
-              << ",\n  \"elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().elementCount()
+              << ",\n  \"cut_cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cutCellCount()
+              << ",\n  \"cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cellCount()
               << ",\n  \"setup_seconds\": " << st.setupSeconds << ",\n  \"render_seconds\": " << st.renderSeconds
               << ",\n  \"seconds\": " << total << "\n}\n";
             const std::string s = j.str();

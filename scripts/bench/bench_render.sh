@@ -53,8 +53,8 @@ r1 = statistics.median(x["render_seconds"] for x in s1)
 print(f"== fog sphere d={diam}, {res}, -translate 0,0,3, medians of {runs} runs (wall, whole program)")
 print(f"   vdb_render {tv:.2f} s   tsrender {tt:.2f} s   ratio tsrender/vdb_render {tt/tv:.2f}")
 print(f"   tsrender: setup {r['setup_seconds']:.2f} s (shadow grid {r['shadow_grid_points']} points, "
-      f"{r['shadow_grid_evaluated']} evaluated; {r['extracted_elements']} of {r['elements']} Bezier elements "
-      f"extracted), "
+      f"{r['shadow_grid_evaluated']} evaluated; {r['extracted_elements']} Bezier elements extracted, in "
+      f"{r['cut_cells']} of {r['cells']} cells), "
       f"render {rs:.2f} s; {r['samples_per_ray']:.2f} samples/ray; "
       f"{r['evaluations']/r1/1e6:.2f} M evaluations/s on one core (the render phase includes the lazy "
       f"extraction and shadow columns)")

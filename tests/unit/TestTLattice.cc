@@ -225,30 +225,37 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
         ASSERT_TRUE(eager.hasElementAnchors());
         ASSERT_FALSE(cells.hasElementAnchors());
         ASSERT_EQ(cells.cellCount(), eager.cellCount());
-        ASSERT_EQ(cells.elementCount(), eager.elementCount());
-        ASSERT_EQ(cells.breakpoints(), eager.breakpoints());
-        std::vector<uint32_t> got;
+        EXPECT_EQ(cells.elementCount(), 0u) << "elements are made per cell on demand";
+        EXPECT_FALSE(cells.validate().empty()) << "validation needs the elements";
         size_t cut = 0;
+        std::array<std::vector<int32_t>, 3> cuts, eagerCuts;
+        std::vector<uint32_t> scratch;
         for (size_t c = 0; c < eager.cellCount(); ++c) {
             const auto& ce = eager.cellElements(c);
-            const auto& cc = cells.cellElements(c);
-            ASSERT_EQ(cc.firstElement, ce.firstElement);
-            ASSERT_EQ(cc.firstBreak, ce.firstBreak);
             const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
             cut += n > 1 ? 1 : 0;
-            for (int a = 0; a < 3; ++a) ASSERT_EQ(cc.count[a], ce.count[a]);
+            // Cuts on demand: the eager lattice's breakpoints, between the cell's faces.
+            cells.cellCuts(c, cuts);
+            eager.cellCuts(c, eagerCuts);
+            const lattice::IntBox cb = eager.cellBox(c);
+            const int32_t* br = eager.breakpoints().data() + ce.firstBreak;
+            for (int a = 0; a < 3; ++a) {
+                std::vector<int32_t> want{cb.lo[a]};
+                for (int i = 0; i + 1 < ce.count[a]; ++i) want.push_back(*br++);
+                want.push_back(cb.hi[a]);
+                ASSERT_EQ(cuts[size_t(a)], want) << "cell " << c << " axis " << a;
+                ASSERT_EQ(eagerCuts[size_t(a)], want) << "cell " << c << " axis " << a;
+            }
             // Cell anchors: sorted, the union of the cell's element anchors.
             std::vector<uint32_t> cellList(cells.cellAnchorsBegin(c), cells.cellAnchorsEnd(c));
             ASSERT_TRUE(std::is_sorted(cellList.begin(), cellList.end()));
             EXPECT_EQ(cellList, eager.anchorsCoveringCell(c));
             EXPECT_EQ(cells.anchorsCoveringCell(c), eager.anchorsCoveringCell(c));
+            // Element anchors from the cell's list and the element's box.
             for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
-                ASSERT_EQ(cells.elementBox(e).lo, eager.elementBox(e).lo);
-                ASSERT_EQ(cells.elementBox(e).hi, eager.elementBox(e).hi);
-                cells.elementAnchors(c, e, got);
-                EXPECT_EQ(got, std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
-                eager.elementAnchors(c, e, got);
-                EXPECT_EQ(got, std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
+                const auto r = cells.cellElementAnchors(c, eager.elementBox(e), n == 1, scratch);
+                EXPECT_EQ(std::vector<uint32_t>(r.first, r.second),
+                          std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));
             }
         }
         EXPECT_GT(cut, 0u) << "the lattice must have cells cut into several elements";
@@ -294,11 +301,14 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
         }
         EXPECT_EQ(eager.rootAnchorsBegin(0), nullptr);
 
-        // A later full build completes the element lists.
+        // A later full build completes the elements and their lists.
         completed.build(false);
         completed.build(true);
         ASSERT_TRUE(completed.hasElementAnchors());
+        EXPECT_TRUE(completed.validate().empty());
         EXPECT_EQ(completed.cellAnchorsBegin(0), nullptr);
+        ASSERT_EQ(completed.elementCount(), eager.elementCount());
+        ASSERT_EQ(completed.breakpoints(), eager.breakpoints());
         for (size_t e = 0; e < eager.elementCount(); ++e)
             ASSERT_EQ(std::vector<uint32_t>(completed.elementAnchorsBegin(e), completed.elementAnchorsEnd(e)),
                       std::vector<uint32_t>(eager.elementAnchorsBegin(e), eager.elementAnchorsEnd(e)));

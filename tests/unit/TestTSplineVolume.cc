@@ -442,7 +442,10 @@ TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
         ASSERT_TRUE(lazy.field().isLazy());
         ASSERT_FALSE(eager.field().isLazy());
         EXPECT_EQ(lazy.field().extractedElementCount(), 0u);
-        EXPECT_EQ(lazy.field().elementCount(), eager.field().elementCount());
+        EXPECT_EQ(lazy.field().elementCount(), 0u) << "cells are cut into elements on first use";
+        EXPECT_EQ(lazy.field().cutCellCount(), 0u);
+        EXPECT_EQ(lazy.field().cellCount(), eager.field().cellCount());
+        EXPECT_EQ(eager.field().cutCellCount(), eager.field().cellCount());
 
         // Value bounds neither extract nor depend on extraction, and contain the eager ones.
         for (int i = 0; i < 50; ++i) {
@@ -495,6 +498,9 @@ TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
         EXPECT_GT(lazy2.field().extractedElementCount(), 0u) << "the copy's extraction is shared";
         EXPECT_EQ(lazy2.field().extractedElementCount(), lazyCopy.field().extractedElementCount());
         EXPECT_LE(lazy.field().extractedElementCount(), lazy.field().elementCount());
+        EXPECT_LE(lazy.field().elementCount(), eager.field().elementCount());
+        EXPECT_GT(lazy.field().cutCellCount(), 0u);
+        EXPECT_LE(lazy.field().cutCellCount(), lazy.field().cellCount());
         EXPECT_LE(lazy.field().rationalElementCount(), lazy.field().extractedElementCount());
         const double tol = prec == Precision::Float64 ? 1e-12 : 2e-6;
         double maxDiff = 0;

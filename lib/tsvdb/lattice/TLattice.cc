@@ -180,7 +180,7 @@ void TLattice::collectLeaves(int32_t node)
 
 void TLattice::build(bool elementAnchors)
 {
-    if (mBuilt && (!elementAnchors || !mCellAnchorsOnly)) return;
+    if (mBuilt && (!elementAnchors || !mCellAnchorsOnly)) return; // current (a full build serves both)
     if (!mBuilt) {
         mLeaves.clear();
         for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
@@ -774,6 +774,22 @@ void TLattice::buildElements(bool withAnchors)
     });
     std::vector<std::vector<uint32_t>>().swap(rangeCount);
 
+    if (!withAnchors) { // cells only: each cell's elements are made on demand (cellCuts)
+        mRootLists = std::make_shared<RootListCache>(nroot);
+        mCellElements.clear();
+        mCellElements.shrink_to_fit();
+        mBreaks.clear();
+        mBreaks.shrink_to_fit();
+        mElementBoxes.clear();
+        mElementBoxes.shrink_to_fit();
+        mElemAnchors.clear();
+        mElemAnchors.shrink_to_fit();
+        mElemAnchorOffsets.clear();
+        mElemAnchorOffsets.shrink_to_fit();
+        mCellAnchorsOnly = true;
+        return;
+    }
+
     // Chunks of consecutive roots (at least kChunk cells each, fixed by the lattice: the
     // result does not depend on the thread count). Per root, in cache: the cells each of its
     // anchors' supports meets, transposed into the cells' anchor lists (ascending), then each
@@ -786,20 +802,6 @@ void TLattice::buildElements(bool withAnchors)
         std::vector<uint32_t> anchors;       // per element (withAnchors only)
         std::vector<uint64_t> anchorCounts;  // per element (withAnchors only)
     };
-    // Without element anchors only cells wider than a voxel need their lists now (for the
-    // cuts): per node, whether its subtree holds one (children follow their parents).
-    std::vector<uint8_t> wide;
-    if (!withAnchors) {
-        wide.assign(mNodes.size(), 0);
-        for (size_t n = mNodes.size(); n-- > 0;) {
-            const Node& nd = mNodes[n];
-            if (nd.isLeaf()) {
-                wide[n] = nd.size > 1 ? 1 : 0;
-                continue;
-            }
-            for (int c = 0; c < 8; ++c) wide[n] = uint8_t(wide[n] | wide[size_t(nd.firstChild + c)]);
-        }
-    }
     constexpr size_t kChunk = 512;
     std::vector<Chunk> chunks;
     for (size_t r = 0; r < nroot;) {
@@ -822,47 +824,13 @@ void TLattice::buildElements(bool withAnchors)
             ch.anchorCounts.reserve(c1 - c0);
             for (size_t r = ch.root0; r < ch.root1; ++r) {
                 const size_t base = rootCells[r], nc = rootCells[r + 1] - base;
-                // Without element anchors only the cuts are needed now, and a one-voxel cell
-                // has none: its list is made when a consumer asks (cellAnchorsBegin).
-                rootCellLists(r, withAnchors ? nullptr : wide.data(), scratch, offset, local);
+                rootCellLists(r, nullptr, scratch, offset, local);
                 for (size_t lc = 0; lc < nc; ++lc) {
                     const size_t c = base + lc;
                     const IntBox cb = mNodes[size_t(mLeaves[c])].box();
                     const uint32_t* abeg = local.data() + offset[lc];
                     const uint32_t* aend = local.data() + offset[lc + 1];
-                    // Knots strictly inside the cell cut it. Knots are integers: a 1-voxel
-                    // cell is never cut; up to 64 voxels the cuts are bits of a mask (in order).
-                    const int32_t edge = cb.hi[0] - cb.lo[0];
-                    if (edge > 1 && edge <= 64) {
-                        uint64_t mask[3] = {0, 0, 0};
-                        const uint32_t span = uint32_t(edge - 1);
-                        for (const uint32_t* it = abeg; it != aend; ++it) {
-                            const auto& kn = mAnchors[*it].knots;
-                            for (int ax = 0; ax < 3; ++ax)
-                                for (int32_t k : kn[ax]) {
-                                    const uint32_t off = uint32_t(k - cb.lo[ax]);
-                                    mask[ax] |= (off - 1 < span ? uint64_t(1) : uint64_t(0)) << (off & 63);
-                                }
-                        }
-                        for (int ax = 0; ax < 3; ++ax) {
-                            cuts[ax].clear();
-                            cuts[ax].push_back(cb.lo[ax]);
-                            for (uint64_t m = mask[ax]; m; m &= m - 1) cuts[ax].push_back(cb.lo[ax] + __builtin_ctzll(m));
-                            cuts[ax].push_back(cb.hi[ax]);
-                        }
-                    } else {
-                        for (int ax = 0; ax < 3; ++ax) {
-                            cuts[ax].clear();
-                            cuts[ax].push_back(cb.lo[ax]);
-                            if (edge > 1)
-                                for (const uint32_t* it = abeg; it != aend; ++it)
-                                    for (int32_t k : mAnchors[*it].knots[ax])
-                                        if (k > cb.lo[ax] && k < cb.hi[ax]) cuts[ax].push_back(k);
-                            cuts[ax].push_back(cb.hi[ax]);
-                            std::sort(cuts[ax].begin(), cuts[ax].end());
-                            cuts[ax].erase(std::unique(cuts[ax].begin(), cuts[ax].end()), cuts[ax].end());
-                        }
-                    }
+                    cutsOf(cb, abeg, aend, cuts);
                     CellElements ce;
                     ce.firstElement = uint32_t(ch.boxes.size()); // chunk-relative for now
                     ce.firstBreak = uint32_t(ch.breaks.size());
@@ -880,7 +848,6 @@ void TLattice::buildElements(bool withAnchors)
                                 IntBox eb{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
                                           Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
                                 ch.boxes.push_back(eb);
-                                if (!withAnchors) continue;
                                 if (single) { // the element is the cell: every anchor overlapping it
                                     ch.anchors.insert(ch.anchors.end(), abeg, aend);
                                     ch.anchorCounts.push_back(uint64_t(aend - abeg));
@@ -898,13 +865,9 @@ void TLattice::buildElements(bool withAnchors)
             }
         }
     });
-    if (withAnchors) {
-        decltype(mRootAnchors)().swap(mRootAnchors);
-        std::vector<uint64_t>().swap(mRootAnchorAt);
-        mRootLists.reset();
-    } else {
-        mRootLists = std::make_shared<RootListCache>(nroot);
-    }
+    decltype(mRootAnchors)().swap(mRootAnchors);
+    std::vector<uint64_t>().swap(mRootAnchorAt);
+    mRootLists.reset();
 
     // Concatenate the chunks: offsets by prefix sums, copies in parallel.
     std::vector<size_t> cellAt(chunks.size() + 1, 0), breakAt(chunks.size() + 1, 0), boxAt(chunks.size() + 1, 0),
@@ -920,15 +883,10 @@ void TLattice::buildElements(bool withAnchors)
     mElementBoxes.assign(boxAt.back(), IntBox());
     mElemAnchors.clear();
     mElemAnchorOffsets.clear();
-    mCellAnchorsOnly = !withAnchors;
-    if (withAnchors) { // the element lists and their CSR offsets
-        mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
-        mElemAnchorOffsets.resize(boxAt.back() + 1);
-        mElemAnchorOffsets[0] = 0;
-    } else {
-        mElemAnchors.shrink_to_fit();
-        mElemAnchorOffsets.shrink_to_fit();
-    }
+    mCellAnchorsOnly = false;
+    mElemAnchors.resize(anchorAt.back()); // uninitialised: every entry is copied below
+    mElemAnchorOffsets.resize(boxAt.back() + 1);
+    mElemAnchorOffsets[0] = 0;
     util::forRange(chunks.size(), true, 1, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             Chunk& ch = chunks[i];
@@ -1053,38 +1011,73 @@ int64_t TLattice::elementAt(const Vec3d& p) const
     return elementInCell(size_t(c), p);
 }
 
-std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorRange(size_t cell, size_t e,
+std::pair<const uint32_t*, const uint32_t*> TLattice::cellElementAnchors(size_t cell, const IntBox& eb, bool wholeCell,
                                                                          std::vector<uint32_t>& scratch) const
 {
-    if (!mCellAnchorsOnly) return {elementAnchorsBegin(e), elementAnchorsEnd(e)};
-    // The root from the element's box (which the caller reads next anyway), not the cell's node.
-    const IntBox& eb = mElementBoxes[e];
+    // The root from the element's box (which the caller has at hand), not the cell's node.
     Coord rc;
     for (int a = 0; a < 3; ++a) rc[a] = (eb.lo[a] - mOrigin[a]) / mRootSize;
     const auto span = cellAnchorSpan(cell, size_t(rootIndex(rc)));
-    const uint32_t *first = span.first, *last = span.second;
-    const CellElements& ce = mCellElements[cell];
-    if (ce.count[0] == 1 && ce.count[1] == 1 && ce.count[2] == 1) return span; // the element is the cell
+    if (wholeCell) return span;
     scratch.clear();
-    for (const uint32_t* it = first; it != last; ++it)
+    for (const uint32_t* it = span.first; it != span.second; ++it)
         if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
     return {scratch.data(), scratch.data() + scratch.size()};
 }
 
-void TLattice::elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const
+void TLattice::cutsOf(const IntBox& cb, const uint32_t* abeg, const uint32_t* aend,
+                      std::array<std::vector<int32_t>, 3>& cuts) const
 {
-    std::vector<uint32_t> scratch;
-    const auto r = elementAnchorRange(cell, e, scratch);
-    out.assign(r.first, r.second);
+    cutCell(cb, size_t(aend - abeg), [&](size_t i, int ax) -> const IntKnots& { return mAnchors[abeg[i]].knots[ax]; },
+            cuts);
+}
+
+void TLattice::cellCuts(size_t cell, std::array<std::vector<int32_t>, 3>& cuts) const
+{
+    const IntBox cb = cellBox(cell);
+    if (mCellAnchorsOnly) {
+        if (cb.hi[0] - cb.lo[0] == 1) { // never cut: no list needed
+            for (int ax = 0; ax < 3; ++ax) cuts[ax].assign({cb.lo[ax], cb.hi[ax]});
+            return;
+        }
+        const auto span = cellAnchorSpan(cell, size_t(rootOfCell(cell)));
+        cutsOf(cb, span.first, span.second, cuts);
+        return;
+    }
+    const CellElements& ce = mCellElements[cell];
+    const int32_t* br = mBreaks.data() + ce.firstBreak;
+    for (int ax = 0; ax < 3; ++ax) {
+        cuts[ax].clear();
+        cuts[ax].push_back(cb.lo[ax]);
+        for (int i = 0; i + 1 < ce.count[ax]; ++i) cuts[ax].push_back(*br++);
+        cuts[ax].push_back(cb.hi[ax]);
+    }
 }
 
 std::vector<uint32_t> TLattice::anchorsCovering(const Vec3d& p) const
 {
     const int32_t c = cellAt(p);
     if (c < 0) return {};
-    std::vector<uint32_t> out;
-    elementAnchors(size_t(c), elementInCell(size_t(c), p), out);
-    return out;
+    if (!mCellAnchorsOnly) {
+        const uint32_t e = elementInCell(size_t(c), p);
+        return std::vector<uint32_t>(elementAnchorsBegin(e), elementAnchorsEnd(e));
+    }
+    // The element holding p from the cell's cuts (ties as elementInCell), then its anchors.
+    std::array<std::vector<int32_t>, 3> cuts;
+    cellCuts(size_t(c), cuts);
+    IntBox eb;
+    bool whole = true;
+    for (int ax = 0; ax < 3; ++ax) {
+        const size_t nb = cuts[ax].size() - 2; // breaks inside the cell
+        size_t i = 0;
+        while (i < nb && p[ax] >= cuts[ax][i + 1]) ++i;
+        eb.lo[ax] = cuts[ax][i];
+        eb.hi[ax] = cuts[ax][i + 1];
+        whole = whole && nb == 0;
+    }
+    std::vector<uint32_t> scratch;
+    const auto r = cellElementAnchors(size_t(c), eb, whole, scratch);
+    return std::vector<uint32_t>(r.first, r.second);
 }
 
 std::vector<uint32_t> TLattice::anchorsCoveringCell(size_t cell) const
@@ -1103,8 +1096,8 @@ std::vector<uint32_t> TLattice::anchorsCoveringCell(size_t cell) const
 std::vector<std::string> TLattice::validate() const
 {
     std::vector<std::string> errs;
-    if (!mBuilt) {
-        errs.push_back("lattice is not built");
+    if (!mBuilt || mCellAnchorsOnly) {
+        errs.push_back(mBuilt ? "lattice is built without its elements (build(true) completes it)" : "lattice is not built");
         return errs;
     }
     const IntBox dom = domain();

@@ -26,6 +26,7 @@
 #include <openvdb/math/Coord.h>
 #include <openvdb/math/Vec3.h>
 
+#include <algorithm>
 #include <array>
 #include <cstdint>
 #include <memory>
@@ -136,13 +137,15 @@ public:
     /// @}
 
     /// Compute leaves, anchors, knot vectors and Bezier elements. Cheap to call when current.
-    /// With @a elementAnchors false, the anchors of each element are not listed (the largest
-    /// and slowest part of the build); the anchors of each cell are kept instead and
-    /// elementAnchors() filters them on demand: for consumers that visit few elements, such
-    /// as lazy Bezier extraction. A later build(true) completes the lists.
+    /// With @a elementAnchors false, only the cells, the anchors and their knot vectors (and per
+    /// root the anchors whose support meets it) are computed: a cell's anchors (cellAnchorsBegin)
+    /// and its cuts into elements (cellCuts) are made on demand, for consumers that visit few
+    /// cells, such as lazy Bezier extraction. The element-indexed queries (elementCount,
+    /// cellElements, elementBox, breakpoints, elementAt, elementsInSupport, validate) then need
+    /// a later build(true), which completes the lattice.
     void build(bool elementAnchors = true);
     bool isBuilt() const { return mBuilt; }
-    /// Whether elementAnchorsBegin/End are available (built with element anchors).
+    /// Whether the elements and their anchor lists are available (a full build).
     bool hasElementAnchors() const { return mBuilt && !mCellAnchorsOnly; }
 
     /// @name Cells (leaves); valid after build()
@@ -199,13 +202,54 @@ public:
     const uint32_t* elementAnchorsBegin(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e]; }
     const uint32_t* elementAnchorsEnd(size_t e) const { return mElemAnchors.data() + mElemAnchorOffsets[e + 1]; }
     size_t elementAnchorCount(size_t e) const { return mElemAnchorOffsets[e + 1] - mElemAnchorOffsets[e]; }
-    /// The same anchors in either build mode, without copying where they are stored: the
-    /// element's list, the cell's when the cell is one element, or else the cell's anchors
-    /// filtered into @a scratch. @a cell is the element's cell.
-    std::pair<const uint32_t*, const uint32_t*> elementAnchorRange(size_t cell, size_t e,
+    /// Without element anchors: the anchors whose basis function is non-zero on the element box
+    /// @a eb inside cell @a cell (ascending), without copying where they are stored: the cell's
+    /// list when @a wholeCell (the element is the cell), or else the cell's list filtered into
+    /// @a scratch.
+    std::pair<const uint32_t*, const uint32_t*> cellElementAnchors(size_t cell, const IntBox& eb, bool wholeCell,
                                                                    std::vector<uint32_t>& scratch) const;
-    /// The same anchors copied into @a out.
-    void elementAnchors(size_t cell, size_t e, std::vector<uint32_t>& out) const;
+    /// The cuts (as cellCuts) of cell box @a cb by the knot vectors knots(i, axis) of @a n
+    /// anchors covering it: for callers that hold the knot vectors in a more compact form.
+    template <typename KnotsOf>
+    static void cutCell(const IntBox& cb, size_t n, const KnotsOf& knots, std::array<std::vector<int32_t>, 3>& cuts)
+    {
+        // Knots strictly inside the cell cut it. Knots are integers: a 1-voxel cell is never
+        // cut; up to 64 voxels the cuts are bits of a mask (in order).
+        const int32_t edge = cb.hi[0] - cb.lo[0];
+        if (edge > 1 && edge <= 64) {
+            uint64_t mask[3] = {0, 0, 0};
+            const uint32_t span = uint32_t(edge - 1);
+            for (size_t i = 0; i < n; ++i)
+                for (int ax = 0; ax < 3; ++ax)
+                    for (int32_t k : knots(i, ax)) {
+                        const uint32_t off = uint32_t(k - cb.lo[ax]);
+                        mask[ax] |= (off - 1 < span ? uint64_t(1) : uint64_t(0)) << (off & 63);
+                    }
+            for (int ax = 0; ax < 3; ++ax) {
+                cuts[size_t(ax)].clear();
+                cuts[size_t(ax)].push_back(cb.lo[ax]);
+                for (uint64_t m = mask[ax]; m; m &= m - 1) cuts[size_t(ax)].push_back(cb.lo[ax] + __builtin_ctzll(m));
+                cuts[size_t(ax)].push_back(cb.hi[ax]);
+            }
+            return;
+        }
+        for (int ax = 0; ax < 3; ++ax) {
+            std::vector<int32_t>& c = cuts[size_t(ax)];
+            c.clear();
+            c.push_back(cb.lo[ax]);
+            if (edge > 1)
+                for (size_t i = 0; i < n; ++i)
+                    for (int32_t k : knots(i, ax))
+                        if (k > cb.lo[ax] && k < cb.hi[ax]) c.push_back(k);
+            c.push_back(cb.hi[ax]);
+            std::sort(c.begin(), c.end());
+            c.erase(std::unique(c.begin(), c.end()), c.end());
+        }
+    }
+    /// The cuts of cell @a cell into Bezier elements, per axis ascending from the cell's low
+    /// face to its high face (both included): the knots of the anchors covering the cell that
+    /// lie strictly inside it. In either build mode (stored, or made from the cell's anchors).
+    void cellCuts(size_t cell, std::array<std::vector<int32_t>, 3>& cuts) const;
     /// Anchors whose support overlaps cell @a cell (ascending); only without element anchors
     /// (null otherwise: use anchorsCoveringCell). The lists of a root's cells are made on the
     /// first call for any of them (thread-safe; the pointers stay valid while the lattice
@@ -274,6 +318,9 @@ private:
     /// Cell @a cell's anchor list in root @a root's lists (made on first use).
     std::pair<const uint32_t*, const uint32_t*> cellAnchorSpan(size_t cell, size_t root) const;
     struct RootListCache;
+    /// The cuts of cell box @a cb by the knots of anchors [abeg, aend) (see cellCuts).
+    void cutsOf(const IntBox& cb, const uint32_t* abeg, const uint32_t* aend,
+                std::array<std::vector<int32_t>, 3>& cuts) const;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
 

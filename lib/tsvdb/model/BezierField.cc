@@ -1,6 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/model/BezierField.h>
 
+#include <tsvdb/Exception.h>
 #include <tsvdb/math/BSpline.h>
 
 #include <tsvdb/util/Parallel.h>
@@ -9,7 +10,9 @@
 
 #include <atomic>
 #include <cmath>
+#include <mutex>
 #include <thread>
+#include <tuple>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
@@ -119,20 +122,21 @@ struct ExtractScratch {
     std::vector<double> acc;                    // per z piece: (1 + channels) x 16
     std::vector<uint64_t> slot[3];              // per knot id: call stamp << 16 | piece index
     math::CubicPieceCache pieces;               // the elements' Bernstein pieces
-    std::vector<uint32_t> anchors;              // elementAnchorRange's scratch
+    std::vector<uint32_t> anchors;              // cellElementAnchors' scratch
+    std::array<std::vector<int32_t>, 3> cuts;   // cellCuts' output
     uint64_t calls = 0;                         // extractions so far: the slot stamp
+    uint64_t arenaNext = 0, arenaEnd = 0;       // lazy extraction: this thread's range of the arena
     explicit ExtractScratch(const KnotIds& ids)
     {
         for (int ax = 0; ax < 3; ++ax) slot[ax].assign(ids.count[ax], 0);
     }
 };
 
-void extractElement(const lattice::TLattice& lat, size_t e, const uint32_t* first, const uint32_t* last,
+void extractElement(const lattice::IntBox& eb, const uint32_t* first, const uint32_t* last,
                     const double* control, int channels, const KnotIds& ids, ExtractScratch& sc, double* w,
                     double* n)
 {
     for (int ax = 0; ax < 3; ++ax) sc.piece[ax].clear();
-    const lattice::IntBox& eb = lat.elementBox(e);
     if (w) std::fill(w, w + 64, 0.0);
     if (n) std::fill(n, n + 64 * channels, 0.0);
     const uint64_t stamp = ++sc.calls << 16; // unique per call, also if an extraction is retried
@@ -204,7 +208,7 @@ bool extractCell(const lattice::TLattice& lat, size_t c, const double* control, 
     for (size_t k = 0; k < n; ++k) {
         double* blk = tmp.data() + k * stride;
         const size_t e = ce.firstElement + k;
-        extractElement(lat, e, lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e), control, channels, ids, sc,
+        extractElement(lat.elementBox(e), lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e), control, channels, ids, sc,
                        blk + 64 * channels, blk);
         rat = rat || !isUnity(blk + 64 * channels);
     }
@@ -460,25 +464,90 @@ void BezierField::buildTree(const lattice::TLattice& lat, bool lazy)
             t = {nodes[n].firstChild, 0};
             continue;
         }
+        if (lazy) { // every cell is cut and extracted on first use
+            t = {kLeafLazy, uint32_t(nodes[n].leaf)};
+            continue;
+        }
         const CellRecord& rec = mCells[size_t(nodes[n].leaf)];
         if (rec.count[0] != 1 || rec.count[1] != 1 || rec.count[2] != 1)
             t = {kLeafMulti, uint32_t(nodes[n].leaf)};
-        else if (lazy)
-            t = {kLeafLazy, uint32_t(nodes[n].leaf)};
         else
             t = {rec.rational ? kLeafSingleRational : kLeafSingle, uint32_t(rec.offset / 64)};
     }
 }
+
+/// Lazy extraction's storage: offsets into slots of 64 MB, each slot's memory allocated when
+/// first needed (a block larger than a slot gets consecutive slots of one allocation), so that
+/// nothing is sized before the cells are cut into elements. at(offset) is the address.
+struct BezierField::Arena {
+    static constexpr int kShift = 26;
+    static constexpr uint64_t kSlot = uint64_t(1) << kShift;
+    static constexpr size_t kSlots = 4096; // 256 GB: line offsets fit 32 bits
+    std::unique_ptr<uint8_t*[]> slot{new uint8_t*[kSlots]()};
+    std::vector<std::unique_ptr<uint8_t, void (*)(void*)>> blocks;
+    std::mutex lock;
+    uint64_t used = 0; // next free offset (under the lock)
+    std::atomic<uint64_t> bytes{0}; // handed out
+
+    uint8_t* at(uint64_t offset) const { return slot[offset >> kShift] + (offset & (kSlot - 1)); }
+    /// A 64-byte aligned block of @a n bytes (contents undefined); returns its offset.
+    uint64_t allocate(size_t n)
+    {
+        n = (std::max<size_t>(n, 1) + 63) / 64 * 64;
+        std::lock_guard<std::mutex> g(lock);
+        uint64_t o = used;
+        const uint64_t inSlot = o & (kSlot - 1);
+        if (inSlot != 0 && inSlot + n > kSlot) o = (o | (kSlot - 1)) + 1; // next slot
+        const size_t s0 = size_t(o >> kShift), s1 = size_t((o + n - 1) >> kShift);
+        if (s1 >= kSlots) throw std::length_error("Bezier coefficients exceed 256 GB");
+        if (!slot[s0] || s1 > s0) { // a fresh slot (or run of slots): starts on a slot boundary
+            const size_t k = s1 - s0 + 1;
+            void* p = std::aligned_alloc(64, size_t(k * kSlot));
+            if (!p) throw std::bad_alloc();
+            blocks.emplace_back(static_cast<uint8_t*>(p), std::free);
+            for (size_t j = 0; j < k; ++j) slot[s0 + j] = static_cast<uint8_t*>(p) + j * kSlot;
+        }
+        used = o + n;
+        bytes.fetch_add(n, std::memory_order_relaxed);
+        return o;
+    }
+    /// The same from a thread's own range [next, end), refilled 1 MB at a time (blocks over
+    /// 256 KB come from the arena directly): no lock for most blocks.
+    uint64_t allocate(size_t n, uint64_t& next, uint64_t& end)
+    {
+        constexpr size_t kRange = size_t(1) << 20;
+        n = (std::max<size_t>(n, 1) + 63) / 64 * 64;
+        if (next + n <= end) {
+            const uint64_t o = next;
+            next += n;
+            return o;
+        }
+        if (n > kRange / 4) return allocate(n);
+        const uint64_t o = allocate(kRange);
+        next = o + n;
+        end = o + kRange;
+        return o;
+    }
+};
 
 struct BezierField::LazyState {
     enum : uint8_t { kPending = 0, kBusy = 1, kReady = 2, kReadyRational = 3 };
     std::shared_ptr<const lattice::TLattice> lattice;
     std::vector<double> control;
     KnotIds ids;
-    std::unique_ptr<std::atomic<uint8_t>[]> state; ///< per element
+    /// Per cell: kPending until it is cut into elements and its storage exists (kBusy while
+    /// one thread does that), then kReady; its record is written before.
+    std::unique_ptr<std::atomic<uint8_t>[]> cellState;
+    std::unique_ptr<CellRecord[]> cells;
+    /// Breakpoints of the cells cut so far (room for the most a cell can have, edge - 1 per axis).
+    std::unique_ptr<int32_t[]> breaks;
+    std::atomic<uint64_t> breaksUsed{0};
+    /// Per cell of several elements: its coefficients at the rational stride, then one state
+    /// byte per element (kPending, kBusy, kReady, kReadyRational).
+    Arena arena;
     tbb::enumerable_thread_specific<ExtractScratch> scratch;
     tbb::enumerable_thread_specific<std::vector<double>> tmp;
-    std::atomic<size_t> elements{0}, rationalElements{0}, bytes{0};
+    std::atomic<size_t> elements{0}, rationalElements{0}, cellsCut{0}, elementsCut{0};
     LazyState() : scratch([this] { return ExtractScratch(ids); }) {}
 };
 
@@ -490,71 +559,165 @@ void BezierField::buildLazy(std::shared_ptr<const lattice::TLattice> latPtr, con
     lz->lattice = std::move(latPtr);
     lz->control.assign(control, control + lat.anchorCount() * size_t(channels));
     lz->ids = knotIds(lat, true);
-    setHeader(lat, channels, doublePrecision);
-    const size_t ncell = lat.cellCount();
+    mChannels = channels;
+    mDouble = doublePrecision;
+    mOrigin = lat.origin();
+    mRootSize = lat.rootSize();
+    mRootCounts = lat.rootCounts();
+    mBreaks.clear();
+    mCells.clear();
+    mElementCount = 0;
     mRationalElements = 0;
-    lz->state.reset(new std::atomic<uint8_t>[mElementCount]);
-    for (size_t e = 0; e < mElementCount; ++e) lz->state[e].store(LazyState::kPending, std::memory_order_relaxed);
-
-    // Every cell gets room for rational elements; the pages of cells never extracted are
-    // never touched, so they cost address space, not memory.
-    const std::vector<uint64_t> offset = rationalLayout(lat);
-    mCells.assign(ncell, CellRecord());
-    for (size_t c = 0; c < ncell; ++c) {
-        const lattice::CellElements& ce = lat.cellElements(c);
-        CellRecord& rec = mCells[c];
-        for (int a = 0; a < 3; ++a) rec.count[a] = ce.count[a];
-        rec.firstBreak = ce.firstBreak;
-        rec.offset = offset[c];
-    }
-    if (offset[ncell] / 64 >= (uint64_t(1) << 32)) throw std::length_error("Bezier coefficients exceed 256 GB");
     mBlocks = Buffer();
-    mBlocks.allocate(size_t(std::max<uint64_t>(offset[ncell], 64)), /*zero=*/false);
-    buildTree(lat, /*lazy=*/true);
+    const size_t ncell = lat.cellCount();
+    lz->cellState.reset(new std::atomic<uint8_t>[ncell]);
+    for (size_t c = 0; c < ncell; ++c) lz->cellState[c].store(LazyState::kPending, std::memory_order_relaxed);
+    lz->cells.reset(new CellRecord[ncell]);
+    uint64_t maxBreaks = 0;
+    for (size_t c = 0; c < ncell; ++c) maxBreaks += 3 * uint64_t(lat.cellBox(c).extent()[0] - 1);
+    if (maxBreaks >= (uint64_t(1) << 32)) throw std::length_error("lattice has too many cells for lazy extraction");
+    lz->breaks.reset(new int32_t[std::max<uint64_t>(maxBreaks, 1)]); // written per cell when cut
     mLazy = std::move(lz);
+    buildTree(lat, /*lazy=*/true);
 }
 
-bool BezierField::ensureElement(size_t cell, size_t local) const
+BezierField::TreeEntry BezierField::ensureCell(size_t cell) const
 {
     LazyState& lz = *mLazy;
-    const lattice::TLattice& lat = *lz.lattice;
-    const size_t e = lat.cellElements(cell).firstElement + local;
-    std::atomic<uint8_t>& st = lz.state[e];
+    std::atomic<uint8_t>& st = lz.cellState[cell];
+    auto entry = [&]() -> TreeEntry {
+        const CellRecord& rec = lz.cells[cell];
+        if (rec.count[0] == 1 && rec.count[1] == 1 && rec.count[2] == 1)
+            return {rec.rational ? kLeafSingleRational : kLeafSingle, uint32_t(rec.offset / 64)};
+        return {kLeafMulti, uint32_t(cell)};
+    };
+    uint8_t s = st.load(std::memory_order_acquire);
+    if (s == LazyState::kReady) return entry();
+    uint8_t expected = LazyState::kPending;
+    if (s == LazyState::kPending &&
+        st.compare_exchange_strong(expected, LazyState::kBusy, std::memory_order_acquire)) {
+        try {
+            const lattice::TLattice& lat = *lz.lattice;
+            ExtractScratch& sc = lz.scratch.local();
+            const lattice::IntBox cb = lat.cellBox(cell);
+            // The cell's anchors, and its cuts from their knot vectors by id (the small tables,
+            // not the anchors).
+            const uint32_t *first = nullptr, *last = nullptr;
+            if (lat.hasElementAnchors()) {
+                lat.cellCuts(cell, sc.cuts);
+            } else {
+                std::tie(first, last) = lat.cellElementAnchors(cell, cb, true, sc.anchors);
+                const KnotIds& ids = lz.ids;
+                lattice::TLattice::cutCell(cb, size_t(last - first), [&](size_t i, int ax) -> const lattice::IntKnots& {
+                    return ids.knots[ax][ids.id[size_t(first[i]) * 3 + size_t(ax)]];
+                }, sc.cuts);
+            }
+            CellRecord rec;
+            size_t nb = 0;
+            for (int a = 0; a < 3; ++a) {
+                if (sc.cuts[size_t(a)].size() - 1 > 255)
+                    throw ValueError("cell " + std::to_string(cell) + " has more than 255 elements per axis");
+                rec.count[a] = uint8_t(sc.cuts[size_t(a)].size() - 1);
+                nb += sc.cuts[size_t(a)].size() - 2;
+            }
+            const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
+            const size_t tsize = mDouble ? 8 : 4;
+            const size_t stride = blockSize(true) * tsize;
+            if (n == 1) { // extract it now: it is about to be evaluated
+                std::vector<double>& tmp = lz.tmp.local();
+                tmp.resize(size_t(mChannels + 1) * 64);
+                if (lat.hasElementAnchors()) {
+                    const uint32_t e = lat.cellElements(cell).firstElement;
+                    first = lat.elementAnchorsBegin(e);
+                    last = lat.elementAnchorsEnd(e);
+                }
+                extractElement(cb, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
+                               tmp.data());
+                const bool rat = !isUnity(tmp.data() + 64 * mChannels);
+                const size_t bs = blockSize(rat);
+                rec.rational = rat ? 1 : 0;
+                rec.offset = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
+                uint8_t* dst = lz.arena.at(rec.offset);
+                if (mDouble) storeElements<double>(tmp, 1, mChannels, bs, bs, dst);
+                else storeElements<float>(tmp, 1, mChannels, bs, bs, dst);
+                lz.elements.fetch_add(1, std::memory_order_relaxed);
+                if (rat) lz.rationalElements.fetch_add(1, std::memory_order_relaxed);
+            } else { // room for every element (at the rational stride) and their states
+                rec.offset = lz.arena.allocate(n * stride + n, sc.arenaNext, sc.arenaEnd);
+                uint8_t* states = lz.arena.at(rec.offset) + n * stride;
+                for (size_t k = 0; k < n; ++k)
+                    new (states + k) std::atomic<uint8_t>(LazyState::kPending);
+                rec.firstBreak = uint32_t(lz.breaksUsed.fetch_add(nb, std::memory_order_relaxed));
+                int32_t* br = lz.breaks.get() + rec.firstBreak;
+                for (int a = 0; a < 3; ++a)
+                    for (size_t i = 1; i + 1 < sc.cuts[size_t(a)].size(); ++i) *br++ = sc.cuts[size_t(a)][i];
+            }
+            lz.cells[cell] = rec;
+            lz.cellsCut.fetch_add(1, std::memory_order_relaxed);
+            lz.elementsCut.fetch_add(n, std::memory_order_relaxed);
+        } catch (...) {
+            st.store(LazyState::kPending, std::memory_order_release); // others may retry
+            throw;
+        }
+        st.store(LazyState::kReady, std::memory_order_release);
+        return entry();
+    }
+    // Another thread cuts this cell (microseconds): wait for it.
+    while ((s = st.load(std::memory_order_acquire)) != LazyState::kReady) {
+        if (s == LazyState::kPending) return ensureCell(cell); // it failed: try ourselves
+        std::this_thread::yield();
+    }
+    return entry();
+}
+
+bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], const int32_t hi[3]) const
+{
+    LazyState& lz = *mLazy;
+    const CellRecord& rec = lz.cells[cell];
+    const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
+    const size_t tsize = mDouble ? 8 : 4;
+    const size_t stride = blockSize(true) * tsize;
+    uint8_t* base = lz.arena.at(rec.offset);
+    std::atomic<uint8_t>& st = *reinterpret_cast<std::atomic<uint8_t>*>(base + n * stride + local);
     uint8_t s = st.load(std::memory_order_acquire);
     if (s >= LazyState::kReady) return s == LazyState::kReadyRational;
     uint8_t expected = LazyState::kPending;
     if (s == LazyState::kPending &&
         st.compare_exchange_strong(expected, LazyState::kBusy, std::memory_order_acquire)) {
         bool rat = false;
-        size_t bytes = 0;
         try {
+            const lattice::TLattice& lat = *lz.lattice;
             std::vector<double>& tmp = lz.tmp.local();
             tmp.resize(size_t(mChannels + 1) * 64);
             ExtractScratch& sc = lz.scratch.local();
-            const auto anchors = lat.elementAnchorRange(cell, e, sc.anchors);
-            extractElement(lat, e, anchors.first, anchors.second, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
+            const lattice::IntBox eb{lattice::Coord(lo[0], lo[1], lo[2]), lattice::Coord(hi[0], hi[1], hi[2])};
+            const uint32_t *first, *last;
+            if (lat.hasElementAnchors()) {
+                const size_t e = lat.cellElements(cell).firstElement + local;
+                first = lat.elementAnchorsBegin(e);
+                last = lat.elementAnchorsEnd(e);
+            } else {
+                std::tie(first, last) = lat.cellElementAnchors(cell, eb, false, sc.anchors);
+            }
+            extractElement(eb, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
                            tmp.data());
             rat = !isUnity(tmp.data() + 64 * mChannels);
-            const size_t tsize = mDouble ? 8 : 4;
-            // Elements of a cell sit at the rational stride (any of them may be rational).
-            uint8_t* dst = mBlocks.data.get() + mCells[cell].offset + local * blockSize(true) * tsize;
             const size_t bs = blockSize(rat);
+            uint8_t* dst = base + local * stride; // elements of a cell sit at the rational stride
             if (mDouble) storeElements<double>(tmp, 1, mChannels, bs, bs, dst);
             else storeElements<float>(tmp, 1, mChannels, bs, bs, dst);
-            bytes = bs * tsize;
         } catch (...) {
             st.store(LazyState::kPending, std::memory_order_release); // others may retry
             throw;
         }
         lz.elements.fetch_add(1, std::memory_order_relaxed);
         if (rat) lz.rationalElements.fetch_add(1, std::memory_order_relaxed);
-        lz.bytes.fetch_add(bytes, std::memory_order_relaxed);
         st.store(rat ? LazyState::kReadyRational : LazyState::kReady, std::memory_order_release);
         return rat;
     }
     // Another thread extracts this element (about a microsecond): wait for it.
     while ((s = st.load(std::memory_order_acquire)) < LazyState::kReady) {
-        if (s == LazyState::kPending) return ensureElement(cell, local); // it failed: try ourselves
+        if (s == LazyState::kPending) return ensureElement(cell, local, lo, hi); // it failed: try ourselves
         std::this_thread::yield();
     }
     return s == LazyState::kReadyRational;
@@ -568,6 +731,21 @@ size_t BezierField::rationalElementCount() const
 size_t BezierField::extractedElementCount() const
 {
     return mLazy ? mLazy->elements.load(std::memory_order_relaxed) : mElementCount;
+}
+
+size_t BezierField::elementCount() const
+{
+    return mLazy ? mLazy->elementsCut.load(std::memory_order_relaxed) : mElementCount;
+}
+
+size_t BezierField::cellCount() const
+{
+    return mLazy ? mLazy->lattice->cellCount() : mCells.size();
+}
+
+size_t BezierField::cutCellCount() const
+{
+    return mLazy ? mLazy->cellsCut.load(std::memory_order_relaxed) : mCells.size();
 }
 
 bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const
@@ -696,9 +874,12 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
 
 size_t BezierField::memoryBytes() const
 {
-    // Lazy: the coefficients extracted so far and one state byte per element.
-    const size_t coeffs = mLazy ? mLazy->bytes.load(std::memory_order_relaxed) + mElementCount : mBlocks.bytes;
-    return coeffs + mCells.size() * sizeof(CellRecord) + mTree.size() * sizeof(TreeEntry) + mBreaks.size() * 4;
+    const size_t tree = mTree.size() * sizeof(TreeEntry);
+    if (mLazy) // the storage of the cells cut so far, and per cell a record and a state byte
+        return mLazy->arena.bytes.load(std::memory_order_relaxed) + tree +
+               mLazy->breaksUsed.load(std::memory_order_relaxed) * 4 +
+               mLazy->lattice->cellCount() * (sizeof(CellRecord) + 1);
+    return mBlocks.bytes + mCells.size() * sizeof(CellRecord) + tree + mBreaks.size() * 4;
 }
 
 bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* boxHi) const
@@ -729,14 +910,13 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
             }
         n = t.child + c;
     }
-    if (t.child == kLeafLazy) { // extract, then point the leaf at the coefficients
-        const size_t cell = t.info;
-        t = {ensureElement(cell, 0) ? kLeafSingleRational : kLeafSingle, uint32_t(mCells[cell].offset / 64)};
+    if (t.child == kLeafLazy) { // cut (and if it is one element, extract), then point the leaf there
+        t = ensureCell(t.info);
         __atomic_store(&mTree[size_t(n)], &t, __ATOMIC_RELEASE);
     }
     if (t.child != kLeafMulti) {
         loc.rational = t.child == kLeafSingleRational;
-        loc.coeffs = mBlocks.data.get() + uint64_t(t.info) * 64;
+        loc.coeffs = mLazy ? mLazy->arena.at(uint64_t(t.info) * 64) : mBlocks.data.get() + uint64_t(t.info) * 64;
         const double inv = invSize;
         for (int a = 0; a < 3; ++a) {
             loc.inv[a] = inv;
@@ -749,9 +929,10 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
             }
         return true;
     }
-    const CellRecord& rec = mCells[t.info];
-    const int32_t* br = mBreaks.data() + rec.firstBreak;
+    const CellRecord& rec = mLazy ? mLazy->cells[t.info] : mCells[t.info];
+    const int32_t* br = (mLazy ? mLazy->breaks.get() : mBreaks.data()) + rec.firstBreak;
     int idx[3];
+    int32_t elo[3], ehi[3];
     for (int a = 0; a < 3; ++a) {
         const int nb = rec.count[a] - 1;
         int i = 0;
@@ -759,6 +940,8 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
         const int32_t e0 = i > 0 ? br[i - 1] : lo[a];
         const int32_t e1 = i < nb ? br[i] : lo[a] + size;
         idx[a] = i;
+        elo[a] = e0;
+        ehi[a] = e1;
         loc.inv[a] = 1.0 / double(e1 - e0);
         loc.s[a] = (p[a] - e0) * loc.inv[a];
         if (boxLo) {
@@ -769,8 +952,8 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
     }
     const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
     if (mLazy) {
-        loc.rational = ensureElement(t.info, local);
-        loc.coeffs = mBlocks.data.get() + rec.offset + local * blockSize(true) * (mDouble ? 8 : 4);
+        loc.rational = ensureElement(t.info, local, elo, ehi);
+        loc.coeffs = mLazy->arena.at(rec.offset) + local * blockSize(true) * (mDouble ? 8 : 4);
         return true;
     }
     loc.rational = rec.rational != 0;

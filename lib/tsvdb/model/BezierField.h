@@ -15,10 +15,12 @@
 /// Coefficients are stored as float or double (Precision); float halves memory and memory
 /// traffic at a relative error near 1e-7, matching float32 control values.
 ///
-/// Extraction is eager (every element, in parallel, when built) or lazy (each cell on its
-/// first evaluation inside it): a renderer looking at an opaque volume touches a fraction of
-/// the elements, and loading then costs only the cell records. Lazy results are bit-identical to eager ones; only the value bounds differ
-/// (see valueBounds).
+/// Extraction is eager (every element, in parallel, when built) or lazy: a renderer looking
+/// at an opaque volume touches a fraction of the elements. Lazily, a cell is cut into its
+/// elements, and given storage, on the first evaluation inside it, and each element is
+/// extracted on the first evaluation inside it; loading then needs no elements at all (the
+/// lattice can be built without them). Lazy results are bit-identical to eager ones; only the
+/// value bounds differ (see valueBounds).
 #pragma once
 
 #include <tsvdb/lattice/TLattice.h>
@@ -55,16 +57,22 @@ public:
     /// (control[a * channels + c]); coefficients kept as double or float.
     void build(const lattice::TLattice& lattice, const double* control, int channels,
                bool doublePrecision = true, bool threaded = true);
-    /// Prepare lazy extraction: cell records now, each element's coefficients on the first
-    /// evaluation inside it. The field keeps @a lattice and a copy of @a control. Copies of
-    /// the field share what has been extracted.
+    /// Prepare lazy extraction: each cell's elements and each element's coefficients on the
+    /// first evaluation inside them. @a lattice may be built without elements (build(false)).
+    /// The field keeps @a lattice and a copy of @a control. Copies of the field share what has
+    /// been extracted.
     void buildLazy(std::shared_ptr<const lattice::TLattice> lattice, const double* control, int channels,
                    bool doublePrecision = true);
     bool isLazy() const { return bool(mLazy); }
 
     int channels() const { return mChannels; }
     bool isDoublePrecision() const { return mDouble; }
-    size_t elementCount() const { return mElementCount; }
+    /// Number of Bezier elements; with lazy extraction, of the cells cut so far (a cell is cut
+    /// into its elements on the first evaluation inside it).
+    size_t elementCount() const;
+    /// Cells of the lattice, and of those the cells cut into elements (all unless lazy).
+    size_t cellCount() const;
+    size_t cutCellCount() const;
     /// Number of elements that carry a denominator (all elements of a cell do if one does);
     /// with lazy extraction, of the elements extracted so far.
     size_t rationalElementCount() const;
@@ -136,15 +144,18 @@ private:
         __atomic_load(&mTree[n], &t, __ATOMIC_ACQUIRE);
         return t;
     }
-    /// Lazy extraction: make sure element @a local of cell @a cell is extracted (elements of
-    /// a cell with several sit at the rational stride); @return whether it is rational.
-    bool ensureElement(size_t cell, size_t local) const;
+    /// Lazy extraction: cut cell @a cell into elements, with storage for them (and when it is
+    /// one element, extract it), once; @return its leaf entry (kLeafSingle(Rational) or kLeafMulti).
+    TreeEntry ensureCell(size_t cell) const;
+    /// Lazy extraction: make sure element @a local (box [lo, hi]) of the cut cell @a cell, one of
+    /// several, is extracted (they sit at the rational stride); @return whether it is rational.
+    bool ensureElement(size_t cell, size_t local, const int32_t lo[3], const int32_t hi[3]) const;
     /// Domain, channels, precision, breakpoints and element count from @a lat.
     void setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision);
     /// Byte offset of each cell's coefficients (ncell + 1 entries) with room for rational
-    /// elements everywhere: eager extraction's staging layout, the lazy layout.
+    /// elements everywhere: eager extraction's staging layout.
     std::vector<uint64_t> rationalLayout(const lattice::TLattice& lat) const;
-    /// The octree copy, from the cell records (lazy: single-element leaves start pending).
+    /// The octree copy, from the cell records (lazy: every leaf starts pending).
     void buildTree(const lattice::TLattice& lat, bool lazy);
     /// @a boxLo, @a boxHi (when given): the element's box, hi exclusive.
     bool locate(const Vec3d& p, Location& loc, double* boxLo = nullptr, double* boxHi = nullptr) const;
@@ -173,6 +184,7 @@ private:
     };
     Buffer mBlocks;
     size_t mElementCount = 0, mRationalElements = 0;
+    struct Arena;
     struct LazyState;
     std::shared_ptr<LazyState> mLazy; ///< null when extraction was eager
 };
