@@ -299,7 +299,9 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
                 ASSERT_LE(b.hi[ax], root.origin[ax] + root.size);
             }
         }
-        EXPECT_EQ(eager.rootAnchorsBegin(0), nullptr);
+        for (int32_t r = 0; r < fresh.rootCount(); ++r) // a full build keeps the same root lists
+            EXPECT_EQ(std::vector<uint32_t>(eager.rootAnchorsBegin(size_t(r)), eager.rootAnchorsEnd(size_t(r))),
+                      std::vector<uint32_t>(fresh.rootAnchorsBegin(size_t(r)), fresh.rootAnchorsEnd(size_t(r))));
 
         // A later full build completes the elements and their lists.
         completed.build(false);

@@ -865,9 +865,7 @@ void TLattice::buildElements(bool withAnchors)
             }
         }
     });
-    decltype(mRootAnchors)().swap(mRootAnchors);
-    std::vector<uint64_t>().swap(mRootAnchorAt);
-    mRootLists.reset();
+    mRootLists.reset(); // the root lists stay (rootAnchorsBegin)
 
     // Concatenate the chunks: offsets by prefix sums, copies in parallel.
     std::vector<size_t> cellAt(chunks.size() + 1, 0), breakAt(chunks.size() + 1, 0), boxAt(chunks.size() + 1, 0),

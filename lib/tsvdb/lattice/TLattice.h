@@ -183,6 +183,8 @@ public:
     std::vector<uint32_t> anchorsCovering(const Vec3d& p) const;
     /// Anchors whose support overlaps the interior of cell @a cell.
     std::vector<uint32_t> anchorsCoveringCell(size_t cell) const;
+    /// Support box of anchor @a a ([t0, t4] per axis).
+    const IntBox& support(size_t a) const { return mSupports[a]; }
     /// Greville abscissa (average of the three inner knots per axis) of anchor @a a.
     Vec3d greville(size_t a) const;
     /// @}
@@ -258,16 +260,10 @@ public:
     const uint32_t* cellAnchorsEnd(size_t cell) const;
     /// Root cell containing cell @a cell (index as in the root grid, x fastest).
     int32_t rootOfCell(size_t cell) const;
-    /// Anchors whose support meets the interior of root @a root (ascending); only without
-    /// element anchors (null otherwise).
-    const uint32_t* rootAnchorsBegin(size_t root) const
-    {
-        return mCellAnchorsOnly ? mRootAnchors.data() + mRootAnchorAt[root] : nullptr;
-    }
-    const uint32_t* rootAnchorsEnd(size_t root) const
-    {
-        return mCellAnchorsOnly ? mRootAnchors.data() + mRootAnchorAt[root + 1] : nullptr;
-    }
+    /// Anchors whose support meets the interior of root @a root (ascending), in either build
+    /// mode.
+    const uint32_t* rootAnchorsBegin(size_t root) const { return mRootAnchors.data() + mRootAnchorAt[root]; }
+    const uint32_t* rootAnchorsEnd(size_t root) const { return mRootAnchors.data() + mRootAnchorAt[root + 1]; }
     /// @}
 
     /// Check the T-lattice rules (leaves tile the domain, faces are covered by neighbours,
