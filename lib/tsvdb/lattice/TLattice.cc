@@ -305,10 +305,9 @@ int32_t TLattice::cellAt(const Vec3d& p) const
     return mNodes[size_t(n)].leaf;
 }
 
-void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, const uint8_t* wide) const
+void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const
 {
     const Node& nd = mNodes[size_t(node)];
-    if (wide && !wide[node]) return; // only one-voxel cells below
     for (int a = 0; a < 3; ++a)
         if (!(box.lo[a] < nd.origin[a] + nd.size && nd.origin[a] < box.hi[a])) return;
     if (nd.isLeaf()) {
@@ -328,9 +327,8 @@ void TLattice::overlapRecurse(int32_t node, const IntBox& box, std::vector<int32
             for (int x = c0[0]; x <= c1[0]; ++x) {
                 const int32_t child = nd.firstChild + (x | (y << 1) | (z << 2));
                 const Node& ch = mNodes[size_t(child)];
-                if (wide && !wide[child]) continue;
                 if (ch.isLeaf()) out.push_back(ch.leaf); // overlaps: the box meets this octant
-                else overlapRecurse(child, box, out, wide);
+                else overlapRecurse(child, box, out);
             }
 }
 
@@ -824,7 +822,7 @@ void TLattice::buildElements(bool withAnchors)
             ch.anchorCounts.reserve(c1 - c0);
             for (size_t r = ch.root0; r < ch.root1; ++r) {
                 const size_t base = rootCells[r], nc = rootCells[r + 1] - base;
-                rootCellLists(r, nullptr, scratch, offset, local);
+                rootCellLists(r, scratch, offset, local);
                 for (size_t lc = 0; lc < nc; ++lc) {
                     const size_t c = base + lc;
                     const IntBox cb = mNodes[size_t(mLeaves[c])].box();
@@ -907,7 +905,7 @@ void TLattice::buildElements(bool withAnchors)
     });
 }
 
-void TLattice::rootCellLists(size_t r, const uint8_t* wide, ListScratch& s, std::vector<uint64_t>& offset,
+void TLattice::rootCellLists(size_t r, ListScratch& s, std::vector<uint64_t>& offset,
                              std::vector<uint32_t>& anchors) const
 {
     // The cells each of the root's anchors' supports meets, transposed into the cells' lists
@@ -915,9 +913,9 @@ void TLattice::rootCellLists(size_t r, const uint8_t* wide, ListScratch& s, std:
     const size_t base = mRootCells[r], nc = mRootCells[r + 1] - base;
     s.pairCells.clear();
     s.pairAnchor.clear();
-    for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1] && (!wide || wide[r]); ++k) {
+    for (uint64_t k = mRootAnchorAt[r]; k < mRootAnchorAt[r + 1]; ++k) {
         s.hit.clear();
-        overlapRecurse(int32_t(r), mSupports[mRootAnchors[k]], s.hit, wide);
+        overlapRecurse(int32_t(r), mSupports[mRootAnchors[k]], s.hit);
         for (int32_t c : s.hit) {
             s.pairCells.push_back(c);
             s.pairAnchor.push_back(mRootAnchors[k]);
@@ -957,7 +955,7 @@ const TLattice::RootLists& TLattice::rootLists(size_t root) const
     if (const RootLists* p = slot.load(std::memory_order_acquire)) return *p;
     auto made = std::make_unique<RootLists>();
     static thread_local ListScratch scratch; // kept: its arrays reach their size in a few roots
-    rootCellLists(root, nullptr, scratch, made->offset, made->anchors);
+    rootCellLists(root, scratch, made->offset, made->anchors);
     slot.store(made.get(), std::memory_order_release);
     return *made.release();
 }

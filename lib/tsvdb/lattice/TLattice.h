@@ -292,18 +292,16 @@ private:
     int32_t descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const;
     void buildAnchors();
     void buildElements(bool elementAnchors);
-    /// Cells under @a node overlapping @a box; with @a wide (per node: whether its subtree holds
-    /// a cell wider than a voxel) only those wider than a voxel.
-    void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out, const uint8_t* wide = nullptr) const;
+    /// Cells under @a node overlapping @a box.
+    void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
     /// Scratch of rootCellLists.
     struct ListScratch {
         std::vector<int32_t> hit, pairCells;
         std::vector<uint32_t> pairAnchor, count;
     };
-    /// Per cell of root @a root (all its cells, or with @a wide, as for overlapRecurse, only
-    /// those wider than a voxel, the others' lists left empty): the anchors whose support meets
-    /// it, ascending, as CSR lists @a offset (cells + 1 entries) into @a anchors.
-    void rootCellLists(size_t root, const uint8_t* wide, ListScratch& s, std::vector<uint64_t>& offset,
+    /// Per cell of root @a root: the anchors whose support meets it, ascending, as CSR lists
+    /// @a offset (cells + 1 entries) into @a anchors.
+    void rootCellLists(size_t root, ListScratch& s, std::vector<uint64_t>& offset,
                        std::vector<uint32_t>& anchors) const;
     /// The cell lists of root @a root, made on first use.
     struct RootLists {
