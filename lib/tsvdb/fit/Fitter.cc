@@ -613,10 +613,25 @@ public:
     }
     /// Factorise the pruned copy in place (incompleteCholesky: Eigen's algorithm without its
     /// copies). Should it break down even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2.
-    void factorise(Factorised&& L)
+    /// With @a single (mixed precision), the factor's values are also kept as float for the
+    /// triangular sweeps, which are serial and bound by reading the factor.
+    void factorise(Factorised&& L, bool single = false)
     {
         mL = std::move(L);
-        if (incompleteCholesky(mL, mScale)) return;
+        mSingle.clear();
+        mOuter.clear();
+        mInner.clear();
+        if (incompleteCholesky(mL, mScale)) {
+            if (single) { // the structure and float values, then free the double factor
+                const size_t n = size_t(mL.rows()), nnz = size_t(mL.nonZeros());
+                mOuter.assign(mL.outerIndexPtr(), mL.outerIndexPtr() + n + 1);
+                mInner.assign(mL.innerIndexPtr(), mL.innerIndexPtr() + nnz);
+                mSingle.resize(nnz);
+                for (size_t k = 0; k < nnz; ++k) mSingle[k] = float(mL.valuePtr()[k]);
+                mL = Factorised();
+            }
+            return;
+        }
         const int32_t n = int32_t(mL.rows());
         mL.resize(n, n);
         mL.resizeNonZeros(n);
@@ -630,11 +645,19 @@ public:
     }
     /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
     /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
-    const Factorised& factor() const { return mL; }
+    /// The factor as compressed columns: size, column starts, row indices and values (double,
+    /// or with mixed precision float; the other is null).
+    int32_t size() const { return int32_t(mScale.size()); }
+    const int32_t* outer() const { return mSingle.empty() ? mL.outerIndexPtr() : mOuter.data(); }
+    const int32_t* inner() const { return mSingle.empty() ? mL.innerIndexPtr() : mInner.data(); }
+    const double* values() const { return mSingle.empty() ? mL.valuePtr() : nullptr; }
+    const float* singleValues() const { return mSingle.empty() ? nullptr : mSingle.data(); }
     const Eigen::VectorXd& scaling() const { return mScale; }
 
 private:
     Factorised mL;
+    std::vector<int32_t> mOuter, mInner; ///< with float values
+    std::vector<float> mSingle;
     Eigen::VectorXd mScale, mRootDiagonal;
     double mTau = 0.0;
 };
@@ -757,20 +780,21 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
 void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& R, Eigen::MatrixXd& Z,
                          const std::vector<int>& cols, std::vector<double>& t)
 {
-    const auto& L = M.factor();
     const Eigen::VectorXd& S = M.scaling();
-    const int32_t n = int32_t(L.rows());
+    const int32_t n = M.size();
     const int m = int(cols.size());
     if (m == 0) return;
-    const int32_t* outer = L.outerIndexPtr();
-    const int32_t* inner = L.innerIndexPtr();
-    const double* val = L.valuePtr();
+    const int32_t* outer = M.outer();
+    const int32_t* inner = M.inner();
+    const double* val = M.values();
     t.resize(size_t(n) * size_t(m));
     for (int32_t i = 0; i < n; ++i)
         for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
     // The two triangular sweeps, with the column count a compile-time constant (the sums stay
-    // in registers; same operations in the same order).
-    auto sweeps = [&](auto count) {
+    // in registers; same operations in the same order), reading the factor in double or, with
+    // mixed precision, float (sums in double either way).
+    const float* valf = M.singleValues();
+    auto sweepsT = [&](auto count, const auto* val) {
         constexpr int M = decltype(count)::value;
         // L y = x, column by column of L (the diagonal entry comes first in each column).
         for (int32_t j = 0; j < n; ++j) {
@@ -797,6 +821,10 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
             const double d = val[outer[j]];
             for (int q = 0; q < M; ++q) tj[q] = acc[q] / d;
         }
+    };
+    auto sweeps = [&](auto count) {
+        if (valf) sweepsT(count, valf);
+        else sweepsT(count, val);
     };
     switch (m) {
     case 1: sweeps(std::integral_constant<int, 1>()); break;
@@ -1091,7 +1119,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tFactor = Clock::now();
     std::optional<RowOperator> op;
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
-    ic.factorise(ic.prune(A));
+    ic.factorise(ic.prune(A), A.single);
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {
