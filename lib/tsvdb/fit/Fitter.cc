@@ -1064,6 +1064,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                            kPeriod * kPeriod * int(kv.first[2] % kPeriod);
         byColour[colour].push_back(&kv.second);
     }
+    // Largest blocks first: the threads take blocks as they finish, and each colour waits for
+    // its slowest block (blocks of a colour touch disjoint entries, so the order changes nothing).
+    for (auto& list : byColour)
+        std::stable_sort(list.begin(), list.end(),
+                         [](const std::vector<uint32_t>* a, const std::vector<uint32_t>* b) { return a->size() > b->size(); });
     tbb::enumerable_thread_specific<ElementCache> caches;
     tbb::enumerable_thread_specific<ElementScratch> scratches;
     for (int colour = 0; colour < kColours; ++colour) {
