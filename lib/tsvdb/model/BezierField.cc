@@ -850,17 +850,15 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
             q0[a] = cellsLo[a] / mRootSize;
             q1[a] = (cellsHi[a] - 1) / mRootSize;
         }
-        const auto& anchors = lat.anchors();
         for (int32_t z = q0[2]; z <= q1[2]; ++z)
             for (int32_t y = q0[1]; y <= q1[1]; ++y)
                 for (int32_t x = q0[0]; x <= q1[0]; ++x) {
                     const size_t r = size_t((z * mRootCounts[1] + y) * mRootCounts[0] + x);
                     for (const uint32_t* a = lat.rootAnchorsBegin(r); a != lat.rootAnchorsEnd(r); ++a) {
-                        const lattice::Anchor& an = anchors[*a];
+                        const lattice::IntBox& sb = lat.support(*a);
                         bool meets = true;
                         for (int ax = 0; ax < 3; ++ax)
-                            meets = meets && an.knots[ax][0] < mOrigin[ax] + cellsHi[ax] &&
-                                    mOrigin[ax] + cellsLo[ax] < an.knots[ax][4];
+                            meets = meets && sb.lo[ax] < mOrigin[ax] + cellsHi[ax] && mOrigin[ax] + cellsLo[ax] < sb.hi[ax];
                         if (meets) anchorRange(a, a + 1);
                     }
                 }
