@@ -418,43 +418,27 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
     // both supports lies in both, and an overlap holds the interior of an element. The
     // candidates b are in the anchor lists of the roots a's support meets; b is taken in the
     // root holding the low corner of the overlap only, so once (and without a seen array).
-    const lattice::Coord org = lat.origin(), rc = lat.rootCounts();
-    const int32_t R = lat.rootSize();
-    auto rootOf = [&](const lattice::Coord& p) { // the root holding [p, p + 1)
-        int32_t q[3];
-        for (int ax = 0; ax < 3; ++ax) q[ax] = std::min((p[ax] - org[ax]) / R, rc[ax] - 1);
-        return size_t((q[2] * rc[1] + q[1]) * rc[0] + q[0]);
-    };
     forRange(n, threaded, 64, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             const size_t a = free ? (*free)[i] : i;
             std::vector<int32_t>& r = rows[i];
             const lattice::IntBox& sa = lat.support(a);
-            int32_t r0[3], r1[3];
-            for (int ax = 0; ax < 3; ++ax) {
-                r0[ax] = std::min((sa.lo[ax] - org[ax]) / R, rc[ax] - 1);
-                r1[ax] = std::min((std::max(sa.hi[ax], sa.lo[ax] + 1) - 1 - org[ax]) / R, rc[ax] - 1);
-            }
-            for (int32_t z = r0[2]; z <= r1[2]; ++z)
-                for (int32_t y = r0[1]; y <= r1[1]; ++y)
-                    for (int32_t x = r0[0]; x <= r1[0]; ++x) {
-                        const size_t root = size_t((z * rc[1] + y) * rc[0] + x);
-                        // Root lists ascend, and free positions keep the anchor order: the lower
-                        // triangle's columns are the list's prefix up to a.
-                        for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root) && *it <= a;
-                             ++it) {
-                            const lattice::IntBox& sb = lat.support(*it);
-                            bool meets = true;
-                            lattice::Coord lo;
-                            for (int ax = 0; ax < 3; ++ax) {
-                                meets = meets && sa.lo[ax] < sb.hi[ax] && sb.lo[ax] < sa.hi[ax];
-                                lo[ax] = std::max(sa.lo[ax], sb.lo[ax]);
-                            }
-                            if (!meets || rootOf(lo) != root) continue;
-                            const int32_t c = free ? loc[*it] : int32_t(*it);
-                            if (c >= 0 && size_t(c) <= i) r.push_back(c);
-                        }
+            lat.forEachRootMeeting(sa, [&](size_t root) {
+                // Root lists ascend, and free positions keep the anchor order: the lower
+                // triangle's columns are the list's prefix up to a.
+                for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root) && *it <= a; ++it) {
+                    const lattice::IntBox& sb = lat.support(*it);
+                    bool meets = true;
+                    lattice::Coord lo;
+                    for (int ax = 0; ax < 3; ++ax) {
+                        meets = meets && sa.lo[ax] < sb.hi[ax] && sb.lo[ax] < sa.hi[ax];
+                        lo[ax] = std::max(sa.lo[ax], sb.lo[ax]);
                     }
+                    if (!meets || lat.rootIndexAt(lo) != root) continue;
+                    const int32_t c = free ? loc[*it] : int32_t(*it);
+                    if (c >= 0 && size_t(c) <= i) r.push_back(c);
+                }
+            });
             std::sort(r.begin(), r.end());
             if (r.empty() || size_t(r.back()) != i) // every anchor's support holds an element
                 throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");

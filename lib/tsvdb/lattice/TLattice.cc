@@ -17,14 +17,6 @@ namespace lattice {
 
 namespace {
 
-/// Whether the support of @a an meets the interior of @a b (open boxes).
-inline bool supportMeets(const Anchor& an, const IntBox& b)
-{
-    for (int ax = 0; ax < 3; ++ax)
-        if (!(an.knots[ax][0] < b.hi[ax] && b.lo[ax] < an.knots[ax][4])) return false;
-    return true;
-}
-
 /// Whether the open boxes @a s and @a b overlap.
 inline bool boxesMeet(const IntBox& s, const IntBox& b)
 {
@@ -692,13 +684,12 @@ std::vector<int32_t> TLattice::cellsInSupport(size_t a) const
 
 std::vector<uint32_t> TLattice::elementsInSupport(size_t a) const
 {
-    const Anchor& an = mAnchors[a];
     std::vector<uint32_t> out;
     for (int32_t c : cellsInSupport(a)) {
         const CellElements& ce = mCellElements[size_t(c)];
         const size_t n = size_t(ce.count[0]) * ce.count[1] * ce.count[2];
         for (size_t e = ce.firstElement; e < ce.firstElement + n; ++e) {
-            if (supportMeets(an, mElementBoxes[e])) out.push_back(uint32_t(e));
+            if (boxesMeet(mSupports[a], mElementBoxes[e])) out.push_back(uint32_t(e));
         }
     }
     return out;
@@ -726,19 +717,6 @@ void TLattice::buildElements(bool withAnchors)
         while (!mNodes[size_t(n)].isLeaf()) n = mNodes[size_t(n)].firstChild;
         rootCells[r] = size_t(mNodes[size_t(n)].leaf);
     }
-    // f(root) for the roots an anchor's support meets (supports lie in the domain; overlaps
-    // are strict).
-    auto forEachRoot = [&](const IntBox& sb, auto&& f) {
-        int32_t r0[3], r1[3];
-        for (int ax = 0; ax < 3; ++ax) {
-            const int32_t lo = sb.lo[ax] - mOrigin[ax], hi = sb.hi[ax] - mOrigin[ax];
-            r0[ax] = std::min(lo / mRootSize, mRootCounts[ax] - 1);
-            r1[ax] = std::min((std::max(hi, lo + 1) - 1) / mRootSize, mRootCounts[ax] - 1);
-        }
-        for (int32_t z = r0[2]; z <= r1[2]; ++z)
-            for (int32_t y = r0[1]; y <= r1[1]; ++y)
-                for (int32_t x = r0[0]; x <= r1[0]; ++x) f(size_t(rootIndex(Coord(x, y, z))));
-    };
     // Anchors per root (those whose support meets it), ascending: counts per fixed anchor
     // range, then each range fills its slots (ranges in anchor order).
     constexpr size_t R = 8;
@@ -746,7 +724,7 @@ void TLattice::buildElements(bool withAnchors)
     util::forRange(R, true, 1, [&](size_t b, size_t e) {
         for (size_t q = b; q < e; ++q)
             for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
-                forEachRoot(mSupports[a], [&](size_t r) { ++rangeCount[q][r]; });
+                forEachRootMeeting(mSupports[a], [&](size_t r) { ++rangeCount[q][r]; });
     });
     std::vector<uint64_t>& rootAnchorAt = mRootAnchorAt;
     rootAnchorAt.assign(nroot + 1, 0);
@@ -767,7 +745,7 @@ void TLattice::buildElements(bool withAnchors)
                 fill[r] = o;
             }
             for (size_t a = na * q / R; a < na * (q + 1) / R; ++a)
-                forEachRoot(mSupports[a], [&](size_t r) { rootAnchors[fill[r]++] = uint32_t(a); });
+                forEachRootMeeting(mSupports[a], [&](size_t r) { rootAnchors[fill[r]++] = uint32_t(a); });
         }
     });
     std::vector<std::vector<uint32_t>>().swap(rangeCount);
@@ -1011,9 +989,7 @@ std::pair<const uint32_t*, const uint32_t*> TLattice::cellElementAnchors(size_t 
                                                                          std::vector<uint32_t>& scratch) const
 {
     // The root from the element's box (which the caller has at hand), not the cell's node.
-    Coord rc;
-    for (int a = 0; a < 3; ++a) rc[a] = (eb.lo[a] - mOrigin[a]) / mRootSize;
-    const auto span = cellAnchorSpan(cell, size_t(rootIndex(rc)));
+    const auto span = cellAnchorSpan(cell, rootIndexAt(eb.lo));
     if (wholeCell) return span;
     scratch.clear();
     for (const uint32_t* it = span.first; it != span.second; ++it)

@@ -258,6 +258,28 @@ public:
     /// lives), so a consumer that visits a few roots never pays for the others.
     const uint32_t* cellAnchorsBegin(size_t cell) const;
     const uint32_t* cellAnchorsEnd(size_t cell) const;
+    /// Index (in the root grid, x fastest) of the root holding [p, p + 1) for a point @a p
+    /// inside the domain.
+    size_t rootIndexAt(const Coord& p) const
+    {
+        Coord rc;
+        for (int a = 0; a < 3; ++a) rc[a] = std::min((p[a] - mOrigin[a]) / mRootSize, mRootCounts[a] - 1);
+        return size_t(rootIndex(rc));
+    }
+    /// f(root index) for each root whose interior the open box @a box (inside the domain, such
+    /// as a support) meets, z slowest.
+    template <typename F> void forEachRootMeeting(const IntBox& box, const F& f) const
+    {
+        int32_t r0[3], r1[3];
+        for (int ax = 0; ax < 3; ++ax) {
+            const int32_t lo = box.lo[ax] - mOrigin[ax], hi = box.hi[ax] - mOrigin[ax];
+            r0[ax] = std::min(lo / mRootSize, mRootCounts[ax] - 1);
+            r1[ax] = std::min((std::max(hi, lo + 1) - 1) / mRootSize, mRootCounts[ax] - 1);
+        }
+        for (int32_t z = r0[2]; z <= r1[2]; ++z)
+            for (int32_t y = r0[1]; y <= r1[1]; ++y)
+                for (int32_t x = r0[0]; x <= r1[0]; ++x) f(size_t(rootIndex(Coord(x, y, z))));
+    }
     /// Root cell containing cell @a cell (index as in the root grid, x fastest).
     int32_t rootOfCell(size_t cell) const;
     /// Anchors whose support meets the interior of root @a root (ascending), in either build

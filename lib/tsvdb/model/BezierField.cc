@@ -355,7 +355,7 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     if (!lat.hasElementAnchors())
         throw std::invalid_argument("BezierField::build: the lattice must be built with element anchors");
     mLazy.reset();
-    setHeader(lat, channels, doublePrecision);
+    setHeader(lat, channels, doublePrecision, /*elements=*/true);
     const size_t ncell = lat.cellCount();
     const size_t tsize = mDouble ? sizeof(double) : sizeof(float);
 
@@ -430,15 +430,15 @@ void BezierField::build(const lattice::TLattice& lat, const double* control, int
     buildTree(lat, /*lazy=*/false);
 }
 
-void BezierField::setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision)
+void BezierField::setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision, bool elements)
 {
     mChannels = channels;
     mDouble = doublePrecision;
     mOrigin = lat.origin();
     mRootSize = lat.rootSize();
     mRootCounts = lat.rootCounts();
-    mBreaks = lat.breakpoints();
-    mElementCount = lat.elementCount();
+    mBreaks = elements ? lat.breakpoints() : std::vector<int32_t>();
+    mElementCount = elements ? lat.elementCount() : 0;
 }
 
 std::vector<uint64_t> BezierField::rationalLayout(const lattice::TLattice& lat) const
@@ -549,6 +549,27 @@ struct BezierField::LazyState {
     tbb::enumerable_thread_specific<std::vector<double>> tmp;
     std::atomic<size_t> elements{0}, rationalElements{0}, cellsCut{0}, elementsCut{0};
     LazyState() : scratch([this] { return ExtractScratch(ids); }) {}
+
+    /// Extract the element of box @a eb, anchors [first, last), into this thread's tmp
+    /// (numerators, then the denominator); @return whether it is rational.
+    bool extract(const lattice::IntBox& eb, const uint32_t* first, const uint32_t* last, int channels,
+                 ExtractScratch& sc)
+    {
+        std::vector<double>& t = tmp.local();
+        t.resize(size_t(channels + 1) * 64);
+        extractElement(eb, first, last, control.data(), channels, ids, sc, t.data() + 64 * channels, t.data());
+        return !isUnity(t.data() + 64 * channels);
+    }
+    /// Store what extract() left in this thread's tmp at @a dst, as @a bs coefficients in
+    /// double or float, and count it.
+    void store(int channels, size_t bs, bool doublePrecision, bool rational, uint8_t* dst)
+    {
+        const std::vector<double>& t = tmp.local();
+        if (doublePrecision) storeElements<double>(t, 1, channels, bs, bs, dst);
+        else storeElements<float>(t, 1, channels, bs, bs, dst);
+        elements.fetch_add(1, std::memory_order_relaxed);
+        if (rational) rationalElements.fetch_add(1, std::memory_order_relaxed);
+    }
 };
 
 void BezierField::buildLazy(std::shared_ptr<const lattice::TLattice> latPtr, const double* control, int channels,
@@ -559,14 +580,8 @@ void BezierField::buildLazy(std::shared_ptr<const lattice::TLattice> latPtr, con
     lz->lattice = std::move(latPtr);
     lz->control.assign(control, control + lat.anchorCount() * size_t(channels));
     lz->ids = knotIds(lat, true);
-    mChannels = channels;
-    mDouble = doublePrecision;
-    mOrigin = lat.origin();
-    mRootSize = lat.rootSize();
-    mRootCounts = lat.rootCounts();
-    mBreaks.clear();
+    setHeader(lat, channels, doublePrecision, /*elements=*/false); // they come per cell
     mCells.clear();
-    mElementCount = 0;
     mRationalElements = 0;
     mBlocks = Buffer();
     const size_t ncell = lat.cellCount();
@@ -624,24 +639,16 @@ BezierField::TreeEntry BezierField::ensureCell(size_t cell) const
             const size_t tsize = mDouble ? 8 : 4;
             const size_t stride = blockSize(true) * tsize;
             if (n == 1) { // extract it now: it is about to be evaluated
-                std::vector<double>& tmp = lz.tmp.local();
-                tmp.resize(size_t(mChannels + 1) * 64);
                 if (lat.hasElementAnchors()) {
                     const uint32_t e = lat.cellElements(cell).firstElement;
                     first = lat.elementAnchorsBegin(e);
                     last = lat.elementAnchorsEnd(e);
                 }
-                extractElement(cb, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
-                               tmp.data());
-                const bool rat = !isUnity(tmp.data() + 64 * mChannels);
+                const bool rat = lz.extract(cb, first, last, mChannels, sc);
                 const size_t bs = blockSize(rat);
                 rec.rational = rat ? 1 : 0;
                 rec.offset = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
-                uint8_t* dst = lz.arena.at(rec.offset);
-                if (mDouble) storeElements<double>(tmp, 1, mChannels, bs, bs, dst);
-                else storeElements<float>(tmp, 1, mChannels, bs, bs, dst);
-                lz.elements.fetch_add(1, std::memory_order_relaxed);
-                if (rat) lz.rationalElements.fetch_add(1, std::memory_order_relaxed);
+                lz.store(mChannels, bs, mDouble, rat, lz.arena.at(rec.offset));
             } else { // room for every element (at the rational stride) and their states
                 rec.offset = lz.arena.allocate(n * stride + n, sc.arenaNext, sc.arenaEnd);
                 uint8_t* states = lz.arena.at(rec.offset) + n * stride;
@@ -687,8 +694,6 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
         bool rat = false;
         try {
             const lattice::TLattice& lat = *lz.lattice;
-            std::vector<double>& tmp = lz.tmp.local();
-            tmp.resize(size_t(mChannels + 1) * 64);
             ExtractScratch& sc = lz.scratch.local();
             const lattice::IntBox eb{lattice::Coord(lo[0], lo[1], lo[2]), lattice::Coord(hi[0], hi[1], hi[2])};
             const uint32_t *first, *last;
@@ -699,19 +704,13 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
             } else {
                 std::tie(first, last) = lat.cellElementAnchors(cell, eb, false, sc.anchors);
             }
-            extractElement(eb, first, last, lz.control.data(), mChannels, lz.ids, sc, tmp.data() + 64 * mChannels,
-                           tmp.data());
-            rat = !isUnity(tmp.data() + 64 * mChannels);
-            const size_t bs = blockSize(rat);
-            uint8_t* dst = base + local * stride; // elements of a cell sit at the rational stride
-            if (mDouble) storeElements<double>(tmp, 1, mChannels, bs, bs, dst);
-            else storeElements<float>(tmp, 1, mChannels, bs, bs, dst);
+            rat = lz.extract(eb, first, last, mChannels, sc);
+            // Elements of a cell sit at the rational stride.
+            lz.store(mChannels, blockSize(rat), mDouble, rat, base + local * stride);
         } catch (...) {
             st.store(LazyState::kPending, std::memory_order_release); // others may retry
             throw;
         }
-        lz.elements.fetch_add(1, std::memory_order_relaxed);
-        if (rat) lz.rationalElements.fetch_add(1, std::memory_order_relaxed);
         st.store(rat ? LazyState::kReadyRational : LazyState::kReady, std::memory_order_release);
         return rat;
     }
@@ -845,23 +844,16 @@ bool BezierField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, do
         // superset of those meeting the cells), from the lists of the roots it overlaps:
         // each root's anchors are contiguous, and no cell list is made.
         const lattice::TLattice& lat = *mLazy->lattice;
-        int32_t q0[3], q1[3];
-        for (int a = 0; a < 3; ++a) {
-            q0[a] = cellsLo[a] / mRootSize;
-            q1[a] = (cellsHi[a] - 1) / mRootSize;
-        }
-        for (int32_t z = q0[2]; z <= q1[2]; ++z)
-            for (int32_t y = q0[1]; y <= q1[1]; ++y)
-                for (int32_t x = q0[0]; x <= q1[0]; ++x) {
-                    const size_t r = size_t((z * mRootCounts[1] + y) * mRootCounts[0] + x);
-                    for (const uint32_t* a = lat.rootAnchorsBegin(r); a != lat.rootAnchorsEnd(r); ++a) {
-                        const lattice::IntBox& sb = lat.support(*a);
-                        bool meets = true;
-                        for (int ax = 0; ax < 3; ++ax)
-                            meets = meets && sb.lo[ax] < mOrigin[ax] + cellsHi[ax] && mOrigin[ax] + cellsLo[ax] < sb.hi[ax];
-                        if (meets) anchorRange(a, a + 1);
-                    }
-                }
+        const lattice::IntBox cells{mOrigin + lattice::Coord(cellsLo[0], cellsLo[1], cellsLo[2]),
+                                    mOrigin + lattice::Coord(cellsHi[0], cellsHi[1], cellsHi[2])};
+        lat.forEachRootMeeting(cells, [&](size_t r) {
+            for (const uint32_t* a = lat.rootAnchorsBegin(r); a != lat.rootAnchorsEnd(r); ++a) {
+                const lattice::IntBox& sb = lat.support(*a);
+                bool meets = true;
+                for (int ax = 0; ax < 3; ++ax) meets = meets && sb.lo[ax] < cells.hi[ax] && cells.lo[ax] < sb.hi[ax];
+                if (meets) anchorRange(a, a + 1);
+            }
+        });
     }
     for (int c = 0; c < mChannels; ++c) {
         vmin[c] = mn[c];

@@ -150,8 +150,9 @@ private:
     /// Lazy extraction: make sure element @a local (box [lo, hi]) of the cut cell @a cell, one of
     /// several, is extracted (they sit at the rational stride); @return whether it is rational.
     bool ensureElement(size_t cell, size_t local, const int32_t lo[3], const int32_t hi[3]) const;
-    /// Domain, channels, precision, breakpoints and element count from @a lat.
-    void setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision);
+    /// Domain, channels and precision from @a lat, and with @a elements its breakpoints and
+    /// element count (lazily they are made per cell).
+    void setHeader(const lattice::TLattice& lat, int channels, bool doublePrecision, bool elements);
     /// Byte offset of each cell's coefficients (ncell + 1 entries) with room for rational
     /// elements everywhere: eager extraction's staging layout.
     std::vector<uint64_t> rationalLayout(const lattice::TLattice& lat) const;
