@@ -42,12 +42,23 @@ SparseLower randomLower(int nx, double keep, double diagonal, unsigned seed)
     return L;
 }
 
-void expectSameAsEigen(const SparseLower& A)
+/// @a reload: through the raw-array entry point, restarts refilling the input by callback
+/// instead of from the copy kept inside.
+void expectSameAsEigen(const SparseLower& A, bool reload = false)
 {
     Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>> ref(A);
     SparseLower L = A;
     Eigen::VectorXd scale;
-    const bool ok = tsvdb::fit::incompleteCholesky(L, scale);
+    int reloads = 0;
+    const bool ok = reload ? tsvdb::fit::incompleteCholesky(
+                                 int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(), scale, 1e-3,
+                                 [&] {
+                                     ++reloads;
+                                     std::copy(A.innerIndexPtr(), A.innerIndexPtr() + A.nonZeros(), L.innerIndexPtr());
+                                     std::copy(A.valuePtr(), A.valuePtr() + A.nonZeros(), L.valuePtr());
+                                 })
+                           : tsvdb::fit::incompleteCholesky(L, scale);
+    if (reload && A.rows() == 512) EXPECT_GT(reloads, 0); // the indefinite case restarts
     ASSERT_EQ(ok, ref.info() == Eigen::Success);
     const SparseLower& R = ref.matrixL();
     ASSERT_EQ(L.nonZeros(), R.nonZeros());
@@ -68,6 +79,8 @@ TEST(TestIncompleteCholesky, SameFactorAsEigen)
     expectSameAsEigen(randomLower(9, 0.5, 40.0, 1));
     expectSameAsEigen(randomLower(9, 0.3, 6.0, 2));
     expectSameAsEigen(randomLower(8, 0.4, -2.0, 3));
+    expectSameAsEigen(randomLower(9, 0.3, 6.0, 2), true);
+    expectSameAsEigen(randomLower(8, 0.4, -2.0, 3), true);
 }
 
 TEST(TestIncompleteCholesky, ExactOnABandedMatrix)

@@ -14,10 +14,12 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <iterator>
 #include <limits>
 #include <map>
+#include <memory>
 #include <optional>
 #include <string>
 #include <type_traits>
@@ -124,14 +126,13 @@ struct ElementScratch {
     Eigen::MatrixXd T[3], D[3], M[3][3], F[3];
 };
 
-/// Local normal equations of element e.
-void elementSystem(const TLattice& lat, size_t e, SampleSource::Cursor& cur, int ch, double sigma,
-                   ElementSystem& out, Eigen::MatrixXd& phi, Eigen::MatrixXd& q, ElementCache* cache,
-                   ElementScratch& sc)
+/// Local normal equations of the element with box @a eb and anchors [abeg, aend) (ascending).
+void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, const uint32_t* aend,
+                   SampleSource::Cursor& cur, int ch, double sigma, ElementSystem& out, Eigen::MatrixXd& phi,
+                   Eigen::MatrixXd& q, ElementCache* cache, ElementScratch& sc)
 {
-    const IntBox eb = lat.elementBox(e);
     const IntBox dom = lat.domain();
-    out.anchors.assign(lat.elementAnchorsBegin(e), lat.elementAnchorsEnd(e));
+    out.anchors.assign(abeg, aend);
     const int nA = int(out.anchors.size());
     // The anchors lie in runs scattered over the anchor array: request their knots at once,
     // so that the misses overlap.
@@ -403,6 +404,31 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
     return worst;
 }
 
+/// f(b) for every anchor b coupled with anchor a (b <= a only, with @a lowerOnly), a itself
+/// included: those sharing an element with a. Anchors a and b share an element exactly when
+/// their open support boxes overlap: an element is never cut by the knots of an anchor
+/// covering its cell, so an element meeting both supports lies in both, and an overlap holds
+/// the interior of an element. The candidates b are in the anchor lists of the roots a's
+/// support meets; b is taken in the root holding the low corner of the overlap only, so once
+/// (and without a seen array). Needs no element anchor lists.
+template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lowerOnly, F&& f)
+{
+    const lattice::IntBox& sa = lat.support(a);
+    lat.forEachRootMeeting(sa, [&](size_t root) {
+        for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root); ++it) {
+            if (lowerOnly && *it > a) break; // root lists ascend
+            const lattice::IntBox& sb = lat.support(*it);
+            bool meets = true;
+            lattice::Coord lo;
+            for (int ax = 0; ax < 3; ++ax) {
+                meets = meets && sa.lo[ax] < sb.hi[ax] && sb.lo[ax] < sa.hi[ax];
+                lo[ax] = std::max(sa.lo[ax], sb.lo[ax]);
+            }
+            if (meets && lat.rootIndexAt(lo) == root) f(*it);
+        }
+    });
+}
+
 /// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
 /// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
 /// triangle is ever stored: the matrix is symmetric, and products read it once
@@ -412,51 +438,41 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
                   const std::vector<int32_t>& loc, bool floatValues)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
-    std::vector<std::vector<int32_t>> rows(n);
-    // Anchors a and b share an element exactly when their open support boxes overlap: an
-    // element is never cut by the knots of an anchor covering its cell, so an element meeting
-    // both supports lies in both, and an overlap holds the interior of an element. The
-    // candidates b are in the anchor lists of the roots a's support meets; b is taken in the
-    // root holding the low corner of the overlap only, so once (and without a seen array).
+    // Columns from forEachCoupled. Two passes, counting then filling each row in place: no per-row vectors, whose
+    // allocations and doubling capacities held up to twice the pattern (2.7 GB at d=256).
+    auto forEachColumn = [&](size_t i, auto&& f) {
+        forEachCoupled(lat, free ? (*free)[i] : i, true, [&](uint32_t b) {
+            // Free positions keep the anchor order: the lower triangle's columns are b <= a.
+            const int32_t c = free ? loc[b] : int32_t(b);
+            if (c >= 0) f(c);
+        });
+    };
+    std::vector<int64_t> count(n + 1, 0);
     forRange(n, threaded, 64, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
-            const size_t a = free ? (*free)[i] : i;
-            std::vector<int32_t>& r = rows[i];
-            const lattice::IntBox& sa = lat.support(a);
-            lat.forEachRootMeeting(sa, [&](size_t root) {
-                // Root lists ascend, and free positions keep the anchor order: the lower
-                // triangle's columns are the list's prefix up to a.
-                for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root) && *it <= a; ++it) {
-                    const lattice::IntBox& sb = lat.support(*it);
-                    bool meets = true;
-                    lattice::Coord lo;
-                    for (int ax = 0; ax < 3; ++ax) {
-                        meets = meets && sa.lo[ax] < sb.hi[ax] && sb.lo[ax] < sa.hi[ax];
-                        lo[ax] = std::max(sa.lo[ax], sb.lo[ax]);
-                    }
-                    if (!meets || lat.rootIndexAt(lo) != root) continue;
-                    const int32_t c = free ? loc[*it] : int32_t(*it);
-                    if (c >= 0 && size_t(c) <= i) r.push_back(c);
-                }
-            });
-            std::sort(r.begin(), r.end());
-            if (r.empty() || size_t(r.back()) != i) // every anchor's support holds an element
+            int64_t k = 0;
+            forEachColumn(i, [&k](int32_t) { ++k; });
+            count[i + 1] = k;
+        }
+    });
+    for (size_t i = 0; i < n; ++i) count[i + 1] += count[i];
+    const int64_t nnz = count[n];
+    if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: " + std::to_string(nnz) + " non-zeros");
+    A.n = int32_t(n);
+    A.outer.resize(n + 1);
+    for (size_t i = 0; i <= n; ++i) A.outer[i] = int32_t(count[i]);
+    std::vector<int64_t>().swap(count);
+    A.inner.resize(size_t(nnz));
+    forRange(n, threaded, 64, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+            int32_t* r = A.inner.data() + A.outer[i];
+            int32_t* w = r;
+            forEachColumn(i, [&w](int32_t c) { *w++ = c; });
+            std::sort(r, w);
+            if (w == r || size_t(w[-1]) != i) // every anchor's support holds an element
                 throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
         }
     });
-    int64_t nnz = 0;
-    for (const auto& r : rows) nnz += int64_t(r.size());
-    if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: " + std::to_string(nnz) + " non-zeros");
-    A.n = int32_t(n);
-    A.outer.assign(n + 1, 0);
-    A.inner.resize(size_t(nnz));
-    int32_t off = 0;
-    for (size_t a = 0; a < n; ++a) {
-        std::copy(rows[a].begin(), rows[a].end(), A.inner.begin() + off);
-        off += int32_t(rows[a].size());
-        A.outer[a + 1] = off;
-        std::vector<int32_t>().swap(rows[a]);
-    }
     A.single = floatValues;
     if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
     else A.values.assign(size_t(nnz), 0.0);
@@ -555,14 +571,30 @@ class PrunedIncompleteCholesky {
 public:
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
-    using Factorised = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
-    /// The pruned lower triangle of @a A (double values), column-major: its kept entries
-    /// copied column by column (a counting transpose). factorise() takes it.
-    Factorised prune(const LowerMatrix& A)
+    /// Factorise the pruned lower triangle of @a A (its kept entries copied column by column,
+    /// a counting transpose, in double) in place (incompleteCholesky: Eigen's algorithm without
+    /// its copies; a restart copies the pruned entries from @a A again). Should it break down
+    /// even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2. With mixed precision
+    /// (A.single), the factor's values are then kept as float, converted in place, for the
+    /// triangular sweeps, which are serial and bound by reading the factor.
+    void factorise(const LowerMatrix& A)
     {
-        return A.single ? pruneT(A, A.floatValues.data()) : pruneT(A, A.values.data());
+        if (A.single) factoriseT(A, A.floatValues.data());
+        else factoriseT(A, A.values.data());
     }
-    template <typename V> Factorised pruneT(const LowerMatrix& A, const V* val)
+    /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
+    /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
+    /// The factor as compressed columns: size, column starts, row indices and values (double,
+    /// or with mixed precision float; the other is null).
+    int32_t size() const { return int32_t(mScale.size()); }
+    const int32_t* outer() const { return mOuter.data(); }
+    const int32_t* inner() const { return mInner.data(); }
+    const double* values() const { return mSingle ? nullptr : static_cast<const double*>(mValues.get()); }
+    const float* singleValues() const { return mSingle ? static_cast<const float*>(mValues.get()) : nullptr; }
+    const Eigen::VectorXd& scaling() const { return mScale; }
+
+private:
+    template <typename V> void factoriseT(const LowerMatrix& A, const V* val)
     {
         const int32_t n = A.rows();
         const int32_t* outer = A.outer.data();
@@ -575,73 +607,69 @@ public:
             const int32_t c = inner[k];
             return c == r || std::abs(val[k]) >= t * d[r] * d[c];
         };
-        Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t> L(n, n);
         // Column c of L holds the kept (r, c), r >= c: counted, then filled going down the
         // rows, so each column's rows ascend and its diagonal comes first.
-        int32_t* start = L.outerIndexPtr();
-        std::fill(start, start + n + 1, 0);
+        mOuter.assign(size_t(n) + 1, 0);
+        int32_t* start = mOuter.data();
         for (int32_t r = 0; r < n; ++r)
             for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
                 if (keep(r, k)) ++start[inner[k] + 1];
         for (int32_t c = 0; c < n; ++c) start[c + 1] += start[c];
-        L.resizeNonZeros(Eigen::Index(start[n]));
-        std::vector<int32_t> next(start, start + n);
-        for (int32_t r = 0; r < n; ++r)
-            for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
-                if (keep(r, k)) {
-                    const int32_t o = next[size_t(inner[k])]++;
-                    L.innerIndexPtr()[o] = r;
-                    L.valuePtr()[o] = double(val[k]);
+        const size_t nnz = size_t(start[n]);
+        mInner.assign(nnz, 0);
+        mValues.reset(static_cast<double*>(std::malloc(std::max<size_t>(nnz, 1) * sizeof(double))));
+        if (!mValues) throw std::bad_alloc();
+        double* lv = static_cast<double*>(mValues.get());
+        mSingle = false;
+        std::vector<int32_t> next;
+        auto fill = [&] {
+            next.assign(start, start + n);
+            for (int32_t r = 0; r < n; ++r)
+                for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
+                    if (keep(r, k)) {
+                        const int32_t o = next[size_t(inner[k])]++;
+                        mInner[size_t(o)] = r;
+                        lv[o] = double(val[k]);
+                    }
+            std::vector<int32_t>().swap(next);
+        };
+        fill();
+        if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, fill)) {
+            if (A.single) {
+                // In place: float k takes bytes [4k, 4k + 4), which only held doubles before k,
+                // already read. The block then shrinks to half (a large block: remapped, not copied).
+                for (size_t k = 0; k < nnz; ++k) {
+                    const float f = float(lv[k]);
+                    std::memcpy(reinterpret_cast<char*>(lv) + 4 * k, &f, sizeof(f));
                 }
-        return L;
-    }
-    /// Factorise the pruned copy in place (incompleteCholesky: Eigen's algorithm without its
-    /// copies). Should it break down even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2.
-    /// With @a single (mixed precision), the factor's values are also kept as float for the
-    /// triangular sweeps, which are serial and bound by reading the factor.
-    void factorise(Factorised&& L, bool single = false)
-    {
-        mL = std::move(L);
-        mSingle.clear();
-        mOuter.clear();
-        mInner.clear();
-        if (incompleteCholesky(mL, mScale)) {
-            if (single) { // the structure and float values, then free the double factor
-                const size_t n = size_t(mL.rows()), nnz = size_t(mL.nonZeros());
-                mOuter.assign(mL.outerIndexPtr(), mL.outerIndexPtr() + n + 1);
-                mInner.assign(mL.innerIndexPtr(), mL.innerIndexPtr() + nnz);
-                mSingle.resize(nnz);
-                for (size_t k = 0; k < nnz; ++k) mSingle[k] = float(mL.valuePtr()[k]);
-                mL = Factorised();
+                void* shrunk = std::realloc(mValues.get(), std::max<size_t>(nnz, 1) * sizeof(float));
+                if (shrunk) {
+                    mValues.release();
+                    mValues.reset(shrunk);
+                }
+                mSingle = true;
             }
             return;
         }
-        const int32_t n = int32_t(mL.rows());
-        mL.resize(n, n);
-        mL.resizeNonZeros(n);
+        mOuter.resize(size_t(n) + 1);
+        mInner.resize(size_t(n));
+        mValues.reset(static_cast<double*>(std::malloc(std::max<int32_t>(n, 1) * sizeof(double))));
+        if (!mValues) throw std::bad_alloc();
+        lv = static_cast<double*>(mValues.get());
         for (int32_t j = 0; j < n; ++j) {
-            mL.outerIndexPtr()[j] = j;
-            mL.innerIndexPtr()[j] = j;
-            mL.valuePtr()[j] = 1.0;
+            mOuter[size_t(j)] = j;
+            mInner[size_t(j)] = j;
+            lv[j] = 1.0;
             mScale[j] = mRootDiagonal[j] > 0.0 ? 1.0 / mRootDiagonal[j] : 1.0;
         }
-        mL.outerIndexPtr()[n] = n;
+        mOuter[size_t(n)] = n;
     }
-    /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
-    /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
-    /// The factor as compressed columns: size, column starts, row indices and values (double,
-    /// or with mixed precision float; the other is null).
-    int32_t size() const { return int32_t(mScale.size()); }
-    const int32_t* outer() const { return mSingle.empty() ? mL.outerIndexPtr() : mOuter.data(); }
-    const int32_t* inner() const { return mSingle.empty() ? mL.innerIndexPtr() : mInner.data(); }
-    const double* values() const { return mSingle.empty() ? mL.valuePtr() : nullptr; }
-    const float* singleValues() const { return mSingle.empty() ? nullptr : mSingle.data(); }
-    const Eigen::VectorXd& scaling() const { return mScale; }
-
-private:
-    Factorised mL;
-    std::vector<int32_t> mOuter, mInner; ///< with float values
-    std::vector<float> mSingle;
+    struct Free {
+        void operator()(void* p) const { std::free(p); }
+    };
+    std::vector<int32_t> mOuter, mInner;
+    std::unique_ptr<void, Free> mValues; ///< double, or float when mSingle
+    bool mSingle = false;
     Eigen::VectorXd mScale, mRootDiagonal;
     double mTau = 0.0;
 };
@@ -1010,49 +1038,79 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
-    // The elements to assemble: all, or those in the support of a free anchor.
-    std::vector<uint32_t> elements;
-    if (free) {
-        for (size_t e = 0; e < lat.elementCount(); ++e)
-            for (const uint32_t* it = lat.elementAnchorsBegin(e); it != lat.elementAnchorsEnd(e); ++it)
-                if (loc[*it] >= 0) {
-                    elements.push_back(uint32_t(e));
-                    break;
-                }
-    } else {
-        elements.resize(lat.elementCount());
-        for (size_t e = 0; e < elements.size(); ++e) elements[e] = uint32_t(e);
-    }
-
-    // Elements by spatial block of one root cell. A basis function's support is at most four
-    // root cells wide, so blocks of one colour (block coordinates equal modulo 5) share no
-    // anchor and are assembled in parallel; every matrix entry still sums its contributions
-    // in a fixed order (colours in turn, a block's elements in order).
-    const int64_t bw = int64_t(lat.rootSize());
-    constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
-    std::map<std::array<int64_t, 3>, std::vector<uint32_t>> blocks;
-    for (uint32_t e : elements) {
-        const IntBox& eb = lat.elementBox(e);
-        std::array<int64_t, 3> key;
-        for (int a = 0; a < 3; ++a) key[a] = (int64_t(eb.lo[a]) - lat.origin()[a]) / bw;
-        blocks[key].push_back(e);
-    }
-    // Within a block, elements by group cell (then by index), so that groups are consecutive.
-    for (auto& kv : blocks)
-        std::stable_sort(kv.second.begin(), kv.second.end(), [&](uint32_t a, uint32_t b) {
-            return groupCell(lat.elementBox(a)) < groupCell(lat.elementBox(b));
-        });
-    std::vector<const std::vector<uint32_t>*> byColour[kColours];
-    for (const auto& kv : blocks) {
-        const int colour = int(kv.first[0] % kPeriod) + kPeriod * int(kv.first[1] % kPeriod) +
-                           kPeriod * kPeriod * int(kv.first[2] % kPeriod);
-        byColour[colour].push_back(&kv.second);
-    }
-    // Largest blocks first: the threads take blocks as they finish, and each colour waits for
-    // its slowest block (blocks of a colour touch disjoint entries, so the order changes nothing).
-    for (auto& list : byColour)
+    // The elements to assemble, by spatial block of one root cell: all, or those in the
+    // support of a free anchor. A basis function's support is at most four root cells wide,
+    // so blocks of one colour (block coordinates equal modulo 5) share no anchor and are
+    // assembled in parallel; every matrix entry still sums its contributions in a fixed order
+    // (colours in turn, a block's elements in order). The elements come from the cells' cuts
+    // (the lattice needs no element anchor lists, which at d=256 hold 1 GB): cells in order,
+    // a cell's elements x fastest, as the lattice numbers them.
+    struct ElementRef {
+        IntBox box;
+        uint32_t cell;
+        uint32_t index; // the element's index, with element anchor lists; else 1 for a whole cell
+    };
+    auto elementAnchors = [&lat](const ElementRef& r, std::vector<uint32_t>& scratch) {
+        if (lat.hasElementAnchors())
+            return std::make_pair(lat.elementAnchorsBegin(r.index), lat.elementAnchorsEnd(r.index));
+        return lat.cellElementAnchors(r.cell, r.box, r.index != 0, scratch);
+    };
+    const size_t nroot = size_t(lat.rootCount());
+    std::vector<size_t> rootCell(nroot + 1, lat.cellCount()); // cells are numbered root by root
+    for (size_t c = lat.cellCount(); c-- > 0;) rootCell[lat.rootIndexAt(lat.cellBox(c).lo)] = c;
+    for (size_t r = nroot; r-- > 0;) rootCell[r] = std::min(rootCell[r], rootCell[r + 1]);
+    // A block's elements, listed when it is assembled: then only the blocks in progress hold
+    // their roots' cell anchor lists.
+    auto listElements = [&](size_t r, std::vector<ElementRef>& list, std::array<std::vector<int32_t>, 3>& cuts,
+                            std::vector<uint32_t>& scratch) {
+        list.clear();
+        for (size_t c = rootCell[r]; c < rootCell[r + 1]; ++c) {
+            lat.cellCuts(c, cuts);
+            const bool whole = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
+            uint32_t index = lat.hasElementAnchors() ? lat.cellElements(c).firstElement : 0;
+            for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
+                for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
+                    for (size_t i = 0; i + 1 < cuts[0].size(); ++i, ++index) {
+                        ElementRef er;
+                        er.box = IntBox{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
+                                        Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                        er.cell = uint32_t(c);
+                        er.index = lat.hasElementAnchors() ? index : uint32_t(whole);
+                        if (free) {
+                            const auto an = elementAnchors(er, scratch);
+                            bool any = false;
+                            for (const uint32_t* it = an.first; it != an.second && !any; ++it) any = loc[*it] >= 0;
+                            if (!any) continue;
+                        }
+                        list.push_back(er);
+                    }
+        }
+        // Within a block, elements by group cell (then in order), so that groups are consecutive.
         std::stable_sort(list.begin(), list.end(),
-                         [](const std::vector<uint32_t>* a, const std::vector<uint32_t>* b) { return a->size() > b->size(); });
+                         [](const ElementRef& a, const ElementRef& b) { return groupCell(a.box) < groupCell(b.box); });
+    };
+    // Blocks that may hold an element to assemble: all, or (local solve) those a free anchor's
+    // support meets.
+    std::vector<uint8_t> wanted(nroot, free ? 0 : 1);
+    if (free)
+        for (uint32_t a : *free) lat.forEachRootMeeting(lat.support(a), [&](size_t r) { wanted[r] = 1; });
+    constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
+    std::vector<size_t> byColour[kColours];
+    const lattice::Coord& rc = lat.rootCounts();
+    for (size_t r = 0; r < nroot; ++r) {
+        if (!wanted[r]) continue;
+        const size_t x = r % size_t(rc[0]), y = r / size_t(rc[0]) % size_t(rc[1]), z = r / size_t(rc[0]) / size_t(rc[1]);
+        const int colour = int(x % kPeriod) + kPeriod * int(y % kPeriod) + kPeriod * kPeriod * int(z % kPeriod);
+        byColour[colour].push_back(r);
+    }
+    std::vector<uint8_t>().swap(wanted);
+    // Blocks with more cells first: the threads take blocks as they finish, and each colour
+    // waits for its slowest block (blocks of a colour touch disjoint entries, so the order
+    // changes nothing).
+    for (auto& list : byColour)
+        std::stable_sort(list.begin(), list.end(), [&](size_t a, size_t b) {
+            return rootCell[a + 1] - rootCell[a] > rootCell[b + 1] - rootCell[b];
+        });
     tbb::enumerable_thread_specific<ElementCache> caches;
     tbb::enumerable_thread_specific<ElementScratch> scratches;
     for (int colour = 0; colour < kColours; ++colour) {
@@ -1064,27 +1122,34 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             std::vector<uint32_t> un, tmp;
             Eigen::MatrixXd phi, q;
             ElementCache& cache = caches.local();
-            ElementScratch& scratch = scratches.local();
+            ElementScratch& scratch0 = scratches.local();
+            std::vector<uint32_t> scratch[8];
+            std::pair<const uint32_t*, const uint32_t*> anchorsOf[8];
+            std::vector<ElementRef> els;
+            std::array<std::vector<int32_t>, 3> cuts;
             for (size_t i = b; i < e; ++i) {
-                const std::vector<uint32_t>& els = *list[i];
+                listElements(list[i], els, cuts, scratch[0]);
                 for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
                     // A group: consecutive elements (sorted by group cell) of one group cell.
-                    const auto key = groupCell(lat.elementBox(els[g0]));
-                    for (g1 = g0 + 1; g1 < els.size() && groupCell(lat.elementBox(els[g1])) == key; ++g1) {}
+                    const auto key = groupCell(els[g0].box);
+                    for (g1 = g0 + 1; g1 < els.size() && groupCell(els[g1].box) == key; ++g1) {}
                     un.clear();
                     for (size_t k = g0; k < g1; ++k) {
+                        anchorsOf[k - g0] = elementAnchors(els[k], scratch[k - g0]);
                         tmp.clear();
-                        std::set_union(un.begin(), un.end(), lat.elementAnchorsBegin(els[k]),
-                                       lat.elementAnchorsEnd(els[k]), std::back_inserter(tmp));
+                        std::set_union(un.begin(), un.end(), anchorsOf[k - g0].first, anchorsOf[k - g0].second,
+                                       std::back_inserter(tmp));
                         un.swap(tmp);
                     }
                     gs.reset(un, ch);
                     for (size_t k = g0; k < g1; ++k) {
-                        elementSystem(lat, els[k], *cur, ch, sigma, es, phi, q, &cache, scratch);
+                        elementSystem(lat, els[k].box, anchorsOf[k - g0].first, anchorsOf[k - g0].second, *cur, ch,
+                                      sigma, es, phi, q, &cache, scratch0);
                         gs.add(es);
                     }
                     scatter(gs, A, B, free ? loc.data() : nullptr, guess);
                 }
+                lat.releaseCellAnchorLists(list[i]);
             }
         });
     }
@@ -1108,7 +1173,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tFactor = Clock::now();
     std::optional<RowOperator> op;
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
-    ic.factorise(ic.prune(A), A.single);
+    ic.factorise(A);
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {
@@ -1126,12 +1191,12 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         char line[256];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
-                      "preconditioner %.2f s, %d CG iterations %.2f s (%s matrix, %zu product blocks), "
+                      "preconditioner %.2f s (%ld entries), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
                       "relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),
                       std::chrono::duration<double>(tFactor - tAssemble).count(),
-                      std::chrono::duration<double>(tSolve - tFactor).count(), iters,
+                      std::chrono::duration<double>(tSolve - tFactor).count(), long(ic.outer()[ic.size()]), iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
                       op->blocks.size() - 1,
                       (B - AX).norm() / std::max(B.norm(), 1e-300));
@@ -1224,7 +1289,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             opts.log(line);
         }
     }
-    lat.build();
+    lat.build(false); // no element anchor lists: the solves and the lazy model use the cells'
     // Made with the first solve's values: a constant attribute here would be extracted once for
     // nothing (about 5 s at 1.9M control points).
     std::optional<model::Attribute> current;
@@ -1284,16 +1349,20 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                                          ? solveOnLattice(lat, src, opts.smoothing, &guess, opts, nullptr, range)
                                          : solveLocally(lat, src, opts.smoothing, guess, freeAnchors, opts, nullptr, range);
         const auto tExtract = Clock::now();
+        // Lazy extraction: the error measurement extracts each cell's elements as it reaches
+        // them, from the cells' anchor lists, so the lattice needs no element anchors. The
+        // lattice moves into the model (the next refinement starts from a copy of it).
         if (current)
-            current->setLattice(lat, std::move(values), opts.threaded);
+            current->setLattice(std::move(lat), std::move(values), opts.threaded);
         else
-            current.emplace(name, type, lat, background, std::move(values), model::Precision::Float32, opts.threaded);
+            current.emplace(name, type, std::move(lat), background, std::move(values), model::Precision::Float32,
+                            opts.threaded, model::Extraction::Lazy);
         model::Attribute& attr = *current;
         const auto tMeasure = Clock::now();
         const ErrorStats err = measureError(attr, src, range, opts.threaded);
         if (opts.log) {
             char line[128];
-            std::snprintf(line, sizeof(line), "Bezier extraction %.2f s, error measurement %.2f s",
+            std::snprintf(line, sizeof(line), "model set up in %.2f s, error measurement (with Bezier extraction) %.2f s",
                           std::chrono::duration<double>(tMeasure - tExtract).count(),
                           std::chrono::duration<double>(Clock::now() - tMeasure).count());
             opts.log(line);
@@ -1336,7 +1405,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         lat = cur;
         for (int32_t nd : marked) lat.split(nd);
         if (opts.graded) lat.balance();
-        lat.build();
+        lat.build(false);
         if (opts.log) {
             char line[128];
             std::snprintf(line, sizeof(line), "refinement: %zu cells split, lattice built in %.2f s", marked.size(),
@@ -1375,12 +1444,12 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             for (int ring = 0; ring < opts.localRings && !frontier.empty(); ++ring) {
                 std::vector<uint32_t> next;
                 for (uint32_t a : frontier)
-                    for (uint32_t el : lat.elementsInSupport(a))
-                        for (const uint32_t* it = lat.elementAnchorsBegin(el); it != lat.elementAnchorsEnd(el); ++it)
-                            if (!isFree[*it]) {
-                                isFree[*it] = 1;
-                                next.push_back(*it);
-                            }
+                    forEachCoupled(lat, a, false, [&](uint32_t b) {
+                        if (!isFree[b]) {
+                            isFree[b] = 1;
+                            next.push_back(b);
+                        }
+                    });
                 frontier.swap(next);
             }
             for (size_t a = 0; a < g.size(); ++a)

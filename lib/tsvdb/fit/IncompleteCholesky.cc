@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <functional>
 #include <vector>
 
 namespace tsvdb {
@@ -13,18 +14,40 @@ namespace fit {
 
 bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift)
 {
+    L.makeCompressed();
+    return incompleteCholesky(int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(), scale,
+                              initialShift, {});
+}
+
+bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
+                        double initialShift, const std::function<void()>& reload)
+{
     using VectorSx = Eigen::Matrix<double, Eigen::Dynamic, 1>;
     using VectorIx = Eigen::Matrix<int32_t, Eigen::Dynamic, 1>;
-    L.makeCompressed();
-    const Eigen::Index n = L.cols();
-    const Eigen::Index nnz = L.nonZeros();
-    double* vals = L.valuePtr();
-    int32_t* rowIdx = L.innerIndexPtr();
-    const int32_t* colPtr = L.outerIndexPtr();
+    const Eigen::Index n = nCols;
+    const Eigen::Index nnz = colPtr[n];
     std::vector<int32_t> firstElt(size_t(std::max<Eigen::Index>(n, 1)));
-    // listCol[j]: the columns that update column j, in the order Eigen's lists hold them;
-    // freed once column j is done.
-    std::vector<std::vector<int32_t>> listCol(static_cast<size_t>(n));
+    // The columns that update column j, in the order Eigen's lists hold them (first in, first
+    // out): singly linked lists in one pool whose nodes are reused once column j is done, so
+    // the lists never hold more than the pending updates and leave no scattered allocations.
+    std::vector<int32_t> listHead(size_t(n), -1), listTail(size_t(n), -1);
+    std::vector<int32_t> nodeCol, nodeNext;
+    int32_t freeNode = -1;
+    auto listAppend = [&](int32_t list, int32_t col) {
+        int32_t node = freeNode;
+        if (node >= 0) {
+            freeNode = nodeNext[size_t(node)];
+        } else {
+            node = int32_t(nodeCol.size());
+            nodeCol.push_back(0);
+            nodeNext.push_back(0);
+        }
+        nodeCol[size_t(node)] = col;
+        nodeNext[size_t(node)] = -1;
+        if (listTail[size_t(list)] >= 0) nodeNext[size_t(listTail[size_t(list)])] = node;
+        else listHead[size_t(list)] = node;
+        listTail[size_t(list)] = node;
+    };
     VectorSx colVals(n);
     VectorIx colIrow(n);
     std::vector<int32_t> colPattern(size_t(n), -1);
@@ -40,12 +63,21 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
     for (Eigen::Index j = 0; j < n; ++j)
         scale(j) = scale(j) > std::numeric_limits<double>::min() ? 1.0 / scale(j) : 1.0;
     double mindiag = std::numeric_limits<double>::max();
-    for (Eigen::Index j = 0; j < n; ++j) {
-        for (Eigen::Index k = colPtr[j]; k < colPtr[j + 1]; ++k) vals[k] *= scale(j) * scale(rowIdx[k]);
-        mindiag = std::min(vals[colPtr[j]], mindiag);
+    auto applyScale = [&] {
+        for (Eigen::Index j = 0; j < n; ++j) {
+            for (Eigen::Index k = colPtr[j]; k < colPtr[j + 1]; ++k) vals[k] *= scale(j) * scale(rowIdx[k]);
+            mindiag = std::min(vals[colPtr[j]], mindiag);
+        }
+    };
+    applyScale();
+    // A restart starts again from the scaled input: reloaded by the caller (and scaled again,
+    // the same operations), or else from a copy kept here.
+    std::vector<double> saveVals;
+    std::vector<int32_t> saveRows;
+    if (!reload) {
+        saveVals.assign(vals, vals + nnz);
+        saveRows.assign(rowIdx, rowIdx + nnz);
     }
-    const std::vector<double> saveVals(vals, vals + nnz);
-    const std::vector<int32_t> saveRows(rowIdx, rowIdx + nnz);
     double shift = 0.0;
     if (mindiag <= 0.0) shift = initialShift - mindiag;
 
@@ -61,7 +93,7 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
                 std::swap(vals[jk], vals[minpos]);
             }
             firstElt[size_t(col)] = int32_t(jk);
-            listCol[size_t(rowIdx[jk])].push_back(int32_t(col));
+            listAppend(rowIdx[jk], int32_t(col));
         }
     };
 
@@ -79,9 +111,12 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
                 colPattern[size_t(l)] = int32_t(colNnz);
                 ++colNnz;
             }
-            std::vector<int32_t>& updates = listCol[size_t(j)];
-            for (size_t u = 0; u < updates.size(); ++u) { // updateList may append to later lists only
-                const int32_t k = updates[u];
+            for (int32_t node = listHead[size_t(j)]; node >= 0;) { // updateList appends to later lists only
+                const int32_t k = nodeCol[size_t(node)];
+                const int32_t next = nodeNext[size_t(node)];
+                nodeNext[size_t(node)] = freeNode; // the node is free again
+                freeNode = node;
+                node = next;
                 Eigen::Index jk = firstElt[size_t(k)];
                 const double vjk = vals[jk];
                 jk += 1;
@@ -98,15 +133,24 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
                 }
                 updateList(k, jk);
             }
-            std::vector<int32_t>().swap(updates);
+            listHead[size_t(j)] = listTail[size_t(j)] = -1;
 
             if (diag <= 0.0) { // breakdown: restart from A with a larger shift
                 if (++iter >= 10) return false;
                 shift = std::max(initialShift, 2.0 * shift);
-                std::copy(saveVals.begin(), saveVals.end(), vals);
-                std::copy(saveRows.begin(), saveRows.end(), rowIdx);
+                if (reload) {
+                    reload();
+                    applyScale();
+                } else {
+                    std::copy(saveVals.begin(), saveVals.end(), vals);
+                    std::copy(saveRows.begin(), saveRows.end(), rowIdx);
+                }
                 std::fill(colPattern.begin(), colPattern.end(), -1);
-                for (auto& lc : listCol) std::vector<int32_t>().swap(lc);
+                std::fill(listHead.begin(), listHead.end(), -1);
+                std::fill(listTail.begin(), listTail.end(), -1);
+                nodeCol.clear();
+                nodeNext.clear();
+                freeNode = -1;
                 broke = true;
                 break;
             }

@@ -13,6 +13,7 @@
 #include <Eigen/Sparse>
 
 #include <cstdint>
+#include <functional>
 
 namespace tsvdb {
 namespace fit {
@@ -28,6 +29,12 @@ using SparseLower = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
 /// Eigen::IncompleteCholesky<double, Eigen::Lower, Eigen::NaturalOrdering<int32_t>>'s, bit for
 /// bit (tested).
 bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift = 1e-3);
+
+/// The same on compressed columns held by the caller (@a nCols columns, starts @a colPtr,
+/// rows @a rowIdx, values @a vals). With @a reload, a restart calls it to refill @a rowIdx and
+/// @a vals with the input again instead of keeping a copy (12 bytes per entry).
+bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
+                        double initialShift, const std::function<void()>& reload);
 
 } // namespace fit
 } // namespace tsvdb

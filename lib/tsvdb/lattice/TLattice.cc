@@ -938,6 +938,12 @@ const TLattice::RootLists& TLattice::rootLists(size_t root) const
     return *made.release();
 }
 
+void TLattice::releaseCellAnchorLists(size_t root) const
+{
+    if (!mRootLists) return;
+    delete mRootLists->lists[root].exchange(nullptr, std::memory_order_acq_rel);
+}
+
 int32_t TLattice::rootOfCell(size_t cell) const
 {
     const Node& nd = mNodes[size_t(mLeaves[cell])];

@@ -258,6 +258,11 @@ public:
     /// lives), so a consumer that visits a few roots never pays for the others.
     const uint32_t* cellAnchorsBegin(size_t cell) const;
     const uint32_t* cellAnchorsEnd(size_t cell) const;
+    /// Free the cell anchor lists of root @a root made so far (a later query makes them again):
+    /// for a consumer that visits each root once, such as the fitter's assembly, so that the
+    /// lists of all roots (about 500 MB at d=256) are never held together. The caller makes
+    /// sure no other thread uses that root's lists meanwhile.
+    void releaseCellAnchorLists(size_t root) const;
     /// Index (in the root grid, x fastest) of the root holding [p, p + 1) for a point @a p
     /// inside the domain.
     size_t rootIndexAt(const Coord& p) const
