@@ -153,6 +153,11 @@ int main(int argc, char** argv)
                    "(0: re-solve every anchor)")
         ->capture_default_str()
         ->check(CLI::Range(0, 16));
+    app.add_option("--solver-tolerance", o.fit.solverTolerance,
+                   "CG stops when its estimated largest control-value change still to come is below this "
+                   "fraction of the tolerance")
+        ->capture_default_str()
+        ->check(CLI::PositiveNumber);
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();

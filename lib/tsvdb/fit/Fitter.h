@@ -69,11 +69,15 @@ struct FitOptions {
     bool graded = true;
     /// CG stops when the preconditioned residual's largest entry (the estimated largest
     /// control-value correction still to come) is at most solverTolerance * tolerance * the
-    /// value range: by default 0.3 of the error allowed. The estimate is pessimistic: against
-    /// 0.1, fog sphere d=128 needs 60 instead of 98 iterations for the same max and mean error
-    /// (0.787%, 0.0185%), and procedural 64^3 ends within 0.006 percentage points of the same
-    /// errors; tighter solves were measured to change no error figure.
-    double solverTolerance = 0.3;
+    /// value range: by default the error allowed. The estimate is very pessimistic: against
+    /// 0.3 (the earlier default), fog sphere d=256 needs 71 instead of 113 iterations and d=128
+    /// 38 instead of 58, with the same max and mean errors (0.975% / 0.0111%; 0.788% /
+    /// 0.0185% against 0.787%); procedural 64^3 keeps its control points and max errors
+    /// within 0.007 points, and 128^3 reaches 1% in 3 instead of 4 rounds for colour (534724
+    /// against 537190 control points, max 0.968% against 0.963%) and in 3 for opacity (max
+    /// 0.910% against 0.931%), its local re-solves taking 5 instead of 16-31 iterations. At 3
+    /// the mean errors start to rise (procedural 64^3: 0.0746% against 0.0718%).
+    double solverTolerance = 1.0;
     int solverMaxIterations = 5000;
     /// The normal matrix is assembled and stored in float (each entry sums its element
     /// contributions in float, in a fixed order; element matrices, products, vectors and the
