@@ -52,10 +52,11 @@ void expectSameAsEigen(const SparseLower& A, bool reload = false)
     int reloads = 0;
     const bool ok = reload ? tsvdb::fit::incompleteCholesky(
                                  int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(), scale, 1e-3,
-                                 [&] {
+                                 [&](int32_t m) { // columns 0..m-1 only
                                      ++reloads;
-                                     std::copy(A.innerIndexPtr(), A.innerIndexPtr() + A.nonZeros(), L.innerIndexPtr());
-                                     std::copy(A.valuePtr(), A.valuePtr() + A.nonZeros(), L.valuePtr());
+                                     const int32_t e = A.outerIndexPtr()[m];
+                                     std::copy(A.innerIndexPtr(), A.innerIndexPtr() + e, L.innerIndexPtr());
+                                     std::copy(A.valuePtr(), A.valuePtr() + e, L.valuePtr());
                                  })
                            : tsvdb::fit::incompleteCholesky(L, scale);
     if (reload && A.rows() == 512) EXPECT_GT(reloads, 0); // the indefinite case restarts

@@ -621,11 +621,12 @@ private:
         if (!mValues) throw std::bad_alloc();
         double* lv = static_cast<double*>(mValues.get());
         mSingle = false;
+        // Columns 0..m-1 of the pruned copy: each row's entries in columns below m (a prefix).
         std::vector<int32_t> next;
-        auto fill = [&] {
-            next.assign(start, start + n);
+        auto fill = [&](int32_t m) {
+            next.assign(start, start + m);
             for (int32_t r = 0; r < n; ++r)
-                for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
+                for (int32_t k = outer[r]; k < outer[r + 1] && inner[k] < m; ++k)
                     if (keep(r, k)) {
                         const int32_t o = next[size_t(inner[k])]++;
                         mInner[size_t(o)] = r;
@@ -633,7 +634,7 @@ private:
                     }
             std::vector<int32_t>().swap(next);
         };
-        fill();
+        fill(n);
         if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, fill)) {
             if (A.single) {
                 // In place: float k takes bytes [4k, 4k + 4), which only held doubles before k,

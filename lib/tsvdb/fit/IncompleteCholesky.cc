@@ -20,7 +20,7 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
 }
 
 bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
-                        double initialShift, const std::function<void()>& reload)
+                        double initialShift, const std::function<void(int32_t)>& reload)
 {
     using VectorSx = Eigen::Matrix<double, Eigen::Dynamic, 1>;
     using VectorIx = Eigen::Matrix<int32_t, Eigen::Dynamic, 1>;
@@ -63,18 +63,23 @@ bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, d
     for (Eigen::Index j = 0; j < n; ++j)
         scale(j) = scale(j) > std::numeric_limits<double>::min() ? 1.0 / scale(j) : 1.0;
     double mindiag = std::numeric_limits<double>::max();
-    auto applyScale = [&] {
-        for (Eigen::Index j = 0; j < n; ++j) {
+    auto applyScale = [&](Eigen::Index columns) {
+        for (Eigen::Index j = 0; j < columns; ++j) {
             for (Eigen::Index k = colPtr[j]; k < colPtr[j + 1]; ++k) vals[k] *= scale(j) * scale(rowIdx[k]);
             mindiag = std::min(vals[colPtr[j]], mindiag);
         }
     };
-    applyScale();
-    // A restart starts again from the scaled input: reloaded by the caller (and scaled again,
-    // the same operations), or else from a copy kept here.
-    std::vector<double> saveVals;
+    applyScale(n);
+    // A restart starts again from the scaled input. A breakdown in column j has changed the
+    // columns before j and the diagonals of the others only: with @a reload, the caller refills
+    // columns 0..j (scaled again here, the same operations) and the other diagonals come from
+    // a copy; else everything comes from a copy kept here.
+    std::vector<double> saveVals, saveDiag;
     std::vector<int32_t> saveRows;
-    if (!reload) {
+    if (reload) {
+        saveDiag.resize(size_t(n));
+        for (Eigen::Index j = 0; j < n; ++j) saveDiag[size_t(j)] = vals[colPtr[j]];
+    } else {
         saveVals.assign(vals, vals + nnz);
         saveRows.assign(rowIdx, rowIdx + nnz);
     }
@@ -139,8 +144,9 @@ bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, d
                 if (++iter >= 10) return false;
                 shift = std::max(initialShift, 2.0 * shift);
                 if (reload) {
-                    reload();
-                    applyScale();
+                    reload(int32_t(j + 1));
+                    applyScale(j + 1);
+                    for (Eigen::Index c = j + 1; c < n; ++c) vals[colPtr[c]] = saveDiag[size_t(c)];
                 } else {
                     std::copy(saveVals.begin(), saveVals.end(), vals);
                     std::copy(saveRows.begin(), saveRows.end(), rowIdx);

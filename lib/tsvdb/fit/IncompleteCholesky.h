@@ -31,10 +31,12 @@ using SparseLower = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
 bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift = 1e-3);
 
 /// The same on compressed columns held by the caller (@a nCols columns, starts @a colPtr,
-/// rows @a rowIdx, values @a vals). With @a reload, a restart calls it to refill @a rowIdx and
-/// @a vals with the input again instead of keeping a copy (12 bytes per entry).
+/// rows @a rowIdx, values @a vals). With @a reload, a restart calls reload(m) to refill the
+/// rows and values of columns 0..m-1 with the input again (a breakdown changes no other
+/// column but its diagonal, kept here): no copy of the input (12 bytes per entry), and a
+/// restart after an early breakdown costs little.
 bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
-                        double initialShift, const std::function<void()>& reload);
+                        double initialShift, const std::function<void(int32_t)>& reload);
 
 } // namespace fit
 } // namespace tsvdb
