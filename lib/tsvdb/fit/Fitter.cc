@@ -438,8 +438,12 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
                   const std::vector<int32_t>& loc, bool floatValues)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
-    // Columns from forEachCoupled. Two passes, counting then filling each row in place: no per-row vectors, whose
-    // allocations and doubling capacities held up to twice the pattern (2.7 GB at d=256).
+    // Columns from forEachCoupled, one pass: fixed chunks of rows (by row count, so the result
+    // does not depend on the threads) fill their own trimmed arrays, which are then copied
+    // into place and freed one by one. No per-row vectors, whose allocations and doubling
+    // capacities held up to twice the pattern (2.7 GB at d=256), and no counting pass (a
+    // second walk over the candidates); the peak, pieces plus the whole, is that of the
+    // finished matrix, whose values are allocated after the pieces are gone.
     auto forEachColumn = [&](size_t i, auto&& f) {
         forEachCoupled(lat, free ? (*free)[i] : i, true, [&](uint32_t b) {
             // Free positions keep the anchor order: the lower triangle's columns are b <= a.
@@ -447,32 +451,37 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
             if (c >= 0) f(c);
         });
     };
-    std::vector<int64_t> count(n + 1, 0);
-    forRange(n, threaded, 64, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-            int64_t k = 0;
-            forEachColumn(i, [&k](int32_t) { ++k; });
-            count[i + 1] = k;
-        }
-    });
-    for (size_t i = 0; i < n; ++i) count[i + 1] += count[i];
-    const int64_t nnz = count[n];
-    if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: " + std::to_string(nnz) + " non-zeros");
+    constexpr size_t kRows = 2048;
+    const size_t nChunks = (n + kRows - 1) / kRows;
+    std::vector<std::vector<int32_t>> pieces(nChunks);
     A.n = int32_t(n);
-    A.outer.resize(n + 1);
-    for (size_t i = 0; i <= n; ++i) A.outer[i] = int32_t(count[i]);
-    std::vector<int64_t>().swap(count);
-    A.inner.resize(size_t(nnz));
-    forRange(n, threaded, 64, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-            int32_t* r = A.inner.data() + A.outer[i];
-            int32_t* w = r;
-            forEachColumn(i, [&w](int32_t c) { *w++ = c; });
-            std::sort(r, w);
-            if (w == r || size_t(w[-1]) != i) // every anchor's support holds an element
-                throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
+    A.outer.assign(n + 1, 0);
+    forRange(nChunks, threaded, 1, [&](size_t b, size_t e) {
+        std::vector<int32_t> buf;
+        for (size_t q = b; q < e; ++q) {
+            buf.clear();
+            for (size_t i = q * kRows; i < std::min(n, (q + 1) * kRows); ++i) {
+                const size_t r0 = buf.size();
+                forEachColumn(i, [&buf](int32_t c) { buf.push_back(c); });
+                std::sort(buf.begin() + ptrdiff_t(r0), buf.end());
+                if (buf.size() == r0 || size_t(buf.back()) != i) // every anchor's support holds an element
+                    throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
+                A.outer[i + 1] = int32_t(std::min<size_t>(buf.size() - r0, INT32_MAX)); // the row's length for now
+            }
+            pieces[q].assign(buf.begin(), buf.end()); // trimmed
         }
     });
+    int64_t nnz = 0;
+    for (size_t i = 0; i < n; ++i) {
+        nnz += A.outer[i + 1];
+        if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: more than " + std::to_string(INT32_MAX) + " non-zeros");
+        A.outer[i + 1] = int32_t(nnz);
+    }
+    A.inner.resize(size_t(nnz));
+    for (size_t q = 0; q < nChunks; ++q) {
+        std::copy(pieces[q].begin(), pieces[q].end(), A.inner.begin() + A.outer[q * kRows]);
+        std::vector<int32_t>().swap(pieces[q]);
+    }
     A.single = floatValues;
     if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
     else A.values.assign(size_t(nnz), 0.0);
