@@ -414,17 +414,23 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
 template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lowerOnly, F&& f)
 {
     const lattice::IntBox& sa = lat.support(a);
+    const lattice::Coord& counts = lat.rootCounts();
+    const int32_t rs = lat.rootSize();
     lat.forEachRootMeeting(sa, [&](size_t root) {
+        // The root's box: the overlap's low corner lies inside the domain and below its upper
+        // faces, so "in the root's half-open box" is rootIndexAt(lo) == root, without divisions.
+        const size_t cx = root % size_t(counts[0]), cy = root / size_t(counts[0]) % size_t(counts[1]),
+                     cz = root / size_t(counts[0]) / size_t(counts[1]);
+        const lattice::Coord rlo = lat.origin() + lattice::Coord(int32_t(cx) * rs, int32_t(cy) * rs, int32_t(cz) * rs);
         for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root); ++it) {
             if (lowerOnly && *it > a) break; // root lists ascend
             const lattice::IntBox& sb = lat.support(*it);
-            bool meets = true;
-            lattice::Coord lo;
+            bool take = true;
             for (int ax = 0; ax < 3; ++ax) {
-                meets = meets && sa.lo[ax] < sb.hi[ax] && sb.lo[ax] < sa.hi[ax];
-                lo[ax] = std::max(sa.lo[ax], sb.lo[ax]);
+                const int32_t lo = std::max(sa.lo[ax], sb.lo[ax]);
+                take = take && lo < std::min(sa.hi[ax], sb.hi[ax]) && lo >= rlo[ax] && lo < rlo[ax] + rs;
             }
-            if (meets && lat.rootIndexAt(lo) == root) f(*it);
+            if (take) f(*it);
         }
     });
 }
@@ -1267,6 +1273,12 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
     return splits;
 }
 
+/// Free what a lazily extracting attribute has extracted (it extracts again on demand).
+static void dropExtraction(model::Attribute& attr, bool threaded)
+{
+    if (attr.field().isLazy()) attr.setControlValues(std::vector<double>(attr.controlValues()), threaded);
+}
+
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
                               const model::TSplineVolume& domainModel, const FitOptions& opts)
 {
@@ -1466,6 +1478,11 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                 if (isFree[a]) freeAnchors.push_back(uint32_t(a));
             if (freeAnchors.size() * 5 > g.size() * 4) freeAnchors.clear(); // most of it: solve globally
         }
+        // The measured models' extracted Bezier elements are not read again before the next
+        // measurement (of a new model) or the end: free them, so that they do not sit beside
+        // the next solve's matrix (procedural 256^3: 3.1M control points, several GB).
+        dropExtraction(*current, opts.threaded);
+        dropExtraction(*best, opts.threaded);
     }
     stats.controlPoints = best->lattice().anchorCount();
     stats.maxError = bestErr.maxError;
@@ -1476,6 +1493,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     best->setFitStats(stats);
     if (!domainModel.activeBlocks().empty())
         best->setBlockErrors(blockErrors(*best, src, range, domainModel.activeBlocks(), opts.threaded));
+    dropExtraction(*best, opts.threaded); // the caller's model extracts again what it evaluates
     return std::move(*best);
 }
 
