@@ -278,6 +278,34 @@ TEST(TestTLattice, BuildWithoutElementAnchorsFiltersCellAnchorsToTheSameLists)
             ASSERT_EQ(lists[c], eager.anchorsCoveringCell(c)) << "cell " << c;
             ASSERT_EQ(fresh.cellAnchorsBegin(c), shared.cellAnchorsBegin(c)) << "copies share the lists";
         }
+        // Lists made for the caller (not kept): the same lists, cuts and element anchors.
+        {
+            TLattice::RootCellLists own;
+            std::array<std::vector<int32_t>, 3> cutsOwn, cutsKept;
+            std::vector<uint32_t> scratchOwn, scratchKept;
+            for (int32_t r = 0; r < fresh.rootCount(); ++r) {
+                fresh.makeRootCellLists(size_t(r), own);
+                for (size_t c = 0; c < fresh.cellCount(); ++c) {
+                    if (fresh.rootOfCell(c) != r) continue;
+                    ASSERT_EQ(std::vector<uint32_t>(own.begin(c), own.end(c)), lists[c]) << "cell " << c;
+                    fresh.cellCuts(c, own, cutsOwn);
+                    fresh.cellCuts(c, cutsKept);
+                    ASSERT_EQ(cutsOwn, cutsKept) << "cell " << c;
+                    lattice::IntBox eb; // the cell's last element
+                    bool whole = true;
+                    for (int ax = 0; ax < 3; ++ax) {
+                        const size_t m = cutsOwn[size_t(ax)].size();
+                        eb.lo[ax] = cutsOwn[size_t(ax)][m - 2];
+                        eb.hi[ax] = cutsOwn[size_t(ax)][m - 1];
+                        whole = whole && m == 2;
+                    }
+                    const auto x = fresh.cellElementAnchors(c, eb, whole, own, scratchOwn);
+                    const auto y = fresh.cellElementAnchors(c, eb, whole, scratchKept);
+                    ASSERT_EQ(std::vector<uint32_t>(x.first, x.second), std::vector<uint32_t>(y.first, y.second));
+                }
+            }
+            EXPECT_THROW(eager.makeRootCellLists(0, own), tsvdb::ValueError);
+        }
         // Root lists: exactly the anchors whose support meets the root's interior.
         for (int32_t r = 0; r < fresh.rootCount(); ++r) {
             std::vector<uint32_t> want;

@@ -1066,22 +1066,26 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         uint32_t cell;
         uint32_t index; // the element's index, with element anchor lists; else 1 for a whole cell
     };
-    auto elementAnchors = [&lat](const ElementRef& r, std::vector<uint32_t>& scratch) {
+    // Without element anchor lists, a block's cell anchor lists are made for it (not kept by
+    // the lattice, which may be shared): then only the blocks in progress hold theirs.
+    using CellLists = lattice::TLattice::RootCellLists;
+    auto elementAnchors = [&lat](const ElementRef& r, const CellLists& lists, std::vector<uint32_t>& scratch) {
         if (lat.hasElementAnchors())
             return std::make_pair(lat.elementAnchorsBegin(r.index), lat.elementAnchorsEnd(r.index));
-        return lat.cellElementAnchors(r.cell, r.box, r.index != 0, scratch);
+        return lat.cellElementAnchors(r.cell, r.box, r.index != 0, lists, scratch);
     };
     const size_t nroot = size_t(lat.rootCount());
     std::vector<size_t> rootCell(nroot + 1, lat.cellCount()); // cells are numbered root by root
     for (size_t c = lat.cellCount(); c-- > 0;) rootCell[lat.rootIndexAt(lat.cellBox(c).lo)] = c;
     for (size_t r = nroot; r-- > 0;) rootCell[r] = std::min(rootCell[r], rootCell[r + 1]);
-    // A block's elements, listed when it is assembled: then only the blocks in progress hold
-    // their roots' cell anchor lists.
-    auto listElements = [&](size_t r, std::vector<ElementRef>& list, std::array<std::vector<int32_t>, 3>& cuts,
-                            std::vector<uint32_t>& scratch) {
+    // A block's elements (and its cell lists), made when it is assembled.
+    auto listElements = [&](size_t r, std::vector<ElementRef>& list, CellLists& lists,
+                            std::array<std::vector<int32_t>, 3>& cuts, std::vector<uint32_t>& scratch) {
         list.clear();
+        if (!lat.hasElementAnchors()) lat.makeRootCellLists(r, lists);
         for (size_t c = rootCell[r]; c < rootCell[r + 1]; ++c) {
-            lat.cellCuts(c, cuts);
+            if (lat.hasElementAnchors()) lat.cellCuts(c, cuts);
+            else lat.cellCuts(c, lists, cuts);
             const bool whole = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
             uint32_t index = lat.hasElementAnchors() ? lat.cellElements(c).firstElement : 0;
             for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
@@ -1093,7 +1097,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                         er.cell = uint32_t(c);
                         er.index = lat.hasElementAnchors() ? index : uint32_t(whole);
                         if (free) {
-                            const auto an = elementAnchors(er, scratch);
+                            const auto an = elementAnchors(er, lists, scratch);
                             bool any = false;
                             for (const uint32_t* it = an.first; it != an.second && !any; ++it) any = loc[*it] >= 0;
                             if (!any) continue;
@@ -1142,16 +1146,17 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             std::vector<uint32_t> scratch[8];
             std::pair<const uint32_t*, const uint32_t*> anchorsOf[8];
             std::vector<ElementRef> els;
+            CellLists lists;
             std::array<std::vector<int32_t>, 3> cuts;
             for (size_t i = b; i < e; ++i) {
-                listElements(list[i], els, cuts, scratch[0]);
+                listElements(list[i], els, lists, cuts, scratch[0]);
                 for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
                     // A group: consecutive elements (sorted by group cell) of one group cell.
                     const auto key = groupCell(els[g0].box);
                     for (g1 = g0 + 1; g1 < els.size() && groupCell(els[g1].box) == key; ++g1) {}
                     un.clear();
                     for (size_t k = g0; k < g1; ++k) {
-                        anchorsOf[k - g0] = elementAnchors(els[k], scratch[k - g0]);
+                        anchorsOf[k - g0] = elementAnchors(els[k], lists, scratch[k - g0]);
                         tmp.clear();
                         std::set_union(un.begin(), un.end(), anchorsOf[k - g0].first, anchorsOf[k - g0].second,
                                        std::back_inserter(tmp));
@@ -1165,7 +1170,6 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                     }
                     scatter(gs, A, B, free ? loc.data() : nullptr, guess);
                 }
-                lat.releaseCellAnchorLists(list[i]);
             }
         });
     }

@@ -938,10 +938,34 @@ const TLattice::RootLists& TLattice::rootLists(size_t root) const
     return *made.release();
 }
 
-void TLattice::releaseCellAnchorLists(size_t root) const
+void TLattice::makeRootCellLists(size_t root, RootCellLists& out) const
 {
-    if (!mRootLists) return;
-    delete mRootLists->lists[root].exchange(nullptr, std::memory_order_acq_rel);
+    if (!mCellAnchorsOnly) throw ValueError("makeRootCellLists needs a lattice built without element anchors");
+    static thread_local ListScratch scratch;
+    out.root = root;
+    out.firstCell = mRootCells[root];
+    rootCellLists(root, scratch, out.offset, out.anchors);
+}
+
+void TLattice::cellCuts(size_t cell, const RootCellLists& lists, std::array<std::vector<int32_t>, 3>& cuts) const
+{
+    const IntBox cb = cellBox(cell);
+    if (cb.hi[0] - cb.lo[0] == 1) { // never cut
+        for (int ax = 0; ax < 3; ++ax) cuts[ax].assign({cb.lo[ax], cb.hi[ax]});
+        return;
+    }
+    cutsOf(cb, lists.begin(cell), lists.end(cell), cuts);
+}
+
+std::pair<const uint32_t*, const uint32_t*> TLattice::cellElementAnchors(size_t cell, const IntBox& eb, bool wholeCell,
+                                                                         const RootCellLists& lists,
+                                                                         std::vector<uint32_t>& scratch) const
+{
+    if (wholeCell) return {lists.begin(cell), lists.end(cell)};
+    scratch.clear();
+    for (const uint32_t* it = lists.begin(cell); it != lists.end(cell); ++it)
+        if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
+    return {scratch.data(), scratch.data() + scratch.size()};
 }
 
 int32_t TLattice::rootOfCell(size_t cell) const

@@ -258,11 +258,23 @@ public:
     /// lives), so a consumer that visits a few roots never pays for the others.
     const uint32_t* cellAnchorsBegin(size_t cell) const;
     const uint32_t* cellAnchorsEnd(size_t cell) const;
-    /// Free the cell anchor lists of root @a root made so far (a later query makes them again):
-    /// for a consumer that visits each root once, such as the fitter's assembly, so that the
-    /// lists of all roots (about 500 MB at d=256) are never held together. The caller makes
-    /// sure no other thread uses that root's lists meanwhile.
-    void releaseCellAnchorLists(size_t root) const;
+    /// The cell anchor lists of one root made for the caller, not kept by the lattice: for a
+    /// consumer that visits each root once, such as the fitter's assembly, so that the lists
+    /// of all roots (about 500 MB at d=256) are never held together. Without element anchors.
+    struct RootCellLists {
+        size_t root = 0, firstCell = 0;
+        std::vector<uint64_t> offset; ///< per cell of the root, into anchors
+        std::vector<uint32_t> anchors;
+        /// Cell @a cell's (of this root) anchors, ascending: those cellAnchorsBegin/End give.
+        const uint32_t* begin(size_t cell) const { return anchors.data() + offset[cell - firstCell]; }
+        const uint32_t* end(size_t cell) const { return anchors.data() + offset[cell - firstCell + 1]; }
+    };
+    void makeRootCellLists(size_t root, RootCellLists& out) const;
+    /// cellCuts and cellElementAnchors of a cell of @a lists' root, from those lists.
+    void cellCuts(size_t cell, const RootCellLists& lists, std::array<std::vector<int32_t>, 3>& cuts) const;
+    std::pair<const uint32_t*, const uint32_t*> cellElementAnchors(size_t cell, const IntBox& eb, bool wholeCell,
+                                                                   const RootCellLists& lists,
+                                                                   std::vector<uint32_t>& scratch) const;
     /// Index (in the root grid, x fastest) of the root holding [p, p + 1) for a point @a p
     /// inside the domain.
     size_t rootIndexAt(const Coord& p) const
