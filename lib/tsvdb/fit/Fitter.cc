@@ -15,6 +15,9 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
 #include <cstring>
 #include <iterator>
 #include <limits>
@@ -404,6 +407,16 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
     return worst;
 }
 
+/// Hand the heap's free pages back to the system (glibc keeps freed blocks below its mmap
+/// threshold, which rises with use, so the transient pieces of a pass would otherwise stay
+/// resident beside the structures that follow: 0.4 GB at d=256).
+void returnFreedMemory()
+{
+#if defined(__GLIBC__)
+    malloc_trim(0);
+#endif
+}
+
 /// f(b) for every anchor b coupled with anchor a (b <= a only, with @a lowerOnly), a itself
 /// included: those sharing an element with a. Anchors a and b share an element exactly when
 /// their open support boxes overlap: an element is never cut by the knots of an anchor
@@ -488,6 +501,7 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         std::copy(pieces[q].begin(), pieces[q].end(), A.inner.begin() + A.outer[q * kRows]);
         std::vector<int32_t>().swap(pieces[q]);
     }
+    returnFreedMemory(); // the pieces (a few MB each) mostly came from the heap, not from mmap
     A.single = floatValues;
     if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
     else A.values.assign(size_t(nnz), 0.0);
@@ -1194,6 +1208,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     std::optional<RowOperator> op;
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
     ic.factorise(A);
+    returnFreedMemory(); // the factorisation's update lists and column scratch
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {

@@ -76,7 +76,8 @@ struct FitOptions {
     /// within 0.007 points, and 128^3 reaches 1% in 3 instead of 4 rounds for colour (534724
     /// against 537190 control points, max 0.968% against 0.963%) and in 3 for opacity (max
     /// 0.910% against 0.931%), its local re-solves taking 5 instead of 16-31 iterations. At 3
-    /// the mean errors start to rise (procedural 64^3: 0.0746% against 0.0718%).
+    /// the mean errors start to rise (procedural 64^3: 0.0746% against 0.0718%). Between the
+    /// samples the d=256 models differ by at most 0.71% of the range inside active blocks.
     double solverTolerance = 1.0;
     int solverMaxIterations = 5000;
     /// The normal matrix is assembled and stored in float (each entry sums its element
