@@ -55,6 +55,7 @@ struct Options {
         auto pow2 = [](int v) { return v >= 1 && (v & (v - 1)) == 0; };
         if (!pow2(fit.initialCell) || fit.initialCell > 4096) return "--initial-cell must be a power of two <= 4096";
         if (fit.minCell < 1) return "--min-cell must be >= 1";
+        if (!(fit.solverTolerance > 0.0 && fit.solverTolerance <= 100.0)) return "--solver-tolerance must be in (0, 100]";
         if (threads < 0) return "--threads must be >= 0";
         return {};
     }
@@ -156,8 +157,7 @@ int main(int argc, char** argv)
     app.add_option("--solver-tolerance", o.fit.solverTolerance,
                    "CG stops when its estimated largest control-value change still to come is below this "
                    "fraction of the tolerance")
-        ->capture_default_str()
-        ->check(CLI::PositiveNumber);
+        ->capture_default_str();
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
