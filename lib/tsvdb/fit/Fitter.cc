@@ -427,14 +427,11 @@ void returnFreedMemory()
 template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lowerOnly, F&& f)
 {
     const lattice::IntBox& sa = lat.support(a);
-    const lattice::Coord& counts = lat.rootCounts();
     const int32_t rs = lat.rootSize();
     lat.forEachRootMeeting(sa, [&](size_t root) {
         // The root's box: the overlap's low corner lies inside the domain and below its upper
         // faces, so "in the root's half-open box" is rootIndexAt(lo) == root, without divisions.
-        const size_t cx = root % size_t(counts[0]), cy = root / size_t(counts[0]) % size_t(counts[1]),
-                     cz = root / size_t(counts[0]) / size_t(counts[1]);
-        const lattice::Coord rlo = lat.origin() + lattice::Coord(int32_t(cx) * rs, int32_t(cy) * rs, int32_t(cz) * rs);
+        const lattice::Coord rlo = lat.rootBox(root).lo;
         for (const uint32_t* it = lat.rootAnchorsBegin(root); it != lat.rootAnchorsEnd(root); ++it) {
             if (lowerOnly && *it > a) break; // root lists ascend
             const lattice::IntBox& sb = lat.support(*it);
@@ -1089,15 +1086,12 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         return lat.cellElementAnchors(r.cell, r.box, r.index != 0, lists, scratch);
     };
     const size_t nroot = size_t(lat.rootCount());
-    std::vector<size_t> rootCell(nroot + 1, lat.cellCount()); // cells are numbered root by root
-    for (size_t c = lat.cellCount(); c-- > 0;) rootCell[lat.rootIndexAt(lat.cellBox(c).lo)] = c;
-    for (size_t r = nroot; r-- > 0;) rootCell[r] = std::min(rootCell[r], rootCell[r + 1]);
     // A block's elements (and its cell lists), made when it is assembled.
     auto listElements = [&](size_t r, std::vector<ElementRef>& list, CellLists& lists,
                             std::array<std::vector<int32_t>, 3>& cuts, std::vector<uint32_t>& scratch) {
         list.clear();
         if (!lat.hasElementAnchors()) lat.makeRootCellLists(r, lists);
-        for (size_t c = rootCell[r]; c < rootCell[r + 1]; ++c) {
+        for (size_t c = lat.rootCells(r).first; c < lat.rootCells(r).second; ++c) {
             if (lat.hasElementAnchors()) lat.cellCuts(c, cuts);
             else lat.cellCuts(c, lists, cuts);
             const bool whole = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
@@ -1130,11 +1124,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         for (uint32_t a : *free) lat.forEachRootMeeting(lat.support(a), [&](size_t r) { wanted[r] = 1; });
     constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
     std::vector<size_t> byColour[kColours];
-    const lattice::Coord& rc = lat.rootCounts();
     for (size_t r = 0; r < nroot; ++r) {
         if (!wanted[r]) continue;
-        const size_t x = r % size_t(rc[0]), y = r / size_t(rc[0]) % size_t(rc[1]), z = r / size_t(rc[0]) / size_t(rc[1]);
-        const int colour = int(x % kPeriod) + kPeriod * int(y % kPeriod) + kPeriod * kPeriod * int(z % kPeriod);
+        int colour = 0;
+        for (int ax = 2; ax >= 0; --ax)
+            colour = colour * kPeriod + (lat.rootBox(r).lo[ax] - lat.origin()[ax]) / lat.rootSize() % kPeriod;
         byColour[colour].push_back(r);
     }
     std::vector<uint8_t>().swap(wanted);
@@ -1143,7 +1137,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     // changes nothing).
     for (auto& list : byColour)
         std::stable_sort(list.begin(), list.end(), [&](size_t a, size_t b) {
-            return rootCell[a + 1] - rootCell[a] > rootCell[b + 1] - rootCell[b];
+            const auto ca = lat.rootCells(a), cb = lat.rootCells(b);
+            return ca.second - ca.first > cb.second - cb.first;
         });
     tbb::enumerable_thread_specific<ElementCache> caches;
     tbb::enumerable_thread_specific<ElementScratch> scratches;

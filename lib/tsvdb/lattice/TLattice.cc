@@ -947,25 +947,39 @@ void TLattice::makeRootCellLists(size_t root, RootCellLists& out) const
     rootCellLists(root, scratch, out.offset, out.anchors);
 }
 
-void TLattice::cellCuts(size_t cell, const RootCellLists& lists, std::array<std::vector<int32_t>, 3>& cuts) const
+template <typename Span>
+void TLattice::cellCutsFrom(size_t cell, Span&& span, std::array<std::vector<int32_t>, 3>& cuts) const
 {
     const IntBox cb = cellBox(cell);
-    if (cb.hi[0] - cb.lo[0] == 1) { // never cut
+    if (cb.hi[0] - cb.lo[0] == 1) { // never cut: no list needed
         for (int ax = 0; ax < 3; ++ax) cuts[ax].assign({cb.lo[ax], cb.hi[ax]});
         return;
     }
-    cutsOf(cb, lists.begin(cell), lists.end(cell), cuts);
+    const std::pair<const uint32_t*, const uint32_t*> s = span();
+    cutsOf(cb, s.first, s.second, cuts);
+}
+
+std::pair<const uint32_t*, const uint32_t*> TLattice::elementAnchorsFrom(std::pair<const uint32_t*, const uint32_t*> span,
+                                                                         const IntBox& eb, bool wholeCell,
+                                                                         std::vector<uint32_t>& scratch) const
+{
+    if (wholeCell) return span;
+    scratch.clear();
+    for (const uint32_t* it = span.first; it != span.second; ++it)
+        if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
+    return {scratch.data(), scratch.data() + scratch.size()};
+}
+
+void TLattice::cellCuts(size_t cell, const RootCellLists& lists, std::array<std::vector<int32_t>, 3>& cuts) const
+{
+    cellCutsFrom(cell, [&] { return std::make_pair(lists.begin(cell), lists.end(cell)); }, cuts);
 }
 
 std::pair<const uint32_t*, const uint32_t*> TLattice::cellElementAnchors(size_t cell, const IntBox& eb, bool wholeCell,
                                                                          const RootCellLists& lists,
                                                                          std::vector<uint32_t>& scratch) const
 {
-    if (wholeCell) return {lists.begin(cell), lists.end(cell)};
-    scratch.clear();
-    for (const uint32_t* it = lists.begin(cell); it != lists.end(cell); ++it)
-        if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
-    return {scratch.data(), scratch.data() + scratch.size()};
+    return elementAnchorsFrom({lists.begin(cell), lists.end(cell)}, eb, wholeCell, scratch);
 }
 
 int32_t TLattice::rootOfCell(size_t cell) const
@@ -1019,12 +1033,7 @@ std::pair<const uint32_t*, const uint32_t*> TLattice::cellElementAnchors(size_t 
                                                                          std::vector<uint32_t>& scratch) const
 {
     // The root from the element's box (which the caller has at hand), not the cell's node.
-    const auto span = cellAnchorSpan(cell, rootIndexAt(eb.lo));
-    if (wholeCell) return span;
-    scratch.clear();
-    for (const uint32_t* it = span.first; it != span.second; ++it)
-        if (boxesMeet(mSupports[*it], eb)) scratch.push_back(*it);
-    return {scratch.data(), scratch.data() + scratch.size()};
+    return elementAnchorsFrom(cellAnchorSpan(cell, rootIndexAt(eb.lo)), eb, wholeCell, scratch);
 }
 
 void TLattice::cutsOf(const IntBox& cb, const uint32_t* abeg, const uint32_t* aend,
@@ -1036,16 +1045,11 @@ void TLattice::cutsOf(const IntBox& cb, const uint32_t* abeg, const uint32_t* ae
 
 void TLattice::cellCuts(size_t cell, std::array<std::vector<int32_t>, 3>& cuts) const
 {
-    const IntBox cb = cellBox(cell);
     if (mCellAnchorsOnly) {
-        if (cb.hi[0] - cb.lo[0] == 1) { // never cut: no list needed
-            for (int ax = 0; ax < 3; ++ax) cuts[ax].assign({cb.lo[ax], cb.hi[ax]});
-            return;
-        }
-        const auto span = cellAnchorSpan(cell, size_t(rootOfCell(cell)));
-        cutsOf(cb, span.first, span.second, cuts);
+        cellCutsFrom(cell, [&] { return cellAnchorSpan(cell, size_t(rootOfCell(cell))); }, cuts);
         return;
     }
+    const IntBox cb = cellBox(cell);
     const CellElements& ce = mCellElements[cell];
     const int32_t* br = mBreaks.data() + ce.firstBreak;
     for (int ax = 0; ax < 3; ++ax) {

@@ -299,6 +299,10 @@ public:
     }
     /// Root cell containing cell @a cell (index as in the root grid, x fastest).
     int32_t rootOfCell(size_t cell) const;
+    /// The box of root @a root (roots are the first nodes, in root-grid order).
+    IntBox rootBox(size_t root) const { return mNodes[root].box(); }
+    /// Root @a root's cells, [first, second): cells are numbered root by root. After build().
+    std::pair<size_t, size_t> rootCells(size_t root) const { return {mRootCells[root], mRootCells[root + 1]}; }
     /// Anchors whose support meets the interior of root @a root (ascending), in either build
     /// mode.
     const uint32_t* rootAnchorsBegin(size_t root) const { return mRootAnchors.data() + mRootAnchorAt[root]; }
@@ -354,6 +358,14 @@ private:
     /// The cuts of cell box @a cb by the knots of anchors [abeg, aend) (see cellCuts).
     void cutsOf(const IntBox& cb, const uint32_t* abeg, const uint32_t* aend,
                 std::array<std::vector<int32_t>, 3>& cuts) const;
+    /// Without element anchors: cell @a cell's cuts, its anchor list from span() (called only
+    /// when the cell can be cut).
+    template <typename Span> void cellCutsFrom(size_t cell, Span&& span, std::array<std::vector<int32_t>, 3>& cuts) const;
+    /// The anchors of cell list @a span that are non-zero on element box @a eb (see
+    /// cellElementAnchors).
+    std::pair<const uint32_t*, const uint32_t*> elementAnchorsFrom(std::pair<const uint32_t*, const uint32_t*> span,
+                                                                   const IntBox& eb, bool wholeCell,
+                                                                   std::vector<uint32_t>& scratch) const;
     /// cellsOverlapping(box) appended to @a out, unsorted (octree order).
     void appendCellsOverlapping(const IntBox& box, std::vector<int32_t>& out) const;
 
