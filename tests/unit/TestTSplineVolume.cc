@@ -528,6 +528,76 @@ TEST(TestTSplineVolume, LazyExtractionMatchesEagerAndBruteForceInAnyOrder)
     }
 }
 
+TEST(TestTSplineVolume, StreamerGivesEvalBitsAndKeepsNothing)
+{
+    // The streaming evaluator extracts into its own scratch, one cell at a time: the values
+    // of plain evaluation, bit for bit, on lattices with and without element anchors, with
+    // rational and cut cells, for points on faces, breaks and the domain's upper faces (which
+    // belong to the cell below), in any order; the field itself extracts nothing.
+    std::mt19937_64 rng(33);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
+    lat.build();
+    TLattice cellsOnly = unbuiltCopy(lat);
+    cellsOnly.build(/*elementAnchors=*/false);
+    std::vector<Vec3d> pts;
+    const lattice::IntBox dom = lat.domain();
+    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
+        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
+            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) pts.emplace_back(x, y, z);
+    for (int i = 0; i < 3000; ++i) pts.push_back(randomPoint(rng, dom));
+    pts.emplace_back(-0.5, 1, 1);
+    pts.emplace_back(1, 1, dom.hi[2] + 0.25);
+    std::shuffle(pts.begin(), pts.end(), rng);
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (int ch : {1, 3}) {
+        std::vector<double> cv(lat.anchorCount() * size_t(ch));
+        for (double& v : cv) v = uni(rng);
+        const AttributeType type = ch == 3 ? AttributeType::Vec3 : AttributeType::Float;
+        for (Precision prec : {Precision::Float64, Precision::Float32})
+            for (const TLattice* l : {&lat, &cellsOnly}) {
+                const Attribute ref("r", type, *l, std::vector<double>(size_t(ch), 0.0), cv, prec, true,
+                                    model::Extraction::Lazy);
+                const Attribute streamed("s", type, *l, std::vector<double>(size_t(ch), 0.0), cv, prec, true,
+                                         model::Extraction::Lazy);
+                std::vector<double> vals(pts.size() * size_t(ch), 7.0);
+                std::vector<uint8_t> inside(pts.size());
+                model::BezierField::Streamer st(streamed.field());
+                // In two calls: the second starts in the first's last cell.
+                st.values(pts.data(), pts.size() / 2, vals.data(), inside.data());
+                st.values(pts.data() + pts.size() / 2, pts.size() - pts.size() / 2, vals.data() + pts.size() / 2 * size_t(ch),
+                          inside.data() + pts.size() / 2);
+                EXPECT_EQ(streamed.field().extractedElementCount(), 0u);
+                EXPECT_EQ(streamed.field().cutCellCount(), 0u);
+                size_t out = 0;
+                for (size_t i = 0; i < pts.size(); ++i) {
+                    EvalResult r;
+                    const bool in = ref.field().eval(pts[i], 0, r);
+                    ASSERT_EQ(bool(inside[i]), in) << "point " << i;
+                    if (!in) {
+                        ++out;
+                        for (int c = 0; c < ch; ++c) EXPECT_EQ(vals[i * size_t(ch) + size_t(c)], 7.0);
+                        continue;
+                    }
+                    for (int c = 0; c < ch; ++c)
+                        ASSERT_EQ(vals[i * size_t(ch) + size_t(c)], r.value[c])
+                            << "point " << i << " (" << pts[i] << ") channel " << c;
+                }
+                EXPECT_EQ(out, 2u);
+                EXPECT_GT(ref.field().rationalElementCount(), 0u) << "rational elements were evaluated";
+                // An eager field evaluates directly.
+                const Attribute eager("e", type, lat, std::vector<double>(size_t(ch), 0.0), cv, prec);
+                model::BezierField::Streamer se(eager.field());
+                std::vector<double> ev(pts.size() * size_t(ch));
+                se.values(pts.data(), pts.size(), ev.data(), inside.data());
+                for (size_t i = 0; i < pts.size(); i += 7) {
+                    EvalResult r;
+                    if (!eager.field().eval(pts[i], 0, r)) continue;
+                    for (int c = 0; c < ch; ++c) ASSERT_EQ(ev[i * size_t(ch) + size_t(c)], r.value[c]);
+                }
+            }
+    }
+}
+
 TEST(TestTSplineVolume, CursorEvaluationIsBitIdenticalAlongRays)
 {
     // Rays of closely spaced points (consecutive points mostly in the same element) with

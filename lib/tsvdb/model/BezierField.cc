@@ -8,6 +8,7 @@
 
 #include <tbb/enumerable_thread_specific.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <mutex>
@@ -720,6 +721,125 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
         std::this_thread::yield();
     }
     return s == LazyState::kReadyRational;
+}
+
+struct BezierField::Streamer::Impl {
+    const BezierField& field;
+    const lattice::TLattice* lat = nullptr; // null: an eager field (evaluated directly)
+    std::unique_ptr<ExtractScratch> sc;
+    lattice::TLattice::RootCellLists lists;
+    bool haveLists = false;
+    std::array<std::vector<int32_t>, 3> cuts;
+    std::vector<uint32_t> anchorScratch;
+    int64_t cell = -1;
+    std::vector<uint8_t> state; // per element of the cell: 0 pending, 1 polynomial, 2 rational
+    std::vector<uint8_t> coeffs; // per element of the cell, at the rational stride
+    std::vector<double> tmp;
+    std::vector<std::pair<int32_t, uint32_t>> order;
+    std::vector<EvalResult> direct;
+
+    explicit Impl(const BezierField& f) : field(f)
+    {
+        if (!f.mLazy) return;
+        lat = f.mLazy->lattice.get();
+        sc = std::make_unique<ExtractScratch>(f.mLazy->ids);
+    }
+    /// Cut cell @a c into elements (none extracted yet), as the lazy field cuts it.
+    void setCell(int32_t c)
+    {
+        cell = c;
+        if (lat->hasElementAnchors()) {
+            lat->cellCuts(size_t(c), cuts);
+        } else {
+            const size_t root = size_t(lat->rootOfCell(size_t(c)));
+            if (!haveLists || lists.root != root) {
+                lat->makeRootCellLists(root, lists);
+                haveLists = true;
+            }
+            lat->cellCuts(size_t(c), lists, cuts);
+        }
+        const size_t n = (cuts[0].size() - 1) * (cuts[1].size() - 1) * (cuts[2].size() - 1);
+        state.assign(n, 0);
+        const size_t stride = field.blockSize(true) * (field.mDouble ? 8 : 4);
+        if (coeffs.size() < n * stride) coeffs.resize(n * stride);
+    }
+    /// The element @a local (box @a eb) of the current cell, extracted as ensureCell or
+    /// ensureElement would; @return whether it is rational.
+    bool extract(size_t local, const lattice::IntBox& eb)
+    {
+        const int ch = field.mChannels;
+        const bool single = state.size() == 1;
+        const uint32_t *first, *last;
+        if (lat->hasElementAnchors()) {
+            const size_t e = lat->cellElements(size_t(cell)).firstElement + local;
+            first = lat->elementAnchorsBegin(e);
+            last = lat->elementAnchorsEnd(e);
+        } else {
+            std::tie(first, last) = lat->cellElementAnchors(size_t(cell), eb, single, lists, anchorScratch);
+        }
+        tmp.resize(size_t(ch + 1) * 64);
+        extractElement(eb, first, last, field.mLazy->control.data(), ch, field.mLazy->ids, *sc, tmp.data() + 64 * ch,
+                       tmp.data());
+        const bool rat = !isUnity(tmp.data() + 64 * ch);
+        const size_t bs = field.blockSize(rat), tsize = field.mDouble ? 8 : 4;
+        uint8_t* dst = coeffs.data() + local * field.blockSize(true) * tsize;
+        if (field.mDouble) storeElements<double>(tmp, 1, ch, bs, bs, dst);
+        else storeElements<float>(tmp, 1, ch, bs, bs, dst);
+        state[local] = rat ? 2 : 1;
+        return rat;
+    }
+    template <typename T> void evalInCell(const Vec3d& p, double* out)
+    {
+        int idx[3];
+        lattice::IntBox eb;
+        double sl[3], inv[3];
+        for (int a = 0; a < 3; ++a) {
+            const std::vector<int32_t>& c = cuts[size_t(a)];
+            const int nb = int(c.size()) - 2;
+            int i = 0;
+            while (i < nb && p[a] >= c[size_t(i) + 1]) ++i;
+            idx[a] = i;
+            eb.lo[a] = c[size_t(i)];
+            eb.hi[a] = c[size_t(i) + 1];
+            inv[a] = 1.0 / double(eb.hi[a] - eb.lo[a]); // as locate (exact for a power of two)
+            sl[a] = (p[a] - eb.lo[a]) * inv[a];
+        }
+        const size_t local = size_t((idx[2] * int(cuts[1].size() - 1) + idx[1]) * int(cuts[0].size() - 1) + idx[0]);
+        const bool rat = state[local] ? state[local] == 2 : extract(local, eb);
+        const T* co = reinterpret_cast<const T*>(coeffs.data() + local * field.blockSize(true) * sizeof(T));
+        Basis<T> B;
+        basisAt<0>(sl, B);
+        EvalResult r;
+        evalElement<0, T>(co, field.mChannels, rat, B, inv, r);
+        for (int c = 0; c < field.mChannels; ++c) out[c] = r.value[c];
+    }
+};
+
+BezierField::Streamer::Streamer(const BezierField& field) : mImpl(std::make_unique<Impl>(field)) {}
+BezierField::Streamer::~Streamer() = default;
+
+void BezierField::Streamer::values(const Vec3d* p, size_t n, double* values, uint8_t* inside)
+{
+    Impl& m = *mImpl;
+    const int ch = m.field.mChannels;
+    if (!m.lat) {
+        m.direct.resize(n);
+        m.field.evalBatch(p, n, 0, m.direct.data(), inside);
+        for (size_t i = 0; i < n; ++i)
+            if (inside[i])
+                for (int c = 0; c < ch; ++c) values[i * size_t(ch) + size_t(c)] = m.direct[i].value[c];
+        return;
+    }
+    m.order.resize(n);
+    for (size_t i = 0; i < n; ++i) m.order[i] = {m.lat->cellAt(p[i]), uint32_t(i)};
+    std::sort(m.order.begin(), m.order.end());
+    for (const auto& [c, i] : m.order) {
+        inside[i] = c >= 0;
+        if (c < 0) continue;
+        if (c != m.cell) m.setCell(c);
+        if (m.field.mDouble) m.evalInCell<double>(p[i], values + size_t(i) * size_t(ch));
+        else m.evalInCell<float>(p[i], values + size_t(i) * size_t(ch));
+    }
 }
 
 size_t BezierField::rationalElementCount() const

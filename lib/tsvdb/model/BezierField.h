@@ -100,6 +100,28 @@ public:
     /// Processes chunks of points, prefetching each chunk's coefficients before contracting
     /// them, which hides most of the memory latency of incoherent queries.
     void evalBatch(const Vec3d* p, size_t n, int order, EvalResult* out, uint8_t* inside) const;
+    /// Values at many points without keeping what is extracted, for passes that visit each
+    /// element once or a few times (a fit's error at every sample, its warm start at every
+    /// anchor): a lazy field keeps every element it extracts, which for millions of control
+    /// points is gigabytes, while a Streamer extracts the cells its points fall in into its own
+    /// scratch, one cell at a time, and forgets them. Values are eval()'s bit for bit. One per
+    /// thread; the field must outlive it. On an eager field it simply evaluates.
+    class Streamer {
+    public:
+        explicit Streamer(const BezierField& field);
+        ~Streamer();
+        Streamer(const Streamer&) = delete;
+        Streamer& operator=(const Streamer&) = delete;
+        /// values[i * channels + c] at p[i] and inside[i] (whether p[i] lies in the domain;
+        /// values untouched where not). The points are visited grouped by cell (the order of
+        /// the input within a cell), so each cell is extracted once per call.
+        void values(const Vec3d* p, size_t n, double* values, uint8_t* inside);
+
+    private:
+        struct Impl;
+        std::unique_ptr<Impl> mImpl;
+    };
+
     /// Value of the denominator (sum of the basis functions) at @a p; 0 outside the domain.
     double basisSum(const Vec3d& p) const;
     /// Bounds per channel of the field over the index box [lo, hi] (clipped to the domain):
