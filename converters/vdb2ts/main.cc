@@ -45,6 +45,7 @@ struct Options {
     std::vector<std::string> grids;
     fit::FitOptions fit;
     int threads = 0;
+    int64_t solveBlock = int64_t(fit::FitOptions().solveBlockSize);
     bool verbose = false, progress = false, skipNonFinite = false;
 
     std::string validate() const
@@ -57,6 +58,7 @@ struct Options {
         if (fit.minCell < 1) return "--min-cell must be >= 1";
         if (!(fit.solverTolerance > 0.0 && fit.solverTolerance <= 100.0)) return "--solver-tolerance must be in (0, 100]";
         if (threads < 0) return "--threads must be >= 0";
+        if (solveBlock < 0) return "--solve-block must be >= 0";
         return {};
     }
     void print(std::ostream& o) const
@@ -66,8 +68,8 @@ struct Options {
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
-          << fit.localRings
-          << "\n";
+          << fit.localRings << ", solve block "
+          << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited")) << "\n";
     }
 };
 
@@ -158,6 +160,10 @@ int main(int argc, char** argv)
                    "CG stops when its estimated largest control-value change still to come is below this "
                    "fraction of the tolerance")
         ->capture_default_str();
+    app.add_option("--solve-block", o.solveBlock,
+                   "solves over more control points than this sweep over spatial blocks of about this many, "
+                   "which bounds memory (about 1.5 KB each; 0: no limit)")
+        ->capture_default_str();
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
@@ -171,6 +177,7 @@ int main(int argc, char** argv)
         std::cerr << kProg << ": " << err << "\n";
         return tool::kUsageError;
     }
+    o.fit.solveBlockSize = size_t(o.solveBlock);
 
     try {
         const auto t0 = Clock::now();

@@ -97,6 +97,7 @@ check_bad "non-linear" frustum.vdb out.ts
 check_bad "--tolerance must be in (0, 1)" fog.vdb out.ts --tolerance 0
 check_bad "--initial-cell must be a power of two" fog.vdb out.ts --initial-cell 6
 check_bad "--solver-tolerance must be in (0, 100]" fog.vdb out.ts --solver-tolerance 0
+check_bad "--solve-block must be >= 0" fog.vdb out.ts --solve-block -1
 check_bad "cannot write" fog.vdb /nonexistent/dir/out.ts --tolerance 0.05
 "$vdb2ts" --version | grep -q "vdb2ts " || fail "--version"
 "$vdb2ts" -h | grep -q -- "--smoothing" || fail "-h"

@@ -347,3 +347,39 @@ TEST(TestFitter, MixedPrecisionAndMultiChannelSolvesAgree)
     fit::solveOnLattice(lat, *src, 1e-5, nullptr, opts, nullptr, 1.0);
     EXPECT_NE(lastLog.find("double matrix"), std::string::npos) << lastLog;
 }
+
+TEST(TestFitter, BlockSolvesAgreeWithTheGlobalSolve)
+{
+    // A sharp sphere on a smooth ramp. A fit whose solves sweep over three spatial blocks (one
+    // ring of overlap) against the same fit solving globally: both reach the tolerance with
+    // nearly the same errors and lattices, and the blocks are the same for any thread count.
+    const int n = 32;
+    auto g = denseGrid(n, [](double x, double y, double z) {
+        return 0.01 * x + ((x - 15) * (x - 15) + (y - 17) * (y - 17) + (z - 14) * (z - 14) < 80 ? 0.8 : 0.1);
+    });
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions fo;
+    fo.tolerance = 0.01;
+    fo.maxIterations = 4;
+    fo.solveBlockSize = 0;
+    const model::TSplineVolume dom = domainOf(*src, 8);
+    const model::Attribute global = fit::fitAttribute("f", *src, {0.0}, dom, fo);
+    size_t sweeps = 0;
+    fo.log = [&](const std::string& s) { sweeps += s.find("solved in 3 blocks") != std::string::npos; };
+    fo.solveBlockSize = global.fitStats().iterations.front().controlPoints / 3 + 1;
+    const model::Attribute blocked = fit::fitAttribute("f", *src, {0.0}, dom, fo);
+    EXPECT_GE(sweeps, 1u);
+    const auto &gs = global.fitStats(), &bs = blocked.fitStats();
+    EXPECT_TRUE(gs.toleranceReached) << gs.maxError;
+    EXPECT_TRUE(bs.toleranceReached) << bs.maxError;
+    EXPECT_NEAR(bs.maxError, gs.maxError, 0.1 * fo.tolerance);
+    EXPECT_NEAR(bs.meanError, gs.meanError, 0.1 * gs.meanError);
+    EXPECT_NEAR(double(bs.controlPoints), double(gs.controlPoints), 0.05 * double(gs.controlPoints));
+    std::printf("global: %zu control points, max %.4f%% mean %.5f%%; blocks: %zu, max %.4f%% mean %.5f%%\n",
+                size_t(gs.controlPoints), 100 * gs.maxError, 100 * gs.meanError, size_t(bs.controlPoints),
+                100 * bs.maxError, 100 * bs.meanError);
+    fo.log = nullptr;
+    fo.threaded = false;
+    const model::Attribute serial = fit::fitAttribute("f", *src, {0.0}, dom, fo);
+    EXPECT_EQ(serial.controlValues(), blocked.controlValues());
+}

@@ -976,46 +976,50 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
     out.cellMaxError.assign(ncell, 0.0f);
     std::vector<double> cellSum(ncell, 0.0), cellSq(ncell, 0.0);
     std::vector<uint64_t> cellCount(ncell, 0);
-    forRange(ncell, threaded, 16, [&](size_t b, size_t e) {
+    // Root by root (a root's cells are consecutive and share its cell lists), each cell's
+    // samples through a Streamer: the model's elements are extracted, evaluated and
+    // forgotten (kept, they would take gigabytes at millions of control points).
+    forRange(size_t(lat.rootCount()), threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
+        model::BezierField::Streamer stream(attr.field());
         std::vector<openvdb::Vec3d> pts;
-        std::vector<double> q;
-        std::vector<model::EvalResult> res;
+        std::vector<double> q, val;
         std::vector<uint8_t> inside;
         std::vector<int32_t> pos[3];
         double v[3];
-        for (size_t c = b; c < e; ++c) {
-            const IntBox cb = lat.cellBox(c);
-            for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
-            pts.clear();
-            q.clear();
-            for (int32_t z : pos[2])
-                for (int32_t y : pos[1])
-                    for (int32_t x : pos[0])
-                        if (cur->at(Coord(x, y, z), v)) {
-                            pts.emplace_back(x, y, z);
-                            q.insert(q.end(), v, v + ch);
-                        }
-            res.resize(pts.size());
-            inside.resize(pts.size());
-            attr.field().evalBatch(pts.data(), pts.size(), 0, res.data(), inside.data());
-            float mx = 0.0f;
-            double sum = 0.0, sq = 0.0;
-            for (size_t i = 0; i < pts.size(); ++i) {
-                double em = 0.0;
-                for (int k = 0; k < ch; ++k) {
-                    const double d = res[i].value[k] - q[i * size_t(ch) + size_t(k)];
-                    em = std::max(em, std::abs(d));
-                    sq += d * d;
+        for (size_t root = b; root < e; ++root)
+            for (size_t c = lat.rootCells(root).first; c < lat.rootCells(root).second; ++c) {
+                const IntBox cb = lat.cellBox(c);
+                for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
+                pts.clear();
+                q.clear();
+                for (int32_t z : pos[2])
+                    for (int32_t y : pos[1])
+                        for (int32_t x : pos[0])
+                            if (cur->at(Coord(x, y, z), v)) {
+                                pts.emplace_back(x, y, z);
+                                q.insert(q.end(), v, v + ch);
+                            }
+                val.resize(pts.size() * size_t(ch));
+                inside.resize(pts.size());
+                stream.values(pts.data(), pts.size(), val.data(), inside.data());
+                float mx = 0.0f;
+                double sum = 0.0, sq = 0.0;
+                for (size_t i = 0; i < pts.size(); ++i) {
+                    double em = 0.0;
+                    for (int k = 0; k < ch; ++k) {
+                        const double d = val[i * size_t(ch) + size_t(k)] - q[i * size_t(ch) + size_t(k)];
+                        em = std::max(em, std::abs(d));
+                        sq += d * d;
+                    }
+                    sum += em;
+                    mx = std::max(mx, float(em / range));
                 }
-                sum += em;
-                mx = std::max(mx, float(em / range));
+                out.cellMaxError[c] = mx;
+                cellSum[c] = sum;
+                cellSq[c] = sq;
+                cellCount[c] = pts.size();
             }
-            out.cellMaxError[c] = mx;
-            cellSum[c] = sum;
-            cellSq[c] = sq;
-            cellCount[c] = pts.size();
-        }
     });
     double sum = 0.0, sq = 0.0, mx = 0.0;
     for (size_t c = 0; c < ncell; ++c) {
@@ -1240,6 +1244,82 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     return out;
 }
 
+/// A solve over more unknowns than FitOptions::solveBlockSize, as one sweep of block solves
+/// (multiplicative Schwarz): the unknowns (all anchors, or @a free) in Morton order of their
+/// root cell, cut into ceil(n / solveBlockSize) runs of equal size; each run is solved with
+/// max(1, localRings) rings of coupled neighbours among the unknowns around it, everything
+/// else held at its latest value. Later blocks start from the earlier blocks' values, so an
+/// overlap is solved again with both sides fitted. Memory is that of one block's system.
+std::vector<double> solveInBlocks(const TLattice& lat, const SampleSource& src, double sigma,
+                                  const std::vector<double>& guess, const FitOptions& opts, double valueRange,
+                                  const std::vector<uint32_t>* free)
+{
+    const size_t nAll = lat.anchorCount();
+    const size_t n = free ? free->size() : nAll;
+    if (opts.solveBlockSize == 0 || n <= opts.solveBlockSize)
+        return solveSystem(lat, src, sigma, &guess, opts, nullptr, valueRange, free);
+    std::vector<uint8_t> isUnknown(nAll, free ? 0 : 1);
+    if (free)
+        for (uint32_t a : *free) isUnknown[a] = 1;
+    // Morton code of the root cell holding each unknown's position (clamped into the domain).
+    auto spread = [](uint64_t v) {
+        v &= 0x1fffff;
+        v = (v | v << 32) & 0x1f00000000ffffULL;
+        v = (v | v << 16) & 0x1f0000ff0000ffULL;
+        v = (v | v << 8) & 0x100f00f00f00f00fULL;
+        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
+        v = (v | v << 2) & 0x1249249249249249ULL;
+        return v;
+    };
+    std::vector<std::pair<uint64_t, uint32_t>> order;
+    order.reserve(n);
+    for (size_t a = 0; a < nAll; ++a) {
+        if (!isUnknown[a]) continue;
+        uint64_t key = 0;
+        for (int ax = 0; ax < 3; ++ax) {
+            const int32_t rc = std::clamp((lat.anchors()[a].position[ax] - lat.origin()[ax]) / lat.rootSize(), 0,
+                                          lat.rootCounts()[ax] - 1);
+            key |= spread(uint64_t(rc)) << ax;
+        }
+        order.emplace_back(key, uint32_t(a));
+    }
+    std::sort(order.begin(), order.end());
+    const size_t blocks = (n + opts.solveBlockSize - 1) / opts.solveBlockSize;
+    if (opts.log) {
+        char line[160];
+        std::snprintf(line, sizeof(line), "%zu unknowns: solved in %zu blocks of about %zu, %d ring(s) of overlap", n,
+                      blocks, (n + blocks - 1) / blocks, std::max(1, opts.localRings));
+        opts.log(line);
+    }
+    std::vector<double> values = guess;
+    std::vector<uint8_t> inBlock(nAll, 0);
+    for (size_t k = 0; k < blocks; ++k) {
+        std::vector<uint32_t> frontier, next, blockFree;
+        for (size_t i = n * k / blocks; i < n * (k + 1) / blocks; ++i) {
+            inBlock[order[i].second] = 1;
+            frontier.push_back(order[i].second);
+        }
+        blockFree = frontier;
+        for (int ring = 0; ring < std::max(1, opts.localRings) && !frontier.empty(); ++ring) {
+            next.clear();
+            for (uint32_t a : frontier)
+                forEachCoupled(lat, a, false, [&](uint32_t b) {
+                    if (isUnknown[b] && !inBlock[b]) {
+                        inBlock[b] = 1;
+                        next.push_back(b);
+                    }
+                });
+            blockFree.insert(blockFree.end(), next.begin(), next.end());
+            frontier.swap(next);
+        }
+        std::sort(blockFree.begin(), blockFree.end());
+        for (uint32_t a : blockFree) inBlock[a] = 0;
+        values = solveSystem(lat, src, sigma, &values, opts, nullptr, valueRange, &blockFree);
+    }
+    return values;
+}
+
+
 } // namespace
 
 std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
@@ -1287,12 +1367,6 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
     return splits;
 }
 
-/// Free what a lazily extracting attribute has extracted (it extracts again on demand).
-static void dropExtraction(model::Attribute& attr, bool threaded)
-{
-    if (attr.field().isLazy()) attr.setControlValues(std::vector<double>(attr.controlValues()), threaded);
-}
-
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
                               const model::TSplineVolume& domainModel, const FitOptions& opts)
 {
@@ -1334,7 +1408,11 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // Start from a quasi-interpolant of the data: per axis (-f(t1) + 8 f(t2) - f(t3)) / 6
         // at the anchor's inner knots, which reproduces cubics on uniform knots, so CG mostly
         // has the interfaces left to resolve. Where a knot repeats (domain boundary) or a
-        // sample is missing: the nearest sample to the Greville point, or mid-range.
+        // sample is missing: the nearest sample to the Greville point, or else the background
+        // (what the volume holds where it has no samples). Anchors without data are moved
+        // only by the weak thin-plate term, so CG corrects their start slowly: starting them
+        // at mid-range took fog d=128 38 CG iterations instead of 17 (and blocked solves 2-3
+        // times more), for the same errors.
         const double wq[3] = {-1.0 / 6.0, 8.0 / 6.0, -1.0 / 6.0};
         forRange(lat.anchorCount(), opts.threaded, 1024, [&](size_t b, size_t e) {
             auto cur = src.cursor();
@@ -1361,7 +1439,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                     const openvdb::Vec3d g = lat.greville(a);
                     const bool s = cur->at(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])),
                                                  int32_t(std::lround(g[2]))), v);
-                    for (int c = 0; c < ch; ++c) acc[c] = s ? v[c] : 0.5 * (ss.vmin[c] + ss.vmax[c]);
+                    for (int c = 0; c < ch; ++c) acc[c] = s ? v[c] : background[size_t(c)];
                 }
                 for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = acc[c];
             }
@@ -1381,9 +1459,8 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     std::vector<uint32_t> freeAnchors; // after a refinement: the anchors a local solve updates
     for (int it = 1; it <= std::max(1, opts.maxIterations); ++it) {
         const auto ti = Clock::now();
-        std::vector<double> values = freeAnchors.empty()
-                                         ? solveOnLattice(lat, src, opts.smoothing, &guess, opts, nullptr, range)
-                                         : solveLocally(lat, src, opts.smoothing, guess, freeAnchors, opts, nullptr, range);
+        std::vector<double> values =
+            solveInBlocks(lat, src, opts.smoothing, guess, opts, range, freeAnchors.empty() ? nullptr : &freeAnchors);
         const auto tExtract = Clock::now();
         // Lazy extraction: the error measurement extracts each cell's elements as it reaches
         // them, from the cells' anchor lists, so the lattice needs no element anchors. The
@@ -1451,26 +1528,34 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // Warm start: anchors whose basis function did not change keep their solved values;
         // new or changed ones take the current model at their Greville points. The residual
         // then starts non-zero only near the refinement.
-        std::vector<openvdb::Vec3d> g(lat.anchorCount());
-        for (size_t a = 0; a < g.size(); ++a) g[a] = lat.greville(a);
-        std::vector<model::EvalResult> r(g.size());
-        std::vector<uint8_t> inside(g.size());
-        attr.field().evalBatch(g.data(), g.size(), 0, r.data(), inside.data());
-        guess.assign(g.size() * size_t(ch), 0.0);
+        const auto tWarm = Clock::now();
+        const size_t na = lat.anchorCount();
+        std::vector<double> atGreville(na * size_t(ch), 0.0);
+        forRange(na, opts.threaded, 65536, [&](size_t b, size_t e) {
+            std::vector<openvdb::Vec3d> g(e - b);
+            std::vector<uint8_t> inside(e - b);
+            for (size_t a = b; a < e; ++a) g[a - b] = lat.greville(a);
+            model::BezierField::Streamer(attr.field()).values(g.data(), g.size(), atGreville.data() + b * size_t(ch),
+                                                              inside.data());
+        });
+        guess.assign(na * size_t(ch), 0.0);
         const std::vector<double>& solved = attr.controlValues();
-        std::vector<uint8_t> isFree(g.size(), 0);
-        std::vector<uint32_t> frontier;
-        for (size_t a = 0; a < g.size(); ++a) {
-            const lattice::Anchor& an = lat.anchors()[a];
-            const int64_t o = cur.findAnchor(an.position, an.phantom);
-            const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
-            for (int c = 0; c < ch; ++c)
-                guess[a * size_t(ch) + size_t(c)] = same ? solved[size_t(o) * size_t(ch) + size_t(c)] : r[a].value[c];
-            if (!same) {
-                isFree[a] = 1;
-                frontier.push_back(uint32_t(a));
+        std::vector<uint8_t> isFree(na, 0);
+        forRange(na, opts.threaded, 4096, [&](size_t b, size_t e) {
+            for (size_t a = b; a < e; ++a) {
+                const lattice::Anchor& an = lat.anchors()[a];
+                const int64_t o = cur.findAnchor(an.position, an.phantom);
+                const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
+                for (int c = 0; c < ch; ++c)
+                    guess[a * size_t(ch) + size_t(c)] =
+                        same ? solved[size_t(o) * size_t(ch) + size_t(c)] : atGreville[a * size_t(ch) + size_t(c)];
+                isFree[a] = same ? 0 : 1;
             }
-        }
+        });
+        std::vector<uint32_t> frontier;
+        for (size_t a = 0; a < na; ++a)
+            if (isFree[a]) frontier.push_back(uint32_t(a));
+        const size_t changed = frontier.size();
         // The refit changes the model mostly near the refinement: solve for the new and
         // changed anchors and localRings rings of neighbours (anchors sharing an element)
         // around them, the rest held. Each ring spans about three knot intervals, over which a
@@ -1488,15 +1573,18 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                     });
                 frontier.swap(next);
             }
-            for (size_t a = 0; a < g.size(); ++a)
+            for (size_t a = 0; a < na; ++a)
                 if (isFree[a]) freeAnchors.push_back(uint32_t(a));
-            if (freeAnchors.size() * 5 > g.size() * 4) freeAnchors.clear(); // most of it: solve globally
+            if (freeAnchors.size() * 5 > na * 4) freeAnchors.clear(); // most of it: solve globally
         }
-        // The measured models' extracted Bezier elements are not read again before the next
-        // measurement (of a new model) or the end: free them, so that they do not sit beside
-        // the next solve's matrix (procedural 256^3: 3.1M control points, several GB).
-        dropExtraction(*current, opts.threaded);
-        dropExtraction(*best, opts.threaded);
+        if (opts.log) {
+            char line[160];
+            std::snprintf(line, sizeof(line), "warm start in %.2f s: %zu of %zu anchors changed, %s",
+                          std::chrono::duration<double>(Clock::now() - tWarm).count(), changed, na,
+                          freeAnchors.empty() ? "solving all" : (std::to_string(freeAnchors.size()) + " free").c_str());
+            opts.log(line);
+        }
+       
     }
     stats.controlPoints = best->lattice().anchorCount();
     stats.maxError = bestErr.maxError;
@@ -1507,7 +1595,6 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     best->setFitStats(stats);
     if (!domainModel.activeBlocks().empty())
         best->setBlockErrors(blockErrors(*best, src, range, domainModel.activeBlocks(), opts.threaded));
-    dropExtraction(*best, opts.threaded); // the caller's model extracts again what it evaluates
     return std::move(*best);
 }
 
@@ -1520,9 +1607,9 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
     const double inv = range > 0.0 ? 1.0 / range : 0.0;
     forRange(sorted.size(), threaded, 16, [&](size_t b, size_t e) {
         auto cur = src.cursor();
+        model::BezierField::Streamer stream(attr.field()); // extracts nothing into the model
         std::vector<openvdb::Vec3d> pts;
-        std::vector<double> q;
-        std::vector<model::EvalResult> res;
+        std::vector<double> q, val;
         std::vector<uint8_t> inside;
         double v[3];
         for (size_t i = b; i < e; ++i) {
@@ -1535,14 +1622,14 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
                     q.insert(q.end(), v, v + ch);
                 }
             if (pts.empty()) continue;
-            res.resize(pts.size());
+            val.resize(pts.size() * size_t(ch));
             inside.resize(pts.size());
-            attr.field().evalBatch(pts.data(), pts.size(), 0, res.data(), inside.data());
+            stream.values(pts.data(), pts.size(), val.data(), inside.data());
             double sum = 0.0;
             for (size_t k = 0; k < pts.size(); ++k) {
                 double em = 0.0;
                 for (int c = 0; c < ch; ++c)
-                    em = std::max(em, std::abs(res[k].value[c] - q[k * size_t(ch) + size_t(c)]));
+                    em = std::max(em, std::abs(val[k * size_t(ch) + size_t(c)] - q[k * size_t(ch) + size_t(c)]));
                 sum += em;
             }
             out[i] = float(sum / double(pts.size()) * inv);

@@ -80,6 +80,11 @@ struct FitOptions {
     /// samples the d=256 models differ by at most 0.71% of the range inside active blocks.
     double solverTolerance = 1.0;
     int solverMaxIterations = 5000;
+    /// Solves over more unknowns than this (0: no limit) sweep once over spatial blocks of
+    /// about this many (Morton order of root cells, each block with max(1, localRings) rings
+    /// of overlap, the rest held at its latest value): memory stays that of one block's
+    /// system (about 1.5 KB per unknown) instead of growing with the volume.
+    size_t solveBlockSize = 1000000;
     /// The normal matrix is assembled and stored in float (each entry sums its element
     /// contributions in float, in a fixed order; element matrices, products, vectors and the
     /// preconditioner stay double) when solverTolerance * tolerance is at least 1e-5: float
