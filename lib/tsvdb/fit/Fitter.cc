@@ -1462,9 +1462,10 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         std::vector<double> values =
             solveInBlocks(lat, src, opts.smoothing, guess, opts, range, freeAnchors.empty() ? nullptr : &freeAnchors);
         const auto tExtract = Clock::now();
-        // Lazy extraction: the error measurement extracts each cell's elements as it reaches
-        // them, from the cells' anchor lists, so the lattice needs no element anchors. The
-        // lattice moves into the model (the next refinement starts from a copy of it).
+        // A lazy model, which extracts nothing until evaluated: the error measurement and the
+        // next warm start stream its elements (BezierField::Streamer) from the cells' anchor
+        // lists, so the lattice needs no element anchors and the model never holds its
+        // elements. The lattice moves into the model (the next refinement starts from a copy).
         if (current)
             current->setLattice(std::move(lat), std::move(values), opts.threaded);
         else
@@ -1530,14 +1531,6 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // then starts non-zero only near the refinement.
         const auto tWarm = Clock::now();
         const size_t na = lat.anchorCount();
-        std::vector<double> atGreville(na * size_t(ch), 0.0);
-        forRange(na, opts.threaded, 65536, [&](size_t b, size_t e) {
-            std::vector<openvdb::Vec3d> g(e - b);
-            std::vector<uint8_t> inside(e - b);
-            for (size_t a = b; a < e; ++a) g[a - b] = lat.greville(a);
-            model::BezierField::Streamer(attr.field()).values(g.data(), g.size(), atGreville.data() + b * size_t(ch),
-                                                              inside.data());
-        });
         guess.assign(na * size_t(ch), 0.0);
         const std::vector<double>& solved = attr.controlValues();
         std::vector<uint8_t> isFree(na, 0);
@@ -1546,15 +1539,34 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                 const lattice::Anchor& an = lat.anchors()[a];
                 const int64_t o = cur.findAnchor(an.position, an.phantom);
                 const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
-                for (int c = 0; c < ch; ++c)
-                    guess[a * size_t(ch) + size_t(c)] =
-                        same ? solved[size_t(o) * size_t(ch) + size_t(c)] : atGreville[a * size_t(ch) + size_t(c)];
+                if (same)
+                    for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = solved[size_t(o) * size_t(ch) + size_t(c)];
                 isFree[a] = same ? 0 : 1;
             }
         });
         std::vector<uint32_t> frontier;
         for (size_t a = 0; a < na; ++a)
             if (isFree[a]) frontier.push_back(uint32_t(a));
+        // The changed anchors start from the current model at their Greville points, streamed
+        // (the model keeps no elements) in order of the current lattice's cells, so that each
+        // range of them visits its own roots and cells.
+        {
+            std::vector<std::pair<int32_t, uint32_t>> byCell(frontier.size());
+            forRange(frontier.size(), opts.threaded, 16384, [&](size_t b, size_t e) {
+                for (size_t i = b; i < e; ++i) byCell[i] = {cur.cellAt(lat.greville(frontier[i])), frontier[i]};
+            });
+            std::sort(byCell.begin(), byCell.end());
+            forRange(byCell.size(), opts.threaded, 16384, [&](size_t b, size_t e) {
+                std::vector<openvdb::Vec3d> g(e - b);
+                std::vector<double> val((e - b) * size_t(ch), 0.0);
+                std::vector<uint8_t> inside(e - b);
+                for (size_t i = b; i < e; ++i) g[i - b] = lat.greville(byCell[i].second);
+                model::BezierField::Streamer(attr.field()).values(g.data(), g.size(), val.data(), inside.data());
+                for (size_t i = b; i < e; ++i)
+                    for (int c = 0; c < ch; ++c)
+                        guess[size_t(byCell[i].second) * size_t(ch) + size_t(c)] = val[(i - b) * size_t(ch) + size_t(c)];
+            });
+        }
         const size_t changed = frontier.size();
         // The refit changes the model mostly near the refinement: solve for the new and
         // changed anchors and localRings rings of neighbours (anchors sharing an element)
@@ -1605,7 +1617,7 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
     std::vector<float> out(sorted.size(), 0.0f);
     const int ch = attr.channels();
     const double inv = range > 0.0 ? 1.0 / range : 0.0;
-    forRange(sorted.size(), threaded, 16, [&](size_t b, size_t e) {
+    forRange(sorted.size(), threaded, 256, [&](size_t b, size_t e) { // a Streamer per range
         auto cur = src.cursor();
         model::BezierField::Streamer stream(attr.field()); // extracts nothing into the model
         std::vector<openvdb::Vec3d> pts;

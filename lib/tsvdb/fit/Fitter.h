@@ -22,8 +22,10 @@
 /// vector attribute share each matrix pass.
 ///
 /// fitAttribute first refines the lattice from the data (refineByLocalFit), solves once
-/// globally, then splits the cells above the tolerance and re-solves locally around them
-/// (FitOptions::localRings), measuring the error of the whole model after every solve.
+/// globally (in spatial blocks beyond FitOptions::solveBlockSize unknowns), then splits the
+/// cells above the tolerance and re-solves locally around them (FitOptions::localRings),
+/// measuring the error of the whole model after every solve (streamed: the measured models
+/// keep no Bezier elements).
 #pragma once
 
 #include <tsvdb/fit/SampleSource.h>
@@ -82,8 +84,11 @@ struct FitOptions {
     int solverMaxIterations = 5000;
     /// Solves over more unknowns than this (0: no limit) sweep once over spatial blocks of
     /// about this many (Morton order of root cells, each block with max(1, localRings) rings
-    /// of overlap, the rest held at its latest value): memory stays that of one block's
-    /// system (about 1.5 KB per unknown) instead of growing with the volume.
+    /// of overlap, the rest held at its latest value: multiplicative Schwarz): memory stays
+    /// that of one block's system (about 1.6 KB per unknown: 8 bytes per matrix entry plus
+    /// the factor) instead of growing with the volume. The overlap costs time: fog sphere
+    /// d=256 (1.89M unknowns, 2 blocks) 135 instead of 114 s, 2.4 instead of 3.9 GB, max
+    /// error 0.978% both. Results do not depend on the thread count.
     size_t solveBlockSize = 1000000;
     /// The normal matrix is assembled and stored in float (each entry sums its element
     /// contributions in float, in a fixed order; element matrices, products, vectors and the
