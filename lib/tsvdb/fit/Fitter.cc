@@ -1574,20 +1574,26 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // least-squares spline's response to a local change decays about 50-fold.
         freeAnchors.clear();
         if (opts.localRings > 0) {
-            for (int ring = 0; ring < opts.localRings && !frontier.empty(); ++ring) {
+            // Most of the anchors free: solve globally. The rings only grow the free set, so
+            // once it passes 80% they need not be grown further (at procedural 256^3, growing
+            // them around 2.3M changed anchors took 20 s to reach that decision).
+            size_t nFree = changed;
+            auto most = [&] { return nFree * 5 > na * 4; };
+            for (int ring = 0; ring < opts.localRings && !frontier.empty() && !most(); ++ring) {
                 std::vector<uint32_t> next;
-                for (uint32_t a : frontier)
-                    forEachCoupled(lat, a, false, [&](uint32_t b) {
+                for (size_t i = 0; i < frontier.size() && !most(); ++i)
+                    forEachCoupled(lat, frontier[i], false, [&](uint32_t b) {
                         if (!isFree[b]) {
                             isFree[b] = 1;
                             next.push_back(b);
+                            ++nFree;
                         }
                     });
                 frontier.swap(next);
             }
-            for (size_t a = 0; a < na; ++a)
-                if (isFree[a]) freeAnchors.push_back(uint32_t(a));
-            if (freeAnchors.size() * 5 > na * 4) freeAnchors.clear(); // most of it: solve globally
+            if (!most())
+                for (size_t a = 0; a < na; ++a)
+                    if (isFree[a]) freeAnchors.push_back(uint32_t(a));
         }
         if (opts.log) {
             char line[160];
