@@ -1319,7 +1319,6 @@ std::vector<double> solveInBlocks(const TLattice& lat, const SampleSource& src, 
     return values;
 }
 
-
 } // namespace
 
 std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
@@ -1528,7 +1527,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
         // Warm start: anchors whose basis function did not change keep their solved values;
         // new or changed ones take the current model at their Greville points. The residual
-        // then starts non-zero only near the refinement.
+        // then starts non-zero only near the refinement. (Logged with the free set's growth.)
         const auto tWarm = Clock::now();
         const size_t na = lat.anchorCount();
         guess.assign(na * size_t(ch), 0.0);
@@ -1540,7 +1539,8 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                 const int64_t o = cur.findAnchor(an.position, an.phantom);
                 const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
                 if (same)
-                    for (int c = 0; c < ch; ++c) guess[a * size_t(ch) + size_t(c)] = solved[size_t(o) * size_t(ch) + size_t(c)];
+                    for (int c = 0; c < ch; ++c)
+                        guess[a * size_t(ch) + size_t(c)] = solved[size_t(o) * size_t(ch) + size_t(c)];
                 isFree[a] = same ? 0 : 1;
             }
         });
@@ -1602,7 +1602,6 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                           freeAnchors.empty() ? "solving all" : (std::to_string(freeAnchors.size()) + " free").c_str());
             opts.log(line);
         }
-       
     }
     stats.controlPoints = best->lattice().anchorCount();
     stats.maxError = bestErr.maxError;
