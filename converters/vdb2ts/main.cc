@@ -162,7 +162,7 @@ int main(int argc, char** argv)
         ->capture_default_str();
     app.add_option("--solve-block", o.solveBlock,
                    "solves over more control points than this sweep over spatial blocks of about this many, "
-                   "which bounds memory (about 1.5 KB each; 0: no limit)")
+                   "which bounds memory (about 1.6 KB each; 0: no limit, faster where memory allows)")
         ->capture_default_str();
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
