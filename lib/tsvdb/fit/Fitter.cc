@@ -445,6 +445,23 @@ template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lo
     });
 }
 
+/// Grow @a rings rings of coupled anchors (forEachCoupled) around @a frontier: take(b) decides
+/// whether anchor b joins (and records it), returning whether it did; each ring's new anchors
+/// are the next one's frontier. Stops early once stop() holds.
+template <typename Take, typename Stop>
+void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, Take&& take, Stop&& stop)
+{
+    std::vector<uint32_t> next;
+    for (int ring = 0; ring < rings && !frontier.empty() && !stop(); ++ring) {
+        next.clear();
+        for (size_t i = 0; i < frontier.size() && !stop(); ++i)
+            forEachCoupled(lat, frontier[i], false, [&](uint32_t b) {
+                if (take(b)) next.push_back(b);
+            });
+        frontier.swap(next);
+    }
+}
+
 /// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
 /// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
 /// triangle is ever stored: the matrix is symmetric, and products read it once
@@ -1294,24 +1311,20 @@ std::vector<double> solveInBlocks(const TLattice& lat, const SampleSource& src, 
     std::vector<double> values = guess;
     std::vector<uint8_t> inBlock(nAll, 0);
     for (size_t k = 0; k < blocks; ++k) {
-        std::vector<uint32_t> frontier, next, blockFree;
+        std::vector<uint32_t> blockFree;
         for (size_t i = n * k / blocks; i < n * (k + 1) / blocks; ++i) {
             inBlock[order[i].second] = 1;
-            frontier.push_back(order[i].second);
+            blockFree.push_back(order[i].second);
         }
-        blockFree = frontier;
-        for (int ring = 0; ring < std::max(1, opts.localRings) && !frontier.empty(); ++ring) {
-            next.clear();
-            for (uint32_t a : frontier)
-                forEachCoupled(lat, a, false, [&](uint32_t b) {
-                    if (isUnknown[b] && !inBlock[b]) {
-                        inBlock[b] = 1;
-                        next.push_back(b);
-                    }
-                });
-            blockFree.insert(blockFree.end(), next.begin(), next.end());
-            frontier.swap(next);
-        }
+        growRings(
+            lat, blockFree, std::max(1, opts.localRings),
+            [&](uint32_t b) {
+                if (!isUnknown[b] || inBlock[b]) return false;
+                inBlock[b] = 1;
+                blockFree.push_back(b);
+                return true;
+            },
+            [] { return false; });
         std::sort(blockFree.begin(), blockFree.end());
         for (uint32_t a : blockFree) inBlock[a] = 0;
         values = solveSystem(lat, src, sigma, &values, opts, nullptr, valueRange, &blockFree);
@@ -1579,18 +1592,15 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             // them around 2.3M changed anchors took 20 s to reach that decision).
             size_t nFree = changed;
             auto most = [&] { return nFree * 5 > na * 4; };
-            for (int ring = 0; ring < opts.localRings && !frontier.empty() && !most(); ++ring) {
-                std::vector<uint32_t> next;
-                for (size_t i = 0; i < frontier.size() && !most(); ++i)
-                    forEachCoupled(lat, frontier[i], false, [&](uint32_t b) {
-                        if (!isFree[b]) {
-                            isFree[b] = 1;
-                            next.push_back(b);
-                            ++nFree;
-                        }
-                    });
-                frontier.swap(next);
-            }
+            growRings(
+                lat, std::move(frontier), opts.localRings,
+                [&](uint32_t b) {
+                    if (isFree[b]) return false;
+                    isFree[b] = 1;
+                    ++nFree;
+                    return true;
+                },
+                most);
             if (!most())
                 for (size_t a = 0; a < na; ++a)
                     if (isFree[a]) freeAnchors.push_back(uint32_t(a));
