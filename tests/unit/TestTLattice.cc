@@ -359,3 +359,56 @@ TEST(TestTLattice, LeavesAroundVertexMatchesLeafNodeAt)
         }
     }
 }
+
+namespace {
+/// Leaves as (origin, size), sorted: the octree independent of node numbering.
+std::vector<std::pair<std::array<int32_t, 3>, int32_t>> leafSet(const TLattice& lat)
+{
+    std::vector<std::pair<std::array<int32_t, 3>, int32_t>> out;
+    for (const auto& nd : lat.nodes())
+        if (nd.isLeaf()) out.push_back({{nd.origin[0], nd.origin[1], nd.origin[2]}, nd.size});
+    std::sort(out.begin(), out.end());
+    return out;
+}
+} // namespace
+
+TEST(TestTLattice, BalanceFromNewNodesGradesLikeAFullBalance)
+{
+    std::mt19937_64 rng(5);
+    size_t total = 0;
+    for (int trial = 0; trial < 12; ++trial) {
+        const Coord counts(1 + trial % 3, 1 + (trial / 3) % 2, 1);
+        TLattice graded = randomLattice(rng, Coord(-8, 16, 0), 16, counts, 20 + 3 * trial);
+        graded.balance();
+        // Refine a graded octree further (as the fitter's loop does), then grade it again in
+        // full and from the new nodes only.
+        TLattice full = graded;
+        const size_t firstNew = full.nodes().size();
+        for (int s = 0; s < 6 + trial; ++s) {
+            std::vector<int32_t> leaves;
+            for (size_t n = 0; n < full.nodes().size(); ++n)
+                if (full.nodes()[n].isLeaf() && full.nodes()[n].size > 1) leaves.push_back(int32_t(n));
+            full.split(leaves[std::uniform_int_distribution<size_t>(0, leaves.size() - 1)(rng)]);
+        }
+        TLattice part = full;
+        const size_t fullSplits = full.balance();
+        const size_t partSplits = part.balance(firstNew);
+        EXPECT_EQ(partSplits, fullSplits);
+        total += fullSplits;
+        ASSERT_EQ(leafSet(part), leafSet(full));
+        // Graded, checked by brute force: leaves whose closed boxes touch differ at most 2x.
+        const auto leaves = leafSet(part);
+        for (size_t i = 0; i < leaves.size(); ++i)
+            for (size_t j = 0; j < leaves.size(); ++j) {
+                bool touch = true;
+                for (int a = 0; a < 3; ++a)
+                    touch = touch && leaves[i].first[a] <= leaves[j].first[a] + leaves[j].second &&
+                            leaves[j].first[a] <= leaves[i].first[a] + leaves[i].second;
+                if (touch) EXPECT_LE(leaves[i].second, 2 * leaves[j].second);
+            }
+        part.build();
+        const auto errs = part.validate();
+        EXPECT_TRUE(errs.empty()) << errs.front();
+    }
+    EXPECT_GT(total, 12u); // the refinements needed grading
+}

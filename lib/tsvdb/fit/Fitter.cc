@@ -1402,8 +1402,9 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     lat.refineUniform(opts.initialCell);
     const auto tLocal = Clock::now();
     if (opts.localRefinement) {
+        const size_t firstNew = lat.nodes().size(); // a uniform octree is graded
         const size_t n = refineByLocalFit(lat, src, background, opts.tolerance * range, opts.minCell, opts.threaded);
-        if (opts.graded) lat.balance();
+        if (opts.graded) lat.balance(firstNew);
         if (opts.log) {
             char line[128];
             std::snprintf(line, sizeof(line), "local refinement: %zu cells split in %.2f s", n,
@@ -1529,8 +1530,11 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         if (marked.empty()) break;
         const auto tRefine = Clock::now();
         lat = cur;
+        // Only the new leaves need grading against their neighbours (cur is graded): a full
+        // pass checked every leaf, 0.8 s at procedural 128^3 however few cells were split.
+        const size_t firstNew = lat.nodes().size();
         for (int32_t nd : marked) lat.split(nd);
-        if (opts.graded) lat.balance();
+        if (opts.graded) lat.balance(firstNew);
         lat.build(false);
         if (opts.log) {
             char line[128];

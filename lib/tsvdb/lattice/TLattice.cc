@@ -108,12 +108,14 @@ void TLattice::refineUniform(int32_t cellSize)
         if (mNodes[n].isLeaf() && mNodes[n].size > cellSize) split(int32_t(n));
 }
 
-size_t TLattice::balance()
+size_t TLattice::balance(size_t firstNode)
 {
     size_t splits = 0;
-    // Work list: leaves whose neighbours must be checked (new leaves are appended).
+    // Work list: leaves whose neighbours must be checked (new leaves are appended). A split
+    // makes leaves smaller, so a graded octree can only become ungraded around the new
+    // (smaller) leaves: the older leaves need no check.
     std::vector<int32_t> work;
-    for (size_t n = 0; n < mNodes.size(); ++n)
+    for (size_t n = firstNode; n < mNodes.size(); ++n)
         if (mNodes[n].isLeaf()) work.push_back(int32_t(n));
     // Process small leaves first so one pass settles most of the grading.
     std::stable_sort(work.begin(), work.end(), [this](int32_t a, int32_t b) { return mNodes[size_t(a)].size < mNodes[size_t(b)].size; });

@@ -131,7 +131,10 @@ public:
     void refineUniform(int32_t cellSize);
     /// Split leaves until no leaf has a neighbour (across a face, edge or corner) more than
     /// twice its size: a 2:1 graded octree. Returns the number of splits.
-    size_t balance();
+    /// With @a firstNode > 0 the octree was graded before nodes firstNode.. were added (by
+    /// split()): only the leaves among those can be too small for a neighbour, so only they
+    /// (and the leaves grading adds) are checked, not every leaf. The result is the same.
+    size_t balance(size_t firstNode = 0);
     /// Depth of the deepest leaf below its root (0 = unrefined).
     int maxDepth() const;
     /// @}
