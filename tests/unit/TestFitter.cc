@@ -383,3 +383,45 @@ TEST(TestFitter, BlockSolvesAgreeWithTheGlobalSolve)
     const model::Attribute serial = fit::fitAttribute("f", *src, {0.0}, dom, fo);
     EXPECT_EQ(serial.controlValues(), blocked.controlValues());
 }
+
+TEST(TestFitter, LocalRoundsKeepTheErrorsOfUnchangedCells)
+{
+    // Smooth, with one small sharp-edged inclusion: after the first round only anchors near
+    // it change, and the measurement evaluates only the cells their functions reach.
+    auto g = denseGrid(40, [](double x, double y, double z) {
+        const bool in = std::abs(x - 25.3) < 2.6 && std::abs(y - 14.6) < 3.1 && std::abs(z - 20.2) < 2.2;
+        return 0.3 + 0.2 * std::sin(0.15 * x + 0.1 * y) * std::cos(0.12 * z) + (in ? 0.5 : 0.0);
+    });
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.tolerance = 0.004;
+    std::vector<std::pair<size_t, size_t>> evaluated; // per round: cells evaluated, cells
+    opts.log = [&evaluated](const std::string& line) {
+        size_t e = 0, n = 0;
+        const auto at = line.find("error measurement");
+        if (at != std::string::npos && std::sscanf(line.c_str() + line.find('(', at), "(%zu of %zu", &e, &n) == 2)
+            evaluated.emplace_back(e, n);
+    };
+    const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    const auto& st = a.fitStats();
+    ASSERT_GE(evaluated.size(), 2u);
+    EXPECT_EQ(evaluated.front().first, evaluated.front().second);
+    EXPECT_LT(evaluated.back().first, evaluated.back().second / 2); // the last round kept most
+    // The statistics of the last round (the best model) against an independent recomputation.
+    ASSERT_EQ(st.iterations.size(), evaluated.size());
+    const double range = st.valueMax - st.valueMin;
+    double mx = 0, sum = 0, sq = 0;
+    for (auto it = g->cbeginValueOn(); it; ++it) {
+        model::EvalResult r;
+        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
+        const double d = r.value[0] - double(*it);
+        mx = std::max(mx, std::abs(d));
+        sum += std::abs(d);
+        sq += d * d;
+    }
+    const double n = double(g->activeVoxelCount());
+    EXPECT_NEAR(st.maxError, mx / range, 1e-6);
+    EXPECT_NEAR(st.meanError, sum / n / range, 1e-9);
+    EXPECT_NEAR(st.rmse, std::sqrt(sq / n), 1e-9);
+    EXPECT_EQ(st.controlPoints, a.lattice().anchorCount());
+}

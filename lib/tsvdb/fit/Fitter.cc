@@ -983,16 +983,23 @@ SampleStats sampleStats(const SampleSource& src)
     return s;
 }
 
-ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded)
+ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded,
+                        const std::vector<int32_t>* sameAs, const ErrorStats* previous)
 {
     const TLattice& lat = attr.lattice();
     const IntBox dom = lat.domain();
     const int ch = attr.channels();
     const size_t ncell = lat.cellCount();
+    if (sameAs && (sameAs->size() != ncell || !previous))
+        throw ValueError("measureError: the cell correspondence does not match the lattice");
     ErrorStats out;
     out.cellMaxError.assign(ncell, 0.0f);
-    std::vector<double> cellSum(ncell, 0.0), cellSq(ncell, 0.0);
-    std::vector<uint64_t> cellCount(ncell, 0);
+    out.cellSum.assign(ncell, 0.0);
+    out.cellSq.assign(ncell, 0.0);
+    out.cellCount.assign(ncell, 0);
+    std::vector<double>& cellSum = out.cellSum;
+    std::vector<double>& cellSq = out.cellSq;
+    std::vector<uint64_t>& cellCount = out.cellCount;
     // Root by root (a root's cells are consecutive and share its cell lists), each cell's
     // samples through a Streamer: the model's elements are extracted, evaluated and
     // forgotten (kept, they would take gigabytes at millions of control points).
@@ -1006,6 +1013,14 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
         double v[3];
         for (size_t root = b; root < e; ++root)
             for (size_t c = lat.rootCells(root).first; c < lat.rootCells(root).second; ++c) {
+                if (sameAs && (*sameAs)[c] >= 0) {
+                    const size_t o = size_t((*sameAs)[c]);
+                    out.cellMaxError[c] = previous->cellMaxError[o];
+                    cellSum[c] = previous->cellSum[o];
+                    cellSq[c] = previous->cellSq[o];
+                    cellCount[c] = previous->cellCount[o];
+                    continue;
+                }
                 const IntBox cb = lat.cellBox(c);
                 for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
                 pts.clear();
@@ -1470,6 +1485,11 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     std::unique_ptr<model::Attribute> best;
     ErrorStats bestErr;
     std::vector<uint32_t> freeAnchors; // after a refinement: the anchors a local solve updates
+    // After a refinement with a local solve: per cell of the new lattice, the cell of the
+    // previous one with the same box and the same functions over it (or -1), so that the
+    // measurement takes its statistics from the previous round's (prevErr).
+    std::vector<int32_t> sameAs;
+    ErrorStats prevErr;
     for (int it = 1; it <= std::max(1, opts.maxIterations); ++it) {
         const auto ti = Clock::now();
         std::vector<double> values =
@@ -1486,14 +1506,19 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                             opts.threaded, model::Extraction::Lazy);
         model::Attribute& attr = *current;
         const auto tMeasure = Clock::now();
-        const ErrorStats err = measureError(attr, src, range, opts.threaded);
+        ErrorStats err =
+            measureError(attr, src, range, opts.threaded, sameAs.empty() ? nullptr : &sameAs, &prevErr);
         if (opts.log) {
-            char line[128];
-            std::snprintf(line, sizeof(line), "model set up in %.2f s, error measurement (with Bezier extraction) %.2f s",
+            const size_t kept = size_t(std::count_if(sameAs.begin(), sameAs.end(), [](int32_t o) { return o >= 0; }));
+            char line[160];
+            std::snprintf(line, sizeof(line),
+                          "model set up in %.2f s, error measurement %.2f s (%zu of %zu cells evaluated)",
                           std::chrono::duration<double>(tMeasure - tExtract).count(),
-                          std::chrono::duration<double>(Clock::now() - tMeasure).count());
+                          std::chrono::duration<double>(Clock::now() - tMeasure).count(),
+                          attr.lattice().cellCount() - kept, attr.lattice().cellCount());
             opts.log(line);
         }
+        sameAs.clear();
         model::IterationStats is;
         is.controlPoints = attr.lattice().anchorCount();
         is.maxError = err.maxError;
@@ -1503,7 +1528,10 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         if (opts.progress) opts.progress(it, is);
         if (!best || err.maxError < bestErr.maxError) {
             best = std::make_unique<model::Attribute>(attr);
-            bestErr = err;
+            bestErr.samples = err.samples; // the totals (the per-cell vectors are not needed)
+            bestErr.maxError = err.maxError;
+            bestErr.meanError = err.meanError;
+            bestErr.rmse = err.rmse;
         }
         if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
 
@@ -1550,14 +1578,17 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         guess.assign(na * size_t(ch), 0.0);
         const std::vector<double>& solved = attr.controlValues();
         std::vector<uint8_t> isFree(na, 0);
+        std::vector<uint8_t> kept(cur.anchorCount(), 0); // old anchors with a same new one
         forRange(na, opts.threaded, 4096, [&](size_t b, size_t e) {
             for (size_t a = b; a < e; ++a) {
                 const lattice::Anchor& an = lat.anchors()[a];
                 const int64_t o = cur.findAnchor(an.position, an.phantom);
                 const bool same = o >= 0 && cur.anchors()[size_t(o)].knots == an.knots;
-                if (same)
+                if (same) {
                     for (int c = 0; c < ch; ++c)
                         guess[a * size_t(ch) + size_t(c)] = solved[size_t(o) * size_t(ch) + size_t(c)];
+                    kept[size_t(o)] = 1; // one new anchor per position: distinct bytes
+                }
                 isFree[a] = same ? 0 : 1;
             }
         });
@@ -1608,6 +1639,30 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             if (!most())
                 for (size_t a = 0; a < na; ++a)
                     if (isFree[a]) freeAnchors.push_back(uint32_t(a));
+        }
+        // A local solve changes the model only where the free anchors' functions are (and
+        // where an old function was replaced): elsewhere the next measurement keeps this
+        // one's statistics. Worth it when few anchors are free (marking costs a cell query
+        // per anchor).
+        if (!freeAnchors.empty() && freeAnchors.size() * 4 < na) {
+            std::vector<uint8_t> dirty(lat.cellCount(), 0);
+            for (uint32_t a : freeAnchors)
+                for (int32_t c : lat.cellsOverlapping(lat.support(a))) dirty[size_t(c)] = 1;
+            for (size_t o = 0; o < kept.size(); ++o)
+                if (!kept[o])
+                    for (int32_t c : lat.cellsOverlapping(cur.support(o))) dirty[size_t(c)] = 1;
+            sameAs.assign(lat.cellCount(), -1);
+            forRange(lat.cellCount(), opts.threaded, 4096, [&](size_t b, size_t e) {
+                for (size_t c = b; c < e; ++c) {
+                    if (dirty[c]) continue;
+                    const IntBox cb = lat.cellBox(c);
+                    const int32_t o = cur.cellAt(openvdb::Vec3d(0.5 * (cb.lo[0] + cb.hi[0]), 0.5 * (cb.lo[1] + cb.hi[1]),
+                                                                 0.5 * (cb.lo[2] + cb.hi[2])));
+                    if (o >= 0 && cur.cellBox(size_t(o)).lo == cb.lo && cur.cellBox(size_t(o)).hi == cb.hi)
+                        sameAs[c] = o;
+                }
+            });
+            prevErr = std::move(err);
         }
         if (opts.log) {
             char line[160];

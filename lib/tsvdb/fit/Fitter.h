@@ -129,9 +129,17 @@ struct ErrorStats {
     double maxError = 0, meanError = 0; ///< fractions of @a range, max over channels
     double rmse = 0;                    ///< in value units, over all channels
     std::vector<float> cellMaxError;    ///< per lattice cell, fraction of range
+    /// Per lattice cell: sum of the per-sample max-over-channels errors, sum of squared
+    /// errors over channels (value units), and sample count.
+    std::vector<double> cellSum, cellSq;
+    std::vector<uint64_t> cellCount;
 };
+/// With @a sameAs (one entry per cell of the attribute's lattice) and @a previous: a cell
+/// whose entry is c >= 0 has the model values of cell c of the previous measurement (same box,
+/// same functions) and takes its statistics from there instead of being evaluated again.
 ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range,
-                        bool threaded = true);
+                        bool threaded = true, const std::vector<int32_t>* sameAs = nullptr,
+                        const ErrorStats* previous = nullptr);
 
 /// Mean error per active block of @a blocks (sortedBlocks order), as a fraction of @a range,
 /// max over channels; 0 for blocks without samples. Deterministic.
