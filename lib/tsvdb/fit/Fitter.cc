@@ -447,17 +447,45 @@ template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lo
 
 /// Grow @a rings rings of coupled anchors (forEachCoupled) around @a frontier: take(b) decides
 /// whether anchor b joins (and records it), returning whether it did; each ring's new anchors
-/// are the next one's frontier. Stops early once stop() holds.
-template <typename Take, typename Stop>
-void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, Take&& take, Stop&& stop)
+/// are the next one's frontier. Stops early once stop() holds. The coupled anchors of the
+/// frontier are found in parallel (chunks of it, each keeping those that @a candidate, read
+/// only, admits, each once); take() then runs serially over them, chunk by chunk.
+/// A ring is the same set as a serial pass gives, whatever the thread count (only the order of
+/// the anchors within a ring may differ from it).
+template <typename Candidate, typename Take, typename Stop>
+void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, bool threaded, Candidate&& candidate,
+               Take&& take, Stop&& stop)
 {
+    constexpr size_t kChunk = 2048;
+    tbb::enumerable_thread_specific<std::vector<uint64_t>> stamps;
+    uint64_t stampBase = 0; // one per ring: chunk numbers restart
     std::vector<uint32_t> next;
+    std::vector<std::vector<uint32_t>> found;
     for (int ring = 0; ring < rings && !frontier.empty() && !stop(); ++ring) {
         next.clear();
-        for (size_t i = 0; i < frontier.size() && !stop(); ++i)
-            forEachCoupled(lat, frontier[i], false, [&](uint32_t b) {
-                if (take(b)) next.push_back(b);
-            });
+        const size_t chunks = (frontier.size() + kChunk - 1) / kChunk;
+        found.assign(chunks, {});
+        ++stampBase;
+        forRange(chunks, threaded, 1, [&](size_t b, size_t e) {
+            // Neighbouring frontier anchors share most neighbours: a chunk keeps each once
+            // (stamped with the chunk's number in this thread's array).
+            std::vector<uint64_t>& stamp = stamps.local();
+            if (stamp.empty()) stamp.assign(lat.anchorCount(), 0);
+            for (size_t k = b; k < e; ++k) {
+                const uint64_t mark = (stampBase << 32) | (k + 1);
+                for (size_t i = k * kChunk; i < std::min(frontier.size(), (k + 1) * kChunk); ++i)
+                    forEachCoupled(lat, frontier[i], false, [&](uint32_t c) {
+                        if (stamp[c] == mark || !candidate(c)) return;
+                        stamp[c] = mark;
+                        found[k].push_back(c);
+                    });
+            }
+        });
+        for (size_t k = 0; k < chunks && !stop(); ++k) {
+            for (uint32_t c : found[k])
+                if (take(c)) next.push_back(c);
+            std::vector<uint32_t>().swap(found[k]);
+        }
         frontier.swap(next);
     }
 }
@@ -1332,7 +1360,8 @@ std::vector<double> solveInBlocks(const TLattice& lat, const SampleSource& src, 
             blockFree.push_back(order[i].second);
         }
         growRings(
-            lat, blockFree, std::max(1, opts.localRings),
+            lat, blockFree, std::max(1, opts.localRings), opts.threaded,
+            [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; },
             [&](uint32_t b) {
                 if (!isUnknown[b] || inBlock[b]) return false;
                 inBlock[b] = 1;
@@ -1628,7 +1657,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             size_t nFree = changed;
             auto most = [&] { return nFree * 5 > na * 4; };
             growRings(
-                lat, std::move(frontier), opts.localRings,
+                lat, std::move(frontier), opts.localRings, opts.threaded, [&](uint32_t b) { return !isFree[b]; },
                 [&](uint32_t b) {
                     if (isFree[b]) return false;
                     isFree[b] = 1;
