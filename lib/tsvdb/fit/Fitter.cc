@@ -449,14 +449,15 @@ template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lo
 /// whether anchor b joins (and records it), returning whether it did; each ring's new anchors
 /// are the next one's frontier. Stops early once stop() holds. The coupled anchors of the
 /// frontier are found in parallel (chunks of it, each keeping those that @a candidate, read
-/// only, admits, each once); take() then runs serially over them, chunk by chunk.
+/// only, admits, each once); take() then runs serially over them, chunk by chunk, and stop()
+/// is checked after each wave of chunks.
 /// A ring is the same set as a serial pass gives, whatever the thread count (only the order of
 /// the anchors within a ring may differ from it).
 template <typename Candidate, typename Take, typename Stop>
 void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, bool threaded, Candidate&& candidate,
                Take&& take, Stop&& stop)
 {
-    constexpr size_t kChunk = 2048;
+    constexpr size_t kChunk = 2048, kWave = 32; // stop() is checked after each wave of chunks
     tbb::enumerable_thread_specific<std::vector<uint64_t>> stamps;
     uint64_t stampBase = 0; // one per ring: chunk numbers restart
     std::vector<uint32_t> next;
@@ -466,25 +467,28 @@ void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, b
         const size_t chunks = (frontier.size() + kChunk - 1) / kChunk;
         found.assign(chunks, {});
         ++stampBase;
-        forRange(chunks, threaded, 1, [&](size_t b, size_t e) {
-            // Neighbouring frontier anchors share most neighbours: a chunk keeps each once
-            // (stamped with the chunk's number in this thread's array).
-            std::vector<uint64_t>& stamp = stamps.local();
-            if (stamp.empty()) stamp.assign(lat.anchorCount(), 0);
-            for (size_t k = b; k < e; ++k) {
-                const uint64_t mark = (stampBase << 32) | (k + 1);
-                for (size_t i = k * kChunk; i < std::min(frontier.size(), (k + 1) * kChunk); ++i)
-                    forEachCoupled(lat, frontier[i], false, [&](uint32_t c) {
-                        if (stamp[c] == mark || !candidate(c)) return;
-                        stamp[c] = mark;
-                        found[k].push_back(c);
-                    });
+        for (size_t w0 = 0; w0 < chunks && !stop(); w0 += kWave) {
+            const size_t w1 = std::min(chunks, w0 + kWave);
+            forRange(w1 - w0, threaded, 1, [&](size_t b, size_t e) {
+                // Neighbouring frontier anchors share most neighbours: a chunk keeps each once
+                // (stamped with the chunk's number in this thread's array).
+                std::vector<uint64_t>& stamp = stamps.local();
+                if (stamp.empty()) stamp.assign(lat.anchorCount(), 0);
+                for (size_t k = w0 + b; k < w0 + e; ++k) {
+                    const uint64_t mark = (stampBase << 32) | (k + 1);
+                    for (size_t i = k * kChunk; i < std::min(frontier.size(), (k + 1) * kChunk); ++i)
+                        forEachCoupled(lat, frontier[i], false, [&](uint32_t c) {
+                            if (stamp[c] == mark || !candidate(c)) return;
+                            stamp[c] = mark;
+                            found[k].push_back(c);
+                        });
+                }
+            });
+            for (size_t k = w0; k < w1; ++k) {
+                for (uint32_t c : found[k])
+                    if (take(c)) next.push_back(c);
+                std::vector<uint32_t>().swap(found[k]);
             }
-        });
-        for (size_t k = 0; k < chunks && !stop(); ++k) {
-            for (uint32_t c : found[k])
-                if (take(c)) next.push_back(c);
-            std::vector<uint32_t>().swap(found[k]);
         }
         frontier.swap(next);
     }
