@@ -63,6 +63,26 @@ double independentMaxError(const model::Attribute& a, const openvdb::FloatGrid& 
     return mx;
 }
 
+/// The fit statistics @a st of @a a (max, mean and RMS error) against an independent pass
+/// over the active voxels of @a g.
+void expectStatisticsOfTheModel(const model::FitStats& st, const model::Attribute& a, const openvdb::FloatGrid& g,
+                                double range)
+{
+    double mx = 0, sum = 0, sq = 0;
+    for (auto it = g.cbeginValueOn(); it; ++it) {
+        model::EvalResult r;
+        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
+        const double d = r.value[0] - double(*it);
+        mx = std::max(mx, std::abs(d));
+        sum += std::abs(d);
+        sq += d * d;
+    }
+    const double n = double(g.activeVoxelCount());
+    EXPECT_NEAR(st.maxError, mx / range, 1e-6);
+    EXPECT_NEAR(st.meanError, sum / n / range, 1e-9);
+    EXPECT_NEAR(st.rmse, std::sqrt(sq / n), 1e-9);
+}
+
 /// A FitOptions::log that keeps in @a blocks the most row blocks of the symmetric product any
 /// solve's log line reports.
 std::function<void(const std::string&)> productBlocksLog(size_t& blocks)
@@ -156,19 +176,7 @@ TEST(TestFitter, StatisticsAgreeWithIndependentRecomputation)
     EXPECT_EQ(st.valueMin, double(lo));
     EXPECT_EQ(st.valueMax, double(hi));
     const double range = double(hi) - lo;
-    double mx = 0, sum = 0, sq = 0;
-    for (auto it = g->cbeginValueOn(); it; ++it) {
-        model::EvalResult r;
-        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
-        const double d = r.value[0] - double(*it);
-        mx = std::max(mx, std::abs(d));
-        sum += std::abs(d);
-        sq += d * d;
-    }
-    const double n = double(g->activeVoxelCount());
-    EXPECT_NEAR(st.maxError, mx / range, 1e-6);
-    EXPECT_NEAR(st.meanError, sum / n / range, 1e-9);
-    EXPECT_NEAR(st.rmse, std::sqrt(sq / n), 1e-9);
+    expectStatisticsOfTheModel(st, a, *g, range);
     EXPECT_EQ(st.controlPoints, a.lattice().anchorCount());
     EXPECT_EQ(st.iterations.back().controlPoints, a.lattice().anchorCount());
 }
@@ -407,21 +415,10 @@ TEST(TestFitter, LocalRoundsKeepTheErrorsOfUnchangedCells)
     ASSERT_GE(evaluated.size(), 2u);
     EXPECT_EQ(evaluated.front().first, evaluated.front().second);
     EXPECT_LT(evaluated.back().first, evaluated.back().second / 2); // the last round kept most
-    // The statistics of the last round (the best model) against an independent recomputation.
+    // The reported statistics (of the best model; later rounds took most cells' from earlier
+    // ones) against an independent recomputation.
     ASSERT_EQ(st.iterations.size(), evaluated.size());
     const double range = st.valueMax - st.valueMin;
-    double mx = 0, sum = 0, sq = 0;
-    for (auto it = g->cbeginValueOn(); it; ++it) {
-        model::EvalResult r;
-        a.field().eval(openvdb::Vec3d(it.getCoord().asVec3d()), 0, r);
-        const double d = r.value[0] - double(*it);
-        mx = std::max(mx, std::abs(d));
-        sum += std::abs(d);
-        sq += d * d;
-    }
-    const double n = double(g->activeVoxelCount());
-    EXPECT_NEAR(st.maxError, mx / range, 1e-6);
-    EXPECT_NEAR(st.meanError, sum / n / range, 1e-9);
-    EXPECT_NEAR(st.rmse, std::sqrt(sq / n), 1e-9);
+    expectStatisticsOfTheModel(st, a, *g, range);
     EXPECT_EQ(st.controlPoints, a.lattice().anchorCount());
 }
