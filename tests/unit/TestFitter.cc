@@ -422,3 +422,31 @@ TEST(TestFitter, LocalRoundsKeepTheErrorsOfUnchangedCells)
     expectStatisticsOfTheModel(st, a, *g, range);
     EXPECT_EQ(st.controlPoints, a.lattice().anchorCount());
 }
+
+TEST(TestFitter, BlockErrorsFromTheMeasurementMatchAPassOverTheSamples)
+{
+    // 25^3 voxels: the domain's upper faces hold samples (cells there reach into the next
+    // block), and 16-voxel initial cells span several blocks; the other cells lie in one.
+    auto g = denseGrid(25, [](double x, double y, double z) {
+        return 0.4 + 0.3 * std::sin(0.2 * x) * std::cos(0.15 * y + 0.1 * z) + ((x - 12) * (x - 12) + y * z > 150 ? 0.3 : 0.0);
+    });
+    auto src = fit::makeGridSource(g);
+    model::TSplineVolume m = domainOf(*src, 16);
+    m.activeBlocks().setFromTopology(g->tree());
+    for (int initial : {8, 16}) {
+        fit::FitOptions opts;
+        opts.initialCell = initial;
+        opts.maxIterations = 3;
+        const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, m, opts);
+        const auto& st = a.fitStats();
+        const std::vector<float> ref = fit::blockErrors(a, *src, st.valueMax - st.valueMin, m.activeBlocks());
+        ASSERT_EQ(a.blockErrors().size(), ref.size());
+        ASSERT_EQ(ref.size(), m.activeBlocks().count());
+        double total = 0;
+        for (size_t i = 0; i < ref.size(); ++i) {
+            EXPECT_NEAR(a.blockErrors()[i], ref[i], 1e-6 * ref[i] + 1e-12) << "block " << i << ", initial cell " << initial;
+            total += ref[i];
+        }
+        EXPECT_GT(total, 0.0);
+    }
+}

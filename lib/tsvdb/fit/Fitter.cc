@@ -1427,6 +1427,94 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
     return splits;
 }
 
+namespace {
+
+/// blockErrors from the per-cell sums of the measurement @a err of @a attr: a cell whose
+/// sample positions lie in one block adds its sums to that block; the samples of the others
+/// (cells larger than a block, or on the domain's upper faces, which also hold the positions
+/// of the next block) are evaluated again, one by one. Saves blockErrors' full pass.
+std::vector<float> blockErrorsFromCells(const model::Attribute& attr, const SampleSource& src, double range,
+                                        const model::ActiveBlocks& blocks, const ErrorStats& err, bool threaded)
+{
+    const TLattice& lat = attr.lattice();
+    if (err.cellSum.size() != lat.cellCount() || err.cellCount.size() != lat.cellCount())
+        return blockErrors(attr, src, range, blocks, threaded);
+    const std::vector<Coord> sorted = blocks.sortedBlocks();
+    auto indexOf = [&sorted](const Coord& b) -> int64_t {
+        const auto it = std::lower_bound(sorted.begin(), sorted.end(), b);
+        return it != sorted.end() && *it == b ? int64_t(it - sorted.begin()) : -1;
+    };
+    const IntBox dom = lat.domain();
+    std::vector<double> sum(sorted.size(), 0.0);
+    std::vector<uint64_t> count(sorted.size(), 0);
+    std::vector<uint32_t> spanning;
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        if (err.cellCount[c] == 0) continue;
+        const IntBox cb = lat.cellBox(c);
+        Coord last;
+        for (int a = 0; a < 3; ++a) last[a] = cb.hi[a] == dom.hi[a] ? cb.hi[a] : cb.hi[a] - 1;
+        const Coord b = blocks.blockOf(cb.lo);
+        if (b != blocks.blockOf(last)) {
+            spanning.push_back(uint32_t(c));
+            continue;
+        }
+        const int64_t i = indexOf(b);
+        if (i < 0) return blockErrors(attr, src, range, blocks, threaded); // samples outside the blocks
+        sum[size_t(i)] += err.cellSum[c];
+        count[size_t(i)] += err.cellCount[c];
+    }
+    // The spanning cells' samples: errors in parallel (fixed chunks), added in cell order.
+    const int ch = attr.channels();
+    constexpr size_t kCells = 256;
+    const size_t chunks = (spanning.size() + kCells - 1) / kCells;
+    std::vector<std::vector<std::pair<int64_t, double>>> found(chunks); // (block, error) per sample
+    forRange(chunks, threaded, 1, [&](size_t b, size_t e) {
+        auto cur = src.cursor();
+        model::BezierField::Streamer stream(attr.field());
+        std::vector<openvdb::Vec3d> pts;
+        std::vector<double> q, val;
+        std::vector<uint8_t> inside;
+        std::vector<int32_t> pos[3];
+        double v[3];
+        for (size_t k = b; k < e; ++k)
+            for (size_t s = k * kCells; s < std::min(spanning.size(), (k + 1) * kCells); ++s) {
+                const IntBox cb = lat.cellBox(spanning[s]);
+                for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
+                pts.clear();
+                q.clear();
+                for (int32_t z : pos[2])
+                    for (int32_t y : pos[1])
+                        for (int32_t x : pos[0])
+                            if (cur->at(Coord(x, y, z), v)) {
+                                pts.emplace_back(x, y, z);
+                                q.insert(q.end(), v, v + ch);
+                            }
+                val.resize(pts.size() * size_t(ch));
+                inside.resize(pts.size());
+                stream.values(pts.data(), pts.size(), val.data(), inside.data());
+                for (size_t i = 0; i < pts.size(); ++i) {
+                    double em = 0.0;
+                    for (int c = 0; c < ch; ++c)
+                        em = std::max(em, std::abs(val[i * size_t(ch) + size_t(c)] - q[i * size_t(ch) + size_t(c)]));
+                    found[k].emplace_back(indexOf(blocks.blockOf(Coord::round(pts[i]))), em);
+                }
+            }
+    });
+    for (const auto& list : found)
+        for (const auto& [i, em] : list) {
+            if (i < 0) return blockErrors(attr, src, range, blocks, threaded);
+            sum[size_t(i)] += em;
+            ++count[size_t(i)];
+        }
+    const double inv = range > 0.0 ? 1.0 / range : 0.0;
+    std::vector<float> out(sorted.size(), 0.0f);
+    for (size_t i = 0; i < sorted.size(); ++i)
+        if (count[i]) out[i] = float(sum[i] / double(count[i]) * inv);
+    return out;
+}
+
+} // namespace
+
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
                               const model::TSplineVolume& domainModel, const FitOptions& opts)
 {
@@ -1561,10 +1649,12 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         if (opts.progress) opts.progress(it, is);
         if (!best || err.maxError < bestErr.maxError) {
             best = std::make_unique<model::Attribute>(attr);
-            bestErr.samples = err.samples; // the totals (the per-cell vectors are not needed)
+            bestErr.samples = err.samples; // the totals, and the per-cell sums for the block errors
             bestErr.maxError = err.maxError;
             bestErr.meanError = err.meanError;
             bestErr.rmse = err.rmse;
+            bestErr.cellSum = err.cellSum;
+            bestErr.cellCount = err.cellCount;
         }
         if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
 
@@ -1713,7 +1803,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     stats.seconds = std::chrono::duration<double>(Clock::now() - t0).count();
     best->setFitStats(stats);
     if (!domainModel.activeBlocks().empty())
-        best->setBlockErrors(blockErrors(*best, src, range, domainModel.activeBlocks(), opts.threaded));
+        best->setBlockErrors(blockErrorsFromCells(*best, src, range, domainModel.activeBlocks(), bestErr, opts.threaded));
     return std::move(*best);
 }
 
