@@ -1015,6 +1015,35 @@ SampleStats sampleStats(const SampleSource& src)
     return s;
 }
 
+namespace {
+/// The samples of one cell (integer positions lo..hi-1, plus hi on the domain's upper faces)
+/// and the model's values there, through a Streamer; the arrays are kept from cell to cell.
+struct CellSamples {
+    std::vector<openvdb::Vec3d> pts;
+    std::vector<double> q, val; ///< data and model values, pts.size() x channels
+    std::vector<uint8_t> inside;
+    std::vector<int32_t> pos[3];
+    void gather(const IntBox& cb, const IntBox& dom, SampleSource::Cursor& cur,
+                model::BezierField::Streamer& stream, int ch)
+    {
+        for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
+        pts.clear();
+        q.clear();
+        double v[3];
+        for (int32_t z : pos[2])
+            for (int32_t y : pos[1])
+                for (int32_t x : pos[0])
+                    if (cur.at(Coord(x, y, z), v)) {
+                        pts.emplace_back(x, y, z);
+                        q.insert(q.end(), v, v + ch);
+                    }
+        val.resize(pts.size() * size_t(ch));
+        inside.resize(pts.size());
+        stream.values(pts.data(), pts.size(), val.data(), inside.data());
+    }
+};
+} // namespace
+
 ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded,
                         const std::vector<int32_t>* sameAs, const ErrorStats* previous)
 {
@@ -1038,11 +1067,7 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
     forRange(size_t(lat.rootCount()), threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
         model::BezierField::Streamer stream(attr.field());
-        std::vector<openvdb::Vec3d> pts;
-        std::vector<double> q, val;
-        std::vector<uint8_t> inside;
-        std::vector<int32_t> pos[3];
-        double v[3];
+        CellSamples cs;
         for (size_t root = b; root < e; ++root)
             for (size_t c = lat.rootCells(root).first; c < lat.rootCells(root).second; ++c) {
                 if (sameAs && (*sameAs)[c] >= 0) {
@@ -1053,20 +1078,9 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
                     cellCount[c] = previous->cellCount[o];
                     continue;
                 }
-                const IntBox cb = lat.cellBox(c);
-                for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
-                pts.clear();
-                q.clear();
-                for (int32_t z : pos[2])
-                    for (int32_t y : pos[1])
-                        for (int32_t x : pos[0])
-                            if (cur->at(Coord(x, y, z), v)) {
-                                pts.emplace_back(x, y, z);
-                                q.insert(q.end(), v, v + ch);
-                            }
-                val.resize(pts.size() * size_t(ch));
-                inside.resize(pts.size());
-                stream.values(pts.data(), pts.size(), val.data(), inside.data());
+                cs.gather(lat.cellBox(c), dom, *cur, stream, ch);
+                const std::vector<openvdb::Vec3d>& pts = cs.pts;
+                const std::vector<double>&q = cs.q, &val = cs.val;
                 float mx = 0.0f;
                 double sum = 0.0, sq = 0.0;
                 for (size_t i = 0; i < pts.size(); ++i) {
@@ -1471,32 +1485,15 @@ std::vector<float> blockErrorsFromCells(const model::Attribute& attr, const Samp
     forRange(chunks, threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
         model::BezierField::Streamer stream(attr.field());
-        std::vector<openvdb::Vec3d> pts;
-        std::vector<double> q, val;
-        std::vector<uint8_t> inside;
-        std::vector<int32_t> pos[3];
-        double v[3];
+        CellSamples cs;
         for (size_t k = b; k < e; ++k)
             for (size_t s = k * kCells; s < std::min(spanning.size(), (k + 1) * kCells); ++s) {
-                const IntBox cb = lat.cellBox(spanning[s]);
-                for (int a = 0; a < 3; ++a) axisPositions(cb.lo[a], cb.hi[a], dom.hi[a], pos[a]);
-                pts.clear();
-                q.clear();
-                for (int32_t z : pos[2])
-                    for (int32_t y : pos[1])
-                        for (int32_t x : pos[0])
-                            if (cur->at(Coord(x, y, z), v)) {
-                                pts.emplace_back(x, y, z);
-                                q.insert(q.end(), v, v + ch);
-                            }
-                val.resize(pts.size() * size_t(ch));
-                inside.resize(pts.size());
-                stream.values(pts.data(), pts.size(), val.data(), inside.data());
-                for (size_t i = 0; i < pts.size(); ++i) {
+                cs.gather(lat.cellBox(spanning[s]), dom, *cur, stream, ch);
+                for (size_t i = 0; i < cs.pts.size(); ++i) {
                     double em = 0.0;
                     for (int c = 0; c < ch; ++c)
-                        em = std::max(em, std::abs(val[i * size_t(ch) + size_t(c)] - q[i * size_t(ch) + size_t(c)]));
-                    found[k].emplace_back(indexOf(blocks.blockOf(Coord::round(pts[i]))), em);
+                        em = std::max(em, std::abs(cs.val[i * size_t(ch) + size_t(c)] - cs.q[i * size_t(ch) + size_t(c)]));
+                    found[k].emplace_back(indexOf(blocks.blockOf(Coord::round(cs.pts[i]))), em);
                 }
             }
     });
