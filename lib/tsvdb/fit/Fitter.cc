@@ -1016,6 +1016,20 @@ SampleStats sampleStats(const SampleSource& src)
 }
 
 namespace {
+/// Error of the model at sample @a i: the largest |model - data| over its @a ch channels;
+/// adds the channels' squared differences to @a sq where given.
+inline double sampleError(const std::vector<double>& val, const std::vector<double>& q, size_t i, int ch,
+                          double* sq = nullptr)
+{
+    double em = 0.0;
+    for (int c = 0; c < ch; ++c) {
+        const double d = val[i * size_t(ch) + size_t(c)] - q[i * size_t(ch) + size_t(c)];
+        em = std::max(em, std::abs(d));
+        if (sq) *sq += d * d;
+    }
+    return em;
+}
+
 /// The samples of one cell (integer positions lo..hi-1, plus hi on the domain's upper faces)
 /// and the model's values there, through a Streamer; the arrays are kept from cell to cell.
 struct CellSamples {
@@ -1084,12 +1098,7 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
                 float mx = 0.0f;
                 double sum = 0.0, sq = 0.0;
                 for (size_t i = 0; i < pts.size(); ++i) {
-                    double em = 0.0;
-                    for (int k = 0; k < ch; ++k) {
-                        const double d = val[i * size_t(ch) + size_t(k)] - q[i * size_t(ch) + size_t(k)];
-                        em = std::max(em, std::abs(d));
-                        sq += d * d;
-                    }
+                    const double em = sampleError(val, q, i, ch, &sq);
                     sum += em;
                     mx = std::max(mx, float(em / range));
                 }
@@ -1489,12 +1498,8 @@ std::vector<float> blockErrorsFromCells(const model::Attribute& attr, const Samp
         for (size_t k = b; k < e; ++k)
             for (size_t s = k * kCells; s < std::min(spanning.size(), (k + 1) * kCells); ++s) {
                 cs.gather(lat.cellBox(spanning[s]), dom, *cur, stream, ch);
-                for (size_t i = 0; i < cs.pts.size(); ++i) {
-                    double em = 0.0;
-                    for (int c = 0; c < ch; ++c)
-                        em = std::max(em, std::abs(cs.val[i * size_t(ch) + size_t(c)] - cs.q[i * size_t(ch) + size_t(c)]));
-                    found[k].emplace_back(indexOf(blocks.blockOf(Coord::round(cs.pts[i]))), em);
-                }
+                for (size_t i = 0; i < cs.pts.size(); ++i)
+                    found[k].emplace_back(indexOf(blocks.blockOf(Coord::round(cs.pts[i]))), sampleError(cs.val, cs.q, i, ch));
             }
     });
     for (const auto& list : found)
@@ -1832,12 +1837,7 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
             inside.resize(pts.size());
             stream.values(pts.data(), pts.size(), val.data(), inside.data());
             double sum = 0.0;
-            for (size_t k = 0; k < pts.size(); ++k) {
-                double em = 0.0;
-                for (int c = 0; c < ch; ++c)
-                    em = std::max(em, std::abs(val[k * size_t(ch) + size_t(c)] - q[k * size_t(ch) + size_t(c)]));
-                sum += em;
-            }
+            for (size_t k = 0; k < pts.size(); ++k) sum += sampleError(val, q, k, ch);
             out[i] = float(sum / double(pts.size()) * inv);
         }
     });
