@@ -16,6 +16,7 @@ add_library(tsvdb
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/fit/IncompleteCholesky.cc
+  tsvdb/fit/Kernels.cc
   tsvdb/sample/ProceduralVolume.cc
   tsvdb/classify/RegionGrowing.cc
   tsvdb/render/Camera.cc

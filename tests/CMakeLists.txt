@@ -8,6 +8,7 @@ add_executable(tsvdb_unit
   unit/TestTsFile.cc
   unit/TestFitter.cc
   unit/TestIncompleteCholesky.cc
+  unit/TestKernels.cc
   unit/TestRender.cc
   unit/TestVdbBake.cc
   unit/TestRegionGrowing.cc

@@ -1,6 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/fit/Fitter.h>
 #include <tsvdb/fit/IncompleteCholesky.h>
+#include <tsvdb/fit/Kernels.h>
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/math/BSpline.h>
@@ -603,7 +604,9 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
         const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
         if (r < 0) continue;
         const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
+#ifndef NDEBUG
         const int32_t* end = A.inner.data() + A.outer[size_t(r) + 1];
+#endif
         T* vals = values + A.outer[size_t(r)];
         // Both lists are sorted (positions in the free list keep the anchor order): gallop
         // through the row, which is a few times longer.
@@ -617,15 +620,10 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
                 continue;
             }
             if (col > r) continue;
-            if (*c < col) {
-                ptrdiff_t step = 1;
-                const int32_t* lo = c;
-                while (lo + step < end && lo[step] < col) {
-                    lo += step;
-                    step *= 2;
-                }
-                c = std::lower_bound(lo + 1, std::min(lo + step + 1, end), col);
-            }
+            // The columns ascend with j and the row holds every one of them (the pattern), a
+            // large share of its entries: a linear walk.
+            while (*c < col) ++c;
+            assert(c < end && *c == col);
             vals[c - cols] = T(vals[c - cols] + g);
         }
         for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
@@ -801,18 +799,36 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
 {
     const int ch = int(X.cols());
     const size_t n = A.n, w = size_t(ch);
+    // Three channels with AVX: a stride of four (lane 3 zero) for the vector kernel.
+    const bool avx = w == 3 && kernels::haveAvx();
+    const size_t stride = avx ? 4 : w;
     Y.resize(X.rows(), X.cols());
-    scratch.resize(2 * n * w);
+    scratch.resize(2 * n * stride);
     double* xi = scratch.data();
-    double* yi = scratch.data() + n * w;
+    double* yi = scratch.data() + n * stride;
     forRange(n, threaded, 8192, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
-            for (size_t j = 0; j < w; ++j) {
-                xi[r * w + j] = X(Eigen::Index(r), Eigen::Index(j));
-                yi[r * w + j] = 0.0;
+            for (size_t j = 0; j < stride; ++j) {
+                xi[r * stride + j] = j < w ? X(Eigen::Index(r), Eigen::Index(j)) : 0.0;
+                yi[r * stride + j] = 0.0;
             }
     });
     const size_t nb = A.blocks.size() - 1;
+    if (avx) {
+        for (size_t parity = 0; parity < 2; ++parity)
+            forRange((nb + 1 - parity) / 2, threaded, 1, [&](size_t b, size_t e) {
+                for (size_t q = b; q < e; ++q) {
+                    const size_t blk = 2 * q + parity;
+                    if (A.vd) kernels::symmetricRows4(A.outer, A.inner, A.vd, A.blocks[blk], A.blocks[blk + 1], xi, yi);
+                    else kernels::symmetricRows4(A.outer, A.inner, A.vf, A.blocks[blk], A.blocks[blk + 1], xi, yi);
+                }
+            });
+        forRange(n, threaded, 8192, [&](size_t b, size_t e) {
+            for (size_t r = b; r < e; ++r)
+                for (size_t j = 0; j < w; ++j) Y(Eigen::Index(r), Eigen::Index(j)) = yi[r * stride + j];
+        });
+        return;
+    }
     // The channel count is a compile-time constant in the row loop: the sums stay in
     // registers and the channel loops unroll (same operations in the same order).
     auto pass = [&](auto* val, size_t parity, auto width) {
@@ -875,13 +891,25 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
     const int32_t* outer = M.outer();
     const int32_t* inner = M.inner();
     const double* val = M.values();
+    const float* valf = M.singleValues();
+    if (m == 3 && kernels::haveAvx()) { // a stride of four, lane 3 zero
+        t.resize(size_t(n) * 4);
+        for (int32_t i = 0; i < n; ++i) {
+            for (int q = 0; q < 3; ++q) t[size_t(i) * 4 + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
+            t[size_t(i) * 4 + 3] = 0.0;
+        }
+        if (valf) kernels::triangularSweeps4(n, outer, inner, valf, t.data());
+        else kernels::triangularSweeps4(n, outer, inner, val, t.data());
+        for (int32_t i = 0; i < n; ++i)
+            for (int q = 0; q < 3; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * 4 + size_t(q)];
+        return;
+    }
     t.resize(size_t(n) * size_t(m));
     for (int32_t i = 0; i < n; ++i)
         for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
     // The two triangular sweeps, with the column count a compile-time constant (the sums stay
     // in registers; same operations in the same order), reading the factor in double or, with
     // mixed precision, float (sums in double either way).
-    const float* valf = M.singleValues();
     auto sweepsT = [&](auto count, const auto* val) {
         constexpr int M = decltype(count)::value;
         // L y = x, column by column of L (the diagonal entry comes first in each column).
