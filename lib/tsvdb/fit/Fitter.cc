@@ -76,7 +76,7 @@ const double kGaussW[4] = {0.1739274225687269, 0.3260725774312731, 0.32607257743
 
 struct ElementSystem {
     std::vector<uint32_t> anchors;
-    Eigen::MatrixXd G; // data Gram + sigma * thin-plate (when not cached)
+    Eigen::MatrixXd G; // data Gram + sigma * thin-plate (when not cached), upper triangle
     const Eigen::MatrixXd* Gp = nullptr; // the element's matrix: &G or a cache entry
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
@@ -239,7 +239,7 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     out.G.resize(nA, nA);
     if (!separable && ns > 0) {
         out.G.setZero();
-        out.G.selfadjointView<Eigen::Lower>().rankUpdate(P.transpose());
+        out.G.selfadjointView<Eigen::Upper>().rankUpdate(P.transpose());
     }
 
     // Exact thin-plate integral of the numerator: 1-D moments of the distinct functions.
@@ -263,34 +263,36 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
             for (int d = 0; d < 3; ++d) gram(F[d], M[a][d]);
         }
 
-    // One pass over the lower triangle (the only part read): data Gram (separable case) +
-    // sigma * thin-plate. Per column j, the columns of the 1-D tables it reads are contiguous
-    // (column-major), so the row loop indexes short arrays directly.
+    // One pass over the upper triangle (the only part read; column i holds rows j <= i, so
+    // that the group sum and the scatter, which go by rows of the normal matrix, read it
+    // contiguously): data Gram (separable case) + sigma * thin-plate. Per column i, the columns
+    // of the (symmetric) 1-D tables it reads are contiguous (column-major), so the inner loop
+    // indexes short arrays directly.
     const bool tp = sigma > 0.0;
-    for (int j = 0; j < nA; ++j) {
-        const int xj = ux[j], yj = uy[j], zj = uz[j];
-        const double* dx = separable ? D[0].col(xj).data() : nullptr;
-        const double* dy = separable ? D[1].col(yj).data() : nullptr;
-        const double* dz = separable ? D[2].col(zj).data() : nullptr;
+    for (int i = 0; i < nA; ++i) {
+        const int xi = ux[i], yi = uy[i], zi = uz[i];
+        const double* dx = separable ? D[0].col(xi).data() : nullptr;
+        const double* dy = separable ? D[1].col(yi).data() : nullptr;
+        const double* dz = separable ? D[2].col(zi).data() : nullptr;
         const double *mx0 = nullptr, *mx1 = nullptr, *mx2 = nullptr, *my0 = nullptr, *my1 = nullptr, *my2 = nullptr,
                      *mz0 = nullptr, *mz1 = nullptr, *mz2 = nullptr;
         if (tp) {
-            mx0 = M[0][0].col(xj).data(), mx1 = M[0][1].col(xj).data(), mx2 = M[0][2].col(xj).data();
-            my0 = M[1][0].col(yj).data(), my1 = M[1][1].col(yj).data(), my2 = M[1][2].col(yj).data();
-            mz0 = M[2][0].col(zj).data(), mz1 = M[2][1].col(zj).data(), mz2 = M[2][2].col(zj).data();
+            mx0 = M[0][0].col(xi).data(), mx1 = M[0][1].col(xi).data(), mx2 = M[0][2].col(xi).data();
+            my0 = M[1][0].col(yi).data(), my1 = M[1][1].col(yi).data(), my2 = M[1][2].col(yi).data();
+            mz0 = M[2][0].col(zi).data(), mz1 = M[2][1].col(zi).data(), mz2 = M[2][2].col(zi).data();
         }
-        double* col = out.G.data() + size_t(j) * size_t(nA);
-        for (int i = j; i < nA; ++i) {
-            const int xi = ux[i], yi = uy[i], zi = uz[i];
-            double v = separable ? dx[xi] * dy[yi] * dz[zi] : (ns > 0 ? col[i] : 0.0);
+        double* col = out.G.data() + size_t(i) * size_t(nA);
+        for (int j = 0; j <= i; ++j) {
+            const int xj = ux[j], yj = uy[j], zj = uz[j];
+            double v = separable ? dx[xj] * dy[yj] * dz[zj] : (ns > 0 ? col[j] : 0.0);
             if (tp) {
-                const double x0 = mx0[xi], x1 = mx1[xi], x2 = mx2[xi];
-                const double y0 = my0[yi], y1 = my1[yi], y2 = my2[yi];
-                const double z0 = mz0[zi], z1 = mz1[zi], z2 = mz2[zi];
+                const double x0 = mx0[xj], x1 = mx1[xj], x2 = mx2[xj];
+                const double y0 = my0[yj], y1 = my1[yj], y2 = my2[yj];
+                const double z0 = mz0[zj], z1 = mz1[zj], z2 = mz2[zj];
                 v += sigma * (x2 * y0 * z0 + x0 * y2 * z0 + x0 * y0 * z2 +
                               2.0 * (x1 * y1 * z0 + x1 * y0 * z1 + x0 * y1 * z1));
             }
-            col[i] = v;
+            col[j] = v;
         }
     }
     out.Gp = &out.G;
@@ -560,7 +562,7 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
 /// them, 512 entries of their 64 x 64 matrices).
 struct GroupSystem {
     std::vector<uint32_t> anchors; ///< sorted union
-    Eigen::MatrixXd G;             ///< lower triangle (i >= j) used
+    Eigen::MatrixXd G;             ///< upper triangle (row <= column) used: column i, row by row of A
     Eigen::MatrixXd b;             ///< anchors x channels
     std::vector<int32_t> at;       ///< scratch: element anchor -> union position
 
@@ -581,10 +583,11 @@ struct GroupSystem {
             while (anchors[u] != es.anchors[size_t(i)]) ++u;
             at[size_t(i)] = int32_t(u);
         }
-        const Eigen::MatrixXd& E = *es.Gp;
-        for (int j = 0; j < nA; ++j) {
-            const Eigen::Index cj = at[size_t(j)];
-            for (int i = j; i < nA; ++i) G(at[size_t(i)], cj) += E(i, j);
+        const Eigen::MatrixXd& E = *es.Gp; // upper triangle
+        for (int i = 0; i < nA; ++i) {
+            double* gi = G.col(at[size_t(i)]).data();
+            const double* ei = E.col(i).data();
+            for (int j = 0; j <= i; ++j) gi[at[size_t(j)]] += ei[j];
         }
         for (int i = 0; i < nA; ++i) b.row(at[size_t(i)]) += es.b.row(i);
     }
@@ -614,7 +617,7 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
         for (int j = 0; j < (loc ? nA : i + 1); ++j) {
             const uint32_t aj = gs.anchors[size_t(j)];
             const int32_t col = loc ? loc[aj] : int32_t(aj);
-            const double g = j <= i ? G(i, j) : G(j, i);
+            const double g = j <= i ? G(j, i) : G(i, j);
             if (col < 0) {
                 for (Eigen::Index k = 0; k < ch; ++k) B(r, k) -= g * (*fixedValues)[size_t(aj) * size_t(ch) + size_t(k)];
                 continue;
