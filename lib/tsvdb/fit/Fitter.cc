@@ -12,6 +12,7 @@
 #include <tsvdb/util/Parallel.h>
 
 #include <algorithm>
+#include <cassert>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -611,8 +612,8 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
         const int32_t* end = A.inner.data() + A.outer[size_t(r) + 1];
 #endif
         T* vals = values + A.outer[size_t(r)];
-        // Both lists are sorted (positions in the free list keep the anchor order): gallop
-        // through the row, which is a few times longer.
+        // Both lists are sorted (positions in the free list keep the anchor order): one walk
+        // along the row finds every column of the group.
         const int32_t* c = cols;
         for (int j = 0; j < (loc ? nA : i + 1); ++j) {
             const uint32_t aj = gs.anchors[size_t(j)];
