@@ -18,6 +18,7 @@
 #include <CLI/CLI.hpp>
 #include <openvdb/openvdb.h>
 #include <tbb/global_control.h>
+#include <tbb/task_group.h>
 
 #include <sys/resource.h>
 #include <unistd.h>
@@ -30,6 +31,7 @@
 #include <iomanip>
 #include <iostream>
 #include <memory>
+#include <optional>
 #include <sstream>
 
 using namespace tsvdb;
@@ -47,6 +49,7 @@ struct Options {
     int threads = 0;
     int64_t solveBlock = int64_t(fit::FitOptions().solveBlockSize);
     bool verbose = false, progress = false, skipNonFinite = false;
+    std::string concurrent = "auto"; ///< --concurrent-attributes: auto, on, off
 
     std::string validate() const
     {
@@ -69,7 +72,8 @@ struct Options {
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
           << fit.localRings << ", solve block "
-          << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited")) << "\n";
+          << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited"))
+          << ", concurrent attributes " << concurrent << "\n";
     }
 };
 
@@ -164,6 +168,12 @@ int main(int argc, char** argv)
                    "solves over more control points than this sweep over spatial blocks of about this many, "
                    "which bounds memory (about 1.6 KB each; 0: no limit, faster where memory allows)")
         ->capture_default_str();
+    app.add_option("--concurrent-attributes", o.concurrent,
+                   "fit the grids at the same time: faster on few cores (one fit's serial steps overlap the "
+                   "others' parallel ones), but holds all their systems at once. auto: when the voxels of their "
+                   "active leaves and tiles total at most twice --solve-block (always with --solve-block 0)")
+        ->capture_default_str()
+        ->check(CLI::IsMember({"auto", "on", "off"}));
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
@@ -228,12 +238,30 @@ int main(int argc, char** argv)
         m.activeBlocks().setFromTopology(topology.tree());
         m.setActiveVoxelCount(topology.activeVoxelCount());
 
+        // Attributes at once or one at a time: every fit gives the same model either way (each
+        // is deterministic for any thread count); only the wall time and the peak memory differ.
+        // The fits' size: voxels that may be samples (those of active leaves and tiles).
+        uint64_t sampleVoxels = 0;
+        for (const auto& src : sources)
+            for (const auto& box : src->regions()) sampleVoxels += uint64_t(box.volume());
+        const bool together = grids.size() > 1 &&
+                              (o.concurrent == "on" ||
+                               (o.concurrent == "auto" && (o.fit.solveBlockSize == 0 ||
+                                                           sampleVoxels <= 2 * uint64_t(o.fit.solveBlockSize))));
+        if (o.verbose && grids.size() > 1)
+            std::fprintf(stderr, "%s: %zu grids, up to %llu samples in all: fitted %s\n", kProg, grids.size(),
+                         (unsigned long long)sampleVoxels, together ? "at the same time" : "one at a time");
         openvdb::GridPtrVec errGrids;
-        for (size_t i = 0; i < grids.size(); ++i) {
+        std::vector<std::optional<model::Attribute>> fitted(grids.size());
+        tbb::task_group tg;
+        auto nameOf = [&grids](size_t i) {
+            return grids[i]->getName().empty() ? "grid" + std::to_string(i) : grids[i]->getName();
+        };
+        auto fitOne = [&](size_t i) {
             const auto& g = grids[i];
             const fit::SampleSource& src = o.skipNonFinite ? *finite[i] : *sources[i];
             fit::FitOptions fo = o.fit;
-            const std::string name = g->getName().empty() ? "grid" + std::to_string(i) : g->getName();
+            const std::string name = nameOf(i);
             if (progress)
                 fo.progress = [&](int it, const model::IterationStats& s) {
                     std::fprintf(stderr, "%s: %s: iteration %d: %llu control points, max error %.3f%%, mean %.4f%%, %.2f s\n",
@@ -242,7 +270,18 @@ int main(int argc, char** argv)
                 };
             if (o.verbose)
                 fo.log = [&](const std::string& line) { std::fprintf(stderr, "%s: %s: %s\n", kProg, name.c_str(), line.c_str()); };
-            model::Attribute a = fit::fitAttribute(name, src, backgroundOf(*g), m, fo);
+            fitted[i].emplace(fit::fitAttribute(name, src, backgroundOf(*g), m, fo));
+        };
+        for (size_t i = 0; i < grids.size(); ++i) {
+            if (together) tg.run([&fitOne, i] { fitOne(i); });
+            else fitOne(i);
+        }
+        tg.wait(); // rethrows a fit's exception
+        for (size_t i = 0; i < grids.size(); ++i) {
+            const auto& g = grids[i];
+            const fit::SampleSource& src = o.skipNonFinite ? *finite[i] : *sources[i];
+            const std::string name = nameOf(i);
+            model::Attribute a = std::move(*fitted[i]);
             if (!o.errorGrid.empty()) errorGrids(a, src, fit::sampleStats(src).range(), m.transform(), errGrids);
             m.addAttribute(std::move(a));
             // What ts2vdb needs to give the grid back as it came: value type and class.

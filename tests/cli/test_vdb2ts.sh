@@ -55,6 +55,19 @@ strip one2.ts > a.json
 strip one1.ts > b.json
 grep -q '"max_error_pct"' a.json || fail "tsinfo --json lost the attribute figures"
 cmp -s a.json b.json || fail "models differ between --threads 1 and 2"
+# Two grids fitted at the same time or one at a time: the same models.
+grep -q "fitted at the same time" both.err || fail "-v should say the two small grids are fitted at the same time"
+"$vdb2ts" vol.vdb both_on.ts --tolerance 0.05 --max-iterations 3 --threads 2 --concurrent-attributes on > /dev/null 2>&1
+"$vdb2ts" vol.vdb both_off.ts --tolerance 0.05 --max-iterations 3 --threads 2 --concurrent-attributes off -v \
+  > /dev/null 2> off.err
+grep -q "fitted one at a time" off.err || fail "--concurrent-attributes off ignored"
+strip both.ts > c.json
+strip both_on.ts > d.json
+strip both_off.ts > e.json
+grep -q '"Cd"' c.json && grep -q '"opacity"' c.json || fail "tsinfo --json lacks the two attributes"
+cmp -s c.json d.json || fail "models differ between --threads 1 and 2 with the grids fitted at the same time"
+cmp -s d.json e.json || fail "models differ between grids fitted at the same time and one at a time"
+expect_error "$vdb2ts" "concurrent-attributes" vol.vdb bad.ts --concurrent-attributes maybe
 
 # --- bad input
 check_bad() { # expected-substring, args...
