@@ -173,7 +173,9 @@ std::vector<double> solveLocally(const lattice::TLattice& lat, const SampleSourc
 
 /// Adaptive fit of one attribute over the domain of @a domainModel: returns the attribute
 /// (lattice, control values, fit statistics). The best model found is returned even when the
-/// tolerance is not reached (stats.toleranceReached tells).
+/// tolerance is not reached (stats.toleranceReached tells). Fits of different attributes may
+/// run at the same time (vdb2ts does so for small volumes, where one fit's serial steps then
+/// overlap another's parallel ones); each gives the same result for any thread count.
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src,
                               const std::vector<double>& background,
                               const model::TSplineVolume& domainModel, const FitOptions& opts);
