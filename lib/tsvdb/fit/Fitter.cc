@@ -12,7 +12,6 @@
 #include <tsvdb/util/Parallel.h>
 
 #include <algorithm>
-#include <cassert>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -608,12 +607,10 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
         const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
         if (r < 0) continue;
         const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
-#ifndef NDEBUG
-        const int32_t* end = A.inner.data() + A.outer[size_t(r) + 1];
-#endif
         T* vals = values + A.outer[size_t(r)];
         // Both lists are sorted (positions in the free list keep the anchor order): one walk
-        // along the row finds every column of the group.
+        // along the row finds the group's columns. It never passes the row's end: the row ends
+        // with its diagonal r, and only columns <= r are looked for.
         const int32_t* c = cols;
         for (int j = 0; j < (loc ? nA : i + 1); ++j) {
             const uint32_t aj = gs.anchors[size_t(j)];
@@ -624,10 +621,11 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
                 continue;
             }
             if (col > r) continue;
-            // The columns ascend with j and the row holds every one of them (the pattern), a
-            // large share of its entries: a linear walk.
+            // The columns ascend with j and are a large share of the row's: a linear walk. Two
+            // anchors of a group need not share an element; then the row lacks the column and
+            // their entry is zero.
             while (*c < col) ++c;
-            assert(c < end && *c == col);
+            if (*c != col) continue;
             vals[c - cols] = T(vals[c - cols] + g);
         }
         for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
