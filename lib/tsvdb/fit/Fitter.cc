@@ -816,21 +816,6 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
             }
     });
     const size_t nb = A.blocks.size() - 1;
-    if (avx) {
-        for (size_t parity = 0; parity < 2; ++parity)
-            forRange((nb + 1 - parity) / 2, threaded, 1, [&](size_t b, size_t e) {
-                for (size_t q = b; q < e; ++q) {
-                    const size_t blk = 2 * q + parity;
-                    if (A.vd) kernels::symmetricRows4(A.outer, A.inner, A.vd, A.blocks[blk], A.blocks[blk + 1], xi, yi);
-                    else kernels::symmetricRows4(A.outer, A.inner, A.vf, A.blocks[blk], A.blocks[blk + 1], xi, yi);
-                }
-            });
-        forRange(n, threaded, 8192, [&](size_t b, size_t e) {
-            for (size_t r = b; r < e; ++r)
-                for (size_t j = 0; j < w; ++j) Y(Eigen::Index(r), Eigen::Index(j)) = yi[r * stride + j];
-        });
-        return;
-    }
     // The channel count is a compile-time constant in the row loop: the sums stay in
     // registers and the channel loops unroll (same operations in the same order).
     auto pass = [&](auto* val, size_t parity, auto width) {
@@ -838,6 +823,10 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
         forRange((nb + 1 - parity) / 2, threaded, 1, [&](size_t b, size_t e) {
             for (size_t q = b; q < e; ++q) {
                 const size_t blk = 2 * q + parity;
+                if (avx) { // the same operations, four lanes at once
+                    kernels::symmetricRows4(A.outer, A.inner, val, A.blocks[blk], A.blocks[blk + 1], xi, yi);
+                    continue;
+                }
                 for (size_t r = A.blocks[blk]; r < A.blocks[blk + 1]; ++r) {
                     double acc[W], xr[W];
                     for (size_t j = 0; j < W; ++j) {
@@ -876,7 +865,7 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
     }
     forRange(n, threaded, 8192, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r)
-            for (size_t j = 0; j < w; ++j) Y(Eigen::Index(r), Eigen::Index(j)) = yi[r * w + j];
+            for (size_t j = 0; j < w; ++j) Y(Eigen::Index(r), Eigen::Index(j)) = yi[r * stride + j];
     });
 }
 
@@ -894,21 +883,13 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
     const int32_t* inner = M.inner();
     const double* val = M.values();
     const float* valf = M.singleValues();
-    if (m == 3 && kernels::haveAvx()) { // a stride of four, lane 3 zero
-        t.resize(size_t(n) * 4);
-        for (int32_t i = 0; i < n; ++i) {
-            for (int q = 0; q < 3; ++q) t[size_t(i) * 4 + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
-            t[size_t(i) * 4 + 3] = 0.0;
-        }
-        if (valf) kernels::triangularSweeps4(n, outer, inner, valf, t.data());
-        else kernels::triangularSweeps4(n, outer, inner, val, t.data());
-        for (int32_t i = 0; i < n; ++i)
-            for (int q = 0; q < 3; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * 4 + size_t(q)];
-        return;
-    }
-    t.resize(size_t(n) * size_t(m));
+    // Three columns with AVX: a stride of four (lane 3 zero) for the vector kernel.
+    const bool avx = m == 3 && kernels::haveAvx();
+    const size_t stride = avx ? 4 : size_t(m);
+    t.resize(size_t(n) * stride);
     for (int32_t i = 0; i < n; ++i)
-        for (int q = 0; q < m; ++q) t[size_t(i) * size_t(m) + size_t(q)] = S[i] * R(i, cols[size_t(q)]);
+        for (size_t q = 0; q < stride; ++q)
+            t[size_t(i) * stride + q] = q < size_t(m) ? S[i] * R(i, cols[q]) : 0.0;
     // The two triangular sweeps, with the column count a compile-time constant (the sums stay
     // in registers; same operations in the same order), reading the factor in double or, with
     // mixed precision, float (sums in double either way).
@@ -941,7 +922,9 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
         }
     };
     auto sweeps = [&](auto count) {
-        if (valf) sweepsT(count, valf);
+        if (avx && valf) kernels::triangularSweeps4(n, outer, inner, valf, t.data());
+        else if (avx) kernels::triangularSweeps4(n, outer, inner, val, t.data());
+        else if (valf) sweepsT(count, valf);
         else sweepsT(count, val);
     };
     switch (m) {
@@ -951,7 +934,7 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
     default: throw ValueError("internal error: " + std::to_string(m) + " columns in a preconditioner solve");
     }
     for (int32_t i = 0; i < n; ++i)
-        for (int q = 0; q < m; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * size_t(m) + size_t(q)];
+        for (int q = 0; q < m; ++q) Z(i, cols[size_t(q)]) = S[i] * t[size_t(i) * stride + size_t(q)];
 }
 
 /// Preconditioned conjugate gradients for the columns of B together: every column runs its own
