@@ -13,6 +13,7 @@ add_library(tsvdb
   tsvdb/io/VdbIo.cc
   tsvdb/io/VdbBake.cc
   tsvdb/io/VolumeFile.cc
+  tsvdb/io/SameFile.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/fit/IncompleteCholesky.cc

@@ -4,12 +4,16 @@
 /// to stdout (exit 0), and report bad usage as one `prog: message` line (exit 2).
 #pragma once
 
+#include <tsvdb/Exception.h>
+#include <tsvdb/io/SameFile.h>
+
 #include <CLI/CLI.hpp>
 #include <tbb/global_control.h>
 
 #include <iostream>
 #include <memory>
 #include <string>
+#include <vector>
 
 namespace tsvdb {
 namespace tool {
@@ -28,6 +32,20 @@ inline int parse(CLI::App& app, int argc, char** argv, const std::string& prog)
             return kUsageError;
         }
         return app.exit(e); // --help / --version
+    }
+    return -1;
+}
+
+/// Refuse (one `prog: message` line, exit 2) an output that is the same file as an input or as
+/// another output, before any work. Returns -1 to go on, or the exit code to return from main.
+inline int refuseOverwritingInputs(const std::string& prog, const std::vector<io::ToolFile>& inputs,
+                                   const std::vector<io::ToolFile>& outputs)
+{
+    try {
+        io::checkOutputsAreNotInputs(inputs, outputs);
+    } catch (const Exception& e) {
+        std::cerr << prog << ": " << e.what() << "\n";
+        return kUsageError;
     }
     return -1;
 }

@@ -49,6 +49,10 @@ int main(int argc, char** argv)
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
     app.footer("Exit codes: 0 success, 1 error, 2 bad usage. The JSON summary goes to stdout.");
     if (const int rc = tool::parse(app, argc, argv, kProg); rc >= 0) return rc;
+    if (const int rc = tool::refuseOverwritingInputs(kProg, {{"input", input}},
+                                                     {{"output", output}, {"--summary", summaryPath}});
+        rc >= 0)
+        return rc;
     std::vector<classify::Feature> features;
     try {
         for (const std::string& s : featureSpecs) features.push_back(classify::parseFeature(s));

@@ -189,6 +189,12 @@ int main(int argc, char** argv)
         }
         return app.exit(e);
     }
+    // --transfer names a table file when one of that name exists (else it is an inline spec).
+    if (const int rc = tool::refuseOverwritingInputs(
+            kProg, {{"model", o.input}, {"--labels", o.labels}, {"--transfer", o.transfer}},
+            {{"output", o.output}, {"--stats", o.statsPath}});
+        rc >= 0)
+        return rc;
 
     render::CameraSettings cs;
     render::RenderSettings rs;

@@ -124,6 +124,11 @@ int main(int argc, char** argv)
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
     app.footer("Exit codes: 0 success, 1 error, 2 bad usage.");
     if (const int rc = tool::parse(app, argc, argv, kProg); rc >= 0) return rc;
+    if (const int rc = tool::refuseOverwritingInputs(
+            kProg, {{"model", o.input}, {"--like", o.like}, {"--error-against", o.errorAgainst}},
+            {{"output", o.output}});
+        rc >= 0)
+        return rc;
     if ((app.count("--scale") && !(o.scale > 0.0 && o.scale <= 64.0)) ||
         (app.count("--voxel-size") && !(o.voxelSize > 0.0 && std::isfinite(o.voxelSize))) ||
         !(o.backgroundTolerance >= 0.0) || o.threads < 0) {

@@ -183,6 +183,11 @@ int main(int argc, char** argv)
     app.set_version_flag("--version", std::string("vdb2ts ") + TSVDB_VERSION_STRING + " (library " +
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
     if (const int rc = tool::parse(app, argc, argv, kProg); rc >= 0) return rc;
+    if (const int rc = tool::refuseOverwritingInputs(
+            kProg, {{"input", o.input}},
+            {{"output", o.output}, {"--error-grid", o.errorGrid}, {"--stats", o.statsPath}});
+        rc >= 0)
+        return rc;
     if (const std::string err = o.validate(); !err.empty()) {
         std::cerr << kProg << ": " << err << "\n";
         return tool::kUsageError;

@@ -55,6 +55,8 @@ int main(int argc, char** argv)
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
     app.footer("Exit codes: 0 success, 1 error, 2 bad usage.");
     if (const int rc = tool::parse(app, argc, argv, kProg); rc >= 0) return rc;
+    if (const int rc = tool::refuseOverwritingInputs(kProg, {{"input", input}}, {{"output", output}}); rc >= 0)
+        return rc;
 
     io::RawSpec raw;
     const bool isRaw = !dims.empty() || !type.empty();
@@ -94,6 +96,10 @@ int main(int argc, char** argv)
         const auto t0 = std::chrono::steady_clock::now();
         openvdb::initialize();
         const io::DenseVolume v = io::readVolume(input, isRaw ? &raw : nullptr);
+        if (!v.dataPath.empty()) // a detached NRRD's data file is an input too
+            if (const int rc = tool::refuseOverwritingInputs(kProg, {{"data file", v.dataPath}}, {{"output", output}});
+                rc >= 0)
+                return rc;
         openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.0f);
         g->setName(name);
         g->setGridClass(openvdb::GRID_FOG_VOLUME);

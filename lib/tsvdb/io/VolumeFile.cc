@@ -341,6 +341,7 @@ DenseVolume readNrrd(const std::string& path)
         throw FormatError(path + ": unsupported NRRD encoding '" + enc + "' (raw and gzip are supported)");
     }
     DenseVolume v;
+    if (dataPath != path) v.dataPath = dataPath;
     v.dims = dims;
     v.values.resize(size_t(n));
     decode(raw.data(), size_t(n), type, big, 1.0, 0.0, v.values.data());

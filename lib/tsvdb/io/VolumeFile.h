@@ -27,6 +27,9 @@ struct DenseVolume {
     std::vector<float> values;
     /// Index-to-world in OpenVDB's row-vector convention (world = ijk * M).
     openvdb::math::Mat4d indexToWorld = openvdb::math::Mat4d::identity();
+    /// The file the samples came from where it is not the file named to the reader (the data
+    /// file of a detached NRRD header); empty otherwise.
+    std::string dataPath;
     double at(int64_t x, int64_t y, int64_t z) const
     {
         return values[size_t((z * dims[1] + y) * dims[0] + x)];
