@@ -37,6 +37,7 @@ find_package(embree 3 REQUIRED)
 find_package(OpenEXR 3 REQUIRED)
 find_package(PNG REQUIRED)
 find_package(Threads REQUIRED)
+find_package(zstd REQUIRED)
 
 include(TsvdbHelpers)
 

@@ -14,8 +14,10 @@ add_library(tsvdb
   tsvdb/io/VdbBake.cc
   tsvdb/io/VolumeFile.cc
   tsvdb/io/SameFile.cc
+  tsvdb/io/ControlCoding.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
+  tsvdb/fit/Quantise.cc
   tsvdb/fit/IncompleteCholesky.cc
   tsvdb/fit/Kernels.cc
   tsvdb/sample/ProceduralVolume.cc
@@ -33,7 +35,7 @@ target_include_directories(tsvdb PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_BINARY_DIR}/include>
   $<INSTALL_INTERFACE:include>)
 target_link_libraries(tsvdb PUBLIC OpenVDB::openvdb TBB::tbb Eigen3::Eigen
-                      PRIVATE ZLIB::ZLIB embree OpenEXR::OpenEXR PNG::PNG)
+                      PRIVATE ZLIB::ZLIB zstd::libzstd_shared embree OpenEXR::OpenEXR PNG::PNG)
 target_compile_features(tsvdb PUBLIC cxx_std_17)
 set_target_properties(tsvdb PROPERTIES POSITION_INDEPENDENT_CODE ON EXPORT_NAME tsvdb)
 target_compile_options(tsvdb PRIVATE -Wall -Wextra)

@@ -9,7 +9,7 @@ PKGS=(
   libopenvdb-dev libboost-iostreams-dev libopenvdb-tools
   libembree-dev libopenexr-dev libeigen3-dev libtbb-dev
   libgtest-dev libcli11-dev zlib1g-dev libpng-dev
-  python3-openvdb
+  python3-openvdb libzstd-dev
 )
 
 missing=()

@@ -6,6 +6,7 @@ add_executable(tsvdb_unit
   unit/TestTLattice.cc
   unit/TestTSplineVolume.cc
   unit/TestTsFile.cc
+  unit/TestControlCoding.cc
   unit/TestFitter.cc
   unit/TestIncompleteCholesky.cc
   unit/TestKernels.cc

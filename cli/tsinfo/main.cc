@@ -28,6 +28,8 @@ struct AttrSummary {
     std::string name, type;
     size_t controlPoints = 0, cells = 0, elements = 0, rationalElements = 0;
     int depth = 0, minCell = 0;
+    io::FileLayout::Attribute layout;
+    uint64_t bytes = 0; ///< its ATTR and BERR sections
 };
 
 std::string num(double v)
@@ -55,7 +57,10 @@ int main(int argc, char** argv)
         openvdb::initialize();
         const std::vector<uint8_t> bytes = io::readFileBytes(path);
         const uint32_t version = io::formatVersion(bytes.data(), bytes.size(), path);
-        const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), path);
+        io::FileLayout layout;
+        io::ReadOptions ro;
+        ro.layout = &layout;
+        const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), path, ro);
 
         const auto dom = m.domain();
         openvdb::BBoxd world;
@@ -81,9 +86,27 @@ int main(int argc, char** argv)
             s.rationalElements = a.field().rationalElementCount();
             s.depth = a.lattice().maxDepth();
             s.minCell = a.lattice().rootSize() >> s.depth;
+            if (i < layout.attributes.size()) s.layout = layout.attributes[i];
             totalCp += s.controlPoints;
             attrs.push_back(s);
         }
+        // Section bytes: the ATTR sections in attribute order; a BERR section names its attribute.
+        {
+            size_t ai = 0;
+            size_t pos = 12;
+            for (const auto& sec : layout.sections) {
+                if (sec.tag == "ATTR" && ai < attrs.size()) attrs[ai++].bytes += sec.bytes;
+                if (sec.tag == "BERR" && pos + 16 <= bytes.size()) {
+                    uint32_t idx = 0;
+                    for (int b = 0; b < 4; ++b) idx |= uint32_t(bytes[pos + 12 + size_t(b)]) << (8 * b);
+                    if (idx < attrs.size()) attrs[idx].bytes += sec.bytes;
+                }
+                pos += size_t(sec.bytes);
+            }
+        }
+        auto bitsPerVoxel = [&](uint64_t b) {
+            return m.activeVoxelCount() ? 8.0 * double(b) / double(m.activeVoxelCount()) : 0.0;
+        };
         const auto& M = m.indexToWorld();
 
         std::ostringstream o;
@@ -111,7 +134,17 @@ int main(int argc, char** argv)
                 o << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(s.name) << "\", \"type\": \"" << s.type
                   << "\", \"control_points\": " << s.controlPoints << ", \"cells\": " << s.cells
                   << ", \"elements\": " << s.elements << ", \"rational_elements\": " << s.rationalElements
-                  << ", \"depth\": " << s.depth << ", \"min_cell\": " << s.minCell << ", \"background\": [";
+                  << ", \"depth\": " << s.depth << ", \"min_cell\": " << s.minCell << ", \"coding\": \""
+                  << s.layout.coding << "\", \"quantisation_step\": " << num(s.layout.quantisationStep)
+                  << ", \"quantisation_step_pct\": "
+                  << num(st.valid && st.valueMax > st.valueMin
+                             ? 100 * s.layout.quantisationStep / (st.valueMax - st.valueMin)
+                             : 0.0)
+                  << ", \"bytes\": " << s.bytes << ", \"structure_bytes\": " << s.layout.structureBytes
+                  << ", \"value_bytes\": " << s.layout.valueBytes << ", \"bits_per_active_voxel\": "
+                  << num(bitsPerVoxel(s.bytes)) << ", \"bits_per_control_point\": "
+                  << num(s.controlPoints ? 8.0 * double(s.layout.valueBytes) / double(s.controlPoints) : 0.0)
+                  << ", \"background\": [";
                 for (size_t c = 0; c < m.attribute(i).background().size(); ++c)
                     o << (c ? ", " : "") << num(m.attribute(i).background()[c]);
                 o << "]";
@@ -132,7 +165,11 @@ int main(int argc, char** argv)
                 }
                 o << "}";
             }
-            o << "\n  ],\n  \"metadata\": {";
+            o << "\n  ],\n  \"sections\": [";
+            for (size_t i = 0; i < layout.sections.size(); ++i)
+                o << (i ? ", " : "") << "{\"tag\": \"" << jsonEscape(layout.sections[i].tag) << "\", \"bytes\": "
+                  << layout.sections[i].bytes << "}";
+            o << "],\n  \"metadata\": {";
             for (size_t i = 0; i < m.metadata().size(); ++i)
                 o << (i ? ", " : "") << "\"" << jsonEscape(m.metadata()[i].first) << "\": \""
                   << jsonEscape(m.metadata()[i].second) << "\"";
@@ -164,6 +201,18 @@ int main(int argc, char** argv)
                 o << "    control points " << s.controlPoints << ", cells " << s.cells << ", elements "
                   << s.elements << " (" << s.rationalElements << " rational)\n";
                 o << "    refinement     depth " << s.depth << ", smallest cell " << s.minCell << " voxels\n";
+                o << "    coding         " << s.layout.coding;
+                if (s.layout.quantisationStep > 0.0) {
+                    o << ", step " << std::setprecision(4) << s.layout.quantisationStep;
+                    if (st.valid && st.valueMax > st.valueMin)
+                        o << " (" << 100 * s.layout.quantisationStep / (st.valueMax - st.valueMin) << "% of the range)";
+                    o << std::setprecision(6);
+                }
+                o << "\n    bytes          " << s.bytes << " (structure " << s.layout.structureBytes << ", values "
+                  << s.layout.valueBytes << "): " << std::fixed << std::setprecision(3) << bitsPerVoxel(s.bytes)
+                  << " bits per active voxel, "
+                  << (s.controlPoints ? 8.0 * double(s.layout.valueBytes) / double(s.controlPoints) : 0.0)
+                  << " bits per control point" << std::defaultfloat << std::setprecision(6) << "\n";
                 if (st.valid) {
                     o << std::setprecision(4);
                     o << "    fit            " << st.sampleCount << " samples, range [" << st.valueMin << ", "
@@ -177,6 +226,9 @@ int main(int argc, char** argv)
                     o << "    fit            (no fit statistics stored)\n";
                 }
             }
+            o << "  sections        ";
+            for (const auto& sec : layout.sections) o << " " << sec.tag << " " << sec.bytes;
+            o << " (bytes)\n";
             for (const auto& kv : m.metadata()) o << "  meta " << kv.first << " = " << kv.second << "\n";
         }
         std::cout << o.str();

@@ -60,6 +60,7 @@ struct Options {
         if (!pow2(fit.initialCell) || fit.initialCell > 4096) return "--initial-cell must be a power of two <= 4096";
         if (fit.minCell < 1) return "--min-cell must be >= 1";
         if (!(fit.solverTolerance > 0.0 && fit.solverTolerance <= 100.0)) return "--solver-tolerance must be in (0, 100]";
+        if (!(fit.fitShare > 0.0 && fit.fitShare <= 1.0)) return "--fit-share must be in (0, 1]";
         if (threads < 0) return "--threads must be >= 0";
         if (solveBlock < 0) return "--solve-block must be >= 0";
         return {};
@@ -73,7 +74,10 @@ struct Options {
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
           << fit.localRings << ", solve block "
           << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited"))
-          << ", concurrent attributes " << concurrent << "\n";
+          << ", concurrent attributes " << concurrent << ", coding "
+          << (fit.quantise ? "quantised (fit share " + std::to_string(fit.fitShare) + " of the tolerance)"
+                           : std::string("lossless"))
+          << "\n";
     }
 };
 
@@ -174,6 +178,13 @@ int main(int argc, char** argv)
                    "active leaves and tiles total at most twice --solve-block (always with --solve-block 0)")
         ->capture_default_str()
         ->check(CLI::IsMember({"auto", "on", "off"}));
+    bool lossless = false;
+    app.add_flag("--lossless", lossless,
+                 "store the control values as solved (32-bit floats) instead of quantised and entropy-coded");
+    app.add_option("--fit-share", o.fit.fitShare,
+                   "compact coding: the fit aims for this fraction of --tolerance; the quantisation step takes the "
+                   "rest (at least), searched so that the stored model stays within --tolerance")
+        ->capture_default_str();
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
@@ -193,6 +204,7 @@ int main(int argc, char** argv)
         return tool::kUsageError;
     }
     o.fit.solveBlockSize = size_t(o.solveBlock);
+    o.fit.quantise = !lossless;
 
     try {
         const auto t0 = Clock::now();
@@ -333,6 +345,14 @@ int main(int argc, char** argv)
             << std::setprecision(4) << 8.0 * fileBytes / double(std::max<uint64_t>(1, m.activeVoxelCount()))
             << " bits per active voxel\n";
         for (size_t i = 0; i < m.attributeCount(); ++i) {
+            const auto& a = m.attribute(i);
+            const auto& s = a.fitStats();
+            if (a.quantisationStep() > 0.0)
+                tab << "  " << a.name() << ": control values quantised with step " << std::setprecision(4)
+                    << 100 * a.quantisationStep() / std::max(1e-300, s.valueMax - s.valueMin)
+                    << "% of the range; the errors above are the stored model's\n";
+        }
+        for (size_t i = 0; i < m.attributeCount(); ++i) {
             const auto& s = m.attribute(i).fitStats();
             if (!s.toleranceReached)
                 tab << "TOLERANCE NOT REACHED for '" << m.attribute(i).name() << "': max error "
@@ -356,7 +376,10 @@ int main(int argc, char** argv)
                    << ", \"control_points\": " << s.controlPoints << ", \"max_error_pct\": " << 100 * s.maxError
                    << ", \"mean_error_pct\": " << 100 * s.meanError << ", \"rmse\": " << s.rmse
                    << ", \"tolerance_pct\": " << 100 * s.tolerance << ", \"tolerance_reached\": "
-                   << (s.toleranceReached ? "true" : "false") << ", \"seconds\": " << s.seconds << ", \"iterations\": [";
+                   << (s.toleranceReached ? "true" : "false") << ", \"coding\": \""
+                   << (m.attribute(i).quantisationStep() > 0.0 ? "quantised" : "lossless")
+                   << "\", \"quantisation_step\": " << m.attribute(i).quantisationStep()
+                   << ", \"seconds\": " << s.seconds << ", \"iterations\": [";
                 for (size_t k = 0; k < s.iterations.size(); ++k) {
                     const auto& it = s.iterations[k];
                     js << (k ? ", " : "") << "{\"control_points\": " << it.controlPoints << ", \"max_error_pct\": "

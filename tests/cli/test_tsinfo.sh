@@ -17,7 +17,7 @@ cmp -s sphere.vdb sphere.orig || fail "vdb2ts modified its input"
 ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
 
 out=$("$tsinfo" model.ts)
-for key in "format version   1" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
+for key in "format version   2" "coding         quantised" "bits per control point" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
            "attribute 'ls2fog_sphere' (float)" "control points" "meta command" "tolerance 5% reached"; do
   grep -qF "$key" <<<"$out" || fail "tsinfo output lacks '$key'"
 done
@@ -25,9 +25,13 @@ done
 /usr/bin/python3 - info.json <<'PY'
 import json, sys, os
 d = json.load(open(sys.argv[1]))
-assert d["format_version"] == 1
+assert d["format_version"] == 2
 assert d["file_bytes"] == os.path.getsize("model.ts")
+assert sum(s["bytes"] for s in d["sections"]) + 12 == d["file_bytes"]
 a = d["attributes"][0]
+assert a["coding"] == "quantised" and 0 < a["quantisation_step_pct"] < 20, a
+assert a["structure_bytes"] + a["value_bytes"] < a["bytes"] <= d["file_bytes"]
+assert abs(a["bits_per_active_voxel"] - 8 * a["bytes"] / d["active_voxels"]) < 1e-6
 assert a["name"] == "ls2fog_sphere" and a["type"] == "float" and a["control_points"] > 100
 assert a["fit"]["tolerance_reached"] and a["fit"]["max_error_pct"] <= 5
 assert abs(d["bits_per_active_voxel"] - 8 * d["file_bytes"] / d["active_voxels"]) < 1e-6

@@ -27,7 +27,22 @@ assert a["name"] == "ls2fog_sphere" and a["samples"] > 1000, a
 assert a["tolerance_reached"] and a["max_error_pct"] <= 2.0, a
 assert len(a["iterations"]) >= 1 and a["iterations"][-1]["control_points"] > 0
 assert d["peak_memory_mb"] > 0 and d["seconds"] > 0
+assert a["coding"] == "quantised" and a["quantisation_step"] > 0, a
 PY
+# --lossless keeps the solved values (32-bit floats); the compact default is smaller and both
+# stay within the tolerance over every sample. --fit-share is checked.
+"$vdb2ts" fog.vdb fog_lossless.ts --tolerance 0.02 --lossless --stats fog_lossless.json > /dev/null 2>&1
+/usr/bin/python3 - <<'PY'
+import json, os
+q = json.load(open("fog.json"))
+l = json.load(open("fog_lossless.json"))
+a = l["attributes"][0]
+assert a["coding"] == "lossless" and a["quantisation_step"] == 0, a
+assert a["tolerance_reached"] and a["max_error_pct"] <= 2.0, a
+assert os.path.getsize("fog.ts") < os.path.getsize("fog_lossless.ts"), (os.path.getsize("fog.ts"), os.path.getsize("fog_lossless.ts"))
+PY
+expect_error "$vdb2ts" "--fit-share must be in (0, 1]" fog.vdb bad.ts --fit-share 1.5
+[ ! -e bad.ts ] || fail "vdb2ts wrote a model after a usage error"
 "$tsinfo" fog.ts | grep -q "tolerance 2% reached" || fail "tsinfo does not show the stored fit statistics"
 "$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.value_type = float" || fail "source value type not kept"
 "$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.class = fog volume" || fail "source grid class not kept"
@@ -49,8 +64,11 @@ grep -q "^Cd " one.txt && fail "--grids opacity fitted Cd too"
 # Same inputs and flags, any thread count: identical model content (metadata holds the command).
 # Timings, the command line and the file size (which holds both as text) are left out; the
 # per-attribute figures (control points, cells, errors to 10 digits) are compared.
-strip() { "$tsinfo" "$1" --json | grep -v '"command"\|"file"\|"file_bytes"\|"bits_per_active_voxel"' |
-          sed -e 's/"seconds": [0-9.e+-]*//g' -e 's/"fit_seconds": "[0-9.]*"//g'; }
+# (The fit statistics, timings included, are stored compressed: the attributes' byte counts
+# vary with them too; their control-value bytes do not.)
+strip() { "$tsinfo" "$1" --json | grep -v '"command"\|"file"\|"file_bytes"\|"sections"\|^  "bits_per_active_voxel"' |
+          sed -e 's/"seconds": [0-9.e+-]*//g' -e 's/"fit_seconds": "[0-9.]*"//g' \
+              -e 's/"bytes": [0-9]*//g' -e 's/"bits_per_active_voxel": [0-9.e+-]*//g'; }
 strip one2.ts > a.json
 strip one1.ts > b.json
 grep -q '"max_error_pct"' a.json || fail "tsinfo --json lost the attribute figures"

@@ -232,6 +232,48 @@ TEST(TestFitter, SparseFogSphere)
     EXPECT_GT(outside, 100);
 }
 
+TEST(TestFitter, QuantisedFitsStayWithinTheTolerance)
+{
+    // Sharp and smooth parts: the fit aims for its share of the tolerance, the quantiser takes
+    // the rest, and the stored model (its values on the step's grid) is within the tolerance at
+    // every sample, by an independent pass; the statistics are the quantised model's.
+    auto g = denseGrid(24, [](double x, double y, double z) {
+        return ((x - 12) * (x - 12) + (y - 11) * (y - 11) + (z - 12) * (z - 12) < 40 ? 0.8 : 0.1) +
+               0.1 * std::sin(0.3 * x + 0.2 * z);
+    });
+    auto src = fit::makeGridSource(g);
+    const openvdb::math::MinMax<float> mm = openvdb::tools::minMax(g->tree());
+    const double range = double(mm.max()) - mm.min();
+    fit::FitOptions opts;
+    opts.tolerance = 0.02;
+    opts.quantise = true;
+    std::string quantLine;
+    opts.log = [&](const std::string& l) {
+        if (l.rfind("quantised", 0) == 0) quantLine = l;
+    };
+    const model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    const auto& st = a.fitStats();
+    EXPECT_FALSE(quantLine.empty());
+    ASSERT_GT(a.quantisationStep(), 0.0);
+    // at least the guaranteed step: twice what the fit left of the tolerance
+    const double fitMax = st.iterations.back().maxError;
+    EXPECT_LE(fitMax, opts.fitShare * opts.tolerance + 1e-12);
+    EXPECT_GE(a.quantisationStep(), 2.0 * (opts.tolerance - std::min(fitMax, opts.tolerance)) * range * (1 - 1e-12));
+    EXPECT_NO_THROW(a.quantisedValues());
+    EXPECT_TRUE(st.toleranceReached);
+    EXPECT_EQ(st.tolerance, 0.02);
+    const double independent = independentMaxError(a, *g, range);
+    EXPECT_LE(independent, opts.tolerance);
+    EXPECT_NEAR(independent, st.maxError, 1e-6);
+    expectStatisticsOfTheModel(st, a, *g, range);
+    // the same model for any thread count
+    opts.threaded = false;
+    opts.log = nullptr;
+    const model::Attribute b = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    EXPECT_EQ(a.controlValues(), b.controlValues());
+    EXPECT_EQ(a.quantisationStep(), b.quantisationStep());
+}
+
 TEST(TestFitter, RejectsNonFiniteAndEmpty)
 {
     auto g = denseGrid(8, [](double x, double, double) { return x; });

@@ -18,7 +18,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-model::TSplineVolume sampleModel(int splits, uint64_t seed = 1)
+model::TSplineVolume sampleModel(int splits, uint64_t seed = 1, bool quantised = false)
 {
     std::mt19937_64 rng(seed);
     TLattice lat = randomLattice(rng, Coord(-8, 0, 8), 8, Coord(2, 1, 1), splits);
@@ -36,6 +36,7 @@ model::TSplineVolume sampleModel(int splits, uint64_t seed = 1)
     std::vector<double> v(d.lattice().anchorCount());
     for (double& x : v) x = uni(rng);
     d.setControlValues(v);
+    if (quantised) d.quantise(0.004);
     model::FitStats st;
     st.valid = true;
     st.sampleCount = 1000;
@@ -50,6 +51,7 @@ model::TSplineVolume sampleModel(int splits, uint64_t seed = 1)
     std::vector<double> w(c.lattice().anchorCount() * 3);
     for (double& x : w) x = uni(rng);
     c.setControlValues(w);
+    if (quantised) c.quantise(0.01);
     m.addAttribute(c);
     m.setMeta("command", "vdb2ts in.vdb out.ts --tolerance 0.01");
     return m;
@@ -72,6 +74,7 @@ void expectSameModel(const model::TSplineVolume& a, const model::TSplineVolume& 
         EXPECT_EQ(x.controlValues(), y.controlValues()); // bit-exact doubles
         EXPECT_EQ(x.lattice().structureBits(), y.lattice().structureBits());
         EXPECT_TRUE(x.fitStats() == y.fitStats());
+        EXPECT_EQ(x.quantisationStep(), y.quantisationStep());
     }
 }
 
@@ -139,6 +142,54 @@ TEST(TestTsFile, RoundTripIsBitExact)
     fs::remove_all(dir);
 }
 
+TEST(TestTsFile, QuantisedRoundTripIsExactAndThreadIndependent)
+{
+    const model::TSplineVolume m = sampleModel(30, 2, /*quantised=*/true);
+    const auto bytes = io::serializeModel(m);
+    io::FileLayout layout;
+    io::ReadOptions ro;
+    ro.layout = &layout;
+    const model::TSplineVolume r = io::deserializeModel(bytes.data(), bytes.size(), "mem", ro);
+    expectSameModel(m, r);
+    EXPECT_EQ(r.attribute(0).quantisedValues(), m.attribute(0).quantisedValues());
+    EXPECT_EQ(io::serializeModel(r), bytes);
+    io::WriteOptions serial;
+    serial.threaded = false;
+    EXPECT_EQ(io::serializeModel(m, serial), bytes);
+    ASSERT_EQ(layout.attributes.size(), 2u);
+    EXPECT_EQ(layout.attributes[0].coding, "quantised");
+    EXPECT_EQ(layout.attributes[0].quantisationStep, 0.004);
+    uint64_t total = 12;
+    for (const auto& s : layout.sections) total += s.bytes;
+    EXPECT_EQ(total, bytes.size());
+    // the compact coding is smaller than the lossless one of the same values
+    model::TSplineVolume lossless = sampleModel(30, 2, true);
+    for (size_t i = 0; i < lossless.attributeCount(); ++i)
+        lossless.attribute(i).setControlValues(lossless.attribute(i).controlValues());
+    EXPECT_LT(bytes.size(), io::serializeModel(lossless).size());
+    // version 1 cannot hold quantised values
+    io::WriteOptions v1;
+    v1.version = 1;
+    EXPECT_THROW(io::serializeModel(m, v1), ValueError);
+}
+
+TEST(TestTsFile, VersionOneFilesStillLoad)
+{
+    const model::TSplineVolume m = sampleModel(30, 3);
+    io::WriteOptions v1;
+    v1.version = 1;
+    const auto old = io::serializeModel(m, v1);
+    EXPECT_EQ(io::formatVersion(old.data(), old.size(), "old.ts"), 1u);
+    const model::TSplineVolume r = io::deserializeModel(old.data(), old.size(), "old.ts");
+    expectSameModel(m, r);
+    EXPECT_EQ(io::serializeModel(r, v1), old);
+    // and the same model in version 2 is smaller
+    const auto now = io::serializeModel(r);
+    EXPECT_EQ(io::formatVersion(now.data(), now.size(), "new.ts"), io::kFormatVersion);
+    EXPECT_LT(now.size(), old.size());
+    for (size_t n = 0; n < old.size(); n += 61) EXPECT_THROW(io::deserializeModel(old.data(), n, "cut.ts"), FormatError);
+}
+
 TEST(TestTsFile, FloatPrecisionIsWhatTheFileHolds)
 {
     model::TSplineVolume m = sampleModel(4);
@@ -148,7 +199,8 @@ TEST(TestTsFile, FloatPrecisionIsWhatTheFileHolds)
 
 TEST(TestTsFile, EveryTruncationIsAFormatError)
 {
-    const auto bytes = io::serializeModel(sampleModel(3));
+    for (bool quantised : {false, true}) {
+    const auto bytes = io::serializeModel(sampleModel(3, 1, quantised));
     ASSERT_LT(bytes.size(), 20000u);
     for (size_t n = 0; n < bytes.size(); ++n) {
         try {
@@ -158,11 +210,13 @@ TEST(TestTsFile, EveryTruncationIsAFormatError)
             EXPECT_EQ(std::string(e.what()).rfind("cut.ts", 0), 0u) << e.what();
         }
     }
+    }
 }
 
 TEST(TestTsFile, RandomCorruptionNeverCrashes)
 {
-    const auto bytes = io::serializeModel(sampleModel(3));
+    for (bool quantised : {false, true}) {
+    const auto bytes = io::serializeModel(sampleModel(3, 1, quantised));
     std::mt19937_64 rng(99);
     int accepted = 0, rejected = 0;
     for (int trial = 0; trial < 10000; ++trial) {
@@ -181,7 +235,9 @@ TEST(TestTsFile, RandomCorruptionNeverCrashes)
         }
     }
     EXPECT_GT(rejected, 5000);
-    std::printf("corruptions: %d rejected, %d accepted as valid models\n", rejected, accepted);
+    std::printf("corruptions (%s): %d rejected, %d accepted as valid models\n", quantised ? "quantised" : "lossless",
+                rejected, accepted);
+    }
 }
 
 TEST(TestTsFile, BadMagicAndNewerVersion)
@@ -191,7 +247,7 @@ TEST(TestTsFile, BadMagicAndNewerVersion)
     b[1] = 'X';
     EXPECT_THROW(io::deserializeModel(b.data(), b.size(), "x.ts"), FormatError);
     b = bytes;
-    b[8] = 2; // version 2
+    b[8] = uint8_t(io::kFormatVersion + 1);
     try {
         io::deserializeModel(b.data(), b.size(), "new.ts");
         FAIL();

@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/fit/Fitter.h>
+#include <tsvdb/fit/Quantise.h>
 #include <tsvdb/fit/IncompleteCholesky.h>
 #include <tsvdb/fit/Kernels.h>
 
@@ -1531,9 +1532,14 @@ std::vector<float> blockErrorsFromCells(const model::Attribute& attr, const Samp
 } // namespace
 
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
-                              const model::TSplineVolume& domainModel, const FitOptions& opts)
+                              const model::TSplineVolume& domainModel, const FitOptions& userOptions)
 {
     const auto t0 = Clock::now();
+    if (userOptions.quantise && !(userOptions.fitShare > 0.0 && userOptions.fitShare <= 1.0))
+        throw ValueError("fit share must be in (0, 1]");
+    // With quantisation the fit aims for its share of the tolerance; the rest goes to the step.
+    FitOptions opts = userOptions;
+    if (opts.quantise) opts.tolerance *= opts.fitShare;
     const int ch = src.channels();
     const model::AttributeType type = ch == 3 ? model::AttributeType::Vec3 : model::AttributeType::Float;
     if (opts.initialCell < 1 || (opts.initialCell & (opts.initialCell - 1)))
@@ -1615,7 +1621,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     stats.sampleCount = ss.count;
     stats.valueMin = *std::min_element(ss.vmin, ss.vmin + ch);
     stats.valueMax = *std::max_element(ss.vmax, ss.vmax + ch);
-    stats.tolerance = opts.tolerance;
+    stats.tolerance = userOptions.tolerance;
     stats.smoothing = opts.smoothing;
 
     std::unique_ptr<model::Attribute> best;
@@ -1810,11 +1816,26 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             opts.log(line);
         }
     }
+    if (opts.quantise) {
+        const auto tq = Clock::now();
+        const double fitMax = bestErr.maxError;
+        QuantisationResult qr = quantiseWithinTolerance(*best, src, range, userOptions.tolerance, fitMax, opts.threaded);
+        bestErr = std::move(qr.err);
+        if (opts.log) {
+            char line[200];
+            std::snprintf(line, sizeof(line),
+                          "quantised: step %.4g%% of the range (%d measurements, %.2f s): max error %.4g%% -> %.4g%%",
+                          100.0 * qr.step / range, qr.measurements,
+                          std::chrono::duration<double>(Clock::now() - tq).count(), 100.0 * fitMax,
+                          100.0 * bestErr.maxError);
+            opts.log(line);
+        }
+    }
     stats.controlPoints = best->lattice().anchorCount();
     stats.maxError = bestErr.maxError;
     stats.meanError = bestErr.meanError;
     stats.rmse = bestErr.rmse;
-    stats.toleranceReached = bestErr.maxError <= opts.tolerance;
+    stats.toleranceReached = bestErr.maxError <= userOptions.tolerance;
     stats.seconds = std::chrono::duration<double>(Clock::now() - t0).count();
     best->setFitStats(stats);
     if (!domainModel.activeBlocks().empty())

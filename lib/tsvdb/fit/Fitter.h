@@ -103,6 +103,12 @@ struct FitOptions {
     /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
     /// twice the CG iterations (measured: 2.3x faster solves). 0 keeps every entry.
     double preconditionerDropTolerance = 5e-3;
+    /// Compact storage: quantise the control values (see fit/Quantise.h and io/ControlCoding.h).
+    /// The fit then aims for fitShare * tolerance, and the quantiser takes what the fit leaves
+    /// of the tolerance (at least); the statistics are those of the quantised model, measured
+    /// over every sample. Off: the control values stay as solved (lossless storage).
+    bool quantise = false;
+    double fitShare = 0.8;
     bool threaded = true;
     /// Called after each iteration (iteration number from 1, its statistics).
     std::function<void(int, const model::IterationStats&)> progress;

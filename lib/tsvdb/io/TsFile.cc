@@ -2,8 +2,11 @@
 #include <tsvdb/io/TsFile.h>
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/io/ControlCoding.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <zlib.h>
+#include <zstd.h>
 
 #include <sys/stat.h>
 #include <unistd.h>
@@ -139,6 +142,7 @@ public:
         const uint64_t u = varint(what);
         return int64_t(u >> 1) ^ -int64_t(u & 1);
     }
+    const std::string& where() const { return mWhere; }
     const uint8_t* take(size_t n, const char* what)
     {
         need(n, what);
@@ -152,6 +156,127 @@ private:
     const uint8_t* mEnd;
     std::string mWhere;
 };
+
+
+// ---------------------------------------------------------------------------------------
+// Version 2 helpers: zstd frames, byte planes, split bits by depth.
+
+std::vector<uint8_t> zstdCompress(const std::vector<uint8_t>& raw, int level)
+{
+    std::vector<uint8_t> z(ZSTD_compressBound(raw.size()));
+    const size_t n = ZSTD_compress(z.data(), z.size(), raw.data(), raw.size(), level);
+    if (ZSTD_isError(n)) throw ValueError(std::string("zstd: ") + ZSTD_getErrorName(n));
+    z.resize(n);
+    return z;
+}
+
+/// A zstd frame: raw size (varint), frame size (varint), frame; an empty payload has no frame.
+void putFrame(Writer& w, const std::vector<uint8_t>& raw, int level)
+{
+    w.varint(raw.size());
+    if (raw.empty()) return;
+    const std::vector<uint8_t> z = zstdCompress(raw, level);
+    w.varint(z.size());
+    w.bytes(z.data(), z.size());
+}
+
+/// Reads putFrame's output; the raw size must be at most @a maxRaw (checked before allocating).
+std::vector<uint8_t> getFrame(Reader& r, uint64_t maxRaw, const char* what)
+{
+    const uint64_t raw = r.varint(what);
+    if (raw > maxRaw) r.fail(std::string(what) + " of " + std::to_string(raw) + " bytes exceeds what the lattice needs");
+    std::vector<uint8_t> out;
+    if (raw == 0) return out;
+    const uint64_t n = r.varint(what);
+    if (n > r.remaining()) r.fail(std::string("truncated ") + what);
+    // zstd expands at most 32768-fold (a run-length block): refuse a larger claim before allocating
+    if (raw / 32768 > n) r.fail(std::string("corrupt ") + what + ": its size does not match its frame");
+    const uint8_t* p = r.take(size_t(n), what);
+    out.resize(size_t(raw));
+    const size_t got = ZSTD_decompress(out.data(), out.size(), p, size_t(n));
+    if (ZSTD_isError(got) || got != raw) r.fail(std::string("corrupt ") + what);
+    return out;
+}
+
+/// Little-endian values as byte planes (all first bytes, then all second bytes, ...): the
+/// exponent and high mantissa bytes of nearby values repeat, which zstd then finds.
+template <typename T> std::vector<uint8_t> toPlanes(const std::vector<T>& v)
+{
+    std::vector<uint8_t> out(v.size() * sizeof(T));
+    for (size_t i = 0; i < v.size(); ++i) {
+        uint8_t b[sizeof(T)];
+        std::memcpy(b, &v[i], sizeof(T));
+        for (size_t k = 0; k < sizeof(T); ++k) out[k * v.size() + i] = b[k];
+    }
+    return out;
+}
+template <typename T> std::vector<T> fromPlanes(const std::vector<uint8_t>& planes, size_t n)
+{
+    std::vector<T> v(n);
+    for (size_t i = 0; i < n; ++i) {
+        uint8_t b[sizeof(T)];
+        for (size_t k = 0; k < sizeof(T); ++k) b[k] = planes[k * n + i];
+        std::memcpy(&v[i], b, sizeof(T));
+    }
+    return v;
+}
+
+constexpr int kMaxDepth = 13; // roots are at most 4096 voxels: depths 0..12
+
+/// The pre-order split bits of every root, regrouped by depth (each depth's bits in pre-order):
+/// deep levels are mostly leaves, shallow ones mostly split, so each depth compresses alone.
+std::vector<std::vector<bool>> bitsByDepth(const std::vector<bool>& preorder, int32_t roots)
+{
+    std::vector<std::vector<bool>> out;
+    size_t pos = 0;
+    std::vector<int> stack; // depths of the nodes still to visit
+    for (int32_t r = 0; r < roots; ++r) {
+        stack.push_back(0);
+        while (!stack.empty()) {
+            const int d = stack.back();
+            stack.pop_back();
+            if (pos >= preorder.size() || d >= kMaxDepth) throw ValueError("inconsistent lattice structure bits");
+            if (out.size() <= size_t(d)) out.resize(size_t(d) + 1);
+            const bool split = preorder[pos++];
+            out[size_t(d)].push_back(split);
+            if (split)
+                for (int c = 0; c < 8; ++c) stack.push_back(d + 1);
+        }
+    }
+    return out;
+}
+
+/// The inverse of bitsByDepth. @throw ValueError if the counts do not describe whole octrees.
+std::vector<bool> preorderFromDepths(const std::vector<std::vector<bool>>& depths, int32_t roots)
+{
+    std::vector<bool> out;
+    std::vector<size_t> at(depths.size(), 0);
+    std::vector<int> stack;
+    for (int32_t r = 0; r < roots; ++r) {
+        stack.push_back(0);
+        while (!stack.empty()) {
+            const int d = stack.back();
+            stack.pop_back();
+            if (size_t(d) >= depths.size() || at[size_t(d)] >= depths[size_t(d)].size())
+                throw ValueError("lattice structure bits end early at depth " + std::to_string(d));
+            const bool split = depths[size_t(d)][at[size_t(d)]++];
+            out.push_back(split);
+            if (split)
+                for (int c = 0; c < 8; ++c) stack.push_back(d + 1);
+        }
+    }
+    for (size_t d = 0; d < depths.size(); ++d)
+        if (at[d] != depths[d].size()) throw ValueError("lattice structure has unused bits at depth " + std::to_string(d));
+    return out;
+}
+
+std::vector<uint8_t> packBits(const std::vector<bool>& bits)
+{
+    std::vector<uint8_t> packed((bits.size() + 7) / 8, 0);
+    for (size_t i = 0; i < bits.size(); ++i)
+        if (bits[i]) packed[i >> 3] = uint8_t(packed[i >> 3] | (1u << (i & 7)));
+    return packed;
+}
 
 uint32_t sectionCrc(const char tag[4], uint64_t len, const uint8_t* payload)
 {
@@ -228,7 +353,7 @@ model::FitStats readStats(Reader& r)
     return s;
 }
 
-void writeAttribute(Writer& w, const model::Attribute& a)
+void writeAttributeV1(Writer& w, const model::Attribute& a)
 {
     w.str(a.name());
     w.u8(uint8_t(a.type()));
@@ -236,9 +361,7 @@ void writeAttribute(Writer& w, const model::Attribute& a)
     for (double b : a.background()) w.f64(b);
     const std::vector<bool> bits = a.lattice().structureBits();
     w.u64(bits.size());
-    std::vector<uint8_t> packed((bits.size() + 7) / 8, 0);
-    for (size_t i = 0; i < bits.size(); ++i)
-        if (bits[i]) packed[i >> 3] = uint8_t(packed[i >> 3] | (1u << (i & 7)));
+    const std::vector<uint8_t> packed = packBits(bits);
     w.bytes(packed.data(), packed.size());
     w.u64(a.lattice().anchorCount());
     for (double v : a.controlValues()) {
@@ -248,7 +371,40 @@ void writeAttribute(Writer& w, const model::Attribute& a)
     writeStats(w, a.fitStats());
 }
 
-model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, model::Extraction extraction)
+void writeAttributeV2(Writer& w, const model::Attribute& a, const WriteOptions& o)
+{
+    const bool quantised = a.quantisationStep() > 0.0;
+    w.str(a.name());
+    w.u8(uint8_t(a.type()));
+    w.u8(uint8_t(a.precision()));
+    w.u8(quantised ? 1 : 0);
+    for (double b : a.background()) w.f64(b);
+    const std::vector<std::vector<bool>> depths = bitsByDepth(a.lattice().structureBits(), a.lattice().rootCount());
+    w.u8(uint8_t(depths.size()));
+    for (const auto& d : depths) {
+        w.varint(d.size());
+        putFrame(w, packBits(d), o.zstdLevel);
+    }
+    w.u64(a.lattice().anchorCount());
+    if (quantised) {
+        w.f64(a.quantisationStep());
+        CodingOptions co;
+        co.zstdLevel = o.zstdLevel;
+        co.threaded = o.threaded;
+        const std::vector<uint8_t> blob = encodeQuantised(a.lattice(), a.channels(), a.quantisedValues(), co);
+        w.varint(blob.size());
+        w.bytes(blob.data(), blob.size());
+    } else if (a.precision() == model::Precision::Float32) {
+        std::vector<float> v(a.controlValues().begin(), a.controlValues().end());
+        putFrame(w, toPlanes(v), o.zstdLevel);
+    } else {
+        putFrame(w, toPlanes(a.controlValues()), o.zstdLevel);
+    }
+    writeStats(w, a.fitStats());
+}
+
+model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_t version, model::Extraction extraction,
+                               FileLayout::Attribute* layout)
 {
     std::string name = r.str("attribute name");
     if (name.empty()) r.fail("empty attribute name");
@@ -256,41 +412,104 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, model::
     if (type > 1) r.fail("attribute '" + name + "' has unknown type " + std::to_string(type));
     const uint8_t prec = r.u8("attribute precision");
     if (prec > 1) r.fail("attribute '" + name + "' has unknown precision " + std::to_string(prec));
+    const uint8_t coding = version >= 2 ? r.u8("attribute coding") : 0;
+    if (coding > 1) r.fail("attribute '" + name + "' has unknown control value coding " + std::to_string(coding));
     const auto atype = model::AttributeType(type);
     const int nc = model::channelCount(atype);
     std::vector<double> bg(static_cast<size_t>(nc));
     for (double& b : bg) b = r.finite("attribute background");
 
     lattice::TLattice lat = m.makeLattice();
-    const uint64_t nbits = r.u64("lattice structure");
-    if (nbits < uint64_t(lat.rootCount()) || (nbits + 7) / 8 > r.remaining())
-        r.fail("attribute '" + name + "': lattice structure of " + std::to_string(nbits) +
-               " bits does not fit the section or the domain");
-    const uint8_t* packed = r.take(size_t((nbits + 7) / 8), "lattice structure");
-    std::vector<bool> bits(static_cast<size_t>(nbits));
-    for (size_t i = 0; i < bits.size(); ++i) bits[i] = (packed[i >> 3] >> (i & 7)) & 1;
+    const size_t structureStart = r.remaining();
+    std::vector<bool> bits;
+    if (version >= 2) {
+        const uint8_t ndepth = r.u8("lattice structure");
+        if (ndepth == 0 || ndepth > kMaxDepth) r.fail("attribute '" + name + "': lattice structure of " +
+                                                      std::to_string(ndepth) + " levels");
+        std::vector<std::vector<bool>> depths(ndepth);
+        uint64_t most = uint64_t(lat.rootCount()); // nodes a depth can have: 8 per split above
+        for (auto& d : depths) {
+            const uint64_t n = r.varint("lattice structure");
+            if (n > most) r.fail("attribute '" + name + "': lattice structure bits do not form octrees");
+            const std::vector<uint8_t> packed = getFrame(r, (n + 7) / 8, "lattice structure");
+            if (packed.size() != (n + 7) / 8) r.fail("attribute '" + name + "': lattice structure frame has the wrong size");
+            d.resize(size_t(n));
+            uint64_t splits = 0;
+            for (size_t i = 0; i < d.size(); ++i) splits += (d[i] = (packed[i >> 3] >> (i & 7)) & 1);
+            most = 8 * splits;
+        }
+        try {
+            bits = preorderFromDepths(depths, lat.rootCount());
+        } catch (const ValueError& e) {
+            r.fail("attribute '" + name + "': " + e.what());
+        }
+    } else {
+        const uint64_t nbits = r.u64("lattice structure");
+        if (nbits < uint64_t(lat.rootCount()) || (nbits + 7) / 8 > r.remaining())
+            r.fail("attribute '" + name + "': lattice structure of " + std::to_string(nbits) +
+                   " bits does not fit the section or the domain");
+        const uint8_t* packed = r.take(size_t((nbits + 7) / 8), "lattice structure");
+        bits.resize(static_cast<size_t>(nbits));
+        for (size_t i = 0; i < bits.size(); ++i) bits[i] = (packed[i >> 3] >> (i & 7)) & 1;
+    }
     try {
         lat.setStructureBits(bits);
     } catch (const ValueError& e) {
         r.fail("attribute '" + name + "': " + e.what());
     }
+    const size_t valuesStart = r.remaining();
     const uint64_t nanchor = r.u64("anchor count");
     const size_t vsize = prec == 0 ? 4 : 8;
-    if (nanchor > r.remaining() / (vsize * size_t(nc)))
+    // Each stored value takes at least a bit (v2: zstd frames, at most 32768-fold) or its bytes (v1).
+    if (version < 2 ? nanchor > r.remaining() / (vsize * size_t(nc)) : nanchor / 32768 > r.remaining())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points exceed the section");
     lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
     if (nanchor != lat.anchorCount())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points stored, the lattice has " +
                std::to_string(lat.anchorCount()));
-    std::vector<double> values(size_t(nanchor) * size_t(nc));
-    for (double& v : values) {
-        v = prec == 0 ? double(r.f32("control values")) : r.f64("control values");
-        if (!std::isfinite(v)) r.fail("attribute '" + name + "' has a non-finite control value");
+    const size_t nvalues = size_t(nanchor) * size_t(nc);
+    std::vector<double> values;
+    double step = 0.0;
+    if (coding == 1) {
+        step = r.f64("quantisation step");
+        if (!(step > 0.0) || !std::isfinite(step)) r.fail("attribute '" + name + "' has a bad quantisation step");
+        const uint64_t n = r.varint("control values");
+        if (n > r.remaining()) r.fail("truncated control values");
+        const uint8_t* p = r.take(size_t(n), "control values");
+        const std::vector<int64_t> k = decodeQuantised(lat, nc, p, size_t(n), r.where() + ": attribute '" + name + "'");
+        values.resize(nvalues);
+        for (size_t i = 0; i < nvalues; ++i) values[i] = bg[i % size_t(nc)] + double(k[i]) * step;
+    } else if (version >= 2) {
+        const std::vector<uint8_t> planes = getFrame(r, nvalues * vsize, "control values");
+        if (planes.size() != nvalues * vsize) r.fail("attribute '" + name + "': control values have the wrong size");
+        if (prec == 0) {
+            const std::vector<float> f = fromPlanes<float>(planes, nvalues);
+            values.assign(f.begin(), f.end());
+        } else {
+            values = fromPlanes<double>(planes, nvalues);
+        }
+    } else {
+        values.resize(nvalues);
+        for (double& v : values) v = prec == 0 ? double(r.f32("control values")) : r.f64("control values");
     }
-    model::Attribute attr(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
-                          model::Precision(prec), /*threaded=*/true, extraction);
-    attr.setFitStats(readStats(r));
-    return attr;
+    for (double v : values)
+        if (!std::isfinite(v)) r.fail("attribute '" + name + "' has a non-finite control value");
+    const size_t statsStart = r.remaining();
+    std::unique_ptr<model::Attribute> attr;
+    try {
+        attr.reset(new model::Attribute(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
+                                        model::Precision(prec), /*threaded=*/true, extraction, step));
+    } catch (const ValueError& e) {
+        r.fail(e.what());
+    }
+    attr->setFitStats(readStats(r));
+    if (layout) {
+        layout->structureBytes = structureStart - valuesStart;
+        layout->valueBytes = valuesStart - statsStart;
+        layout->coding = coding == 1 ? "quantised" : "lossless";
+        layout->quantisationStep = step;
+    }
+    return std::move(*attr);
 }
 
 } // namespace
@@ -303,11 +522,14 @@ uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& sour
     return r.u32("format version");
 }
 
-std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
+std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOptions& o)
 {
+    if (o.version < 1 || o.version > kFormatVersion)
+        throw ValueError("cannot write .ts format version " + std::to_string(o.version));
+    const bool v2 = o.version >= 2;
     Writer out;
     out.bytes(kMagic, 8);
-    out.u32(kFormatVersion);
+    out.u32(o.version);
     {
         Writer h;
         for (int a = 0; a < 3; ++a) h.i32(m.origin()[a]);
@@ -324,16 +546,22 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
         k.u8(uint8_t(m.activeBlocks().log2BlockSize()));
         const auto blocks = m.activeBlocks().sortedBlocks();
         k.u64(blocks.size());
+        Writer deltas;
         openvdb::Coord prev(0);
         for (const auto& b : blocks) {
-            for (int a = 0; a < 3; ++a) k.zigzag(int64_t(b[a]) - prev[a]);
+            for (int a = 0; a < 3; ++a) deltas.zigzag(int64_t(b[a]) - prev[a]);
             prev = b;
         }
+        if (v2) putFrame(k, deltas.buf, o.zstdLevel);
+        else k.bytes(deltas.buf.data(), deltas.buf.size());
         section(out, "MASK", k);
     }
     for (size_t i = 0; i < m.attributeCount(); ++i) {
+        if (!v2 && m.attribute(i).quantisationStep() > 0.0)
+            throw ValueError("attribute '" + m.attribute(i).name() + "' is quantised: format version 1 cannot hold it");
         Writer a;
-        writeAttribute(a, m.attribute(i));
+        if (v2) writeAttributeV2(a, m.attribute(i), o);
+        else writeAttributeV1(a, m.attribute(i));
         section(out, "ATTR", a);
     }
     for (size_t i = 0; i < m.attributeCount(); ++i) {
@@ -342,7 +570,11 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m)
         Writer e;
         e.u32(uint32_t(i));
         e.u64(be.size());
-        for (float v : be) e.f32(v);
+        if (v2) {
+            putFrame(e, toPlanes(be), o.zstdLevel);
+        } else {
+            for (float v : be) e.f32(v);
+        }
         section(out, "BERR", e);
     }
     {
@@ -368,6 +600,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
     if (version > kFormatVersion)
         r.fail("format version " + std::to_string(version) + " is newer than this build reads (" +
                std::to_string(kFormatVersion) + "); upgrade tsvdb");
+    if (options.layout) *options.layout = FileLayout();
 
     std::unique_ptr<model::TSplineVolume> m;
     uint32_t expectAttrs = 0;
@@ -383,6 +616,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
             const uint8_t* payload = r.take(size_t(len), "section");
             const uint32_t crc = r.u32("section checksum");
             if (crc != sectionCrc(tag, len, payload)) r.fail(std::string("checksum mismatch in section ") + tag);
+            if (options.layout) options.layout->sections.push_back({tag, len + 16});
             Reader s(payload, size_t(len), source + " (section " + tag + ")");
             const std::string t(tag);
             if (!m && t != "HEAD") r.fail("first section is " + t + ", expected HEAD");
@@ -413,22 +647,37 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 if (log2 > 12) r.fail("block size 2^" + std::to_string(log2) + " is out of range");
                 model::ActiveBlocks blocks(log2);
                 const uint64_t n = s.u64("block count");
-                if (n > s.remaining() / 3) r.fail("block count " + std::to_string(n) + " exceeds the section");
+                std::vector<uint8_t> deltas;
+                if (version >= 2) {
+                    if (n / 32768 > s.remaining()) r.fail("block count " + std::to_string(n) + " exceeds the section");
+                    deltas = getFrame(s, 30 * n, "active blocks");
+                    if (deltas.size() < 3 * n) r.fail("active block list is shorter than its count");
+                } else if (n > s.remaining() / 3) {
+                    r.fail("block count " + std::to_string(n) + " exceeds the section");
+                }
+                Reader d = version >= 2 ? Reader(deltas.data(), deltas.size(), source + " (section MASK)") : s;
                 int64_t prev[3] = {0, 0, 0};
                 for (uint64_t i = 0; i < n; ++i) {
                     openvdb::Coord b;
                     for (int a = 0; a < 3; ++a) {
-                        const int64_t v = prev[a] + s.zigzag("block coordinates");
+                        const int64_t v = prev[a] + d.zigzag("block coordinates");
                         if (v < INT32_MIN / 8 || v > INT32_MAX / 8) r.fail("block coordinate out of range");
                         b[a] = int32_t(v);
                         prev[a] = v;
                     }
                     blocks.setActive(b);
                 }
+                if (version >= 2 && d.remaining() != 0) r.fail("active block list has trailing bytes");
+                if (version < 2) s = d;
                 m->activeBlocks() = std::move(blocks);
             } else if (t == "ATTR") {
                 if (m->attributeCount() >= expectAttrs) r.fail("more attributes than HEAD declares");
-                model::Attribute a = readAttribute(s, *m, options.extraction);
+                FileLayout::Attribute* lay = nullptr;
+                if (options.layout) {
+                    options.layout->attributes.emplace_back();
+                    lay = &options.layout->attributes.back();
+                }
+                model::Attribute a = readAttribute(s, *m, version, options.extraction, lay);
                 if (m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
                 m->addAttribute(std::move(a));
             } else if (t == "BERR") {
@@ -438,12 +687,18 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 if (n != m->activeBlocks().count())
                     r.fail("BERR has " + std::to_string(n) + " block errors for " +
                            std::to_string(m->activeBlocks().count()) + " active blocks");
-                if (n > s.remaining() / 4) r.fail("block error count exceeds the section");
-                std::vector<float> be(static_cast<size_t>(n));
-                for (auto& v : be) {
-                    v = s.f32("block error");
-                    if (!(v >= 0.0f) || !std::isfinite(v)) r.fail("block error is negative or not finite");
+                std::vector<float> be;
+                if (version >= 2) {
+                    const std::vector<uint8_t> planes = getFrame(s, 4 * n, "block errors");
+                    if (planes.size() != 4 * n) r.fail("block errors have the wrong size");
+                    be = fromPlanes<float>(planes, size_t(n));
+                } else {
+                    if (n > s.remaining() / 4) r.fail("block error count exceeds the section");
+                    be.resize(static_cast<size_t>(n));
+                    for (auto& v : be) v = s.f32("block error");
                 }
+                for (float v : be)
+                    if (!(v >= 0.0f) || !std::isfinite(v)) r.fail("block error is negative or not finite");
                 m->attribute(ai).setBlockErrors(std::move(be));
             } else if (t == "META") {
                 if (haveMeta) r.fail("duplicate META section");
@@ -520,9 +775,9 @@ std::vector<uint8_t> readFileBytes(const std::string& path)
     return buf;
 }
 
-void writeModel(const model::TSplineVolume& m, const std::string& path)
+void writeModel(const model::TSplineVolume& m, const std::string& path, const WriteOptions& options)
 {
-    const std::vector<uint8_t> bytes = serializeModel(m);
+    const std::vector<uint8_t> bytes = serializeModel(m, options);
     writeFileAtomic(path, bytes.data(), bytes.size());
 }
 

@@ -32,20 +32,49 @@
 namespace tsvdb {
 namespace io {
 
-constexpr uint32_t kFormatVersion = 1;
+/// The newest version this build writes and reads (it reads every older one).
+constexpr uint32_t kFormatVersion = 2;
 
 /// Format version of serialised data (after checking the magic number).
 /// @throw FormatError naming @a source if the data is not a .ts file.
 uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& source);
 
-/// Serialise a model to bytes.
-std::vector<uint8_t> serializeModel(const model::TSplineVolume& model);
+/// How a model is written.
+struct WriteOptions {
+    /// Format version: 2 (compact; the default) or 1 (for readers of older builds; it cannot
+    /// hold quantised attributes).
+    uint32_t version = kFormatVersion;
+    int zstdLevel = 19;
+    bool threaded = true;
+};
+
+/// Serialise a model to bytes. Deterministic: the same bytes for any thread count.
+/// @throw ValueError if @a options ask for a version that cannot hold the model.
+std::vector<uint8_t> serializeModel(const model::TSplineVolume& model, const WriteOptions& options = WriteOptions());
+
+/// Where the bytes of a file go (for tsinfo and benchmarks).
+struct FileLayout {
+    struct Section {
+        std::string tag;
+        uint64_t bytes = 0; ///< with the tag, length and checksum
+    };
+    struct Attribute {
+        uint64_t structureBytes = 0; ///< octree split bits
+        uint64_t valueBytes = 0;     ///< anchor count, quantisation step and control values
+        std::string coding;          ///< "lossless" or "quantised"
+        double quantisationStep = 0.0;
+    };
+    std::vector<Section> sections;
+    std::vector<Attribute> attributes;
+};
 
 /// How a model is read.
 struct ReadOptions {
     /// Bezier extraction of the attributes: Eager (all at load) or Lazy (per cell at the first
     /// evaluation; cheaper for consumers that evaluate part of the model, such as a renderer).
     model::Extraction extraction = model::Extraction::Eager;
+    /// If set, receives where the file's bytes go.
+    FileLayout* layout = nullptr;
 };
 
 /// Parse a model from bytes. @a source names the data in error messages (a file name).
@@ -55,7 +84,8 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
 
 /// Write a model to @a path via a temporary file in the same folder, renamed into place.
 /// @throw IoError if the file cannot be written.
-void writeModel(const model::TSplineVolume& model, const std::string& path);
+void writeModel(const model::TSplineVolume& model, const std::string& path,
+                const WriteOptions& options = WriteOptions());
 
 /// Read a model. @throw IoError (unreadable) or FormatError (malformed), naming @a path.
 model::TSplineVolume readModel(const std::string& path, const ReadOptions& options = ReadOptions());

@@ -40,12 +40,55 @@ Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat
 
 Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat,
                      std::vector<double> background, std::vector<double> controlValues,
-                     Precision precision, bool threaded, Extraction extraction)
+                     Precision precision, bool threaded, Extraction extraction, double quantisationStep)
     : mName(std::move(name)), mType(type), mPrecision(precision), mExtraction(extraction),
       mBackground(std::move(background))
 {
     checkHeader();
     setLattice(std::move(lat), std::move(controlValues), threaded);
+    if (quantisationStep != 0.0) {
+        mQuantStep = quantisationStep;
+        quantisedValues(); // checks that the values are on the step's grid
+    }
+}
+
+namespace {
+/// |k| bound of quantised values: exact in double.
+constexpr double kMaxQuantised = 4503599627370496.0; // 2^52
+} // namespace
+
+void Attribute::quantise(double step, bool threaded)
+{
+    if (!(step > 0.0) || !std::isfinite(step))
+        throw ValueError("attribute '" + mName + "': quantisation step must be positive and finite");
+    std::vector<double> values(mControl.size());
+    const size_t nc = size_t(channels());
+    for (size_t i = 0; i < values.size(); ++i) {
+        const double k = std::nearbyint((mControl[i] - mBackground[i % nc]) / step);
+        if (!(std::abs(k) <= kMaxQuantised))
+            throw ValueError("attribute '" + mName + "': quantisation step " + std::to_string(step) +
+                             " is too small for control value " + std::to_string(mControl[i]));
+        values[i] = mBackground[i % nc] + k * step;
+    }
+    setControlValues(std::move(values), threaded);
+    mQuantStep = step;
+}
+
+std::vector<int64_t> Attribute::quantisedValues() const
+{
+    if (mQuantStep <= 0.0) throw LookupError("attribute '" + mName + "' is not quantised");
+    const size_t nc = size_t(channels());
+    std::vector<int64_t> k(mControl.size());
+    for (size_t i = 0; i < k.size(); ++i) {
+        const double q = std::nearbyint((mControl[i] - mBackground[i % nc]) / mQuantStep);
+        double back = mBackground[i % nc] + q * mQuantStep;
+        if (mPrecision == Precision::Float32) back = double(float(back));
+        if (!(std::abs(q) <= kMaxQuantised) || back != mControl[i])
+            throw ValueError("attribute '" + mName + "': control value " + std::to_string(mControl[i]) +
+                             " is not quantised with step " + std::to_string(mQuantStep));
+        k[i] = int64_t(q);
+    }
+    return k;
 }
 
 void Attribute::setControlValues(std::vector<double> values, bool threaded)
@@ -61,6 +104,7 @@ void Attribute::setControlValues(std::vector<double> values, bool threaded)
                              (mPrecision == Precision::Float32 ? " in float precision" : ""));
     }
     mControl = std::move(values);
+    mQuantStep = 0.0; // new values: quantise() marks them again
     if (mExtraction == Extraction::Lazy)
         mField.buildLazy(mLattice, mControl.data(), channels(), mPrecision == Precision::Float64);
     else

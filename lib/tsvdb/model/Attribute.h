@@ -40,10 +40,12 @@ public:
     /// built once. @throw ValueError as setControlValues.
     /// @a extraction: when the evaluation structures compute their Bezier coefficients (see
     /// BezierField; later setControlValues / setLattice calls keep the choice).
+    /// @a quantisationStep > 0: the values are quantised with that step (see quantise());
+    /// @throw ValueError if they are not.
     Attribute(std::string name, AttributeType type, lattice::TLattice lattice,
               std::vector<double> background, std::vector<double> controlValues,
               Precision precision = Precision::Float32, bool threaded = true,
-              Extraction extraction = Extraction::Eager);
+              Extraction extraction = Extraction::Eager, double quantisationStep = 0.0);
 
     const std::string& name() const { return mName; }
     AttributeType type() const { return mType; }
@@ -60,6 +62,21 @@ public:
     void setControlValues(std::vector<double> values, bool threaded = true);
     /// Replace lattice and control values together (after refinement).
     void setLattice(lattice::TLattice lattice, std::vector<double> values, bool threaded = true);
+
+    /// @name Quantisation (compact storage, see io/ControlCoding.h)
+    /// Quantised control values are background[c] + k * step for integers k (then rounded to
+    /// precision()); each moved by at most step / 2, and so the field, whose basis is a
+    /// non-negative partition of unity, by at most step / 2 (plus the precision's rounding).
+    /// @{
+    /// The step in value units; 0 when the values are not quantised (stored losslessly).
+    double quantisationStep() const { return mQuantStep; }
+    /// Round every control value to the nearest background[c] + k * @a step and rebuild the
+    /// evaluation structures. @throw ValueError for a step that is not positive and finite, or
+    /// so small that some k exceeds 2^52.
+    void quantise(double step, bool threaded = true);
+    /// The integers k (anchor-major); @throw LookupError when not quantised.
+    std::vector<int64_t> quantisedValues() const;
+    /// @}
 
     const FitStats& fitStats() const { return mStats; }
     void setFitStats(const FitStats& s) { mStats = s; }
@@ -83,6 +100,7 @@ private:
     std::shared_ptr<const lattice::TLattice> mLattice;
     std::vector<double> mBackground;
     std::vector<double> mControl;
+    double mQuantStep = 0.0;
     FitStats mStats;
     std::vector<float> mBlockErrors;
     BezierField mField;
