@@ -21,6 +21,7 @@ add_library(tsvdb
   tsvdb/fit/IncompleteCholesky.cc
   tsvdb/fit/Kernels.cc
   tsvdb/sample/ProceduralVolume.cc
+  tsvdb/sample/ProceduralCloud.cc
   tsvdb/classify/RegionGrowing.cc
   tsvdb/render/Camera.cc
   tsvdb/render/BlockScene.cc

@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// Writes a few small valid .ts models as a seed corpus for the fuzzer.
+// Writes a few small valid .ts models as a seed corpus for the fuzzer: format version 2 with
+// quantised and lossless control values, and version 1.
 #include <tsvdb/io/TsFile.h>
 
 #include <random>
@@ -22,9 +23,18 @@ int main(int argc, char** argv)
         model::TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
         model::Attribute a("a", k % 2 ? model::AttributeType::Vec3 : model::AttributeType::Float, lat,
                            std::vector<double>(k % 2 ? 3 : 1, 0.0));
+        std::vector<double> v = a.controlValues();
+        for (double& x : v) x = double(rng() % 1000) / 100.0;
+        a.setControlValues(v);
         m.addAttribute(a);
         m.activeBlocks().setActive(openvdb::Coord(0));
+        m.attribute(0).setBlockErrors({0.01f});
         m.setMeta("k", std::to_string(k));
+        io::WriteOptions v1;
+        v1.version = 1;
+        io::writeModel(m, dir + "/seed" + std::to_string(k) + "_v1.ts", v1);
+        io::writeModel(m, dir + "/seed" + std::to_string(k) + "_lossless.ts");
+        m.attribute(0).quantise(0.05 * (k + 1));
         io::writeModel(m, dir + "/seed" + std::to_string(k) + ".ts");
     }
     return 0;

@@ -13,7 +13,7 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
     const std::vector<double> exact = attr.controlValues();
     const double budget = fitMaxError < tolerance ? tolerance - fitMaxError : 0.1 * tolerance;
     const double q0 = 2.0 * budget * range;
-    auto stepOf = [q0](int j) { return q0 * std::pow(2.0, 0.5 * j); };
+    auto stepOf = [q0](int j) { return q0 * std::pow(2.0, 0.25 * j); };
     QuantisationResult out;
     std::map<int, ErrorStats> measured;
     auto tryStep = [&](int j) {

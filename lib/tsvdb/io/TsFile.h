@@ -4,20 +4,33 @@
 ///
 /// Layout (all little-endian):
 ///   magic      8 bytes  "\x89TSVDB\r\n"   (detects text-mode and truncation-at-start damage)
-///   version    u32      kFormatVersion; files with a newer version are refused
+///   version    u32      1 or 2 (kFormatVersion); files with a newer version are refused
 ///   sections   each: tag (4 ASCII bytes), payload length (u64), payload, CRC-32 (u32) of tag,
 ///              length and payload. Order: HEAD, MASK, one ATTR per attribute, BERR*, META, END.
 ///              Unknown tags with a valid checksum are skipped (forward-compatible additions).
+/// A "frame" (version 2) is: raw size (varint), and when it is not 0, the zstd frame's size
+/// (varint) and the zstd frame of the raw bytes.
 /// HEAD: domain origin (3 x i32), root size (i32), root counts (3 x i32), index-to-world
 ///       matrix (16 x f64), source active voxel count (u64), attribute count (u32).
 /// MASK: log2 block size (u8), block count (u64), then the active blocks in ascending (x,y,z)
-///       order as zig-zag varint deltas of their coordinates.
-/// ATTR: name, type (u8), precision (u8), background (channels x f64), octree split bits
-///       (bit count u64 + packed bytes, pre-order per root: the structure, not a box list),
-///       anchor count (u64), control values (anchors x channels, f32 or f64), fit statistics.
+///       order as zig-zag varint deltas of their coordinates (version 2: in a frame).
+/// ATTR, version 1: name, type (u8), precision (u8), background (channels x f64), octree split
+///       bits (bit count u64 + packed bytes, pre-order per root: the structure, not a box
+///       list), anchor count (u64), control values (anchors x channels, f32 or f64), fit
+///       statistics.
+/// ATTR, version 2: name, type (u8), precision (u8), coding (u8: 0 lossless, 1 quantised),
+///       background (channels x f64); the split bits grouped by depth: depth count (u8), then
+///       per depth its bit count (varint) and a frame of its packed bits (each depth's bits in
+///       pre-order; shallow depths are mostly splits, deep ones mostly leaves); anchor count
+///       (u64); lossless: a frame of the values (f32 or f64 as precision says) as byte planes
+///       (every value's first byte, then every second byte, ...); quantised: the step (f64)
+///       and the coded integers k (varint length + io/ControlCoding.h's stream), each value
+///       being background[c] + k * step (then rounded to the precision); fit statistics.
 /// BERR: (optional, after the ATTRs, one per attribute that has them) attribute index (u32),
-///       block count (u64, = MASK's), mean fitting error per active block (f32, MASK order).
+///       block count (u64, = MASK's), mean fitting error per active block (f32, MASK order;
+///       version 2: in a frame as byte planes).
 /// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes.
+/// Version 2 is deterministic: the same bytes for any thread count.
 ///
 /// Every size field is checked against the bytes that remain before anything is allocated,
 /// so a corrupt file raises FormatError and never allocates absurd memory.
