@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
 # Build and run the benchmarks; each prints medians and ratios against the peers it runs.
-#   scripts/bench/run.sh [all|eval|fit|render]
+#   scripts/bench/run.sh [all|eval|fit|render|compact]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 "$root/scripts/setup.sh"
@@ -19,4 +19,8 @@ fi
 if [ "$what" = all ] || [ "$what" = render ]; then
   echo "== rendering: tsrender vs vdb_render =="
   "$root/scripts/bench/bench_render.sh" "${RENDER_SPHERE:-256}" "${RENDER_RES:-1920x1080}"
+fi
+if [ "$what" = all ] || [ "$what" = compact ]; then
+  echo "== compactness: .ts against the source .vdb, ZFP, SZ3 and SPERR at the same max error =="
+  "$root/scripts/bench/bench_compact.sh" "${COMPACT_TOLERANCES:-1}"
 fi
