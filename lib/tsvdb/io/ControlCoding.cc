@@ -10,6 +10,7 @@
 #include <array>
 #include <cmath>
 #include <cstring>
+#include <memory>
 
 namespace tsvdb {
 namespace io {
@@ -30,10 +31,11 @@ int64_t floorDiv(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) 
 
 int bitLength(uint64_t v) { return v ? 64 - __builtin_clzll(v) : 0; }
 
-/// Position -> index of the real anchors of a lattice (open addressing).
+/// Position -> index of the real anchors of a lattice (open addressing, key and index in one
+/// slot: one cache line per probe).
 class AnchorTable {
 public:
-    explicit AnchorTable(const lattice::TLattice& lat) : mOrigin(lat.origin())
+    AnchorTable(const lattice::TLattice& lat, bool threaded) : mOrigin(lat.origin())
     {
         const lattice::IntBox dom = lat.domain();
         for (int a = 0; a < 3; ++a)
@@ -41,18 +43,29 @@ public:
                 throw ValueError("control value coding: the domain exceeds 2^21 voxels per axis");
         size_t cap = 16;
         while (cap < 2 * lat.anchorCount()) cap <<= 1;
+        mMask = cap - 1;
         mShift = 64 - __builtin_ctzll(cap);
-        mKeys.assign(cap, kEmpty);
-        mIndex.resize(cap);
+        mSlots.reset(new Slot[cap]);
+        util::forRange(cap, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
+            for (size_t i = b; i < e; ++i) mSlots[i].key = kEmpty;
+        });
+        // Inserted concurrently (a slot is claimed by compare-and-swap on its key): where an
+        // entry lands may depend on the timing, what find() returns does not (keys are unique).
         const auto& anchors = lat.anchors();
-        for (size_t i = 0; i < anchors.size(); ++i) {
-            if (anchors[i].isPhantom()) continue;
-            const uint64_t k = key(anchors[i].position);
-            size_t s = slot(k);
-            while (mKeys[s] != kEmpty) s = (s + 1) & (cap - 1);
-            mKeys[s] = k;
-            mIndex[s] = uint32_t(i);
-        }
+        util::forRange(anchors.size(), threaded, size_t(1) << 14, [&](size_t b, size_t e) {
+            for (size_t i = b; i < e; ++i) {
+                if (anchors[i].isPhantom()) continue;
+                const uint64_t k = key(anchors[i].position);
+                for (size_t s = slot(k);; s = (s + 1) & mMask) {
+                    uint64_t expected = kEmpty;
+                    if (__atomic_compare_exchange_n(&mSlots[s].key, &expected, k, false, __ATOMIC_RELAXED,
+                                                    __ATOMIC_RELAXED)) {
+                        mSlots[s].index = uint32_t(i);
+                        break;
+                    }
+                }
+            }
+        });
     }
     /// Index of the real anchor at @a p, or -1 (p may lie outside the domain).
     int64_t find(const lattice::Coord& p) const
@@ -60,14 +73,18 @@ public:
         for (int a = 0; a < 3; ++a)
             if (p[a] < mOrigin[a] || p[a] - mOrigin[a] >= (1 << kKeyBits)) return -1;
         const uint64_t k = key(p);
-        for (size_t s = slot(k);; s = (s + 1) & (mKeys.size() - 1)) {
-            if (mKeys[s] == k) return mIndex[s];
-            if (mKeys[s] == kEmpty) return -1;
+        for (size_t s = slot(k);; s = (s + 1) & mMask) {
+            if (mSlots[s].key == k) return mSlots[s].index;
+            if (mSlots[s].key == kEmpty) return -1;
         }
     }
 
 private:
     static constexpr uint64_t kEmpty = ~uint64_t(0);
+    struct Slot {
+        uint64_t key;
+        uint32_t index;
+    };
     uint64_t key(const lattice::Coord& p) const
     {
         return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) | (uint64_t(p[1] - mOrigin[1]) << kKeyBits) |
@@ -77,32 +94,35 @@ private:
 
     lattice::Coord mOrigin;
     int mShift = 0;
-    std::vector<uint64_t> mKeys;
-    std::vector<uint32_t> mIndex;
+    size_t mMask = 0;
+    std::unique_ptr<Slot[]> mSlots;
 };
 
 /// The coarse-to-fine order of the anchors (by level, coarsest first, then by index) and the
 /// prediction of each from those before it.
 class Plan {
 public:
-    Plan(const lattice::TLattice& lat, Predictor predictor) : mLat(lat), mTable(lat), mPredictor(predictor)
+    Plan(const lattice::TLattice& lat, Predictor predictor, bool threaded)
+        : mLat(lat), mTable(lat, threaded), mPredictor(predictor)
     {
         const auto& anchors = lat.anchors();
         const size_t n = anchors.size();
         while ((1 << (mMaxLevel + 1)) <= lat.rootSize()) ++mMaxLevel;
         mLevel.resize(n);
+        util::forRange(n, threaded, size_t(1) << 14, [&](size_t b, size_t e) {
+            for (size_t i = b; i < e; ++i) {
+                int l = mMaxLevel;
+                for (int a = 0; a < 3; ++a) {
+                    const uint32_t c = uint32_t(anchors[i].position[a] - lat.origin()[a]);
+                    if (c) l = std::min(l, __builtin_ctz(c));
+                }
+                mLevel[i] = int8_t(anchors[i].isPhantom() ? -1 : l);
+            }
+        });
         // groups: real levels mMaxLevel .. 0, then the phantoms
         const size_t groups = size_t(mMaxLevel) + 2;
         std::vector<size_t> count(groups, 0);
-        for (size_t i = 0; i < n; ++i) {
-            int l = mMaxLevel;
-            for (int a = 0; a < 3; ++a) {
-                const uint32_t c = uint32_t(anchors[i].position[a] - lat.origin()[a]);
-                if (c) l = std::min(l, __builtin_ctz(c));
-            }
-            mLevel[i] = int8_t(anchors[i].isPhantom() ? -1 : l);
-            ++count[group(i)];
-        }
+        for (size_t i = 0; i < n; ++i) ++count[group(i)];
         mGroupStart.assign(groups + 1, 0);
         for (size_t g = 0; g < groups; ++g) mGroupStart[g + 1] = mGroupStart[g] + count[g];
         std::vector<size_t> at(mGroupStart.begin(), mGroupStart.end() - 1);
@@ -253,7 +273,7 @@ struct Streams {
 Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k, Predictor predictor,
                     bool contexts, bool threaded)
 {
-    const Plan plan(lat, predictor);
+    const Plan plan(lat, predictor, threaded);
     const size_t ch = size_t(channels);
     Streams st;
     st.symbols.resize(contexts ? size_t(kContexts) * ch + 1 : 2);
@@ -396,7 +416,7 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
     for (uint8_t b : bad)
         if (b) in.fail("corrupt control value stream");
 
-    const Plan plan(lat, Predictor(pr));
+    const Plan plan(lat, Predictor(pr), threaded);
     std::vector<int64_t> k(nvalues, 0);
     std::vector<size_t> at(streams.size(), 0);
     Cursor esc{streams.back().data(), streams.back().data() + streams.back().size(), where};
