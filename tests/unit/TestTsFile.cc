@@ -84,7 +84,7 @@ void patchCrcs(std::vector<uint8_t>& bytes)
     while (pos + 12 <= bytes.size()) {
         uint64_t len = 0;
         for (int i = 0; i < 8; ++i) len |= uint64_t(bytes[pos + 4 + size_t(i)]) << (8 * i);
-        if (len > bytes.size() - pos - 16) return;
+        if (pos + 16 > bytes.size() || len > bytes.size() - pos - 16) return;
         uLong crc = crc32(0L, Z_NULL, 0);
         crc = crc32(crc, bytes.data() + pos, uInt(12 + len));
         for (int i = 0; i < 4; ++i) bytes[pos + 12 + len + size_t(i)] = uint8_t(crc >> (8 * i));

@@ -584,7 +584,13 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
             t.str(kv.first);
             t.str(kv.second);
         }
-        section(out, "META", t);
+        if (v2) {
+            Writer framed;
+            putFrame(framed, t.buf, o.zstdLevel);
+            section(out, "META", framed);
+        } else {
+            section(out, "META", t);
+        }
     }
     section(out, "END ", Writer());
     return std::move(out.buf);
@@ -703,13 +709,18 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
             } else if (t == "META") {
                 if (haveMeta) r.fail("duplicate META section");
                 haveMeta = true;
-                const uint32_t n = s.u32("metadata count");
-                if (uint64_t(n) * 8 > s.remaining()) r.fail("metadata count exceeds the section");
+                std::vector<uint8_t> raw;
+                if (version >= 2) raw = getFrame(s, uint64_t(1) << 32, "metadata");
+                Reader md = version >= 2 ? Reader(raw.data(), raw.size(), source + " (section META)") : s;
+                const uint32_t n = md.u32("metadata count");
+                if (uint64_t(n) * 8 > md.remaining()) r.fail("metadata count exceeds the section");
                 for (uint32_t i = 0; i < n; ++i) {
-                    std::string k = s.str("metadata key");
-                    std::string v = s.str("metadata value", size_t(1) << 30);
+                    std::string k = md.str("metadata key");
+                    std::string v = md.str("metadata value", size_t(1) << 30);
                     m->metadata().emplace_back(std::move(k), std::move(v));
                 }
+                if (md.remaining() != 0) r.fail("metadata has trailing bytes");
+                if (version < 2) s = md;
             } else if (t == "END ") {
                 haveEnd = true;
                 continue;

@@ -29,7 +29,8 @@
 /// BERR: (optional, after the ATTRs, one per attribute that has them) attribute index (u32),
 ///       block count (u64, = MASK's), mean fitting error per active block (f32, MASK order;
 ///       version 2: in a frame as byte planes).
-/// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes.
+/// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes
+///       (version 2: in a frame).
 /// Version 2 is deterministic: the same bytes for any thread count.
 ///
 /// Every size field is checked against the bytes that remain before anything is allocated,
