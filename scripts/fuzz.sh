@@ -11,10 +11,12 @@ if ! command -v clang++-14 >/dev/null; then
   apt-get install -y -q --no-install-recommends clang-14 libclang-rt-14-dev >/dev/null
 fi
 build=$root/build-fuzz
+# clang with libstdc++ calls libatomic for std::atomic of sizes without lock-free instructions.
 CXX=clang++-14 cmake -S "$root" -B "$build" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
   -DTSVDB_BUILD_FUZZ=ON -DTSVDB_BUILD_TESTS=OFF -DTSVDB_BUILD_TOOLS=OFF -DTSVDB_BUILD_BENCH=OFF \
   -DCMAKE_CXX_FLAGS="-fsanitize=fuzzer-no-link,address,undefined -fno-omit-frame-pointer" \
-  -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" -DCMAKE_SHARED_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
+  -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" -DCMAKE_SHARED_LINKER_FLAGS="-fsanitize=address,undefined" \
+  -DCMAKE_CXX_STANDARD_LIBRARIES="-latomic" >/dev/null
 cmake --build "$build"
 corpus=$build/corpus
 mkdir -p "$corpus"

@@ -48,15 +48,15 @@ const char* kProg = "tsrender";
 
 std::vector<double> parseList(const std::string& s, const std::string& flag) { return util::parseNumbers(s, flag); }
 
-/// vdb_render's rule: one value broadcasts to all three, missing trailing ones stay 0.
+/// One value for all three (vdb_render's shorthand, e.g. `-absorb 0.1`) or exactly three: two or
+/// four numbers are a mistake, not something to fill in silently.
 Vec3d parseVec3(const std::string& s, const std::string& flag)
 {
     const std::vector<double> v = parseList(s, flag);
-    if (v.size() > 3) throw ValueError(flag + ": expected at most 3 numbers, got '" + s + "'");
-    Vec3d r(v[0]);
-    for (size_t i = 1; i < 3; ++i) r[int(i)] = i < v.size() ? v[i] : 0.0;
-    if (v.size() == 1) r = Vec3d(v[0]);
-    return r;
+    if (v.size() != 1 && v.size() != 3)
+        throw ValueError(flag + ": expected X,Y,Z (or one number for all three), got " + std::to_string(v.size()) +
+                         " numbers in '" + s + "'");
+    return v.size() == 1 ? Vec3d(v[0]) : Vec3d(v[0], v[1], v[2]);
 }
 
 struct Options {

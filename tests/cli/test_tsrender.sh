@@ -87,6 +87,12 @@ expect_error "$tsrender" "step" het.ts out.exr -step -1
 expect_error "$tsrender" "--sampling" het.ts out.exr --sampling random
 expect_error "$tsrender" "--crop" het.ts out.exr -res 10x10 --crop 0,10,0,5
 expect_error "$tsrender" "-translate" het.ts out.exr -translate 1,x,2
+# vectors: one number for all three or exactly three
+for bad in "-translate 0,0" "-rotate 1,2,3,4" "-up 0,1" "-lookat 1,2" "-absorb 0.1,0.2" "-scatter 1,2,3,4"; do
+  set -- $bad
+  expect_error "$tsrender" "$1: expected X,Y,Z" het.ts out.exr "$1" "$2"
+  [ ! -e out.exr ] || fail "tsrender wrote an image after '$bad'"
+done
 expect_error "$tsrender" "transfer" het.ts out.exr --transfer "0:1,1,1"
 expect_error "$tsrender" "unsupported image format" het.ts out.jpg
 expect_error "$tsrender" "-lookat or -rotate" het.ts out.exr -lookat 0,0,0 -rotate 0,1,0
