@@ -136,6 +136,11 @@ sed 's/sizes: 7 5 4/sizes: 70 50 40/' a.nrrd > claims.nrrd
 expect_error "$vol2vdb" "claims" claims.nrrd out.vdb
 printf 'NRRD0004\ntype: short\ndimension: 3\nencoding: raw\n\n' > nosizes.nrrd
 expect_error "$vol2vdb" "sizes" nosizes.nrrd out.vdb
+# Found by fuzzing (UBSan: out-of-range double-to-integer conversions): absurd dimension or size.
+printf 'NRRD0004\ntype: short\ndimension: 1e300\nsizes: 2 2 2\nencoding: raw\n\n' > bigdim.nrrd
+expect_error "$vol2vdb" "dimension and sizes disagree" bigdim.nrrd out.vdb
+printf 'NRRD0004\ntype: short\ndimension: 3\nsizes: 1e300 2 2\nencoding: raw\n\n' > bigsize.nrrd
+expect_error "$vol2vdb" "bad NRRD size" bigsize.nrrd out.vdb
 printf 'not a header at all' > junk.nrrd
 expect_error "$vol2vdb" "not a NRRD file" junk.nrrd out.vdb
 head -c 300 c.nii > short.nii

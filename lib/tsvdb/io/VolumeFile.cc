@@ -242,7 +242,7 @@ DenseVolume readNrrd(const std::string& path)
     const SampleType type = nrrdType(need("type"), path);
     const std::vector<double> dimv = numbers(need("dimension"), "dimension", path);
     const std::vector<double> sizes = numbers(need("sizes"), "sizes", path);
-    if (dimv.size() != 1 || int(dimv[0]) != int(sizes.size())) throw FormatError(path + ": NRRD dimension and sizes disagree");
+    if (dimv.size() != 1 || dimv[0] != double(sizes.size())) throw FormatError(path + ": NRRD dimension and sizes disagree");
     // 3-D scalar; a leading axis of size 1 is allowed (e.g. 1x X x Y x Z).
     std::vector<double> sz = sizes;
     size_t skipAxes = 0;
@@ -253,7 +253,9 @@ DenseVolume readNrrd(const std::string& path)
     if (sz.size() != 3) throw FormatError(path + ": only 3-D scalar NRRD volumes are supported (sizes " + need("sizes") + ")");
     std::array<int64_t, 3> dims;
     for (int a = 0; a < 3; ++a) {
-        if (sz[size_t(a)] != std::floor(sz[size_t(a)])) throw FormatError(path + ": bad NRRD size");
+        // (range first: converting an out-of-range double to an integer is undefined)
+        if (!(sz[size_t(a)] >= 1 && sz[size_t(a)] <= double(kMaxVoxels)) || sz[size_t(a)] != std::floor(sz[size_t(a)]))
+            throw FormatError(path + ": bad NRRD size");
         dims[size_t(a)] = int64_t(sz[size_t(a)]);
     }
     const int64_t n = checkedVoxels(dims, path);
