@@ -412,3 +412,27 @@ TEST(TestTLattice, BalanceFromNewNodesGradesLikeAFullBalance)
     }
     EXPECT_GT(total, 12u); // the refinements needed grading
 }
+
+TEST(TestTLattice, FindAnchorNearAgreesWithFindAnchor)
+{
+    std::mt19937_64 rng(17);
+    for (int trial = 0; trial < 5; ++trial) {
+        const TLattice lat = randomLattice(rng, Coord(-8, 4, 0), 8, Coord(2, 1, 2), 30 + 40 * trial);
+        const lattice::IntBox dom = lat.domain();
+        size_t hint = 0;
+        for (int q = 0; q < 4000; ++q) {
+            Coord p;
+            if (q % 2) {
+                p = lat.anchors()[rng() % lat.anchorCount()].position; // an anchor (maybe phantom-backed)
+            } else {
+                for (int a = 0; a < 3; ++a)
+                    p[a] = dom.lo[a] - 1 + int32_t(rng() % uint64_t(dom.hi[a] - dom.lo[a] + 3)); // may miss
+            }
+            if (q % 7 == 0) hint = rng() % (lat.anchorCount() + 5); // arbitrary, also past the end
+            const int64_t want = lat.findAnchor(p);
+            ASSERT_EQ(lat.findAnchorNear(p, hint), want) << "trial " << trial << " query " << q;
+            EXPECT_LT(hint, lat.anchorCount());
+            if (want >= 0) EXPECT_FALSE(lat.anchors()[size_t(want)].isPhantom());
+        }
+    }
+}

@@ -17,7 +17,6 @@ namespace io {
 
 namespace {
 
-constexpr int kKeyBits = 21;
 constexpr int kContexts = 16;
 constexpr uint8_t kEscape = 255;
 /// |k| bound: values stay exact in double and predictions cannot overflow.
@@ -31,79 +30,19 @@ int64_t floorDiv(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) 
 
 int bitLength(uint64_t v) { return v ? 64 - __builtin_clzll(v) : 0; }
 
-/// Position -> index of the real anchors of a lattice (open addressing, key and index in one
-/// slot: one cache line per probe).
-class AnchorTable {
-public:
-    AnchorTable(const lattice::TLattice& lat, bool threaded) : mOrigin(lat.origin())
-    {
-        const lattice::IntBox dom = lat.domain();
-        for (int a = 0; a < 3; ++a)
-            if (dom.hi[a] - dom.lo[a] >= (1 << kKeyBits))
-                throw ValueError("control value coding: the domain exceeds 2^21 voxels per axis");
-        size_t cap = 16;
-        while (cap < 2 * lat.anchorCount()) cap <<= 1;
-        mMask = cap - 1;
-        mShift = 64 - __builtin_ctzll(cap);
-        mSlots.reset(new Slot[cap]);
-        util::forRange(cap, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
-            for (size_t i = b; i < e; ++i) mSlots[i].key = kEmpty;
-        });
-        // Inserted concurrently (a slot is claimed by compare-and-swap on its key): where an
-        // entry lands may depend on the timing, what find() returns does not (keys are unique).
-        const auto& anchors = lat.anchors();
-        util::forRange(anchors.size(), threaded, size_t(1) << 14, [&](size_t b, size_t e) {
-            for (size_t i = b; i < e; ++i) {
-                if (anchors[i].isPhantom()) continue;
-                const uint64_t k = key(anchors[i].position);
-                for (size_t s = slot(k);; s = (s + 1) & mMask) {
-                    uint64_t expected = kEmpty;
-                    if (__atomic_compare_exchange_n(&mSlots[s].key, &expected, k, false, __ATOMIC_RELAXED,
-                                                    __ATOMIC_RELAXED)) {
-                        mSlots[s].index = uint32_t(i);
-                        break;
-                    }
-                }
-            }
-        });
-    }
-    /// Index of the real anchor at @a p, or -1 (p may lie outside the domain).
-    int64_t find(const lattice::Coord& p) const
-    {
-        for (int a = 0; a < 3; ++a)
-            if (p[a] < mOrigin[a] || p[a] - mOrigin[a] >= (1 << kKeyBits)) return -1;
-        const uint64_t k = key(p);
-        for (size_t s = slot(k);; s = (s + 1) & mMask) {
-            if (mSlots[s].key == k) return mSlots[s].index;
-            if (mSlots[s].key == kEmpty) return -1;
-        }
-    }
-
-private:
-    static constexpr uint64_t kEmpty = ~uint64_t(0);
-    struct Slot {
-        uint64_t key;
-        uint32_t index;
-    };
-    uint64_t key(const lattice::Coord& p) const
-    {
-        return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) | (uint64_t(p[1] - mOrigin[1]) << kKeyBits) |
-               uint64_t(p[2] - mOrigin[2]);
-    }
-    size_t slot(uint64_t k) const { return size_t((k * 0x9E3779B97F4A7C15ull) >> mShift); }
-
-    lattice::Coord mOrigin;
-    int mShift = 0;
-    size_t mMask = 0;
-    std::unique_ptr<Slot[]> mSlots;
+/// Search positions for TLattice::findAnchorNear, one per offset {-1,0,1}^3 (index 13: the
+/// anchor's own position): the same offset from anchors taken in index order lands on keys in
+/// increasing order, so each search starts next to the previous one.
+struct Cursors {
+    size_t at[27];
+    explicit Cursors(size_t start) { std::fill(at, at + 27, start); }
 };
 
 /// The coarse-to-fine order of the anchors (by level, coarsest first, then by index) and the
 /// prediction of each from those before it.
 class Plan {
 public:
-    Plan(const lattice::TLattice& lat, Predictor predictor, bool threaded)
-        : mLat(lat), mTable(lat, threaded), mPredictor(predictor)
+    Plan(const lattice::TLattice& lat, Predictor predictor, bool threaded) : mLat(lat), mPredictor(predictor)
     {
         const auto& anchors = lat.anchors();
         const size_t n = anchors.size();
@@ -138,7 +77,7 @@ public:
 
     /// Prediction of anchor @a i per channel from the values @a k of anchors in earlier groups
     /// (or, for root corners, earlier root corners), and the context class of each channel.
-    void predict(size_t i, const int64_t* k, int channels, int64_t* pred, int* ctx) const
+    void predict(size_t i, const int64_t* k, int channels, int64_t* pred, int* ctx, Cursors& cur) const
     {
         const lattice::Anchor& an = mLat.anchors()[i];
         int64_t sum[3] = {0, 0, 0}, lo[3], hi[3];
@@ -157,15 +96,17 @@ public:
                 hi[c] = std::max(hi[c], v);
             }
         };
+        auto find = [&](const lattice::Coord& q, int offset) { return mLat.findAnchorNear(q, cur.at[offset]); };
         if (an.isPhantom()) {
-            use(mTable.find(an.position));
+            use(find(an.position, 13));
         } else if (mPredictor == Predictor::Parents) {
             const int32_t h = int32_t(1) << mLevel[i];
             if (mLevel[i] == mMaxLevel) { // a root corner: the previous one along x, else y, else z
+                static const int kBack[3] = {12, 10, 4}; // offset index of -h along x, y, z
                 for (int a = 0; a < 3 && count == 0; ++a) {
                     lattice::Coord q = an.position;
                     q[a] -= h;
-                    use(mTable.find(q));
+                    use(find(q, kBack[a]));
                 }
             } else {
                 int odd[3], nodd = 0; // axes where the anchor sits at an odd multiple of h
@@ -173,8 +114,14 @@ public:
                     if (((an.position[a] - mLat.origin()[a]) >> mLevel[i]) & 1) odd[nodd++] = a;
                 for (int corner = 0; corner < (1 << nodd); ++corner) {
                     lattice::Coord q = an.position;
-                    for (int b = 0; b < nodd; ++b) q[odd[b]] += (corner >> b) & 1 ? h : -h;
-                    use(mTable.find(q));
+                    int offset = 13; // (dx + 1) + 3 (dy + 1) + 9 (dz + 1)
+                    static const int kStride[3] = {1, 3, 9};
+                    for (int b = 0; b < nodd; ++b) {
+                        const bool up = (corner >> b) & 1;
+                        q[odd[b]] += up ? h : -h;
+                        offset += up ? kStride[odd[b]] : -kStride[odd[b]];
+                    }
+                    use(find(q, offset));
                 }
             }
         }
@@ -193,7 +140,6 @@ private:
     size_t group(size_t i) const { return mLevel[i] < 0 ? size_t(mMaxLevel) + 1 : size_t(mMaxLevel - mLevel[i]); }
 
     const lattice::TLattice& mLat;
-    AnchorTable mTable;
     Predictor mPredictor;
     int mMaxLevel = 0;
     std::vector<int8_t> mLevel;
@@ -212,8 +158,9 @@ struct Predictions {
         pred.resize((e - b) * ch);
         ctx.resize((e - b) * ch);
         util::forRange(e - b, threaded, 4096, [&](size_t lo, size_t hi) {
+            Cursors cur(plan.order()[b + lo]);
             for (size_t r = lo; r < hi; ++r)
-                plan.predict(plan.order()[b + r], k, channels, &pred[r * ch], &ctx[r * ch]);
+                plan.predict(plan.order()[b + r], k, channels, &pred[r * ch], &ctx[r * ch], cur);
         });
     }
 };
@@ -344,11 +291,9 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
         Predictor predictor;
         bool contexts;
     };
-    std::vector<Config> configs;
-    if (options.search)
-        configs = {{Predictor::Parents, true}, {Predictor::Parents, false}, {Predictor::None, false}};
-    else
-        configs = {{options.predictor, options.contexts}};
+    const std::vector<Config> configs =
+        options.search ? std::vector<Config>{{Predictor::Parents, true}, {Predictor::Parents, false}, {Predictor::None, false}}
+                       : std::vector<Config>{{options.predictor, options.contexts}};
     std::vector<uint8_t> best;
     for (const Config& cf : configs) {
         const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts, options.threaded);
@@ -441,9 +386,10 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
         if (g == 0) { // root corners depend on earlier root corners: one at a time
             int64_t pred[3];
             int ctx[3];
+            Cursors cur(0);
             for (size_t r = b; r < e; ++r) {
                 const size_t i = plan.order()[r];
-                plan.predict(i, k.data(), channels, pred, ctx);
+                plan.predict(i, k.data(), channels, pred, ctx, cur);
                 for (size_t c = 0; c < ch; ++c) store(i, c, pred[c], next(contexts ? c * kContexts + size_t(ctx[c]) : 0));
             }
             continue;

@@ -678,6 +678,53 @@ int64_t TLattice::findAnchor(const Coord& p, const std::array<int8_t, 3>& phanto
     return int64_t(it - mAnchorKeys.begin());
 }
 
+int64_t TLattice::findAnchorNear(const Coord& p, size_t& hint) const
+{
+    const IntBox dom = domain();
+    const size_t n = mAnchorKeys.size();
+    hint = std::min(hint, n ? n - 1 : 0);
+    for (int a = 0; a < 3; ++a)
+        if (p[a] < dom.lo[a] || p[a] > dom.hi[a] || n == 0) return -1;
+    const uint64_t vk = (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
+                        (uint64_t(p[1] - mOrigin[1]) << kKeyBits) | uint64_t(p[2] - mOrigin[2]);
+    const uint64_t k = (vk << 5) | uint64_t(phantomCode({{0, 0, 0}}));
+    const uint64_t* keys = mAnchorKeys.data();
+    const size_t i = hint;
+    size_t lo, hi; // the first key >= k lies in [lo, hi)
+    if (keys[i] < k) {
+        lo = i + 1;
+        for (size_t step = 1;; step <<= 1) {
+            const size_t j = i + step;
+            if (j >= n) {
+                hi = n;
+                break;
+            }
+            if (keys[j] >= k) {
+                hi = j + 1;
+                break;
+            }
+            lo = j + 1;
+        }
+    } else {
+        hi = i + 1;
+        for (size_t step = 1;; step <<= 1) {
+            if (step > i) {
+                lo = 0;
+                break;
+            }
+            const size_t j = i - step;
+            if (keys[j] < k) {
+                lo = j + 1;
+                break;
+            }
+            hi = j + 1;
+        }
+    }
+    const size_t at = size_t(std::lower_bound(keys + lo, keys + hi, k) - keys);
+    hint = std::min(at, n - 1);
+    return at < n && keys[at] == k ? int64_t(at) : -1;
+}
+
 std::vector<int32_t> TLattice::cellsInSupport(size_t a) const
 {
     const Anchor& an = mAnchors[a];

@@ -178,6 +178,11 @@ public:
     size_t anchorCount() const { return mAnchors.size(); }
     /// Index of the anchor at @a position with phantom code @a phantom, or -1.
     int64_t findAnchor(const Coord& position, const std::array<int8_t, 3>& phantom = {{0, 0, 0}}) const;
+    /// findAnchor for a real (not phantom) anchor, searching from the anchor index @a hint by
+    /// galloping outward and leaving @a hint at the position found: a run of queries that moves
+    /// little between calls (such as the same offset from anchors taken in index order) costs
+    /// O(log distance) each, in cache, instead of a search over every anchor.
+    int64_t findAnchorNear(const Coord& position, size_t& hint) const;
     /// Cells covered (interior overlap) by the support of anchor @a a.
     std::vector<int32_t> cellsInSupport(size_t a) const;
     /// Bezier elements inside the support of anchor @a a (where its basis function is non-zero).
