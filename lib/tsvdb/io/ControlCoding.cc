@@ -48,8 +48,10 @@ public:
         const size_t n = anchors.size();
         while ((1 << (mMaxLevel + 1)) <= lat.rootSize()) ++mMaxLevel;
         mLevel.resize(n);
+        mPosition.resize(n);
         util::forRange(n, threaded, size_t(1) << 14, [&](size_t b, size_t e) {
             for (size_t i = b; i < e; ++i) {
+                mPosition[i] = anchors[i].position;
                 int l = mMaxLevel;
                 for (int a = 0; a < 3; ++a) {
                     const uint32_t c = uint32_t(anchors[i].position[a] - lat.origin()[a]);
@@ -79,7 +81,7 @@ public:
     /// (or, for root corners, earlier root corners), and the context class of each channel.
     void predict(size_t i, const int64_t* k, int channels, int64_t* pred, int* ctx, Cursors& cur) const
     {
-        const lattice::Anchor& an = mLat.anchors()[i];
+        const lattice::Coord& position = mPosition[i];
         int64_t sum[3] = {0, 0, 0}, lo[3], hi[3];
         int64_t count = 0;
         for (int c = 0; c < channels; ++c) {
@@ -97,23 +99,23 @@ public:
             }
         };
         auto find = [&](const lattice::Coord& q, int offset) { return mLat.findAnchorNear(q, cur.at[offset]); };
-        if (an.isPhantom()) {
-            use(find(an.position, 13));
+        if (mLevel[i] < 0) { // a phantom
+            use(find(position, 13));
         } else if (mPredictor == Predictor::Parents) {
             const int32_t h = int32_t(1) << mLevel[i];
             if (mLevel[i] == mMaxLevel) { // a root corner: the previous one along x, else y, else z
                 static const int kBack[3] = {12, 10, 4}; // offset index of -h along x, y, z
                 for (int a = 0; a < 3 && count == 0; ++a) {
-                    lattice::Coord q = an.position;
+                    lattice::Coord q = position;
                     q[a] -= h;
                     use(find(q, kBack[a]));
                 }
             } else {
                 int odd[3], nodd = 0; // axes where the anchor sits at an odd multiple of h
                 for (int a = 0; a < 3; ++a)
-                    if (((an.position[a] - mLat.origin()[a]) >> mLevel[i]) & 1) odd[nodd++] = a;
+                    if (((position[a] - mLat.origin()[a]) >> mLevel[i]) & 1) odd[nodd++] = a;
                 for (int corner = 0; corner < (1 << nodd); ++corner) {
-                    lattice::Coord q = an.position;
+                    lattice::Coord q = position;
                     int offset = 13; // (dx + 1) + 3 (dy + 1) + 9 (dz + 1)
                     static const int kStride[3] = {1, 3, 9};
                     for (int b = 0; b < nodd; ++b) {
@@ -142,7 +144,9 @@ private:
     const lattice::TLattice& mLat;
     Predictor mPredictor;
     int mMaxLevel = 0;
-    std::vector<int8_t> mLevel;
+    std::vector<int8_t> mLevel; ///< per anchor; -1 for phantoms
+    /// Per anchor, copied out of the 76-byte anchors once: predict() reads 12 bytes per anchor.
+    std::vector<lattice::Coord> mPosition;
     std::vector<uint32_t> mOrder;
     std::vector<size_t> mGroupStart;
 };
