@@ -690,6 +690,14 @@ int64_t TLattice::findAnchorNear(const Coord& p, size_t& hint) const
     const uint64_t k = (vk << 5) | uint64_t(phantomCode({{0, 0, 0}}));
     const uint64_t* keys = mAnchorKeys.data();
     const size_t i = hint;
+    // Most runs of queries move by a few keys: look there first, then gallop.
+    if (keys[i] == k) return int64_t(i);
+    if (keys[i] < k && i + 4 < n && keys[i + 4] >= k) {
+        size_t j = i + 1;
+        while (keys[j] < k) ++j;
+        hint = j;
+        return keys[j] == k ? int64_t(j) : -1;
+    }
     size_t lo, hi; // the first key >= k lies in [lo, hi)
     if (keys[i] < k) {
         lo = i + 1;
