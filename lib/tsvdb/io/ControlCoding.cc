@@ -2,6 +2,7 @@
 #include <tsvdb/io/ControlCoding.h>
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/io/Varint.h>
 #include <tsvdb/util/Parallel.h>
 
 #include <zstd.h>
@@ -169,15 +170,6 @@ struct Predictions {
     }
 };
 
-void putVarint(std::vector<uint8_t>& out, uint64_t v)
-{
-    while (v >= 0x80) {
-        out.push_back(uint8_t(v | 0x80));
-        v >>= 7;
-    }
-    out.push_back(uint8_t(v));
-}
-
 struct Cursor {
     const uint8_t* p;
     const uint8_t* end;
@@ -188,16 +180,7 @@ struct Cursor {
         if (p == end) fail(std::string("truncated ") + what);
         return *p++;
     }
-    uint64_t varint(const char* what)
-    {
-        uint64_t v = 0;
-        for (int shift = 0; shift < 64; shift += 7) {
-            const uint8_t b = byte(what);
-            v |= uint64_t(b & 0x7f) << shift;
-            if (!(b & 0x80)) return v;
-        }
-        fail(std::string("overlong varint in ") + what);
-    }
+    uint64_t varint(const char* what) { return detail::readVarintOrThrow(p, end, where, what); }
 };
 
 double entropyBits(const std::vector<uint8_t>& s)
@@ -244,7 +227,7 @@ Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vecto
                     s.push_back(uint8_t(z));
                 } else {
                     s.push_back(kEscape);
-                    putVarint(esc, z - kEscape);
+                    detail::appendVarint(esc, z - kEscape);
                     ++st.escapes;
                 }
             }
@@ -273,9 +256,9 @@ std::vector<uint8_t> packStreams(const Streams& st, Predictor predictor, bool co
     double bits = 0.0;
     for (size_t i = 0; i < st.symbols.size(); ++i) {
         bits += entropyBits(st.symbols[i]);
-        putVarint(out, st.symbols[i].size());
+        detail::appendVarint(out, st.symbols[i].size());
         if (st.symbols[i].empty()) continue;
-        putVarint(out, packed[i].size());
+        detail::appendVarint(out, packed[i].size());
         out.insert(out.end(), packed[i].begin(), packed[i].end());
     }
     if (entropy) *entropy = bits;

@@ -3,6 +3,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/io/ControlCoding.h>
+#include <tsvdb/io/Varint.h>
 #include <tsvdb/util/Parallel.h>
 
 #include <zlib.h>
@@ -65,14 +66,7 @@ public:
         u32(uint32_t(s.size()));
         bytes(s.data(), s.size());
     }
-    void varint(uint64_t v)
-    {
-        while (v >= 0x80) {
-            buf.push_back(uint8_t(v | 0x80));
-            v >>= 7;
-        }
-        buf.push_back(uint8_t(v));
-    }
+    void varint(uint64_t v) { detail::appendVarint(buf, v); }
     void zigzag(int64_t v) { varint((uint64_t(v) << 1) ^ uint64_t(v >> 63)); }
 };
 
@@ -127,16 +121,7 @@ public:
         mP += n;
         return s;
     }
-    uint64_t varint(const char* what)
-    {
-        uint64_t v = 0;
-        for (int shift = 0; shift < 64; shift += 7) {
-            const uint8_t b = u8(what);
-            v |= uint64_t(b & 0x7f) << shift;
-            if (!(b & 0x80)) return v;
-        }
-        fail(std::string("overlong varint in ") + what);
-    }
+    uint64_t varint(const char* what) { return detail::readVarintOrThrow(mP, mEnd, mWhere, what); }
     int64_t zigzag(const char* what)
     {
         const uint64_t u = varint(what);
