@@ -107,8 +107,9 @@ model::TSplineVolume readModel(const std::string& path, const ReadOptions& optio
 /// Read a whole file into memory. @throw IoError naming the file.
 std::vector<uint8_t> readFileBytes(const std::string& path);
 
-/// Write bytes atomically: temporary file in the same folder, fsync, rename.
-/// @throw IoError naming the file.
+/// Write bytes atomically: temporary file in the same folder (PATH.tmp.PID.N), fsync, rename.
+/// A writer killed before its rename leaves its temporary file; the next write of the same path
+/// removes those whose process no longer runs. @throw IoError naming the file.
 void writeFileAtomic(const std::string& path, const void* data, size_t size);
 
 /// Same, for a writer that streams into the temporary file path it is given.
@@ -116,12 +117,16 @@ template <typename WriteFn> void writeAtomicVia(const std::string& path, WriteFn
 
 namespace detail {
 std::string tempPathFor(const std::string& path);
+/// Remove PATH.tmp.PID.N files in PATH's folder whose process PID no longer runs (left by a
+/// writer that was killed); never one of a running process.
+void removeStaleTemps(const std::string& path);
 void commitTemp(const std::string& tmp, const std::string& path);
 void removeQuietly(const std::string& path);
 } // namespace detail
 
 template <typename WriteFn> void writeAtomicVia(const std::string& path, WriteFn&& fn)
 {
+    detail::removeStaleTemps(path);
     const std::string tmp = detail::tempPathFor(path);
     try {
         fn(tmp);
