@@ -173,6 +173,25 @@ TEST(TestTsFile, QuantisedRoundTripIsExactAndThreadIndependent)
     EXPECT_THROW(io::serializeModel(m, v1), ValueError);
 }
 
+TEST(TestTsFile, BlockErrorsKeepEightSignificantBits)
+{
+    model::TSplineVolume m = sampleModel(10, 4);
+    const std::vector<float> be = {0.0f, 1.234567e-4f, 0.0123f};
+    ASSERT_EQ(m.activeBlocks().count(), be.size());
+    m.attribute(0).setBlockErrors(be);
+    const auto bytes = io::serializeModel(m);
+    const model::TSplineVolume r = io::deserializeModel(bytes.data(), bytes.size(), "be.ts");
+    ASSERT_EQ(r.attribute(0).blockErrors().size(), be.size());
+    EXPECT_TRUE(r.attribute(1).blockErrors().empty());
+    for (size_t i = 0; i < be.size(); ++i)
+        EXPECT_NEAR(r.attribute(0).blockErrors()[i], be[i], be[i] / 256.0) << i;
+    EXPECT_EQ(r.attribute(0).blockErrors()[0], 0.0f);
+    io::WriteOptions v1;
+    v1.version = 1;
+    const auto old = io::serializeModel(m, v1);
+    EXPECT_EQ(io::deserializeModel(old.data(), old.size(), "be1.ts").attribute(0).blockErrors(), be); // exact
+}
+
 TEST(TestTsFile, VersionOneFilesStillLoad)
 {
     const model::TSplineVolume m = sampleModel(30, 3);

@@ -559,7 +559,15 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
         e.u32(uint32_t(i));
         e.u64(be.size());
         if (v2) {
-            putFrame(e, toPlanes(be), o.zstdLevel);
+            // bfloat16 (8 significant bits, rounded to nearest even): the renderer only compares
+            // these with thresholds, and the f32 planes took 8% of a fog model's file.
+            std::vector<uint16_t> half(be.size());
+            for (size_t b = 0; b < be.size(); ++b) {
+                uint32_t bits;
+                std::memcpy(&bits, &be[b], 4);
+                half[b] = uint16_t((bits + 0x7FFFu + ((bits >> 16) & 1u)) >> 16);
+            }
+            putFrame(e, toPlanes(half), o.zstdLevel);
         } else {
             for (float v : be) e.f32(v);
         }
@@ -683,9 +691,14 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                            std::to_string(m->activeBlocks().count()) + " active blocks");
                 std::vector<float> be;
                 if (version >= 2) {
-                    const std::vector<uint8_t> planes = getFrame(s, 4 * n, "block errors");
-                    if (planes.size() != 4 * n) r.fail("block errors have the wrong size");
-                    be = fromPlanes<float>(planes, size_t(n));
+                    const std::vector<uint8_t> planes = getFrame(s, 2 * n, "block errors");
+                    if (planes.size() != 2 * n) r.fail("block errors have the wrong size");
+                    const std::vector<uint16_t> half = fromPlanes<uint16_t>(planes, size_t(n));
+                    be.resize(half.size());
+                    for (size_t b = 0; b < half.size(); ++b) {
+                        const uint32_t bits = uint32_t(half[b]) << 16;
+                        std::memcpy(&be[b], &bits, 4);
+                    }
                 } else {
                     if (n > s.remaining() / 4) r.fail("block error count exceeds the section");
                     be.resize(static_cast<size_t>(n));

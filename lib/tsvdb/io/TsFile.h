@@ -28,7 +28,8 @@
 ///       being background[c] + k * step (then rounded to the precision); fit statistics.
 /// BERR: (optional, after the ATTRs, one per attribute that has them) attribute index (u32),
 ///       block count (u64, = MASK's), mean fitting error per active block (f32, MASK order;
-///       version 2: in a frame as byte planes).
+///       version 2: bfloat16, the high half of the f32 rounded to nearest, 8 significant
+///       bits, as byte planes in a frame).
 /// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes
 ///       (version 2: in a frame).
 /// Version 2 is deterministic: the same bytes for any thread count.
