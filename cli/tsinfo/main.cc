@@ -90,20 +90,8 @@ int main(int argc, char** argv)
             totalCp += s.controlPoints;
             attrs.push_back(s);
         }
-        // Section bytes: the ATTR sections in attribute order; a BERR section names its attribute.
-        {
-            size_t ai = 0;
-            size_t pos = 12;
-            for (const auto& sec : layout.sections) {
-                if (sec.tag == "ATTR" && ai < attrs.size()) attrs[ai++].bytes += sec.bytes;
-                if (sec.tag == "BERR" && pos + 16 <= bytes.size()) {
-                    uint32_t idx = 0;
-                    for (int b = 0; b < 4; ++b) idx |= uint32_t(bytes[pos + 12 + size_t(b)]) << (8 * b);
-                    if (idx < attrs.size()) attrs[idx].bytes += sec.bytes;
-                }
-                pos += size_t(sec.bytes);
-            }
-        }
+        for (const auto& sec : layout.sections)
+            if (sec.attribute >= 0 && size_t(sec.attribute) < attrs.size()) attrs[size_t(sec.attribute)].bytes += sec.bytes;
         auto bitsPerVoxel = [&](uint64_t b) {
             return m.activeVoxelCount() ? 8.0 * double(b) / double(m.activeVoxelCount()) : 0.0;
         };

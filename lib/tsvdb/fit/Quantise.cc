@@ -16,7 +16,9 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
     auto stepOf = [q0](int j) { return q0 * std::pow(2.0, 0.25 * j); };
     QuantisationResult out;
     std::map<int, ErrorStats> measured;
+    int applied = -1; // the j whose step the attribute holds now
     auto tryStep = [&](int j) {
+        applied = j;
         attr.setControlValues(exact, threaded);
         attr.quantise(stepOf(j), threaded);
         measured[j] = measureError(attr, src, range, threaded);
@@ -32,8 +34,10 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
         else hi = mid;
     }
     if (!measured.count(lo)) tryStep(lo);
-    attr.setControlValues(exact, threaded);
-    attr.quantise(stepOf(lo), threaded);
+    if (applied != lo) {
+        attr.setControlValues(exact, threaded);
+        attr.quantise(stepOf(lo), threaded);
+    }
     out.step = stepOf(lo);
     out.err = std::move(measured[lo]);
     return out;

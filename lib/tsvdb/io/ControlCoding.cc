@@ -23,8 +23,8 @@ constexpr uint8_t kEscape = 255;
 /// |k| bound: values stay exact in double and predictions cannot overflow.
 constexpr int64_t kMaxMagnitude = int64_t(1) << 52;
 
-uint64_t zigzag(int64_t v) { return (uint64_t(v) << 1) ^ uint64_t(v >> 63); }
-int64_t unzigzag(uint64_t u) { return int64_t(u >> 1) ^ -int64_t(u & 1); }
+using detail::unzigzag;
+using detail::zigzag;
 
 /// floor(a / b) for b > 0.
 int64_t floorDiv(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }

@@ -70,7 +70,7 @@ public:
         bytes(s.data(), s.size());
     }
     void varint(uint64_t v) { detail::appendVarint(buf, v); }
-    void zigzag(int64_t v) { varint((uint64_t(v) << 1) ^ uint64_t(v >> 63)); }
+    void zigzag(int64_t v) { varint(detail::zigzag(v)); }
 };
 
 class Reader {
@@ -125,11 +125,7 @@ public:
         return s;
     }
     uint64_t varint(const char* what) { return detail::readVarintOrThrow(mP, mEnd, mWhere, what); }
-    int64_t zigzag(const char* what)
-    {
-        const uint64_t u = varint(what);
-        return int64_t(u >> 1) ^ -int64_t(u & 1);
-    }
+    int64_t zigzag(const char* what) { return detail::unzigzag(varint(what)); }
     const std::string& where() const { return mWhere; }
     const uint8_t* take(size_t n, const char* what)
     {
@@ -618,7 +614,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
             const uint8_t* payload = r.take(size_t(len), "section");
             const uint32_t crc = r.u32("section checksum");
             if (crc != sectionCrc(tag, len, payload)) r.fail(std::string("checksum mismatch in section ") + tag);
-            if (options.layout) options.layout->sections.push_back({tag, len + 16});
+            if (options.layout) options.layout->sections.push_back({tag, len + 16, -1});
             Reader s(payload, size_t(len), source + " (section " + tag + ")");
             const std::string t(tag);
             if (!m && t != "HEAD") r.fail("first section is " + t + ", expected HEAD");
@@ -676,6 +672,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 if (m->attributeCount() >= expectAttrs) r.fail("more attributes than HEAD declares");
                 FileLayout::Attribute* lay = nullptr;
                 if (options.layout) {
+                    options.layout->sections.back().attribute = int(m->attributeCount());
                     options.layout->attributes.emplace_back();
                     lay = &options.layout->attributes.back();
                 }
@@ -685,6 +682,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
             } else if (t == "BERR") {
                 const uint32_t ai = s.u32("attribute index");
                 if (ai >= m->attributeCount()) r.fail("BERR names attribute " + std::to_string(ai) + ", which does not exist");
+                if (options.layout) options.layout->sections.back().attribute = int(ai);
                 const uint64_t n = s.u64("block error count");
                 if (n != m->activeBlocks().count())
                     r.fail("BERR has " + std::to_string(n) + " block errors for " +

@@ -72,6 +72,7 @@ struct FileLayout {
     struct Section {
         std::string tag;
         uint64_t bytes = 0; ///< with the tag, length and checksum
+        int attribute = -1; ///< the attribute an ATTR or BERR section belongs to; -1 for shared ones
     };
     struct Attribute {
         uint64_t structureBytes = 0; ///< octree split bits

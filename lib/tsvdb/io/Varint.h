@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 /// @file Varint.h
-/// @brief LEB128 unsigned varints (7 bits per byte, low first), shared by the .ts sections and
-/// the control-value streams.
+/// @brief LEB128 unsigned varints (7 bits per byte, low first) and the zig-zag map of signed
+/// integers, shared by the .ts sections and the control-value streams.
 #pragma once
 
 #include <tsvdb/Exception.h>
@@ -22,6 +22,10 @@ inline void appendVarint(std::vector<uint8_t>& out, uint64_t v)
     }
     out.push_back(uint8_t(v));
 }
+
+/// Signed to unsigned so that small magnitudes of either sign give small varints.
+inline uint64_t zigzag(int64_t v) { return (uint64_t(v) << 1) ^ uint64_t(v >> 63); }
+inline int64_t unzigzag(uint64_t u) { return int64_t(u >> 1) ^ -int64_t(u & 1); }
 
 enum class VarintStatus { Ok, Truncated, Overlong };
 
