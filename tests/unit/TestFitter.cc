@@ -3,6 +3,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/fit/Fitter.h>
+#include <tsvdb/fit/Quantise.h>
 #include <tsvdb/sample/ProceduralVolume.h>
 
 #include <gtest/gtest.h>
@@ -272,6 +273,61 @@ TEST(TestFitter, QuantisedFitsStayWithinTheTolerance)
     const model::Attribute b = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
     EXPECT_EQ(a.controlValues(), b.controlValues());
     EXPECT_EQ(a.quantisationStep(), b.quantisationStep());
+}
+
+TEST(TestFitter, PrunedQuantisationTrialsAgreeWithFullMeasurements)
+{
+    // The step search evaluates only the cells that could pass the tolerance and stops at the
+    // first sample above it; the same bisection over full measurements of every sample must
+    // choose the same step, and errorWithin must agree with measureError on either side of the
+    // measured maximum.
+    auto g = denseGrid(20, [](double x, double y, double z) {
+        return ((x - 10) * (x - 10) + (y - 9) * (y - 9) + (z - 10) * (z - 10) < 30 ? 0.7 : 0.05) +
+               0.1 * std::cos(0.4 * y + 0.3 * x);
+    });
+    auto src = fit::makeGridSource(g);
+    const openvdb::math::MinMax<float> mm = openvdb::tools::minMax(g->tree());
+    const double range = double(mm.max()) - mm.min();
+    fit::FitOptions opts;
+    opts.tolerance = 0.016; // the fit aims for 0.8 of the tolerance
+    model::Attribute a = fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+    const fit::ErrorStats fitErr = fit::measureError(a, *src, range);
+    ASSERT_LE(fitErr.maxError, opts.tolerance);
+    std::vector<uint32_t> all(a.lattice().cellCount());
+    for (size_t c = 0; c < all.size(); ++c) all[c] = uint32_t(c);
+    EXPECT_TRUE(fit::errorWithin(a, *src, range, fitErr.maxError * (1 + 1e-6), all));
+    EXPECT_FALSE(fit::errorWithin(a, *src, range, fitErr.maxError * (1 - 1e-6), all));
+    size_t visited = 0;
+    EXPECT_FALSE(fit::errorWithin(a, *src, range, fitErr.maxError * (1 - 1e-6), all, false, &visited));
+    // serially, the visit stops at the worst cell: the cells listed by decreasing error
+    std::vector<uint32_t> worstFirst = all;
+    std::stable_sort(worstFirst.begin(), worstFirst.end(),
+                     [&](uint32_t x, uint32_t y) { return fitErr.cellMaxError[x] > fitErr.cellMaxError[y]; });
+    EXPECT_FALSE(fit::errorWithin(a, *src, range, fitErr.maxError * (1 - 1e-6), worstFirst, false, &visited));
+    EXPECT_EQ(visited, 1u);
+    EXPECT_TRUE(fit::errorWithin(a, *src, range, fitErr.maxError * (1 + 1e-6), worstFirst, false, &visited));
+    EXPECT_EQ(visited, all.size());
+
+    const double tol = 0.02;
+    const std::vector<double> exact = a.controlValues();
+    const double q0 = 2.0 * (tol - fitErr.maxError) * range;
+    auto fullPasses = [&](int j) {
+        model::Attribute t = a;
+        t.setControlValues(exact);
+        t.quantise(q0 * std::pow(2.0, 0.25 * j));
+        return fit::measureError(t, *src, range).maxError <= tol;
+    };
+    int lo = 0, hi = fit::kQuantisationSteps + 1;
+    while (hi - lo > 1) {
+        const int mid = (lo + hi) / 2;
+        (fullPasses(mid) ? lo : hi) = mid;
+    }
+    const fit::QuantisationResult qr = fit::quantiseWithinTolerance(a, *src, range, tol, fitErr);
+    EXPECT_NEAR(qr.step, q0 * std::pow(2.0, 0.25 * lo), 1e-12 * range);
+    EXPECT_GT(lo, 0); // neighbouring quantisation errors cancel: more than the guaranteed step
+    EXPECT_LE(qr.err.maxError, tol);
+    EXPECT_NEAR(qr.err.maxError, independentMaxError(a, *g, range), 1e-6);
+    EXPECT_LE(qr.candidateCells, uint64_t(qr.measurements - 1) * all.size());
 }
 
 TEST(TestFitter, RejectsNonFiniteAndEmpty)

@@ -13,6 +13,7 @@
 #include <tsvdb/util/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -1137,6 +1138,40 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
     return out;
 }
 
+bool errorWithin(const model::Attribute& attr, const SampleSource& src, double range, double tolerance,
+                 const std::vector<uint32_t>& cells, bool threaded, size_t* visited)
+{
+    const TLattice& lat = attr.lattice();
+    const IntBox dom = lat.domain();
+    const int ch = attr.channels();
+    const double bound = tolerance * range;
+    std::atomic<bool> above{false};
+    std::atomic<size_t> count{0};
+    // The first cells alone (usually those with the largest errors), then the rest in ranges.
+    auto visit = [&](size_t b, size_t e) {
+        auto cur = src.cursor();
+        model::BezierField::Streamer stream(attr.field());
+        CellSamples cs;
+        for (size_t i = b; i < e && !above.load(std::memory_order_relaxed); ++i) {
+            const uint32_t c = cells[i];
+            if (c >= lat.cellCount()) throw ValueError("errorWithin: a cell index beyond the lattice");
+            cs.gather(lat.cellBox(c), dom, *cur, stream, ch);
+            count.fetch_add(1, std::memory_order_relaxed);
+            for (size_t k = 0; k < cs.pts.size(); ++k)
+                if (!(sampleError(cs.val, cs.q, k, ch) <= bound)) {
+                    above = true;
+                    break;
+                }
+        }
+    };
+    const size_t head = std::min<size_t>(cells.size(), 256);
+    visit(0, head);
+    if (!above && head < cells.size())
+        forRange(cells.size() - head, threaded, 64, [&](size_t b, size_t e) { visit(head + b, head + e); });
+    if (visited) *visited = count;
+    return !above;
+}
+
 namespace {
 
 /// The cell of the 2-voxel grid that holds an element's lowest corner: elements of up to one
@@ -1676,6 +1711,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             bestErr.rmse = err.rmse;
             bestErr.cellSum = err.cellSum;
             bestErr.cellCount = err.cellCount;
+            if (opts.quantise) bestErr.cellMaxError = err.cellMaxError; // where quantisation may fail
         }
         if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
 
@@ -1819,13 +1855,15 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     if (opts.quantise) {
         const auto tq = Clock::now();
         const double fitMax = bestErr.maxError;
-        QuantisationResult qr = quantiseWithinTolerance(*best, src, range, userOptions.tolerance, fitMax, opts.threaded);
+        QuantisationResult qr = quantiseWithinTolerance(*best, src, range, userOptions.tolerance, bestErr, opts.threaded);
         bestErr = std::move(qr.err);
         if (opts.log) {
-            char line[200];
+            char line[256];
             std::snprintf(line, sizeof(line),
-                          "quantised: step %.4g%% of the range (%d measurements, %.2f s): max error %.4g%% -> %.4g%%",
-                          100.0 * qr.step / range, qr.measurements,
+                          "quantised: step %.4g%% of the range (%d trials checking %llu cells of %zu, and "
+                          "one measurement; %.2f s): max error %.4g%% -> %.4g%%",
+                          100.0 * qr.step / range, qr.measurements - 1, (unsigned long long)qr.candidateCells,
+                          best->lattice().cellCount(),
                           std::chrono::duration<double>(Clock::now() - tq).count(), 100.0 * fitMax,
                           100.0 * bestErr.maxError);
             opts.log(line);

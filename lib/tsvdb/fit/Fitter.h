@@ -147,6 +147,15 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
                         bool threaded = true, const std::vector<int32_t>* sameAs = nullptr,
                         const ErrorStats* previous = nullptr);
 
+/// Whether the model's error (max over channels, fraction of @a range) is at most
+/// @a tolerance at every sample of the cells listed. The cells are visited in the order given
+/// (with several threads, ranges of the list at once) and the visit stops at the first sample
+/// above it, so a model that fails usually fails within the first cells when they are listed
+/// by decreasing expected error. The answer does not depend on the order or the thread count;
+/// @a visited (the cells evaluated) does where the answer is false and several threads run.
+bool errorWithin(const model::Attribute& attr, const SampleSource& src, double range, double tolerance,
+                 const std::vector<uint32_t>& cells, bool threaded = true, size_t* visited = nullptr);
+
 /// Mean error per active block of @a blocks (sortedBlocks order), as a fraction of @a range,
 /// max over channels; 0 for blocks without samples. Deterministic.
 std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource& src, double range,

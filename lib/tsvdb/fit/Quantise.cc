@@ -1,45 +1,66 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/fit/Quantise.h>
 
+#include <tsvdb/Exception.h>
+
+#include <algorithm>
 #include <cmath>
-#include <map>
+#include <numeric>
 
 namespace tsvdb {
 namespace fit {
 
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
-                                           double tolerance, double fitMaxError, bool threaded)
+                                           double tolerance, const ErrorStats& fitError, bool threaded)
 {
+    const size_t ncell = attr.lattice().cellCount();
+    if (fitError.cellMaxError.size() != ncell)
+        throw ValueError("quantiseWithinTolerance: the fit's error measurement does not match the lattice");
     const std::vector<double> exact = attr.controlValues();
+    const double fitMaxError = fitError.maxError;
     const double budget = fitMaxError < tolerance ? tolerance - fitMaxError : 0.1 * tolerance;
     const double q0 = 2.0 * budget * range;
     auto stepOf = [q0](int j) { return q0 * std::pow(2.0, 0.25 * j); };
+    // Cells by decreasing fitted max error (ties by index): the cells a trial must evaluate
+    // are a prefix of this order.
+    std::vector<uint32_t> byError(ncell);
+    std::iota(byError.begin(), byError.end(), 0u);
+    const std::vector<float>& cellMax = fitError.cellMaxError;
+    std::stable_sort(byError.begin(), byError.end(),
+                     [&](uint32_t a, uint32_t b) { return cellMax[a] > cellMax[b]; });
     QuantisationResult out;
-    std::map<int, ErrorStats> measured;
-    int applied = -1; // the j whose step the attribute holds now
-    auto tryStep = [&](int j) {
-        applied = j;
+    auto apply = [&](int j) {
         attr.setControlValues(exact, threaded);
         attr.quantise(stepOf(j), threaded);
-        measured[j] = measureError(attr, src, range, threaded);
-        ++out.measurements;
-        return measured[j].maxError <= tolerance;
     };
-    // Bisection for the largest passing j: j = 0 passes by construction (up to rounding, which
-    // its measurement confirms), kQuantisationSteps + 1 stands for "too large".
+    auto trial = [&](int j) {
+        apply(j);
+        ++out.measurements;
+        // A sample can pass the tolerance only where the fit's error exceeds tolerance - q / 2
+        // (less a margin for the float per-cell maxima and evaluation rounding).
+        const double threshold = tolerance - 0.5 * stepOf(j) / range - 1e-4 * tolerance;
+        size_t n = 0;
+        while (n < ncell && double(cellMax[byError[n]]) > threshold) ++n;
+        // The worst cells first (a failing step fails there), the rest in lattice order,
+        // which keeps a root's cells together.
+        const size_t head = std::min<size_t>(n, 256);
+        std::vector<uint32_t> cells(byError.begin(), byError.begin() + std::ptrdiff_t(n));
+        std::sort(cells.begin() + std::ptrdiff_t(head), cells.end());
+        out.candidateCells += n;
+        return errorWithin(attr, src, range, tolerance, cells, threaded);
+    };
+    // Bisection for the largest passing j: j = 0 passes by construction where the fit is
+    // within the tolerance; kQuantisationSteps + 1 stands for "too large".
     int lo = 0, hi = kQuantisationSteps + 1;
     while (hi - lo > 1) {
         const int mid = (lo + hi) / 2;
-        if (tryStep(mid)) lo = mid;
+        if (trial(mid)) lo = mid;
         else hi = mid;
     }
-    if (!measured.count(lo)) tryStep(lo);
-    if (applied != lo) {
-        attr.setControlValues(exact, threaded);
-        attr.quantise(stepOf(lo), threaded);
-    }
+    apply(lo);
     out.step = stepOf(lo);
-    out.err = std::move(measured[lo]);
+    out.err = measureError(attr, src, range, threaded);
+    ++out.measurements;
     return out;
 }
 

@@ -13,19 +13,28 @@ namespace fit {
 struct QuantisationResult {
     double step = 0.0; ///< value units
     ErrorStats err;    ///< of the quantised model, over every sample
-    int measurements = 0;
+    int measurements = 0; ///< trials (each over the cells that could fail) and the final measurement
+    uint64_t candidateCells = 0; ///< cells the trials had to check (each trial stops at its first failing sample)
 };
 
-/// Quantise the control values of @a attr (fitted to @a src with max error @a fitMaxError,
-/// fractions of @a range) with the largest step q0 * 2^(j/4), j = 0..kQuantisationSteps, whose measured max
-/// error over every sample stays within @a tolerance. q0 = 2 (tolerance - fitMaxError) range is
-/// the step that cannot exceed the tolerance (every control value moves by at most q0 / 2 and
-/// the basis is a non-negative partition of unity); the quantisation errors of neighbouring
-/// control values mostly cancel, so larger steps usually still fit, and a bisection over j
-/// (about five measurements) finds the largest that does. Where the fit missed the tolerance,
-/// q0 = 0.2 tolerance range (the error may grow by a tenth of the tolerance). Deterministic.
+/// Quantise the control values of @a attr (fitted to @a src; @a fitError its measurement,
+/// fractions of @a range, with per-cell maxima) with the largest step q0 * 2^(j/4),
+/// j = 0..kQuantisationSteps, whose max error over every sample stays within @a tolerance.
+/// q0 = 2 (tolerance - fit max error) range is the step that cannot exceed the tolerance
+/// (every control value moves by at most q0 / 2 and the basis is a non-negative partition of
+/// unity); the quantisation errors of neighbouring control values mostly cancel, so larger
+/// steps usually still fit, and a bisection over j (about five trials) finds the largest that
+/// does. Where the fit missed the tolerance, q0 = 0.2 tolerance range (the error may grow by a
+/// tenth of the tolerance).
+///
+/// A trial with step q evaluates only the cells whose fitted max error exceeds
+/// tolerance - q / 2 (no other sample can pass the tolerance, by the same bound), those with
+/// the largest errors first, and stops at the first sample above the tolerance: a failing
+/// step usually costs a few cells, a passing one the cells near the fit's worst. The chosen
+/// step's model is then measured over every sample once (the statistics returned).
+/// Deterministic.
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
-                                           double tolerance, double fitMaxError, bool threaded = true);
+                                           double tolerance, const ErrorStats& fitError, bool threaded = true);
 
 /// The largest j tried by quantiseWithinTolerance (steps up to 16 q0).
 constexpr int kQuantisationSteps = 16;
