@@ -17,6 +17,10 @@ add_library(tsvdb
   tsvdb/io/ControlCoding.cc
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
+  tsvdb/fit/NormalEquations.cc
+  tsvdb/fit/NormalMatrix.cc
+  tsvdb/fit/ErrorMeasure.cc
+  tsvdb/fit/LocalRefinement.cc
   tsvdb/fit/Quantise.cc
   tsvdb/fit/IncompleteCholesky.cc
   tsvdb/fit/Kernels.cc
@@ -45,7 +49,8 @@ include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
 install(TARGETS tsvdb EXPORT tsvdbTargets
         ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
-install(DIRECTORY tsvdb/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/tsvdb FILES_MATCHING PATTERN "*.h")
+install(DIRECTORY tsvdb/ DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/tsvdb FILES_MATCHING PATTERN "*.h"
+        PATTERN "*Detail.h" EXCLUDE)
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/include/tsvdb/Version.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/tsvdb)
 install(EXPORT tsvdbTargets NAMESPACE tsvdb:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/tsvdb)
 configure_package_config_file(${PROJECT_SOURCE_DIR}/cmake/tsvdbConfig.cmake.in

@@ -1,0 +1,164 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file LocalRefinement.cc
+/// @brief Data-driven refinement before the first solve (refineByLocalFit): a cell is split
+/// where the data are not locally smooth at its scale.
+#include <tsvdb/fit/FitDetail.h>
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/math/BSpline.h>
+
+#include <Eigen/Dense>
+
+#include <algorithm>
+#include <cmath>
+
+namespace tsvdb {
+namespace fit {
+
+using namespace detail;
+
+namespace {
+
+/// Per-axis operators of a local least-squares fit by uniform cubic B-splines of knot spacing
+/// h over a window of the cell and a margin of r samples on either side (m = h + 2r + 1
+/// samples). The six basis functions centred at -2h .. 3h (cell coordinates) cover it for
+/// r <= h.
+struct WindowOperator {
+    int h = 0, r = 0, m = 0;
+    Eigen::MatrixXd W;  ///< 6 x m: coefficients from window samples, (V^T V)^-1 V^T
+    Eigen::MatrixXd Vc; ///< (h + 1) x 6: values at the cell's own samples (window r..r+h)
+    WindowOperator(int cell, int margin) : h(cell), r(margin), m(cell + 2 * margin + 1)
+    {
+        Eigen::MatrixXd V(m, 6);
+        for (int i = 0; i < m; ++i)
+            for (int j = 0; j < 6; ++j) {
+                const double c = double(j - 2);
+                V(i, j) = math::evalCubicBasis({c - 2, c - 1, c, c + 1, c + 2}, double(i - r) / double(h)).value;
+            }
+        const Eigen::MatrixXd G = V.transpose() * V;
+        W = G.ldlt().solve(V.transpose());
+        Vc = V.middleRows(r, h + 1);
+    }
+};
+
+/// Largest deviation, over the samples of the cell at @a lo and channels, of the data from
+/// the window fit of @a op. Non-samples in the window count as the background (the model is
+/// the background there). Returns -1 when the cell holds no sample.
+struct WindowScratch {
+    std::vector<double> q, t1, t2, e1, e2;
+};
+
+double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::Cursor& cur, int ch,
+                      const std::vector<double>& background, WindowScratch& ws)
+{
+    std::vector<double>& q = ws.q;
+    std::vector<double>& t1 = ws.t1;
+    std::vector<double>& t2 = ws.t2;
+    std::vector<double>& e1 = ws.e1;
+    std::vector<double>& e2 = ws.e2;
+    const int h = op.h, m = op.m, r = op.r;
+    const size_t m3 = size_t(m) * size_t(m) * size_t(m);
+    q.resize(m3 * size_t(ch));
+    double v[3];
+    bool any = false;
+    size_t idx = 0;
+    for (int k = 0; k < m; ++k)
+        for (int j = 0; j < m; ++j)
+            for (int i = 0; i < m; ++i, ++idx) {
+                const bool s = cur.at(Coord(lo[0] - r + i, lo[1] - r + j, lo[2] - r + k), v);
+                if (s && i >= r && i <= r + h && j >= r && j <= r + h && k >= r && k <= r + h) any = true;
+                for (int c = 0; c < ch; ++c) q[size_t(c) * m3 + idx] = s ? v[c] : background[size_t(c)];
+            }
+    if (!any) return -1.0;
+    double worst = 0.0;
+    const Eigen::MatrixXd& W = op.W;
+    const Eigen::MatrixXd& Vc = op.Vc;
+    const int n = h + 1;
+    t1.resize(size_t(m) * size_t(m) * 6);
+    t2.resize(size_t(m) * 36);
+    e1.resize(size_t(n) * 36);
+    e2.resize(size_t(n) * size_t(n) * 6);
+    for (int c = 0; c < ch; ++c) {
+        const double* Q = q.data() + size_t(c) * m3;
+        // Coefficients: contract x, then y, then z with W.
+        for (int kj = 0; kj < m * m; ++kj)
+            for (int a = 0; a < 6; ++a) {
+                double s = 0.0;
+                for (int i = 0; i < m; ++i) s += W(a, i) * Q[size_t(kj) * size_t(m) + size_t(i)];
+                t1[size_t(kj) * 6 + size_t(a)] = s;
+            }
+        for (int k = 0; k < m; ++k)
+            for (int b = 0; b < 6; ++b)
+                for (int a = 0; a < 6; ++a) {
+                    double s = 0.0;
+                    for (int j = 0; j < m; ++j) s += W(b, j) * t1[(size_t(k) * size_t(m) + size_t(j)) * 6 + size_t(a)];
+                    t2[(size_t(k) * 6 + size_t(b)) * 6 + size_t(a)] = s;
+                }
+        double C[216];
+        for (int g = 0; g < 6; ++g)
+            for (int ba = 0; ba < 36; ++ba) {
+                double s = 0.0;
+                for (int k = 0; k < m; ++k) s += W(g, k) * t2[size_t(k) * 36 + size_t(ba)];
+                C[g * 36 + ba] = s;
+            }
+        // Values at the cell's samples: expand z, then y, then x with Vc.
+        for (int z = 0; z < n; ++z)
+            for (int ba = 0; ba < 36; ++ba) {
+                double s = 0.0;
+                for (int g = 0; g < 6; ++g) s += Vc(z, g) * C[g * 36 + ba];
+                e1[size_t(z) * 36 + size_t(ba)] = s;
+            }
+        for (int z = 0; z < n; ++z)
+            for (int y = 0; y < n; ++y)
+                for (int a = 0; a < 6; ++a) {
+                    double s = 0.0;
+                    for (int b = 0; b < 6; ++b) s += Vc(y, b) * e1[size_t(z) * 36 + size_t(b) * 6 + size_t(a)];
+                    e2[(size_t(z) * size_t(n) + size_t(y)) * 6 + size_t(a)] = s;
+                }
+        for (int z = 0; z < n; ++z)
+            for (int y = 0; y < n; ++y)
+                for (int x = 0; x < n; ++x) {
+                    double s = 0.0;
+                    for (int a = 0; a < 6; ++a) s += Vc(x, a) * e2[(size_t(z) * size_t(n) + size_t(y)) * 6 + size_t(a)];
+                    const size_t qi = (size_t(z + r) * size_t(m) + size_t(y + r)) * size_t(m) + size_t(x + r);
+                    worst = std::max(worst, std::abs(Q[qi] - s));
+                }
+    }
+    return worst;
+}
+
+} // namespace
+
+size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vector<double>& background,
+                        double absTolerance, int minCell, bool threaded)
+{
+    const int ch = src.channels();
+    size_t splits = 0;
+    int h = 0;
+    for (const auto& nd : lat.nodes())
+        if (nd.isLeaf()) h = std::max(h, nd.size);
+    for (; h > std::max(minCell, 1); h /= 2) {
+        std::vector<int32_t> cand;
+        for (size_t i = 0; i < lat.nodes().size(); ++i)
+            if (lat.nodes()[i].isLeaf() && lat.nodes()[i].size == h) cand.push_back(int32_t(i));
+        if (cand.empty()) continue;
+        const WindowOperator op(h, h); // margins below h change little once the octree is graded
+        std::vector<uint8_t> split(cand.size(), 0);
+        forRange(cand.size(), threaded, 8, [&](size_t b, size_t e) {
+            auto cur = src.cursor();
+            WindowScratch ws;
+            for (size_t i = b; i < e; ++i)
+                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background, ws) >
+                           absTolerance;
+        });
+        for (size_t i = 0; i < cand.size(); ++i)
+            if (split[i]) {
+                lat.split(cand[i]);
+                ++splits;
+            }
+    }
+    return splits;
+}
+
+} // namespace fit
+} // namespace tsvdb

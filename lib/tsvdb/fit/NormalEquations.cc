@@ -1,0 +1,715 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file NormalEquations.cc
+/// @brief The least-squares solve on a fixed lattice: element systems, the sparsity pattern,
+/// parallel deterministic assembly of the normal equations, and their solve (whole, local, or
+/// in spatial blocks).
+#include <tsvdb/fit/FitDetail.h>
+#include <tsvdb/fit/NormalMatrixDetail.h>
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/math/BSpline.h>
+
+#include <Eigen/Dense>
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <iterator>
+#include <limits>
+#include <optional>
+#include <string>
+#include <type_traits>
+#include <unordered_map>
+
+#include <tbb/enumerable_thread_specific.h>
+
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
+
+namespace tsvdb {
+namespace fit {
+
+using namespace detail;
+
+void detail::returnFreedMemory()
+{
+#if defined(__GLIBC__)
+    malloc_trim(0);
+#endif
+}
+
+namespace {
+
+/// Gauss-Legendre, 4 points on [0, 1]: exact for polynomials of degree <= 7.
+const double kGaussX[4] = {0.0694318442029737, 0.3300094782075719, 0.6699905217924281, 0.9305681557970263};
+const double kGaussW[4] = {0.1739274225687269, 0.3260725774312731, 0.3260725774312731, 0.1739274225687269};
+
+struct ElementSystem {
+    std::vector<uint32_t> anchors;
+    Eigen::MatrixXd G; // data Gram + sigma * thin-plate (when not cached), upper triangle
+    const Eigen::MatrixXd* Gp = nullptr; // the element's matrix: &G or a cache entry
+    Eigen::MatrixXd b; // right-hand sides, nA x channels
+};
+
+/// Distinct 1-D functions of an element's anchors along one axis: within an element most
+/// anchors share their knot vectors, so pieces, tables and moments are computed per distinct
+/// function and looked up per anchor.
+struct AxisFunctions {
+    std::vector<lattice::IntKnots> knots;       // distinct knot vectors
+    std::vector<std::array<double, 4>> bern;    // their Bernstein pieces on the element
+    std::vector<int> of;                        // anchor -> distinct index
+    void build(const TLattice& lat, const std::vector<uint32_t>& anchors, int axis, int32_t lo, int32_t hi,
+               math::CubicPieceCache& pieces)
+    {
+        knots.clear();
+        bern.clear();
+        of.resize(anchors.size());
+        for (size_t i = 0; i < anchors.size(); ++i) {
+            const lattice::IntKnots& k = lat.anchors()[anchors[i]].knots[axis];
+            // Inline comparison: std::array's operator!= becomes a memcmp call per candidate.
+            auto same = [&k](const lattice::IntKnots& o) {
+                return o[0] == k[0] && o[1] == k[1] && o[2] == k[2] && o[3] == k[3] && o[4] == k[4];
+            };
+            size_t u = 0;
+            while (u < knots.size() && !same(knots[u])) ++u;
+            if (u == knots.size()) {
+                knots.push_back(k);
+                bern.push_back(pieces.piece(k, lo, hi));
+            }
+            of[i] = int(u);
+        }
+    }
+    size_t size() const { return knots.size(); }
+};
+
+/// Local matrices of fully sampled polynomial elements by configuration: such a matrix depends
+/// only on the element's extent, its sample counts and its anchors' knots relative to it, and
+/// in uniformly refined regions most elements share one configuration. A cached matrix is the
+/// one the computation gives, so results do not depend on which thread filled the cache.
+struct ElementCache {
+    std::unordered_map<std::string, Eigen::MatrixXd> map;
+    std::string key;
+};
+
+/// elementSystem's working storage, kept from element to element by its caller: fresh
+/// vectors and matrices would cost dozens of allocations per element.
+struct ElementScratch {
+    std::vector<int32_t> pos[3];
+    AxisFunctions fn[3];
+    math::CubicPieceCache pieces;
+    Eigen::MatrixXd T[3], D[3], M[3][3], F[3];
+};
+
+/// Local normal equations of the element with box @a eb and anchors [abeg, aend) (ascending).
+void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, const uint32_t* aend,
+                   SampleSource::Cursor& cur, int ch, double sigma, ElementSystem& out, Eigen::MatrixXd& phi,
+                   Eigen::MatrixXd& q, ElementCache* cache, ElementScratch& sc)
+{
+    const IntBox dom = lat.domain();
+    out.anchors.assign(abeg, aend);
+    const int nA = int(out.anchors.size());
+    // The anchors lie in runs scattered over the anchor array: request their knots at once,
+    // so that the misses overlap.
+    for (uint32_t a : out.anchors) __builtin_prefetch(&lat.anchors()[a].knots);
+    auto& pos = sc.pos;
+    auto& fn = sc.fn;
+    math::CubicPieceCache& pieces = sc.pieces;
+    auto& T = sc.T;
+    auto& D = sc.D;
+    auto& M = sc.M;
+    auto& F = sc.F;
+    for (int a = 0; a < 3; ++a) {
+        axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
+        fn[a].build(lat, out.anchors, a, eb.lo[a], eb.hi[a], pieces);
+    }
+    // 1-D basis values of the distinct functions at the sample positions: T[a](u, x).
+    for (int a = 0; a < 3; ++a) {
+        const double w = double(eb.hi[a] - eb.lo[a]);
+        T[a].resize(Eigen::Index(fn[a].size()), Eigen::Index(pos[a].size()));
+        for (size_t x = 0; x < pos[a].size(); ++x) {
+            double bb[4];
+            math::bernstein3((pos[a][x] - eb.lo[a]) / w, bb, nullptr, nullptr);
+            for (size_t u = 0; u < fn[a].size(); ++u) {
+                const auto& c = fn[a].bern[u];
+                T[a](Eigen::Index(u), Eigen::Index(x)) = c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3];
+            }
+        }
+    }
+    const int* ux = fn[0].of.data();
+    const int* uy = fn[1].of.data();
+    const int* uz = fn[2].of.data();
+
+    // Samples of the element.
+    const size_t nx = pos[0].size(), ny = pos[1].size(), nz = pos[2].size();
+    const size_t full = nx * ny * nz;
+    phi.resize(Eigen::Index(full), nA);
+    q.resize(Eigen::Index(full), ch);
+    size_t ns = 0;
+    bool unity = true;
+    double vals[3];
+    for (size_t k = 0; k < nz; ++k)
+        for (size_t j = 0; j < ny; ++j)
+            for (size_t i = 0; i < nx; ++i) {
+                if (!cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), vals)) continue;
+                double w = 0.0;
+                for (int a = 0; a < nA; ++a) {
+                    const double v = T[0](ux[a], Eigen::Index(i)) * T[1](uy[a], Eigen::Index(j)) *
+                                     T[2](uz[a], Eigen::Index(k));
+                    phi(Eigen::Index(ns), a) = v;
+                    w += v;
+                }
+                if (std::abs(w - 1.0) > 1e-12) unity = false;
+                const double iw = 1.0 / w;
+                for (int a = 0; a < nA; ++a) phi(Eigen::Index(ns), a) *= iw;
+                for (int c = 0; c < ch; ++c) q(Eigen::Index(ns), c) = vals[c];
+                ++ns;
+            }
+
+    const auto P = phi.topRows(Eigen::Index(ns));
+    out.b.noalias() = P.transpose() * q.topRows(Eigen::Index(ns));
+    // Fully sampled and polynomial: the data Gram is the product of 1-D Grams (separable).
+    const bool separable = ns == full && unity;
+    std::string* key = nullptr;
+    if (separable && cache) {
+        std::string& k = cache->key;
+        k.clear();
+        auto put = [&k](int32_t v) { k.append(reinterpret_cast<const char*>(&v), sizeof(v)); };
+        for (int a = 0; a < 3; ++a) {
+            put(eb.hi[a] - eb.lo[a]);
+            put(int32_t(pos[a].size()));
+        }
+        // The matrix is a function of the distinct 1-D functions and which one each anchor uses.
+        for (int a = 0; a < 3; ++a) {
+            put(int32_t(fn[a].size()));
+            for (const auto& kv : fn[a].knots)
+                for (int32_t t : kv) put(t - eb.lo[a]);
+            for (int i = 0; i < nA; ++i) k.push_back(char(fn[a].of[size_t(i)]));
+        }
+        const auto it = cache->map.find(k);
+        if (it != cache->map.end()) {
+            out.Gp = &it->second;
+            return;
+        }
+        key = &k;
+    }
+    // Symmetric Gram X X^T of the rows of a small matrix, summed in column order.
+    auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
+        const Eigen::Index n = X.rows(), m = X.cols();
+        out.resize(n, n);
+        for (Eigen::Index v = 0; v < n; ++v)
+            for (Eigen::Index u = v; u < n; ++u) {
+                double acc = 0.0;
+                for (Eigen::Index g = 0; g < m; ++g) acc += X(u, g) * X(v, g);
+                out(u, v) = acc;
+                out(v, u) = acc;
+            }
+    };
+    if (separable)
+        for (int a = 0; a < 3; ++a) gram(T[a], D[a]);
+    out.G.resize(nA, nA);
+    if (!separable && ns > 0) {
+        out.G.setZero();
+        out.G.selfadjointView<Eigen::Upper>().rankUpdate(P.transpose());
+    }
+
+    // Exact thin-plate integral of the numerator: 1-D moments of the distinct functions.
+    // M[axis][derivative order] = int f^(d)_u f^(d)_v
+    if (sigma > 0.0)
+        for (int a = 0; a < 3; ++a) {
+            const double h = double(eb.hi[a] - eb.lo[a]);
+            const Eigen::Index nu = Eigen::Index(fn[a].size());
+            for (int d = 0; d < 3; ++d) F[d].resize(nu, 4);
+            for (int g = 0; g < 4; ++g) {
+                double bb[4], db[4], ddb[4];
+                math::bernstein3(kGaussX[g], bb, db, ddb);
+                const double sw = std::sqrt(kGaussW[g] * h);
+                for (Eigen::Index u = 0; u < nu; ++u) {
+                    const auto& c = fn[a].bern[size_t(u)];
+                    F[0](u, g) = sw * (c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3]);
+                    F[1](u, g) = sw * (c[0] * db[0] + c[1] * db[1] + c[2] * db[2] + c[3] * db[3]) / h;
+                    F[2](u, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
+                }
+            }
+            for (int d = 0; d < 3; ++d) gram(F[d], M[a][d]);
+        }
+
+    // One pass over the upper triangle (the only part read; column i holds rows j <= i, so
+    // that the group sum and the scatter, which go by rows of the normal matrix, read it
+    // contiguously): data Gram (separable case) + sigma * thin-plate. Per column i, the columns
+    // of the (symmetric) 1-D tables it reads are contiguous (column-major), so the inner loop
+    // indexes short arrays directly.
+    const bool tp = sigma > 0.0;
+    for (int i = 0; i < nA; ++i) {
+        const int xi = ux[i], yi = uy[i], zi = uz[i];
+        const double* dx = separable ? D[0].col(xi).data() : nullptr;
+        const double* dy = separable ? D[1].col(yi).data() : nullptr;
+        const double* dz = separable ? D[2].col(zi).data() : nullptr;
+        const double *mx0 = nullptr, *mx1 = nullptr, *mx2 = nullptr, *my0 = nullptr, *my1 = nullptr, *my2 = nullptr,
+                     *mz0 = nullptr, *mz1 = nullptr, *mz2 = nullptr;
+        if (tp) {
+            mx0 = M[0][0].col(xi).data(), mx1 = M[0][1].col(xi).data(), mx2 = M[0][2].col(xi).data();
+            my0 = M[1][0].col(yi).data(), my1 = M[1][1].col(yi).data(), my2 = M[1][2].col(yi).data();
+            mz0 = M[2][0].col(zi).data(), mz1 = M[2][1].col(zi).data(), mz2 = M[2][2].col(zi).data();
+        }
+        double* col = out.G.data() + size_t(i) * size_t(nA);
+        for (int j = 0; j <= i; ++j) {
+            const int xj = ux[j], yj = uy[j], zj = uz[j];
+            double v = separable ? dx[xj] * dy[yj] * dz[zj] : (ns > 0 ? col[j] : 0.0);
+            if (tp) {
+                const double x0 = mx0[xj], x1 = mx1[xj], x2 = mx2[xj];
+                const double y0 = my0[yj], y1 = my1[yj], y2 = my2[yj];
+                const double z0 = mz0[zj], z1 = mz1[zj], z2 = mz2[zj];
+                v += sigma * (x2 * y0 * z0 + x0 * y2 * z0 + x0 * y0 * z2 +
+                              2.0 * (x1 * y1 * z0 + x1 * y0 * z1 + x0 * y1 * z1));
+            }
+            col[j] = v;
+        }
+    }
+    out.Gp = &out.G;
+    if (key) {
+        if (cache->map.size() >= 256) cache->map.clear();
+        out.Gp = &cache->map.emplace(*key, out.G).first->second;
+    }
+}
+
+/// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
+/// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
+/// triangle is ever stored: the matrix is symmetric, and products read it once
+/// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
+/// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
+void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std::vector<uint32_t>* free,
+                  const std::vector<int32_t>& loc, bool floatValues)
+{
+    const size_t n = free ? free->size() : lat.anchorCount();
+    // Columns from forEachCoupled, one pass: fixed chunks of rows (by row count, so the result
+    // does not depend on the threads) fill their own trimmed arrays, which are then copied
+    // into place and freed one by one. No per-row vectors, whose allocations and doubling
+    // capacities held up to twice the pattern (2.7 GB at d=256), and no counting pass (a
+    // second walk over the candidates); the peak, pieces plus the whole, is that of the
+    // finished matrix, whose values are allocated after the pieces are gone.
+    auto forEachColumn = [&](size_t i, auto&& f) {
+        forEachCoupled(lat, free ? (*free)[i] : i, true, [&](uint32_t b) {
+            // Free positions keep the anchor order: the lower triangle's columns are b <= a.
+            const int32_t c = free ? loc[b] : int32_t(b);
+            if (c >= 0) f(c);
+        });
+    };
+    constexpr size_t kRows = 2048;
+    const size_t nChunks = (n + kRows - 1) / kRows;
+    std::vector<std::vector<int32_t>> pieces(nChunks);
+    A.n = int32_t(n);
+    A.outer.assign(n + 1, 0);
+    forRange(nChunks, threaded, 1, [&](size_t b, size_t e) {
+        std::vector<int32_t> buf;
+        for (size_t q = b; q < e; ++q) {
+            buf.clear();
+            for (size_t i = q * kRows; i < std::min(n, (q + 1) * kRows); ++i) {
+                const size_t r0 = buf.size();
+                forEachColumn(i, [&buf](int32_t c) { buf.push_back(c); });
+                std::sort(buf.begin() + ptrdiff_t(r0), buf.end());
+                if (buf.size() == r0 || size_t(buf.back()) != i) // every anchor's support holds an element
+                    throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
+                A.outer[i + 1] = int32_t(std::min<size_t>(buf.size() - r0, INT32_MAX)); // the row's length for now
+            }
+            pieces[q].assign(buf.begin(), buf.end()); // trimmed
+        }
+    });
+    int64_t nnz = 0;
+    for (size_t i = 0; i < n; ++i) {
+        nnz += A.outer[i + 1];
+        if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: more than " + std::to_string(INT32_MAX) + " non-zeros");
+        A.outer[i + 1] = int32_t(nnz);
+    }
+    A.inner.resize(size_t(nnz));
+    for (size_t q = 0; q < nChunks; ++q) {
+        std::copy(pieces[q].begin(), pieces[q].end(), A.inner.begin() + A.outer[q * kRows]);
+        std::vector<int32_t>().swap(pieces[q]);
+    }
+    returnFreedMemory(); // the pieces (a few MB each) mostly came from the heap, not from mmap
+    A.single = floatValues;
+    if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
+    else A.values.assign(size_t(nnz), 0.0);
+}
+
+/// The summed systems of a few neighbouring elements over the union of their anchors, so that
+/// the sparse matrix is searched once per group entry instead of once per element entry:
+/// neighbouring elements share most anchors (eight 1-voxel elements have 125 anchors between
+/// them, 512 entries of their 64 x 64 matrices).
+struct GroupSystem {
+    std::vector<uint32_t> anchors; ///< sorted union
+    Eigen::MatrixXd G;             ///< upper triangle (row <= column) used: column i, row by row of A
+    Eigen::MatrixXd b;             ///< anchors x channels
+    std::vector<int32_t> at;       ///< scratch: element anchor -> union position
+
+    /// Start a group over @a sortedUnion (taken; the caller gets the previous union back).
+    void reset(std::vector<uint32_t>& sortedUnion, Eigen::Index ch)
+    {
+        anchors.swap(sortedUnion);
+        const Eigen::Index m = Eigen::Index(anchors.size());
+        G.setZero(m, m);
+        b.setZero(m, ch);
+    }
+    void add(const ElementSystem& es)
+    {
+        const int nA = int(es.anchors.size());
+        at.resize(size_t(nA));
+        size_t u = 0;
+        for (int i = 0; i < nA; ++i) { // both lists sorted
+            while (anchors[u] != es.anchors[size_t(i)]) ++u;
+            at[size_t(i)] = int32_t(u);
+        }
+        const Eigen::MatrixXd& E = *es.Gp; // upper triangle
+        for (int i = 0; i < nA; ++i) {
+            double* gi = G.col(at[size_t(i)]).data();
+            const double* ei = E.col(i).data();
+            for (int j = 0; j <= i; ++j) gi[at[size_t(j)]] += ei[j];
+        }
+        for (int i = 0; i < nA; ++i) b.row(at[size_t(i)]) += es.b.row(i);
+    }
+};
+
+/// Add a group's system to the lower triangle of A and to B.
+/// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
+/// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
+template <typename T>
+void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd& B, const int32_t* loc,
+              const std::vector<double>* fixedValues)
+{
+    const int nA = int(gs.anchors.size());
+    const Eigen::MatrixXd& G = gs.G;
+    const Eigen::Index ch = gs.b.cols();
+    for (int i = 0; i < nA; ++i) {
+        const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
+        if (r < 0) continue;
+        const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
+        T* vals = values + A.outer[size_t(r)];
+        // Both lists are sorted (positions in the free list keep the anchor order): one walk
+        // along the row finds the group's columns. It never passes the row's end: the row ends
+        // with its diagonal r, and only columns <= r are looked for.
+        const int32_t* c = cols;
+        for (int j = 0; j < (loc ? nA : i + 1); ++j) {
+            const uint32_t aj = gs.anchors[size_t(j)];
+            const int32_t col = loc ? loc[aj] : int32_t(aj);
+            const double g = j <= i ? G(j, i) : G(i, j);
+            if (col < 0) {
+                for (Eigen::Index k = 0; k < ch; ++k) B(r, k) -= g * (*fixedValues)[size_t(aj) * size_t(ch) + size_t(k)];
+                continue;
+            }
+            if (col > r) continue;
+            // The columns ascend with j and are a large share of the row's: a linear walk. Two
+            // anchors of a group need not share an element; then the row lacks the column and
+            // their entry is zero.
+            while (*c < col) ++c;
+            if (*c != col) continue;
+            vals[c - cols] = T(vals[c - cols] + g);
+        }
+        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
+    }
+}
+
+void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
+             const std::vector<double>* fixedValues)
+{
+    if (A.single) scatterT(gs, A, A.floatValues.data(), B, loc, fixedValues);
+    else scatterT(gs, A, A.values.data(), B, loc, fixedValues);
+}
+
+/// The cell of the 2-voxel grid that holds an element's lowest corner: elements of up to one
+/// voxel are summed in groups of up to eight before they are scattered (GroupSystem), larger
+/// ones one by one.
+std::array<int32_t, 3> groupCell(const IntBox& eb)
+{
+    return {eb.lo[0] >> 1, eb.lo[1] >> 1, eb.lo[2] >> 1};
+}
+
+/// The least-squares solve on all anchors, or (@a free non-null, sorted) on the free anchors
+/// only with every other anchor held at its value in @a guess.
+std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, double sigma,
+                                const std::vector<double>* guess, const FitOptions& opts, int* cgIterations,
+                                double valueRange, const std::vector<uint32_t>* free)
+{
+    const int ch = src.channels();
+    const size_t nAll = lat.anchorCount();
+    const size_t n = free ? free->size() : nAll;
+    const bool hasGuess = guess && guess->size() == nAll * size_t(ch);
+    if (free && !hasGuess) throw ValueError("a local solve needs values for every anchor");
+    std::vector<int32_t> loc;
+    if (free) {
+        loc.assign(nAll, -1);
+        for (size_t i = 0; i < n; ++i) loc[(*free)[i]] = int32_t(i);
+    }
+    const auto tPattern = Clock::now();
+    const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
+    LowerMatrix A;
+    buildPattern(lat, opts.threaded, A, free, loc, mixed);
+    const auto tAssemble = Clock::now();
+    Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
+
+    // The elements to assemble, by spatial block of one root cell: all, or those in the
+    // support of a free anchor. A basis function's support is at most four root cells wide,
+    // so blocks of one colour (block coordinates equal modulo 5) share no anchor and are
+    // assembled in parallel; every matrix entry still sums its contributions in a fixed order
+    // (colours in turn, a block's elements in order). The elements come from the cells' cuts
+    // (the lattice needs no element anchor lists, which at d=256 hold 1 GB): cells in order,
+    // a cell's elements x fastest, as the lattice numbers them.
+    struct ElementRef {
+        IntBox box;
+        uint32_t cell;
+        uint32_t index; // the element's index, with element anchor lists; else 1 for a whole cell
+    };
+    // Without element anchor lists, a block's cell anchor lists are made for it (not kept by
+    // the lattice, which may be shared): then only the blocks in progress hold theirs.
+    using CellLists = lattice::TLattice::RootCellLists;
+    auto elementAnchors = [&lat](const ElementRef& r, const CellLists& lists, std::vector<uint32_t>& scratch) {
+        if (lat.hasElementAnchors())
+            return std::make_pair(lat.elementAnchorsBegin(r.index), lat.elementAnchorsEnd(r.index));
+        return lat.cellElementAnchors(r.cell, r.box, r.index != 0, lists, scratch);
+    };
+    const size_t nroot = size_t(lat.rootCount());
+    // A block's elements (and its cell lists), made when it is assembled.
+    auto listElements = [&](size_t r, std::vector<ElementRef>& list, CellLists& lists,
+                            std::array<std::vector<int32_t>, 3>& cuts, std::vector<uint32_t>& scratch) {
+        list.clear();
+        if (!lat.hasElementAnchors()) lat.makeRootCellLists(r, lists);
+        for (size_t c = lat.rootCells(r).first; c < lat.rootCells(r).second; ++c) {
+            if (lat.hasElementAnchors()) lat.cellCuts(c, cuts);
+            else lat.cellCuts(c, lists, cuts);
+            const bool whole = cuts[0].size() == 2 && cuts[1].size() == 2 && cuts[2].size() == 2;
+            uint32_t index = lat.hasElementAnchors() ? lat.cellElements(c).firstElement : 0;
+            for (size_t k = 0; k + 1 < cuts[2].size(); ++k)
+                for (size_t j = 0; j + 1 < cuts[1].size(); ++j)
+                    for (size_t i = 0; i + 1 < cuts[0].size(); ++i, ++index) {
+                        ElementRef er;
+                        er.box = IntBox{Coord(cuts[0][i], cuts[1][j], cuts[2][k]),
+                                        Coord(cuts[0][i + 1], cuts[1][j + 1], cuts[2][k + 1])};
+                        er.cell = uint32_t(c);
+                        er.index = lat.hasElementAnchors() ? index : uint32_t(whole);
+                        if (free) {
+                            const auto an = elementAnchors(er, lists, scratch);
+                            bool any = false;
+                            for (const uint32_t* it = an.first; it != an.second && !any; ++it) any = loc[*it] >= 0;
+                            if (!any) continue;
+                        }
+                        list.push_back(er);
+                    }
+        }
+        // Within a block, elements by group cell (then in order), so that groups are consecutive.
+        std::stable_sort(list.begin(), list.end(),
+                         [](const ElementRef& a, const ElementRef& b) { return groupCell(a.box) < groupCell(b.box); });
+    };
+    // Blocks that may hold an element to assemble: all, or (local solve) those a free anchor's
+    // support meets.
+    std::vector<uint8_t> wanted(nroot, free ? 0 : 1);
+    if (free)
+        for (uint32_t a : *free) lat.forEachRootMeeting(lat.support(a), [&](size_t r) { wanted[r] = 1; });
+    constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
+    std::vector<size_t> byColour[kColours];
+    for (size_t r = 0; r < nroot; ++r) {
+        if (!wanted[r]) continue;
+        int colour = 0;
+        for (int ax = 2; ax >= 0; --ax)
+            colour = colour * kPeriod + (lat.rootBox(r).lo[ax] - lat.origin()[ax]) / lat.rootSize() % kPeriod;
+        byColour[colour].push_back(r);
+    }
+    std::vector<uint8_t>().swap(wanted);
+    // Blocks with more cells first: the threads take blocks as they finish, and each colour
+    // waits for its slowest block (blocks of a colour touch disjoint entries, so the order
+    // changes nothing).
+    for (auto& list : byColour)
+        std::stable_sort(list.begin(), list.end(), [&](size_t a, size_t b) {
+            const auto ca = lat.rootCells(a), cb = lat.rootCells(b);
+            return ca.second - ca.first > cb.second - cb.first;
+        });
+    tbb::enumerable_thread_specific<ElementCache> caches;
+    tbb::enumerable_thread_specific<ElementScratch> scratches;
+    for (int colour = 0; colour < kColours; ++colour) {
+        const auto& list = byColour[colour];
+        forRange(list.size(), opts.threaded, 1, [&](size_t b, size_t e) {
+            auto cur = src.cursor();
+            ElementSystem es;
+            GroupSystem gs;
+            std::vector<uint32_t> un, tmp;
+            Eigen::MatrixXd phi, q;
+            ElementCache& cache = caches.local();
+            ElementScratch& scratch0 = scratches.local();
+            std::vector<uint32_t> scratch[8];
+            std::pair<const uint32_t*, const uint32_t*> anchorsOf[8];
+            std::vector<ElementRef> els;
+            CellLists lists;
+            std::array<std::vector<int32_t>, 3> cuts;
+            for (size_t i = b; i < e; ++i) {
+                listElements(list[i], els, lists, cuts, scratch[0]);
+                for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
+                    // A group: consecutive elements (sorted by group cell) of one group cell.
+                    const auto key = groupCell(els[g0].box);
+                    for (g1 = g0 + 1; g1 < els.size() && groupCell(els[g1].box) == key; ++g1) {}
+                    un.clear();
+                    for (size_t k = g0; k < g1; ++k) {
+                        anchorsOf[k - g0] = elementAnchors(els[k], lists, scratch[k - g0]);
+                        tmp.clear();
+                        std::set_union(un.begin(), un.end(), anchorsOf[k - g0].first, anchorsOf[k - g0].second,
+                                       std::back_inserter(tmp));
+                        un.swap(tmp);
+                    }
+                    gs.reset(un, ch);
+                    for (size_t k = g0; k < g1; ++k) {
+                        elementSystem(lat, els[k].box, anchorsOf[k - g0].first, anchorsOf[k - g0].second, *cur, ch,
+                                      sigma, es, phi, q, &cache, scratch0);
+                        gs.add(es);
+                    }
+                    scatter(gs, A, B, free ? loc.data() : nullptr, guess);
+                }
+            }
+        });
+    }
+    // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
+    // (In float it only survives where the diagonal is zero, which is where it is needed.)
+    auto addRidge = [&](auto* vals) {
+        using T = std::remove_pointer_t<decltype(vals)>;
+        double diag = 0.0; // the diagonal is the last entry of each row
+        for (size_t r = 0; r < n; ++r) diag += double(vals[size_t(A.outer[r + 1] - 1)]);
+        const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
+        for (size_t r = 0; r < n; ++r) {
+            T& d = vals[size_t(A.outer[r + 1] - 1)];
+            d = T(d + ridge);
+        }
+    };
+    if (A.single) addRidge(A.floatValues.data());
+    else addRidge(A.values.data());
+
+    PrunedIncompleteCholesky ic;
+    ic.setDropTolerance(opts.preconditionerDropTolerance);
+    const auto tFactor = Clock::now();
+    std::optional<RowOperator> op;
+    op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
+    ic.factorise(A);
+    returnFreedMemory(); // the factorisation's update lists and column scratch
+    Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
+    if (hasGuess)
+        for (size_t i = 0; i < n; ++i) {
+            const size_t a = free ? (*free)[i] : i;
+            for (int c = 0; c < ch; ++c) X(int64_t(i), c) = (*guess)[a * size_t(ch) + size_t(c)];
+        }
+    const auto tSolve = Clock::now();
+    const double stepTol = opts.solverTolerance * opts.tolerance * valueRange;
+    const int iters = solveMultiCG(*op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded);
+    if (cgIterations) *cgIterations = iters;
+    if (opts.log) {
+        Eigen::MatrixXd AX;
+        std::vector<double> scratch;
+        multiplySymmetric(*op, X, AX, scratch, opts.threaded);
+        char line[256];
+        std::snprintf(line, sizeof(line),
+                      "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
+                      "preconditioner %.2f s (%ld entries), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
+                      "relative residual %.2g",
+                      free ? "local solve" : "solve", n, long(A.nonZeros()),
+                      std::chrono::duration<double>(tAssemble - tPattern).count(),
+                      std::chrono::duration<double>(tFactor - tAssemble).count(),
+                      std::chrono::duration<double>(tSolve - tFactor).count(), long(ic.outer()[ic.size()]), iters,
+                      std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
+                      op->blocks.size() - 1,
+                      (B - AX).norm() / std::max(B.norm(), 1e-300));
+        opts.log(line);
+    }
+    std::vector<double> out = free ? *guess : std::vector<double>(n * size_t(ch));
+    for (size_t i = 0; i < n; ++i) {
+        const size_t a = free ? (*free)[i] : i;
+        for (int c = 0; c < ch; ++c) out[a * size_t(ch) + size_t(c)] = X(int64_t(i), c);
+    }
+    return out;
+}
+
+} // namespace
+
+/// A solve over more unknowns than FitOptions::solveBlockSize, as one sweep of block solves
+/// (multiplicative Schwarz): the unknowns (all anchors, or @a free) in Morton order of their
+/// root cell, cut into ceil(n / solveBlockSize) runs of equal size; each run is solved with
+/// max(1, localRings) rings of coupled neighbours among the unknowns around it, everything
+/// else held at its latest value. Later blocks start from the earlier blocks' values, so an
+/// overlap is solved again with both sides fitted. Memory is that of one block's system.
+std::vector<double> detail::solveInBlocks(const TLattice& lat, const SampleSource& src, double sigma,
+                                          const std::vector<double>& guess, const FitOptions& opts,
+                                          double valueRange, const std::vector<uint32_t>* free)
+{
+    const size_t nAll = lat.anchorCount();
+    const size_t n = free ? free->size() : nAll;
+    if (opts.solveBlockSize == 0 || n <= opts.solveBlockSize)
+        return solveSystem(lat, src, sigma, &guess, opts, nullptr, valueRange, free);
+    std::vector<uint8_t> isUnknown(nAll, free ? 0 : 1);
+    if (free)
+        for (uint32_t a : *free) isUnknown[a] = 1;
+    // Morton code of the root cell holding each unknown's position (clamped into the domain).
+    auto spread = [](uint64_t v) {
+        v &= 0x1fffff;
+        v = (v | v << 32) & 0x1f00000000ffffULL;
+        v = (v | v << 16) & 0x1f0000ff0000ffULL;
+        v = (v | v << 8) & 0x100f00f00f00f00fULL;
+        v = (v | v << 4) & 0x10c30c30c30c30c3ULL;
+        v = (v | v << 2) & 0x1249249249249249ULL;
+        return v;
+    };
+    std::vector<std::pair<uint64_t, uint32_t>> order;
+    order.reserve(n);
+    for (size_t a = 0; a < nAll; ++a) {
+        if (!isUnknown[a]) continue;
+        uint64_t key = 0;
+        for (int ax = 0; ax < 3; ++ax) {
+            const int32_t rc = std::clamp((lat.anchors()[a].position[ax] - lat.origin()[ax]) / lat.rootSize(), 0,
+                                          lat.rootCounts()[ax] - 1);
+            key |= spread(uint64_t(rc)) << ax;
+        }
+        order.emplace_back(key, uint32_t(a));
+    }
+    std::sort(order.begin(), order.end());
+    const size_t blocks = (n + opts.solveBlockSize - 1) / opts.solveBlockSize;
+    if (opts.log) {
+        char line[160];
+        std::snprintf(line, sizeof(line), "%zu unknowns: solved in %zu blocks of about %zu, %d ring(s) of overlap", n,
+                      blocks, (n + blocks - 1) / blocks, std::max(1, opts.localRings));
+        opts.log(line);
+    }
+    std::vector<double> values = guess;
+    std::vector<uint8_t> inBlock(nAll, 0);
+    for (size_t k = 0; k < blocks; ++k) {
+        std::vector<uint32_t> blockFree;
+        for (size_t i = n * k / blocks; i < n * (k + 1) / blocks; ++i) {
+            inBlock[order[i].second] = 1;
+            blockFree.push_back(order[i].second);
+        }
+        growRings(
+            lat, blockFree, std::max(1, opts.localRings), opts.threaded,
+            [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; },
+            [&](uint32_t b) {
+                if (!isUnknown[b] || inBlock[b]) return false;
+                inBlock[b] = 1;
+                blockFree.push_back(b);
+                return true;
+            },
+            [] { return false; });
+        std::sort(blockFree.begin(), blockFree.end());
+        for (uint32_t a : blockFree) inBlock[a] = 0;
+        values = solveSystem(lat, src, sigma, &values, opts, nullptr, valueRange, &blockFree);
+    }
+    return values;
+}
+
+std::vector<double> solveOnLattice(const TLattice& lat, const SampleSource& src, double sigma,
+                                   const std::vector<double>* guess, const FitOptions& opts, int* cgIterations,
+                                   double valueRange)
+{
+    return solveSystem(lat, src, sigma, guess, opts, cgIterations, valueRange, nullptr);
+}
+
+std::vector<double> solveLocally(const TLattice& lat, const SampleSource& src, double sigma,
+                                 const std::vector<double>& values, const std::vector<uint32_t>& free,
+                                 const FitOptions& opts, int* cgIterations, double valueRange)
+{
+    return solveSystem(lat, src, sigma, &values, opts, cgIterations, valueRange, &free);
+}
+
+} // namespace fit
+} // namespace tsvdb

@@ -1,0 +1,203 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file NormalMatrixDetail.h
+/// @brief Internal to lib/tsvdb/fit (not installed): the assembled normal matrix (lower
+/// triangle), its incomplete-Cholesky preconditioner, the symmetric product and the
+/// multi-column preconditioned conjugate gradients that solve it (NormalMatrix.cc).
+#pragma once
+
+#include <tsvdb/fit/IncompleteCholesky.h>
+#include <tsvdb/fit/Kernels.h>
+
+#include <Eigen/Dense>
+#include <Eigen/Sparse>
+
+#include <cstdint>
+#include <memory>
+#include <vector>
+
+namespace tsvdb {
+namespace fit {
+namespace detail {
+
+/// The lower triangle (diagonal last in each row) of the symmetric normal matrix, row-major.
+/// Its values are double, or with mixed precision float from the start: the assembly sums
+/// each entry's element contributions into float (in a fixed order), which holds the matrix at
+/// half the memory and leaves no transient double copy.
+struct LowerMatrix {
+    int32_t n = 0;
+    std::vector<int32_t> outer; ///< n + 1 row starts
+    std::vector<int32_t> inner; ///< columns, ascending per row
+    std::vector<double> values;
+    std::vector<float> floatValues;
+    bool single = false; ///< the values are floatValues (else values)
+    int32_t rows() const { return n; }
+    int64_t nonZeros() const { return int64_t(inner.size()); }
+};
+
+/// Mixed precision (FitOptions::mixedPrecision) applies when the requested CG step accuracy,
+/// as a fraction of the value range, is at least this: float's relative rounding of the matrix
+/// entries (6e-8) then stays orders of magnitude below the accuracy asked of the solve.
+constexpr double kMixedPrecisionStep = 1e-5;
+
+/// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
+/// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the (serial) factorisation
+/// cost while CG still runs on the unpruned matrix.
+class PrunedIncompleteCholesky {
+public:
+    PrunedIncompleteCholesky() = default;
+    void setDropTolerance(double tau) { mTau = tau; }
+    /// Factorise the pruned lower triangle of @a A (its kept entries copied column by column,
+    /// a counting transpose, in double) in place (incompleteCholesky: Eigen's algorithm without
+    /// its copies; a restart copies the pruned entries from @a A again). Should it break down
+    /// even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2. With mixed precision
+    /// (A.single), the factor's values are then kept as float, converted in place, for the
+    /// triangular sweeps, which are serial and bound by reading the factor.
+    void factorise(const LowerMatrix& A)
+    {
+        if (A.single) factoriseT(A, A.floatValues.data());
+        else factoriseT(A, A.values.data());
+    }
+    /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
+    /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
+    /// The factor as compressed columns: size, column starts, row indices and values (double,
+    /// or with mixed precision float; the other is null).
+    int32_t size() const { return int32_t(mScale.size()); }
+    const int32_t* outer() const { return mOuter.data(); }
+    const int32_t* inner() const { return mInner.data(); }
+    const double* values() const { return mSingle ? nullptr : static_cast<const double*>(mValues.get()); }
+    const float* singleValues() const { return mSingle ? static_cast<const float*>(mValues.get()) : nullptr; }
+    const Eigen::VectorXd& scaling() const { return mScale; }
+
+private:
+    template <typename V> void factoriseT(const LowerMatrix& A, const V* val)
+    {
+        const int32_t n = A.rows();
+        const int32_t* outer = A.outer.data();
+        const int32_t* inner = A.inner.data();
+        Eigen::VectorXd& d = mRootDiagonal;
+        d.resize(n);
+        for (int32_t r = 0; r < n; ++r) d[r] = std::sqrt(std::abs(val[outer[r + 1] - 1]));
+        const double t = mTau;
+        auto keep = [&](int32_t r, int32_t k) {
+            const int32_t c = inner[k];
+            return c == r || std::abs(val[k]) >= t * d[r] * d[c];
+        };
+        // Column c of L holds the kept (r, c), r >= c: counted, then filled going down the
+        // rows, so each column's rows ascend and its diagonal comes first.
+        mOuter.assign(size_t(n) + 1, 0);
+        int32_t* start = mOuter.data();
+        for (int32_t r = 0; r < n; ++r)
+            for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
+                if (keep(r, k)) ++start[inner[k] + 1];
+        for (int32_t c = 0; c < n; ++c) start[c + 1] += start[c];
+        const size_t nnz = size_t(start[n]);
+        mInner.assign(nnz, 0);
+        mValues.reset(static_cast<double*>(std::malloc(std::max<size_t>(nnz, 1) * sizeof(double))));
+        if (!mValues) throw std::bad_alloc();
+        double* lv = static_cast<double*>(mValues.get());
+        mSingle = false;
+        // Columns 0..m-1 of the pruned copy: each row's entries in columns below m (a prefix).
+        std::vector<int32_t> next;
+        auto fill = [&](int32_t m) {
+            next.assign(start, start + m);
+            for (int32_t r = 0; r < n; ++r)
+                for (int32_t k = outer[r]; k < outer[r + 1] && inner[k] < m; ++k)
+                    if (keep(r, k)) {
+                        const int32_t o = next[size_t(inner[k])]++;
+                        mInner[size_t(o)] = r;
+                        lv[o] = double(val[k]);
+                    }
+            std::vector<int32_t>().swap(next);
+        };
+        fill(n);
+        if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, fill)) {
+            if (A.single) {
+                // In place: float k takes bytes [4k, 4k + 4), which only held doubles before k,
+                // already read. The block then shrinks to half (a large block: remapped, not copied).
+                for (size_t k = 0; k < nnz; ++k) {
+                    const float f = float(lv[k]);
+                    std::memcpy(reinterpret_cast<char*>(lv) + 4 * k, &f, sizeof(f));
+                }
+                void* shrunk = std::realloc(mValues.get(), std::max<size_t>(nnz, 1) * sizeof(float));
+                if (shrunk) {
+                    mValues.release();
+                    mValues.reset(shrunk);
+                }
+                mSingle = true;
+            }
+            return;
+        }
+        mOuter.resize(size_t(n) + 1);
+        mInner.resize(size_t(n));
+        mValues.reset(static_cast<double*>(std::malloc(std::max<int32_t>(n, 1) * sizeof(double))));
+        if (!mValues) throw std::bad_alloc();
+        lv = static_cast<double*>(mValues.get());
+        for (int32_t j = 0; j < n; ++j) {
+            mOuter[size_t(j)] = j;
+            mInner[size_t(j)] = j;
+            lv[j] = 1.0;
+            mScale[j] = mRootDiagonal[j] > 0.0 ? 1.0 / mRootDiagonal[j] : 1.0;
+        }
+        mOuter[size_t(n)] = n;
+    }
+    struct Free {
+        void operator()(void* p) const { std::free(p); }
+    };
+    std::vector<int32_t> mOuter, mInner;
+    std::unique_ptr<void, Free> mValues; ///< double, or float when mSingle
+    bool mSingle = false;
+    Eigen::VectorXd mScale, mRootDiagonal;
+    double mTau = 0.0;
+};
+
+/// The normal matrix as CG reads it: its lower triangle, row-major, values in double or
+/// (mixed precision) float. Products accumulate in double either way.
+struct RowOperator {
+    size_t n = 0;
+    const int32_t* outer = nullptr;
+    const int32_t* inner = nullptr;
+    const double* vd = nullptr; ///< double values, or null
+    const float* vf = nullptr;  ///< float values when vd is null
+    /// Row blocks for the symmetric product: the rows of block s couple only to columns in
+    /// blocks s - 1 and s (first column >= the start of block s - 1), so the even blocks can
+    /// write their products and mirrored products at once, then the odd ones. Made from the
+    /// pattern alone (independent of the thread count).
+    std::vector<size_t> blocks;
+
+    explicit RowOperator(const LowerMatrix& A)
+        : n(size_t(A.rows())), outer(A.outer.data()), inner(A.inner.data()), vd(A.values.data())
+    {
+        // g[x] = the smallest first column of rows >= x; block s + 1 starts at the first row
+        // x >= b_s + kMinRows from which on every row's columns are >= b_s.
+        constexpr size_t kMinRows = 1024;
+        std::vector<int32_t> g(n + 1, std::numeric_limits<int32_t>::max());
+        for (size_t r = n; r-- > 0;) g[r] = std::min(g[r + 1], inner[outer[r]]); // rows are never empty
+        blocks.push_back(0);
+        while (blocks.back() < n) {
+            size_t x = std::min(n, blocks.back() + kMinRows);
+            while (x < n && size_t(g[x]) < blocks.back()) ++x;
+            blocks.push_back(x);
+        }
+    }
+    /// The operator of a matrix assembled in float: CG then reads 8 instead of 12 bytes per
+    /// non-zero (value and column).
+    static RowOperator ofFloat(const LowerMatrix& A)
+    {
+        RowOperator op(A);
+        op.vd = nullptr;
+        op.vf = A.floatValues.data();
+        return op;
+    }
+};
+
+/// Y = A X for several columns at once (see NormalMatrix.cc). @a scratch: the caller's.
+void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::MatrixXd& Y,
+                       std::vector<double>& scratch, bool threaded);
+
+/// Preconditioned conjugate gradients for the columns of B together (see NormalMatrix.cc).
+int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
+                 double stepTol, int maxIter, bool threaded);
+
+} // namespace detail
+} // namespace fit
+} // namespace tsvdb
