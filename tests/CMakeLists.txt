@@ -44,8 +44,12 @@ if(TSVDB_BUILD_TOOLS)
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_interrupted_write.sh $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:ts2vdb> $<TARGET_FILE:tsrender> $<TARGET_FILE:tssample> $<TARGET_FILE:vol2vdb>
                    $<TARGET_FILE:tsinfo>)
+  add_test(NAME cli.error_exits
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_error_exits.sh $<TARGET_FILE:vdb2ts> $<TARGET_FILE:ts2vdb>
+                   $<TARGET_FILE:vol2vdb> $<TARGET_FILE:tsclassify> $<TARGET_FILE:tsrender> $<TARGET_FILE:tssample>
+                   $<TARGET_FILE:tsinfo>)
   if(TSVDB_SANITIZE)
-    set_property(TEST cli.interrupted_write cli.same_file cli.tsinfo cli.vdb2ts cli.ts2vdb cli.vol2vdb cli.tsclassify cli.tsrender APPEND PROPERTY
+    set_property(TEST cli.error_exits cli.interrupted_write cli.same_file cli.tsinfo cli.vdb2ts cli.ts2vdb cli.vol2vdb cli.tsclassify cli.tsrender APPEND PROPERTY
                  ENVIRONMENT "LSAN_OPTIONS=suppressions=${CMAKE_CURRENT_SOURCE_DIR}/lsan.supp:print_suppressions=0")
   endif()
 endif()

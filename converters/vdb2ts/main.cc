@@ -54,7 +54,7 @@ struct Options {
     std::string validate() const
     {
         if (!(fit.tolerance > 0.0 && fit.tolerance < 1.0)) return "--tolerance must be in (0, 1)";
-        if (!(fit.smoothing >= 0.0)) return "--smoothing must be >= 0";
+        if (!(fit.smoothing >= 0.0 && std::isfinite(fit.smoothing))) return "--smoothing must be a finite number >= 0";
         if (fit.maxIterations < 1) return "--max-iterations must be >= 1";
         auto pow2 = [](int v) { return v >= 1 && (v & (v - 1)) == 0; };
         if (!pow2(fit.initialCell) || fit.initialCell > 4096) return "--initial-cell must be a power of two <= 4096";
