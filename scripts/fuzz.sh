@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
-# Build the libFuzzer targets with clang (ASan + UBSan) and fuzz the .ts reader, then the
-# NRRD / NIfTI readers.
+# Build the libFuzzer targets with clang (ASan + UBSan) and fuzz the .ts reader, the NRRD /
+# NIfTI readers, then the text parsers (option values, transfer functions, palettes, features).
 #   scripts/fuzz.sh [seconds=120]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -27,3 +27,14 @@ vcorpus=$build/corpus-volume
 mkdir -p "$vcorpus"
 printf 'NRRD0004\ntype: short\ndimension: 3\nsizes: 2 2 2\nendian: little\nencoding: raw\nspacings: 1 1 1\n\n0123456789abcdef' > "$vcorpus/a.nrrd"
 "$build/tests/fuzz/fuzz_volumefile" -max_total_time="$secs" -max_len=1024 -rss_limit_mb=2048 "$vcorpus"
+# The text parsers: the first byte picks the parser (see tests/fuzz/FuzzText.cc).
+tcorpus=$build/corpus-text
+mkdir -p "$tcorpus"
+printf '\x001,2,3' > "$tcorpus/numbers"
+printf '\x010.5,1,2' > "$tcorpus/triple"
+printf '\x020.9,0.3,0.2;0.2,0.6,0.9' > "$tcorpus/palette"
+printf '\x03skin:0.1:0.5:8,8,8;9,9,9' > "$tcorpus/feature"
+printf '\x040:0,0,0,0;0.5:1,0.5,0,0.2;1:1,1,1,1' > "$tcorpus/spec"
+printf '\x04ramp:0.1:0.9' > "$tcorpus/ramp"
+printf '\x05# value r g b a\n0 0 0 0 0\n0.5 1 0.5 0 0.3\n1 1 1 1 1\n' > "$tcorpus/table"
+"$build/tests/fuzz/fuzz_text" -max_total_time="$secs" -max_len=512 -rss_limit_mb=2048 "$tcorpus"

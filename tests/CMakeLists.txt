@@ -13,6 +13,7 @@ add_executable(tsvdb_unit
   unit/TestRender.cc
   unit/TestVdbBake.cc
   unit/TestRegionGrowing.cc
+  unit/TestParse.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)

@@ -48,15 +48,10 @@ const char* kProg = "tsrender";
 
 std::vector<double> parseList(const std::string& s, const std::string& flag) { return util::parseNumbers(s, flag); }
 
-/// One value for all three (vdb_render's shorthand, e.g. `-absorb 0.1`) or exactly three: two or
-/// four numbers are a mistake, not something to fill in silently.
 Vec3d parseVec3(const std::string& s, const std::string& flag)
 {
-    const std::vector<double> v = parseList(s, flag);
-    if (v.size() != 1 && v.size() != 3)
-        throw ValueError(flag + ": expected X,Y,Z (or one number for all three), got " + std::to_string(v.size()) +
-                         " numbers in '" + s + "'");
-    return v.size() == 1 ? Vec3d(v[0]) : Vec3d(v[0], v[1], v[2]);
+    const std::array<double, 3> v = util::parseTriple(s, flag);
+    return Vec3d(v[0], v[1], v[2]);
 }
 
 struct Options {
@@ -296,16 +291,7 @@ int main(int argc, char** argv)
         }
         exr.half = o.half;
         exr.threads = o.cpus;
-        {
-            std::stringstream ps(o.palette);
-            std::string item;
-            while (std::getline(ps, item, ';')) {
-                const std::vector<double> c = parseList(item, "--palette");
-                if (c.size() != 3 || c[0] < 0 || c[1] < 0 || c[2] < 0) throw ValueError("--palette: expected R,G,B;R,G,B;...");
-                rs.palette.emplace_back(c[0], c[1], c[2]);
-            }
-            if (rs.palette.empty()) throw ValueError("--palette: no colours");
-        }
+        for (const auto& c : util::parseColours(o.palette, "--palette")) rs.palette.emplace_back(c[0], c[1], c[2]);
         if (const std::string e = rs.validate(); !e.empty()) throw ValueError(e);
         if (const std::string e = cs.validate(); !e.empty()) throw ValueError(e);
     } catch (const std::exception& e) {
