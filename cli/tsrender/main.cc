@@ -17,6 +17,7 @@
 #include <tsvdb/render/ImageIo.h>
 #include <tsvdb/render/Renderer.h>
 #include <tsvdb/util/Json.h>
+#include <tsvdb/util/Memory.h>
 #include <tsvdb/util/Parse.h>
 
 #include "ToolMain.h"
@@ -68,6 +69,7 @@ struct Options {
     // tsvdb's
     std::string labels, palette = "0.9,0.3,0.2;0.2,0.6,0.9;0.95,0.8,0.2;0.3,0.8,0.3;0.7,0.4,0.9;0.9,0.5,0.7;0.5,0.9,0.9;0.6,0.6,0.6";
     std::string shading = "auto", transfer, sampling = "uniform", background = "0,0,0,0", crop, aov;
+    std::string maxMemory;
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
     int skipBox = 8;
     bool noSkip = false, noJitter = false, half = false, progress = false;
@@ -162,6 +164,9 @@ int main(int argc, char** argv)
     opt("--background", o.background, "premultiplied background R,G,B,A composited last");
     opt("--crop", o.crop, "render only pixels x0,x1,y0,y1 (inclusive): an EXR data window");
     opt("--aov", o.aov, "extra EXR channels: samples,transmittance");
+    opt("--max-memory", o.maxMemory,
+        "refuse, before rendering, an image whose buffers would take tsrender past this size, e.g. 4G "
+        "(default: the memory available at start plus what tsrender holds then)");
     opt("--stats", o.statsPath, "write render statistics as JSON");
     opt("--labels", o.labels, "label grid from tsclassify (.vdb): colour each label, hide unlabelled voxels");
     opt("--palette", o.palette, "label colours 'R,G,B;R,G,B;...' (label k takes colour k, cycled)");
@@ -194,6 +199,7 @@ int main(int argc, char** argv)
     render::CameraSettings cs;
     render::RenderSettings rs;
     render::ExrOptions exr;
+    uint64_t maxMemory = 0;
     try {
         // ---- settings (any problem here is bad usage) ----
         {
@@ -291,6 +297,8 @@ int main(int argc, char** argv)
         }
         exr.half = o.half;
         exr.threads = o.cpus;
+        maxMemory = o.maxMemory.empty() ? util::availableMemoryBytes() + util::residentBytes()
+                                        : util::parseMemorySize(o.maxMemory, "--max-memory");
         for (const auto& c : util::parseColours(o.palette, "--palette")) rs.palette.emplace_back(c[0], c[1], c[2]);
         if (const std::string e = rs.validate(); !e.empty()) throw ValueError(e);
         if (const std::string e = cs.validate(); !e.empty()) throw ValueError(e);
@@ -321,6 +329,16 @@ int main(int argc, char** argv)
         if (progress)
             rs.progress = [](double f) { std::fprintf(stderr, "\r%s: rendering %3.0f%%%s", kProg, 100 * f, f >= 1 ? "\n" : ""); };
         const bool threaded = o.cpus != 1;
+        {
+            // The image and the writer's copy of it: RGBA and Z (and the AOVs) as 32-bit floats.
+            const bool crop = !rs.window.empty();
+            const double pixels = crop ? double(rs.window.x1 - rs.window.x0 + 1) * double(rs.window.y1 - rs.window.y0 + 1)
+                                       : double(cs.width) * double(cs.height);
+            const double channels = 5.0 + (rs.aovs ? 2.0 : 0.0);
+            util::checkMemory(uint64_t(2.0 * pixels * channels * 4.0), util::residentBytes(), maxMemory,
+                              "a " + std::to_string(cs.width) + "x" + std::to_string(cs.height) + " image",
+                              "lower -res (or --crop), or raise --max-memory");
+        }
         render::Renderer renderer(m, rs, threaded);
         if (o.lookat.empty() && o.rotate.empty()) { // vdb_render: look at the centre of the volume
             cs.lookat = true;

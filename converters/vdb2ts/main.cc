@@ -9,6 +9,7 @@
 #include <tsvdb/Exception.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/util/Json.h>
+#include <tsvdb/util/Memory.h>
 #include <tsvdb/fit/Fitter.h>
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/io/VdbIo.h>
@@ -50,6 +51,7 @@ struct Options {
     int64_t solveBlock = int64_t(fit::FitOptions().solveBlockSize);
     bool verbose = false, progress = false, skipNonFinite = false;
     std::string concurrent = "auto"; ///< --concurrent-attributes: auto, on, off
+    std::string maxMemory;           ///< --max-memory as given (empty: what is available)
 
     std::string validate() const
     {
@@ -74,7 +76,9 @@ struct Options {
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
           << fit.localRings << ", solve block "
           << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited"))
-          << ", concurrent attributes " << concurrent << ", coding "
+          << ", concurrent attributes " << concurrent << ", max memory "
+          << (fit.maxMemoryBytes ? util::formatBytes(fit.maxMemoryBytes) : std::string("unknown"))
+          << (maxMemory.empty() ? " (available at start)" : "") << ", coding "
           << (fit.quantise ? "quantised (fit share " + std::to_string(fit.fitShare) + " of the tolerance)"
                            : std::string("lossless"))
           << "\n";
@@ -187,6 +191,9 @@ int main(int argc, char** argv)
         ->capture_default_str();
     app.add_option("--error-grid", o.errorGrid, "write per-voxel |error| grids and >1%-of-range masks to this .vdb");
     app.add_option("--stats", o.statsPath, "write fit statistics as JSON");
+    app.add_option("--max-memory", o.maxMemory,
+                   "refuse, before allocating it, a solve that would take vdb2ts past this size, e.g. 4G or 512M "
+                   "(default: the memory available at start plus what vdb2ts holds then)");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
     app.add_flag("--skip-nonfinite", o.skipNonFinite, "treat NaN/Inf voxels as missing instead of rejecting the file");
     app.add_flag("--progress", o.progress, "report each iteration on stderr (default when stderr is a terminal)");
@@ -205,6 +212,13 @@ int main(int argc, char** argv)
     }
     o.fit.solveBlockSize = size_t(o.solveBlock);
     o.fit.quantise = !lossless;
+    try {
+        o.fit.maxMemoryBytes = o.maxMemory.empty() ? util::availableMemoryBytes() + util::residentBytes()
+                                                   : util::parseMemorySize(o.maxMemory, "--max-memory");
+    } catch (const Exception& e) {
+        std::cerr << kProg << ": " << e.what() << "\n";
+        return tool::kUsageError;
+    }
 
     try {
         const auto t0 = Clock::now();
@@ -395,6 +409,9 @@ int main(int argc, char** argv)
         if (o.verbose)
             std::fprintf(stderr, "%s: fit %.2f s, write %.2f s, peak memory %.0f MB\n", kProg, seconds,
                          std::chrono::duration<double>(Clock::now() - tw).count(), peakMemoryMB());
+    } catch (const ResourceError& e) {
+        std::cerr << kProg << ": " << o.input << ": " << e.what() << " (lower --solve-block or raise --max-memory)\n";
+        return 1;
     } catch (const std::exception& e) {
         std::cerr << kProg << ": " << e.what() << "\n";
         return 1;

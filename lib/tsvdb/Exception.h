@@ -38,4 +38,11 @@ public:
     using Exception::Exception;
 };
 
+/// Work refused because it would need more memory (or another resource) than allowed; the
+/// message gives the estimate and the limit.
+class ResourceError : public Exception {
+public:
+    using Exception::Exception;
+};
+
 } // namespace tsvdb

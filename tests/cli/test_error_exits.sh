@@ -56,6 +56,9 @@ bad "$vdb2ts" --tolerance in.vdb out.ts --tolerance nan
 bad "$vdb2ts" --initial-cell in.vdb out.ts --initial-cell 3
 bad "$vdb2ts" --fit-share in.vdb out.ts --fit-share 1.5
 bad "$vdb2ts" --smoothing in.vdb out.ts --smoothing inf
+bad "$vdb2ts" "memory limit of 1 MB" in.vdb out.ts --max-memory 1M
+bad "$vdb2ts" --max-memory in.vdb out.ts --max-memory 10X
+bad "$vdb2ts" --max-memory in.vdb out.ts --max-memory 0
 bad "$vdb2ts" nodir in.vdb nodir/out.ts --max-iterations 1
 
 # ts2vdb
@@ -81,6 +84,9 @@ bad "$tsrender" -absorb model.ts out.exr -res 8x8 --absorb 1,2
 bad "$tsrender" -camera model.ts out.exr -res 8x8 --camera fisheye
 bad "$tsrender" bad.transfer model.ts out.exr -res 8x8 --transfer bad.transfer
 bad "$tsrender" res model.ts out.exr -res 100000x100000
+bad "$tsrender" "memory limit" model.ts out.exr -res 65536x65536
+bad "$tsrender" "memory limit of 1 MB" model.ts out.exr -res 256x256 --max-memory 1M
+bad "$tsrender" --max-memory model.ts out.exr -res 8x8 --max-memory -1G
 bad "$tsrender" step model.ts out.exr -res 8x8 --step 0
 bad "$tsrender" focal model.ts out.exr -res 8x8 --focal nan
 bad "$tsrender" cutoff model.ts out.exr -res 8x8 --cutoff -1

@@ -52,5 +52,5 @@ check_bad "required"
 check_bad "bogus" model.ts --bogus
 
 "$tsinfo" --version | grep -q "tsinfo " || fail "--version"
-"$tsinfo" -h | grep -q "Usage" || fail "-h"
+"$tsinfo" -h > help.txt; grep -q "Usage" help.txt || fail "-h"
 echo "tsinfo CLI: all checks passed"

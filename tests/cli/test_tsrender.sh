@@ -101,6 +101,6 @@ expect_error "$tsrender" "no-such-dir" het.ts no-such-dir/out.exr
 ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
 
 # help and version
-"$tsrender" -h | grep -q -- "-translate" || fail "-h lacks vdb_render's flags"
+"$tsrender" -h > help.txt; grep -q -- "-translate" help.txt || fail "-h lacks vdb_render's flags"
 "$tsrender" --version | grep -q "tsrender" || fail "--version"
 echo "tsrender CLI tests passed"

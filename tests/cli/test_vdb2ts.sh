@@ -43,9 +43,10 @@ assert os.path.getsize("fog.ts") < os.path.getsize("fog_lossless.ts"), (os.path.
 PY
 expect_error "$vdb2ts" "--fit-share must be in (0, 1]" fog.vdb bad.ts --fit-share 1.5
 [ ! -e bad.ts ] || fail "vdb2ts wrote a model after a usage error"
-"$tsinfo" fog.ts | grep -q "tolerance 2% reached" || fail "tsinfo does not show the stored fit statistics"
-"$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.value_type = float" || fail "source value type not kept"
-"$tsinfo" fog.ts | grep -q "grid.ls2fog_sphere.class = fog volume" || fail "source grid class not kept"
+"$tsinfo" fog.ts > info.txt
+grep -q "tolerance 2% reached" info.txt || fail "tsinfo does not show the stored fit statistics"
+grep -q "grid.ls2fog_sphere.value_type = float" info.txt || fail "source value type not kept"
+grep -q "grid.ls2fog_sphere.class = fog volume" info.txt || fail "source grid class not kept"
 /usr/bin/python3 - <<'PY'
 import pyopenvdb as vdb
 grids = vdb.readAllGridMetadata("fog_err.vdb")
@@ -131,5 +132,5 @@ check_bad "--solver-tolerance must be in (0, 100]" fog.vdb out.ts --solver-toler
 check_bad "--solve-block must be >= 0" fog.vdb out.ts --solve-block -1
 check_bad "cannot write" fog.vdb /nonexistent/dir/out.ts --tolerance 0.05
 "$vdb2ts" --version | grep -q "vdb2ts " || fail "--version"
-"$vdb2ts" -h | grep -q -- "--smoothing" || fail "-h"
+"$vdb2ts" -h > help.txt; grep -q -- "--smoothing" help.txt || fail "-h"
 echo "vdb2ts CLI: all checks passed"

@@ -330,6 +330,24 @@ TEST(TestFitter, PrunedQuantisationTrialsAgreeWithFullMeasurements)
     EXPECT_LE(qr.candidateCells, uint64_t(qr.measurements - 1) * all.size());
 }
 
+TEST(TestFitter, ASolveOverTheMemoryLimitIsRefusedBeforeItsAllocations)
+{
+    auto g = denseGrid(16, [](double x, double y, double z) { return 0.01 * (x * y + z); });
+    auto src = fit::makeGridSource(g);
+    fit::FitOptions opts;
+    opts.maxMemoryBytes = uint64_t(1) << 20; // less than the process holds already
+    try {
+        fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts);
+        FAIL() << "no ResourceError";
+    } catch (const ResourceError& e) {
+        const std::string m = e.what();
+        EXPECT_NE(m.find("non-zeros"), std::string::npos) << m;
+        EXPECT_NE(m.find("memory limit of 1 MB"), std::string::npos) << m;
+    }
+    opts.maxMemoryBytes = uint64_t(1) << 40; // ample
+    EXPECT_NO_THROW(fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts));
+}
+
 TEST(TestFitter, RejectsNonFiniteAndEmpty)
 {
     auto g = denseGrid(8, [](double x, double, double) { return x; });

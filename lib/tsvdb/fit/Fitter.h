@@ -109,6 +109,11 @@ struct FitOptions {
     /// over every sample. Off: the control values stay as solved (lossless storage).
     bool quantise = false;
     double fitShare = 0.8;
+    /// A solve whose matrix, preconditioner and vectors would take the process past this many
+    /// bytes (counting what it holds already) throws ResourceError before allocating them,
+    /// instead of being killed by the system; 0: no limit. Estimated from the pattern's
+    /// non-zeros, once they are counted.
+    uint64_t maxMemoryBytes = 0;
     bool threaded = true;
     /// Called after each iteration (iteration number from 1, its statistics).
     std::function<void(int, const model::IterationStats&)> progress;

@@ -8,6 +8,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/math/BSpline.h>
+#include <tsvdb/util/Memory.h>
 
 #include <Eigen/Dense>
 
@@ -281,7 +282,7 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
 /// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
 /// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
 void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std::vector<uint32_t>* free,
-                  const std::vector<int32_t>& loc, bool floatValues)
+                  const std::vector<int32_t>& loc, bool floatValues, int channels, uint64_t maxMemory)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
     // Columns from forEachCoupled, one pass: fixed chunks of rows (by row count, so the result
@@ -322,6 +323,18 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         nnz += A.outer[i + 1];
         if (nnz >= INT32_MAX) throw ValueError("normal matrix too large: more than " + std::to_string(INT32_MAX) + " non-zeros");
         A.outer[i + 1] = int32_t(nnz);
+    }
+    // What the solve allocates from here on, estimated before any of it (the row pieces, about
+    // as large as the column indices, are already held): values, the incomplete-Cholesky
+    // factor and its pruned copy (up to 0.3 of the non-zeros each), and the solver's vectors.
+    if (maxMemory) {
+        const double valueBytes = floatValues ? 4.0 : 8.0;
+        const double needed = double(nnz) * valueBytes + 2.0 * 0.3 * double(nnz) * (valueBytes + 4.0) +
+                              8.0 * double(n) * double(channels) * 8.0;
+        util::checkMemory(uint64_t(needed), util::residentBytes(), maxMemory,
+                          "the solve for " + std::to_string(n) + " control values (" + std::to_string(nnz) +
+                              " non-zeros)",
+                          "");
     }
     A.inner.resize(size_t(nnz));
     for (size_t q = 0; q < nChunks; ++q) {
@@ -444,7 +457,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tPattern = Clock::now();
     const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
     LowerMatrix A;
-    buildPattern(lat, opts.threaded, A, free, loc, mixed);
+    buildPattern(lat, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
