@@ -73,7 +73,8 @@ struct Options {
           << ", max-iterations " << fit.maxIterations << ", initial-cell " << fit.initialCell << ", min-cell "
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
-          << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", local rings "
+          << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", band widening "
+          << (fit.localRefinement && fit.widenFinestBands ? "yes" : "no") << ", local rings "
           << fit.localRings << ", solve block "
           << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited"))
           << ", concurrent attributes " << concurrent << ", max memory "
@@ -163,6 +164,9 @@ int main(int argc, char** argv)
     app.add_flag("!--no-local-refinement", o.fit.localRefinement,
                  "start from the initial lattice instead of refining first where the data are not "
                  "locally smooth at the cell's scale");
+    app.add_flag("!--no-band-widening", o.fit.widenFinestBands,
+                 "after the local refinement, do not split the cells of twice the smallest edge that touch "
+                 "the smallest cells (the split saves a refinement round and, quantised, bits)");
     app.add_option("--local-rings", o.fit.localRings,
                    "after a refinement re-solve the changed anchors and this many rings of neighbours "
                    "(0: re-solve every anchor)")

@@ -20,11 +20,14 @@ valid_ts() { "$TSINFO" "$1" >/dev/null 2>&1; }
 valid_ppm() { # P6 header and exactly W*H*3 bytes of pixels
   /usr/bin/python3 - "$1" <<'PY'
 import sys
+import re
 b = open(sys.argv[1], "rb").read()
-parts = b.split(maxsplit=4)
-assert parts[0] == b"P6"
-w, h = int(parts[1]), int(parts[2])
-assert len(parts[4]) == w * h * 3
+# the header's four tokens, then exactly one whitespace byte before the pixels (which may
+# themselves start with bytes that look like whitespace)
+m = re.match(rb"P6\s+(\d+)\s+(\d+)\s+(\d+)\s", b)
+assert m
+w, h = int(m.group(1)), int(m.group(2))
+assert len(b) - m.end() == w * h * 3
 PY
 }
 

@@ -348,6 +348,56 @@ TEST(TestFitter, ASolveOverTheMemoryLimitIsRefusedBeforeItsAllocations)
     EXPECT_NO_THROW(fit::fitAttribute("f", *src, {0.0}, domainOf(*src, 8), opts));
 }
 
+TEST(TestFitter, WideningSplitsTheCoarserNeighboursOfTheFinestCells)
+{
+    // 16^3 of 2-voxel cells with a few split to 1 voxel: afterwards every cell touching one of
+    // those is a 1-voxel cell, and no other cell was split.
+    using lattice::Coord;
+    using lattice::IntBox;
+    lattice::TLattice lat(Coord(0), 8, Coord(2, 2, 2));
+    lat.refineUniform(2);
+    lat.build(false);
+    std::vector<IntBox> finest;
+    for (const Coord& p : {Coord(6, 6, 6), Coord(8, 6, 6), Coord(2, 12, 4)}) {
+        const int32_t c = lat.cellAt(p.asVec3d() + openvdb::Vec3d(0.5));
+        ASSERT_GE(c, 0);
+        lat.split(lat.cellNode(size_t(c)));
+    }
+    lat.build(false);
+    size_t twos = 0, expected = 0;
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        const IntBox cb = lat.cellBox(c);
+        if (cb.extent()[0] == 1) {
+            finest.push_back(cb);
+            continue;
+        }
+        ++twos;
+        bool touches = false;
+        for (int32_t o : lat.cellsOverlapping(IntBox{cb.lo - Coord(1), cb.hi + Coord(1)}))
+            touches = touches || lat.cellBox(size_t(o)).extent()[0] == 1;
+        expected += touches;
+    }
+    auto g = denseGrid(16, [](double, double, double) { return 0.5; });
+    auto src = fit::makeGridSource(g);
+    const size_t n = fit::widenFinestBands(lat, *src, {0.0}, 0.0, 1);
+    EXPECT_EQ(n, expected);
+    EXPECT_GT(n, 0u);
+    lat.build(false);
+    size_t twosAfter = 0;
+    for (size_t c = 0; c < lat.cellCount(); ++c) twosAfter += lat.cellBox(c).extent()[0] == 2;
+    EXPECT_EQ(twosAfter, twos - n);
+    for (const IntBox& f : finest)
+        for (int32_t o : lat.cellsOverlapping(IntBox{f.lo - Coord(1), f.hi + Coord(1)}))
+            EXPECT_EQ(lat.cellBox(size_t(o)).extent()[0], 1);
+    // With a tolerance the data meet (a constant), the local test splits nothing.
+    lattice::TLattice again(Coord(0), 8, Coord(2, 2, 2));
+    again.refineUniform(2);
+    again.build(false);
+    again.split(again.cellNode(size_t(again.cellAt(openvdb::Vec3d(6.5)))));
+    again.build(false);
+    EXPECT_EQ(fit::widenFinestBands(again, *src, {0.0}, 1e-3, 1), 0u);
+}
+
 TEST(TestFitter, RejectsNonFiniteAndEmpty)
 {
     auto g = denseGrid(8, [](double x, double, double) { return x; });
@@ -381,22 +431,28 @@ TEST(TestFitter, SharpInterfacesRefineLocally)
         lattice::TLattice init = m.makeLattice();
         init.refineUniform(opts.initialCell);
         init.build();
-        size_t inserted = 0, within2 = 0, within3 = 0;
+        size_t inserted = 0, within2 = 0, within3 = 0, within4 = 0;
         for (const auto& an : a.lattice().anchors()) {
             if (init.findAnchor(an.position, an.phantom) >= 0) continue;
             ++inserted;
             const double d = pv.interfaceDistance(an.position.asVec3d());
             within2 += d <= 2.0;
             within3 += d <= 3.0;
+            within4 += d <= 4.0;
         }
+        std::printf("%s: %zu inserted, %.3f within 2 voxels, %.3f within 3, %.3f within 4; %.3f control points per sample\n",
+                    g->getName().c_str(), inserted, double(within2) / double(inserted), double(within3) / double(inserted),
+                    double(within4) / double(inserted), double(a.lattice().anchorCount()) / double(st.sampleCount));
         ASSERT_GT(inserted, 0u);
-        // Measured: 73% (opacity) and 72% (colour) within 2 voxels, 90% within 3. (A 32^3
-        // volume gives 58%: there the coarse-to-fine grading around the interfaces weighs more.)
-        EXPECT_GE(double(within2) / double(inserted), 0.70) << g->getName();
-        EXPECT_GE(double(within3) / double(inserted), 0.85) << g->getName();
-        // This volume is interface-dense (about 1 control point per sample, 0.57 at 128^3);
-        // guard against refinement spreading beyond that.
-        EXPECT_LE(double(a.lattice().anchorCount()), 1.1 * double(st.sampleCount)) << g->getName();
+        // Measured: 66% (opacity) and 65% (colour) within 2 voxels, 82% and 81% within 3, 90% and
+        // 89% within 4 (the bands of 1-voxel cells are widened by one 2-voxel cell either side;
+        // without that, 73% within 2 and 90% within 3).
+        EXPECT_GE(double(within2) / double(inserted), 0.60) << g->getName();
+        EXPECT_GE(double(within3) / double(inserted), 0.77) << g->getName();
+        EXPECT_GE(double(within4) / double(inserted), 0.85) << g->getName();
+        // This volume is interface-dense (about 1.1 control points per sample); guard against
+        // refinement spreading beyond that.
+        EXPECT_LE(double(a.lattice().anchorCount()), 1.2 * double(st.sampleCount)) << g->getName();
         // The model is the background where the object is not (outside its block).
         model::EvalResult r;
         a.field().eval(openvdb::Vec3d(1, 1, 1), 0, r);
@@ -486,6 +542,9 @@ TEST(TestFitter, BlockSolvesAgreeWithTheGlobalSolve)
     fo.tolerance = 0.01;
     fo.maxIterations = 4;
     fo.solveBlockSize = 0;
+    // Refinement rounds after the first solve (which band widening would mostly make
+    // unnecessary here) are part of what the block solves must reproduce.
+    fo.widenFinestBands = false;
     const model::TSplineVolume dom = domainOf(*src, 8);
     const model::Attribute global = fit::fitAttribute("f", *src, {0.0}, dom, fo);
     size_t sweeps = 0;

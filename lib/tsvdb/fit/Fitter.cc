@@ -60,6 +60,21 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
     }
     lat.build(false); // no element anchor lists: the solves and the lazy model use the cells'
+    if (opts.localRefinement && opts.widenFinestBands) {
+        const auto tWiden = Clock::now();
+        const size_t firstNew = lat.nodes().size();
+        const size_t n = widenFinestBands(lat, src, background, 0.0, opts.minCell, opts.threaded);
+        if (n) {
+            if (opts.graded) lat.balance(firstNew);
+            lat.build(false);
+        }
+        if (opts.log) {
+            char line[128];
+            std::snprintf(line, sizeof(line), "finest bands widened: %zu cells split in %.2f s", n,
+                          std::chrono::duration<double>(Clock::now() - tWiden).count());
+            opts.log(line);
+        }
+    }
     // Made with the first solve's values: a constant attribute here would be extracted once for
     // nothing (about 5 s at 1.9M control points).
     std::optional<model::Attribute> current;

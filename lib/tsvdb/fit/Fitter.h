@@ -57,6 +57,14 @@ struct FitOptions {
     /// scale (see refineByLocalFit): the lattice starts near its final shape, so the global
     /// solves are few and refinement does not follow the ringing of coarse fits.
     bool localRefinement = true;
+    /// With localRefinement: then split every cell of edge 2 minCell that touches a cell of
+    /// edge minCell, before the first solve. After a solve on the locally refined lattice the
+    /// cells above the tolerance are almost all on either side of those transitions (the
+    /// coarser cells' functions reach into the band of finest cells), so the refinement rounds
+    /// would split these cells anyway, one expensive re-solve later. Split up front, the first
+    /// solve usually meets the tolerance with room to spare, and the larger quantisation step
+    /// that room allows saves more bits than the extra control points cost.
+    bool widenFinestBands = true;
     /// After a refinement, re-solve only for the new and changed anchors and this many rings
     /// of neighbours around them (anchors sharing an element; each ring is about three knot
     /// intervals), holding the others; 0 re-solves globally. The error is always measured on
@@ -175,6 +183,14 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
 /// Leaves without samples are not split. Deterministic; returns the number of splits. The
 /// lattice needs build() (and balance(), if graded) afterwards.
 size_t refineByLocalFit(lattice::TLattice& lat, const SampleSource& src, const std::vector<double>& background,
+                        double absTolerance, int minCell, bool threaded = true);
+
+/// Widen the bands of finest cells (edge @a minCell) by one cell: a cell of edge 2 minCell next
+/// to a finer one is split where the data deviate from its local window fit (refineByLocalFit's
+/// test) by more than @a absTolerance (every such cell for 0, as fitAttribute does with
+/// FitOptions::widenFinestBands). @a lat must be built; it needs
+/// build() (and balance()) again afterwards. Returns the number of splits. Deterministic.
+size_t widenFinestBands(lattice::TLattice& lat, const SampleSource& src, const std::vector<double>& background,
                         double absTolerance, int minCell, bool threaded = true);
 
 /// Least-squares solve on a fixed lattice (built). @a guess (anchors x channels) warm-starts

@@ -160,5 +160,36 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
     return splits;
 }
 
+size_t widenFinestBands(TLattice& lat, const SampleSource& src, const std::vector<double>& background,
+                        double absTolerance, int minCell, bool threaded)
+{
+    const int ch = src.channels();
+    const int32_t h = 2 * std::max(minCell, 1);
+    // Cells of edge 2 minCell with a finer neighbour (the finest cells touch none finer).
+    std::vector<uint32_t> cand;
+    for (size_t c = 0; c < lat.cellCount(); ++c) {
+        const IntBox cb = lat.cellBox(c);
+        if (cb.extent()[0] != h) continue;
+        bool finer = false;
+        for (int32_t o : lat.cellsOverlapping(IntBox{cb.lo - Coord(1), cb.hi + Coord(1)}))
+            finer = finer || lat.cellBox(size_t(o)).extent()[0] < h;
+        if (finer) cand.push_back(uint32_t(c));
+    }
+    const WindowOperator op(h, h);
+    std::vector<uint8_t> split(cand.size(), 0);
+    forRange(cand.size(), threaded, 8, [&](size_t b, size_t e) {
+        auto cur = src.cursor();
+        WindowScratch ws;
+        for (size_t i = b; i < e; ++i)
+            split[i] = absTolerance <= 0.0 ||
+                       windowResidual(op, lat.cellBox(cand[i]).lo, *cur, ch, background, ws) > absTolerance;
+    });
+    std::vector<int32_t> nodes;
+    for (size_t i = 0; i < cand.size(); ++i)
+        if (split[i]) nodes.push_back(lat.cellNode(cand[i]));
+    for (int32_t nd : nodes) lat.split(nd);
+    return nodes.size();
+}
+
 } // namespace fit
 } // namespace tsvdb
