@@ -21,9 +21,9 @@
 /// preconditioned with an incomplete Cholesky factor of the pruned matrix; the channels of a
 /// vector attribute share each matrix pass.
 ///
-/// fitAttribute first refines the lattice from the data (refineByLocalFit), solves once
-/// globally (in spatial blocks beyond FitOptions::solveBlockSize unknowns), then splits the
-/// cells above the tolerance and re-solves locally around them (FitOptions::localRings),
+/// fitAttribute first refines the lattice from the data (refineByLocalFit), widens the bands
+/// of finest cells by one cell (widenFinestBands), solves once globally (in spatial blocks
+/// beyond FitOptions::solveBlockSize unknowns), then splits the cells above the tolerance and re-solves locally around them (FitOptions::localRings),
 /// measuring the error of the whole model after every solve (streamed: the measured models
 /// keep no Bezier elements).
 #pragma once
