@@ -23,9 +23,9 @@
 ///
 /// fitAttribute first refines the lattice from the data (refineByLocalFit), widens the bands
 /// of finest cells by one cell (widenFinestBands), solves once globally (in spatial blocks
-/// beyond FitOptions::solveBlockSize unknowns), then splits the cells above the tolerance and re-solves locally around them (FitOptions::localRings),
-/// measuring the error of the whole model after every solve (streamed: the measured models
-/// keep no Bezier elements).
+/// beyond FitOptions::solveBlockSize unknowns), then splits the cells above the tolerance and
+/// re-solves locally around them (FitOptions::localRings), measuring the error of the whole
+/// model after every solve (streamed: the measured models keep no Bezier elements).
 #pragma once
 
 #include <tsvdb/fit/SampleSource.h>
