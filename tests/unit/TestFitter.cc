@@ -314,7 +314,7 @@ TEST(TestFitter, PrunedQuantisationTrialsAgreeWithFullMeasurements)
     auto fullPasses = [&](int j) {
         model::Attribute t = a;
         t.setControlValues(exact);
-        t.quantise(q0 * std::pow(2.0, 0.25 * j));
+        t.quantise(q0 * std::pow(2.0, double(j) / fit::kQuantisationStepsPerOctave));
         return fit::measureError(t, *src, range).maxError <= tol;
     };
     int lo = 0, hi = fit::kQuantisationSteps + 1;
@@ -323,7 +323,7 @@ TEST(TestFitter, PrunedQuantisationTrialsAgreeWithFullMeasurements)
         (fullPasses(mid) ? lo : hi) = mid;
     }
     const fit::QuantisationResult qr = fit::quantiseWithinTolerance(a, *src, range, tol, fitErr);
-    EXPECT_NEAR(qr.step, q0 * std::pow(2.0, 0.25 * lo), 1e-12 * range);
+    EXPECT_NEAR(qr.step, q0 * std::pow(2.0, double(lo) / fit::kQuantisationStepsPerOctave), 1e-12 * range);
     EXPECT_GT(lo, 0); // neighbouring quantisation errors cancel: more than the guaranteed step
     EXPECT_LE(qr.err.maxError, tol);
     EXPECT_NEAR(qr.err.maxError, independentMaxError(a, *g, range), 1e-6);

@@ -20,7 +20,7 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
     const double fitMaxError = fitError.maxError;
     const double budget = fitMaxError < tolerance ? tolerance - fitMaxError : 0.1 * tolerance;
     const double q0 = 2.0 * budget * range;
-    auto stepOf = [q0](int j) { return q0 * std::pow(2.0, 0.25 * j); };
+    auto stepOf = [q0](int j) { return q0 * std::pow(2.0, double(j) / kQuantisationStepsPerOctave); };
     // Cells by decreasing fitted max error (ties by index): the cells a trial must evaluate
     // are a prefix of this order.
     std::vector<uint32_t> byError(ncell);

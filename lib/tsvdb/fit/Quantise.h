@@ -18,12 +18,12 @@ struct QuantisationResult {
 };
 
 /// Quantise the control values of @a attr (fitted to @a src; @a fitError its measurement,
-/// fractions of @a range, with per-cell maxima) with the largest step q0 * 2^(j/4),
-/// j = 0..kQuantisationSteps, whose max error over every sample stays within @a tolerance.
+/// fractions of @a range, with per-cell maxima) with the largest step
+/// q0 * 2^(j / kQuantisationStepsPerOctave), j = 0..kQuantisationSteps, whose max error over every sample stays within @a tolerance.
 /// q0 = 2 (tolerance - fit max error) range is the step that cannot exceed the tolerance
 /// (every control value moves by at most q0 / 2 and the basis is a non-negative partition of
 /// unity); the quantisation errors of neighbouring control values mostly cancel, so larger
-/// steps usually still fit, and a bisection over j (about five trials) finds the largest that
+/// steps usually still fit, and a bisection over j (about six trials) finds the largest that
 /// does. Where the fit missed the tolerance, q0 = 0.2 tolerance range (the error may grow by a
 /// tenth of the tolerance).
 ///
@@ -36,8 +36,10 @@ struct QuantisationResult {
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
                                            double tolerance, const ErrorStats& fitError, bool threaded = true);
 
+/// Steps per doubling in quantiseWithinTolerance's search (step j is q0 * 2^(j / this)).
+constexpr int kQuantisationStepsPerOctave = 8;
 /// The largest j tried by quantiseWithinTolerance (steps up to 16 q0).
-constexpr int kQuantisationSteps = 16;
+constexpr int kQuantisationSteps = 4 * kQuantisationStepsPerOctave;
 
 } // namespace fit
 } // namespace tsvdb
