@@ -84,7 +84,7 @@ bad "$tsrender" -absorb model.ts out.exr -res 8x8 --absorb 1,2
 bad "$tsrender" -camera model.ts out.exr -res 8x8 --camera fisheye
 bad "$tsrender" bad.transfer model.ts out.exr -res 8x8 --transfer bad.transfer
 bad "$tsrender" res model.ts out.exr -res 100000x100000
-bad "$tsrender" "memory limit" model.ts out.exr -res 65536x65536
+bad "$tsrender" "memory limit of 64 GB" model.ts out.exr -res 65536x65536 --max-memory 64G
 bad "$tsrender" "memory limit of 1 MB" model.ts out.exr -res 256x256 --max-memory 1M
 bad "$tsrender" --max-memory model.ts out.exr -res 8x8 --max-memory -1G
 bad "$tsrender" step model.ts out.exr -res 8x8 --step 0
