@@ -44,7 +44,7 @@ if(TSVDB_BUILD_TOOLS)
   add_test(NAME cli.interrupted_write
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_interrupted_write.sh $<TARGET_FILE:vdb2ts>
                    $<TARGET_FILE:ts2vdb> $<TARGET_FILE:tsrender> $<TARGET_FILE:tssample> $<TARGET_FILE:vol2vdb>
-                   $<TARGET_FILE:tsinfo>)
+                   $<TARGET_FILE:tsinfo> $<TARGET_FILE:tsclassify>)
   add_test(NAME cli.error_exits
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cli/test_error_exits.sh $<TARGET_FILE:vdb2ts> $<TARGET_FILE:ts2vdb>
                    $<TARGET_FILE:vol2vdb> $<TARGET_FILE:tsclassify> $<TARGET_FILE:tsrender> $<TARGET_FILE:tssample>

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
-# A writing tool killed (SIGKILL) at any moment never leaves a half-written output: the previous
+# A writing tool killed (SIGKILL) at any moment (vdb2ts, ts2vdb, tsrender, tssample, vol2vdb,
+# tsclassify) never leaves a half-written output: the previous
 # file of that name stays byte for byte as it was, or is replaced by a complete one. Its
 # temporary file (NAME.tmp.PID.N) may stay behind; the next write of NAME removes those of dead
 # processes, never one of a running process.
 set -euo pipefail
 source "$(dirname "$0")/common.sh"
-vdb2ts=$1 ts2vdb=$2 tsrender=$3 tssample=$4 vol2vdb=$5
+vdb2ts=$1 ts2vdb=$2 tsrender=$3 tssample=$4 vol2vdb=$5 tsclassify=$7
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cd "$work"
@@ -17,6 +18,8 @@ head -c $((96 * 96 * 96)) /dev/urandom > vol.raw
 
 valid_vdb() { /usr/bin/python3 -c "import pyopenvdb as v, sys; assert len(v.readAll(sys.argv[1])[0]) > 0" "$1" 2>/dev/null; }
 valid_ts() { "$TSINFO" "$1" >/dev/null 2>&1; }
+# pyopenvdb reads no Int32 grids: tsrender reads the label grid (and fails on a malformed file)
+valid_labels() { "$tsrender" model.ts labels_check.ppm -res 8x8 --labels "$1" >/dev/null 2>&1 && rm -f labels_check.ppm; }
 valid_ppm() { # P6 header and exactly W*H*3 bytes of pixels
   /usr/bin/python3 - "$1" <<'PY'
 import sys
@@ -68,4 +71,5 @@ check out.vdb valid_vdb "$ts2vdb" model.ts out.vdb --scale 3
 check img.ppm valid_ppm "$tsrender" model.ts img.ppm -res 320x240
 check sample.vdb valid_vdb "$tssample" sample.vdb 96
 check vol.vdb valid_vdb "$vol2vdb" vol.raw vol.vdb --dims 96,96,96 --type uint8
+check labels.vdb valid_labels "$tsclassify" sample.vdb labels.vdb --feature "a:0.05:1:48,48,48"
 echo "interrupted writes: ok"
