@@ -124,7 +124,6 @@ bool errorWithin(const model::Attribute& attr, const SampleSource& src, double r
     const TLattice& lat = attr.lattice();
     const IntBox dom = lat.domain();
     const int ch = attr.channels();
-    const double bound = tolerance * range;
     std::atomic<bool> above{false};
     std::atomic<size_t> count{0};
     // The first cells alone (usually those with the largest errors), then the rest in ranges.
@@ -138,13 +137,15 @@ bool errorWithin(const model::Attribute& attr, const SampleSource& src, double r
             cs.gather(lat.cellBox(c), dom, *cur, stream, ch);
             count.fetch_add(1, std::memory_order_relaxed);
             for (size_t k = 0; k < cs.pts.size(); ++k)
-                if (!(sampleError(cs.val, cs.q, k, ch) <= bound)) {
+                // Rounded as measureError rounds its per-cell maxima, so that a step passing
+                // here is also within the tolerance by the statistics reported for it.
+                if (!(double(float(sampleError(cs.val, cs.q, k, ch) / range)) <= tolerance)) {
                     above = true;
                     break;
                 }
         }
     };
-    const size_t head = std::min<size_t>(cells.size(), 256);
+    const size_t head = std::min(cells.size(), kErrorWithinSerialHead);
     visit(0, head);
     if (!above && head < cells.size())
         forRange(cells.size() - head, threaded, 64, [&](size_t b, size_t e) { visit(head + b, head + e); });

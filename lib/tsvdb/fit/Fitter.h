@@ -160,6 +160,9 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
                         bool threaded = true, const std::vector<int32_t>* sameAs = nullptr,
                         const ErrorStats* previous = nullptr);
 
+/// errorWithin visits this many cells of its list alone before the rest in parallel.
+constexpr size_t kErrorWithinSerialHead = 256;
+
 /// Whether the model's error (max over channels, fraction of @a range) is at most
 /// @a tolerance at every sample of the cells listed. The cells are visited in the order given
 /// (with several threads, ranges of the list at once) and the visit stops at the first sample

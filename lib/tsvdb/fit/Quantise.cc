@@ -43,7 +43,7 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
         while (n < ncell && double(cellMax[byError[n]]) > threshold) ++n;
         // The worst cells first (a failing step fails there), the rest in lattice order,
         // which keeps a root's cells together.
-        const size_t head = std::min<size_t>(n, 256);
+        const size_t head = std::min(n, kErrorWithinSerialHead);
         std::vector<uint32_t> cells(byError.begin(), byError.begin() + std::ptrdiff_t(n));
         std::sort(cells.begin() + std::ptrdiff_t(head), cells.end());
         out.candidateCells += n;
