@@ -15,7 +15,7 @@ add_executable(tsvdb_unit
   unit/TestRegionGrowing.cc
   unit/TestParse.cc
 )
-target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB)
+target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB zstd::libzstd_shared)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)
 
 if(TSVDB_BUILD_TOOLS)

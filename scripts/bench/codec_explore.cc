@@ -3,10 +3,13 @@
 /// @brief Bits per control point of each control-value coding option on the attributes of a
 /// model, at quantisation steps given in % of the attribute's value range (round trip checked).
 ///   codec_explore model.ts 0.2 0.4 1
+///   codec_explore model.ts --decode   (decode speed of the stored coding, median of 9, 1 and all threads)
 #include <tsvdb/io/ControlCoding.h>
 #include <tsvdb/io/TsFile.h>
 
+#include <algorithm>
 #include <chrono>
+#include <cstring>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -22,6 +25,33 @@ int main(int argc, char** argv)
     io::ReadOptions ro;
     ro.extraction = model::Extraction::Lazy;
     const model::TSplineVolume m = io::readModel(argv[1], ro);
+    if (std::strcmp(argv[2], "--decode") == 0) {
+        for (size_t ai = 0; ai < m.attributeCount(); ++ai) {
+            const model::Attribute& a = m.attribute(ai);
+            const double step = a.quantisationStep();
+            if (!(step > 0)) continue;
+            std::vector<int64_t> k(a.controlValues().size());
+            for (size_t i = 0; i < k.size(); ++i)
+                k[i] = int64_t(std::nearbyint((a.controlValues()[i] - a.background()[i % size_t(a.channels())]) / step));
+            const auto bytes = io::encodeQuantised(a.lattice(), a.channels(), k);
+            for (int threaded = 0; threaded < 2; ++threaded) {
+                std::vector<double> t;
+                for (int rep = 0; rep < 9; ++rep) {
+                    const auto t0 = std::chrono::steady_clock::now();
+                    const auto back = io::decodeQuantised(a.lattice(), a.channels(), bytes.data(), bytes.size(), "x", threaded);
+                    t.push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+                    if (back != k) {
+                        std::fprintf(stderr, "round trip failed\n");
+                        return 1;
+                    }
+                }
+                std::sort(t.begin(), t.end());
+                std::printf("%-14s %9zu values %8zu bytes  %s  decode %.4f s  %.1f M values/s\n", a.name().c_str(), k.size(),
+                            bytes.size(), threaded ? "threaded" : "1 thread", t[4], double(k.size()) / 1e6 / t[4]);
+            }
+        }
+        return 0;
+    }
     for (size_t ai = 0; ai < m.attributeCount(); ++ai) {
         const model::Attribute& a = m.attribute(ai);
         const double range = a.fitStats().valueMax - a.fitStats().valueMin;

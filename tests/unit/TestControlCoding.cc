@@ -10,6 +10,9 @@
 #include <cmath>
 #include <random>
 
+#include <zstd.h>
+#include <tsvdb/io/Varint.h>
+
 using namespace tsvdb;
 using namespace tsvdb::test;
 
@@ -185,4 +188,159 @@ TEST(TestControlCoding, FloatAttributesQuantiseConsistently)
     EXPECT_THROW(a.quantise(1e-300), ValueError);
     EXPECT_THROW(a.quantise(-1.0), ValueError);
     EXPECT_THROW(a.quantise(std::nan("")), ValueError);
+}
+
+namespace {
+
+int64_t floorDivRef(int64_t a, int64_t b)
+{
+    int64_t q = a / b;
+    if (a % b != 0 && ((a < 0) != (b < 0))) --q;
+    return q;
+}
+
+/// The control value coding written plainly from its definition in ControlCoding.h and
+/// TsFile.h (anchor levels, corner anchors found by lattice search, rounded means, contexts),
+/// with prediction and contexts, packed as the format says: the coder must produce exactly
+/// these bytes.
+std::vector<uint8_t> referenceCoding(const TLattice& lat, int channels, const std::vector<int64_t>& k, int zstdLevel)
+{
+    int maxLevel = 0;
+    while ((1 << (maxLevel + 1)) <= lat.rootSize()) ++maxLevel;
+    const size_t n = lat.anchorCount(), ch = size_t(channels);
+    std::vector<int> level(n);
+    for (size_t i = 0; i < n; ++i) {
+        const lattice::Anchor& a = lat.anchors()[i];
+        if (a.isPhantom()) {
+            level[i] = -1;
+            continue;
+        }
+        int l = maxLevel;
+        for (int ax = 0; ax < 3; ++ax) {
+            const int32_t c = a.position[ax] - lat.origin()[ax];
+            if (c) l = std::min(l, __builtin_ctz(uint32_t(c)));
+        }
+        level[i] = l;
+    }
+    std::vector<size_t> order;
+    for (int l = maxLevel; l >= -1; --l)
+        for (size_t i = 0; i < n; ++i)
+            if (level[i] == l) order.push_back(i);
+    std::vector<std::vector<uint8_t>> streams(16 * ch + 1);
+    const lattice::IntBox dom = lat.domain();
+    auto inside = [&](const Coord& q) {
+        for (int ax = 0; ax < 3; ++ax)
+            if (q[ax] < dom.lo[ax] || q[ax] > dom.hi[ax]) return false;
+        return true;
+    };
+    for (size_t i : order) {
+        const Coord p = lat.anchors()[i].position;
+        std::vector<int64_t> corners;
+        if (level[i] < 0) {
+            corners.push_back(lat.findAnchor(p));
+        } else if (level[i] == maxLevel) {
+            for (int ax = 0; ax < 3 && corners.empty(); ++ax) {
+                Coord q = p;
+                q[ax] -= lat.rootSize();
+                if (inside(q)) corners.push_back(lat.findAnchor(q));
+            }
+        } else {
+            const int32_t h = 1 << level[i];
+            std::vector<int> odd;
+            for (int ax = 0; ax < 3; ++ax)
+                if (((p[ax] - lat.origin()[ax]) / h) % 2) odd.push_back(ax);
+            for (int c = 0; c < (1 << odd.size()); ++c) {
+                Coord q = p;
+                for (size_t b = 0; b < odd.size(); ++b) q[odd[b]] += ((c >> b) & 1) ? h : -h;
+                corners.push_back(lat.findAnchor(q));
+            }
+        }
+        for (int64_t j : corners) EXPECT_GE(j, 0) << "a corner anchor is missing";
+        for (size_t c = 0; c < ch; ++c) {
+            int64_t pred = 0, lo = 0, hi = 0;
+            if (!corners.empty()) {
+                int64_t sum = 0;
+                lo = INT64_MAX;
+                hi = INT64_MIN;
+                for (int64_t j : corners) {
+                    const int64_t v = k[size_t(j) * ch + c];
+                    sum += v;
+                    lo = std::min(lo, v);
+                    hi = std::max(hi, v);
+                }
+                const int64_t cnt = int64_t(corners.size());
+                pred = floorDivRef(2 * sum + cnt, 2 * cnt);
+            }
+            int bits = 0;
+            for (uint64_t spread = uint64_t(hi - lo); spread; spread >>= 1) ++bits;
+            const uint64_t z = io::detail::zigzag(k[i * ch + c] - pred);
+            auto& s = streams[c * 16 + size_t(std::min(15, bits))];
+            if (z < 255) {
+                s.push_back(uint8_t(z));
+            } else {
+                s.push_back(255);
+                io::detail::appendVarint(streams.back(), z - 255);
+            }
+        }
+    }
+    std::vector<uint8_t> out{uint8_t(io::Predictor::Parents), 1};
+    for (const auto& s : streams) {
+        io::detail::appendVarint(out, s.size());
+        if (s.empty()) continue;
+        std::vector<uint8_t> packed(ZSTD_compressBound(s.size()));
+        packed.resize(ZSTD_compress(packed.data(), packed.size(), s.data(), s.size(), zstdLevel));
+        io::detail::appendVarint(out, packed.size());
+        out.insert(out.end(), packed.begin(), packed.end());
+    }
+    return out;
+}
+
+} // namespace
+
+TEST(TestControlCoding, CodingMatchesAPlainImplementationOfTheFormat)
+{
+    std::mt19937_64 rng(21);
+    for (int trial = 0; trial < 5; ++trial) {
+        // root sizes 1 to 16, uneven root counts, refinement down to 1-voxel cells
+        const int rootSize = 1 << (trial % 5);
+        const TLattice lat =
+            randomLattice(rng, Coord(-3, 5, 2 * trial), rootSize, Coord(3, 1 + trial % 3, 2), rootSize > 1 ? 60 : 0);
+        for (int channels : {1, 3}) {
+            const std::vector<int64_t> k = netLike(rng, lat, channels);
+            io::CodingOptions o;
+            o.search = false;
+            o.predictor = io::Predictor::Parents;
+            o.contexts = true;
+            o.zstdLevel = 3;
+            EXPECT_EQ(io::encodeQuantised(lat, channels, k, o), referenceCoding(lat, channels, k, 3))
+                << "trial " << trial << " channels " << channels;
+        }
+    }
+}
+
+TEST(TestControlCoding, AHugeRootWithLittleRefinementDecodesWithoutDensePlanes)
+{
+    // One root of 2^16 voxels split only toward two opposite corners: the finest level's dense
+    // y-z plane would hold 2^30 entries; the coder must not allocate it.
+    TLattice lat(Coord(0), 1 << 16, Coord(1, 1, 1));
+    for (const Coord target : {Coord(0), Coord((1 << 16) - 1)}) {
+        for (int depth = 0; depth < 16; ++depth) {
+            std::vector<int32_t> leaf;
+            for (size_t nd = 0; nd < lat.nodes().size(); ++nd) {
+                const lattice::Node& node = lat.nodes()[nd];
+                if (!node.isLeaf() || node.size == 1) continue;
+                const lattice::IntBox b = node.box();
+                bool in = true;
+                for (int ax = 0; ax < 3; ++ax) in = in && target[ax] >= b.lo[ax] && target[ax] < b.hi[ax];
+                if (in) leaf.push_back(int32_t(nd));
+            }
+            for (int32_t nd : leaf) lat.split(nd);
+        }
+    }
+    lat.balance();
+    lat.build(false);
+    std::mt19937_64 rng(5);
+    const std::vector<int64_t> k = netLike(rng, lat, 1);
+    const std::vector<uint8_t> bytes = io::encodeQuantised(lat, 1, k);
+    EXPECT_EQ(io::decodeQuantised(lat, 1, bytes.data(), bytes.size(), "huge"), k);
 }

@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstring>
 #include <memory>
+#include <unordered_map>
 
 namespace tsvdb {
 namespace io {
@@ -31,144 +32,254 @@ int64_t floorDiv(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) 
 
 int bitLength(uint64_t v) { return v ? 64 - __builtin_clzll(v) : 0; }
 
-/// Search positions for TLattice::findAnchorNear, one per offset {-1,0,1}^3 (index 13: the
-/// anchor's own position): the same offset from anchors taken in index order lands on keys in
-/// increasing order, so each search starts next to the previous one.
-struct Cursors {
-    size_t at[27];
-    explicit Cursors(size_t start) { std::fill(at, at + 27, start); }
+/// Position of an anchor relative to the lattice origin, from its key (TLattice::anchorKeys).
+struct Rel {
+    uint32_t x, y, z;
+    bool real;
+    explicit Rel(uint64_t key)
+    {
+        constexpr int b = lattice::TLattice::kAnchorKeyBits;
+        constexpr uint64_t mask = (uint64_t(1) << b) - 1;
+        const uint64_t vk = key >> 5;
+        x = uint32_t(vk >> (2 * b));
+        y = uint32_t((vk >> b) & mask);
+        z = uint32_t(vk & mask);
+        real = (key & 31) == lattice::TLattice::kRealAnchorCode;
+    }
 };
 
-/// The coarse-to-fine order of the anchors (by level, coarsest first, then by index) and the
-/// prediction of each from those before it.
-class Plan {
+/// The control values of one x plane of a grid (spacing 2^shift in y and z), each with the
+/// number of the plane that wrote it, so that a buffer is reused without clearing. Dense
+/// unless the plane would be far larger than the lattice (a huge root with little refinement,
+/// as only a crafted file has): then a hash map of the entries present.
+template <int CH> class Plane {
 public:
-    Plan(const lattice::TLattice& lat, Predictor predictor, bool threaded) : mLat(lat), mPredictor(predictor)
+    struct Entry {
+        int64_t v[CH];
+        uint32_t plane;
+    };
+    /// @a maxDense: the most entries held densely.
+    void reset(int shift, const lattice::Coord& extent, size_t maxDense)
     {
-        const auto& anchors = lat.anchors();
-        const size_t n = anchors.size();
-        while ((1 << (mMaxLevel + 1)) <= lat.rootSize()) ++mMaxLevel;
-        mLevel.resize(n);
-        mPosition.resize(n);
-        util::forRange(n, threaded, size_t(1) << 14, [&](size_t b, size_t e) {
-            for (size_t i = b; i < e; ++i) {
-                mPosition[i] = anchors[i].position;
-                int l = mMaxLevel;
-                for (int a = 0; a < 3; ++a) {
-                    const uint32_t c = uint32_t(anchors[i].position[a] - lat.origin()[a]);
-                    if (c) l = std::min(l, __builtin_ctz(c));
-                }
-                mLevel[i] = int8_t(anchors[i].isPhantom() ? -1 : l);
-            }
-        });
-        // groups: real levels mMaxLevel .. 0, then the phantoms
-        const size_t groups = size_t(mMaxLevel) + 2;
-        std::vector<size_t> count(groups, 0);
-        for (size_t i = 0; i < n; ++i) ++count[group(i)];
-        mGroupStart.assign(groups + 1, 0);
-        for (size_t g = 0; g < groups; ++g) mGroupStart[g + 1] = mGroupStart[g] + count[g];
-        std::vector<size_t> at(mGroupStart.begin(), mGroupStart.end() - 1);
-        mOrder.resize(n);
-        for (size_t i = 0; i < n; ++i) mOrder[at[group(i)]++] = uint32_t(i);
+        mShift = shift;
+        mDimZ = (uint32_t(extent[2]) >> shift) + 1;
+        const size_t dimY = (uint32_t(extent[1]) >> shift) + 1;
+        mSparse = dimY > maxDense / mDimZ;
+        mMap.clear();
+        if (mSparse) std::vector<Entry>().swap(mEntries);
+        else mEntries.assign(dimY * mDimZ, Entry{{}, 0});
+        mPlane = UINT32_MAX; // matches no entry until begin()
     }
-
-    const std::vector<uint32_t>& order() const { return mOrder; }
-    /// Order positions [first, second) of group @a g: 0 = the root corners, which depend on
-    /// each other (predicted serially); every later group depends only on earlier groups.
-    size_t groupCount() const { return mGroupStart.size() - 1; }
-    std::pair<size_t, size_t> groupRange(size_t g) const { return {mGroupStart[g], mGroupStart[g + 1]}; }
-
-    /// Prediction of anchor @a i per channel from the values @a k of anchors in earlier groups
-    /// (or, for root corners, earlier root corners), and the context class of each channel.
-    void predict(size_t i, const int64_t* k, int channels, int64_t* pred, int* ctx, Cursors& cur) const
+    /// Begin plane number @a plane (>= 1); entries of earlier planes read as absent.
+    void begin(uint32_t plane)
     {
-        const lattice::Coord& position = mPosition[i];
-        int64_t sum[3] = {0, 0, 0}, lo[3], hi[3];
-        int64_t count = 0;
-        for (int c = 0; c < channels; ++c) {
-            lo[c] = INT64_MAX;
-            hi[c] = INT64_MIN;
-        }
-        auto use = [&](int64_t j) {
-            if (j < 0) return;
-            ++count;
-            for (int c = 0; c < channels; ++c) {
-                const int64_t v = k[size_t(j) * size_t(channels) + size_t(c)];
-                sum[c] += v;
-                lo[c] = std::min(lo[c], v);
-                hi[c] = std::max(hi[c], v);
-            }
-        };
-        auto find = [&](const lattice::Coord& q, int offset) { return mLat.findAnchorNear(q, cur.at[offset]); };
-        if (mLevel[i] < 0) { // a phantom
-            use(find(position, 13));
-        } else if (mPredictor == Predictor::Parents) {
-            const int32_t h = int32_t(1) << mLevel[i];
-            if (mLevel[i] == mMaxLevel) { // a root corner: the previous one along x, else y, else z
-                static const int kBack[3] = {12, 10, 4}; // offset index of -h along x, y, z
-                for (int a = 0; a < 3 && count == 0; ++a) {
-                    lattice::Coord q = position;
-                    q[a] -= h;
-                    use(find(q, kBack[a]));
-                }
-            } else {
-                int odd[3], nodd = 0; // axes where the anchor sits at an odd multiple of h
-                for (int a = 0; a < 3; ++a)
-                    if (((position[a] - mLat.origin()[a]) >> mLevel[i]) & 1) odd[nodd++] = a;
-                for (int corner = 0; corner < (1 << nodd); ++corner) {
-                    lattice::Coord q = position;
-                    int offset = 13; // (dx + 1) + 3 (dy + 1) + 9 (dz + 1)
-                    static const int kStride[3] = {1, 3, 9};
-                    for (int b = 0; b < nodd; ++b) {
-                        const bool up = (corner >> b) & 1;
-                        q[odd[b]] += up ? h : -h;
-                        offset += up ? kStride[odd[b]] : -kStride[odd[b]];
-                    }
-                    use(find(q, offset));
-                }
-            }
-        }
-        for (int c = 0; c < channels; ++c) {
-            if (count == 0) {
-                pred[c] = 0;
-                ctx[c] = 0;
-                continue;
-            }
-            pred[c] = floorDiv(2 * sum[c] + count, 2 * count);
-            ctx[c] = std::min(kContexts - 1, bitLength(uint64_t(hi[c] - lo[c])));
-        }
+        mPlane = plane;
+        mMap.clear();
     }
+    size_t slot(uint32_t y, uint32_t z) const { return size_t(y >> mShift) * mDimZ + (z >> mShift); }
+    void put(size_t s, const int64_t* v)
+    {
+        Entry& e = mSparse ? mMap[s] : mEntries[s];
+        e.plane = mPlane;
+        for (int c = 0; c < CH; ++c) e.v[c] = v[c];
+    }
+    const int64_t* get(size_t s) const
+    {
+        if (mSparse) {
+            const auto it = mMap.find(s);
+            return it == mMap.end() ? nullptr : it->second.v;
+        }
+        return mEntries[s].plane == mPlane ? mEntries[s].v : nullptr;
+    }
+    size_t dimZ() const { return mDimZ; }
 
 private:
-    size_t group(size_t i) const { return mLevel[i] < 0 ? size_t(mMaxLevel) + 1 : size_t(mMaxLevel - mLevel[i]); }
-
-    const lattice::TLattice& mLat;
-    Predictor mPredictor;
-    int mMaxLevel = 0;
-    std::vector<int8_t> mLevel; ///< per anchor; -1 for phantoms
-    /// Per anchor, copied out of the 76-byte anchors once: predict() reads 12 bytes per anchor.
-    std::vector<lattice::Coord> mPosition;
-    std::vector<uint32_t> mOrder;
-    std::vector<size_t> mGroupStart;
+    int mShift = 0;
+    uint32_t mDimZ = 1;
+    uint32_t mPlane = 0;
+    bool mSparse = false;
+    std::vector<Entry> mEntries;
+    std::unordered_map<size_t, Entry> mMap;
 };
 
-/// Predictions and contexts of order positions [b, e) (in parallel unless they depend on each
-/// other, as the root corners do: then @a serial).
-struct Predictions {
-    std::vector<int64_t> pred;
-    std::vector<int> ctx;
-    void compute(const Plan& plan, size_t b, size_t e, const int64_t* k, int channels, bool threaded)
-    {
-        const size_t ch = size_t(channels);
-        pred.resize((e - b) * ch);
-        ctx.resize((e - b) * ch);
-        util::forRange(e - b, threaded, 4096, [&](size_t lo, size_t hi) {
-            Cursors cur(plan.order()[b + lo]);
-            for (size_t r = lo; r < hi; ++r)
-                plan.predict(plan.order()[b + r], k, channels, &pred[r * ch], &ctx[r * ch], cur);
-        });
+/// The rounded mean of @a count values (floor((2 sum + count) / (2 count))) per channel, and
+/// the context class of their spread.
+template <int CH> inline void meanOf(const int64_t* const* src, int count, int64_t* pred, int* ctx)
+{
+    for (int c = 0; c < CH; ++c) {
+        if (count == 0) {
+            pred[c] = 0;
+            ctx[c] = 0;
+            continue;
+        }
+        int64_t sum = 0, lo = INT64_MAX, hi = INT64_MIN;
+        for (int s = 0; s < count; ++s) {
+            const int64_t v = src[s][c];
+            sum += v;
+            lo = std::min(lo, v);
+            hi = std::max(hi, v);
+        }
+        // count is a power of two in a valid lattice: then the division is a shift
+        pred[c] = (count & (count - 1)) == 0 ? (2 * sum + count) >> (__builtin_ctz(unsigned(count)) + 1)
+                                             : floorDiv(2 * sum + count, 2 * int64_t(count));
+        ctx[c] = std::min(kContexts - 1, bitLength(uint64_t(hi - lo)));
     }
-};
+}
+
+/// Visit every anchor in the coding order with its prediction and context per channel, from
+/// the values @a k of the anchors visited before it; @a visit(i, pred, ctx) sets
+/// k[i * channels + c] (the decoder from the symbols, the encoder checks nothing).
+///
+/// The order: the root corners, then each finer level, then the phantoms; within each, by
+/// anchor index (x, then y, then z). A level's anchors are visited x plane by x plane: the
+/// coarser anchors of the planes that hold their parents are copied into dense y-z planes of
+/// the parents' spacing, so every parent is one array lookup and every access moves forward
+/// through memory.
+template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& lat, Predictor predictor, int64_t* k, Visit&& visit)
+{
+    const std::vector<uint64_t>& keys = lat.anchorKeys();
+    const size_t n = keys.size();
+    constexpr size_t ch = size_t(CH);
+    const lattice::Coord extent = lat.domain().extent();
+    int maxLevel = 0;
+    while ((1 << (maxLevel + 1)) <= lat.rootSize()) ++maxLevel;
+    // runStart[x]: the first anchor whose relative x is >= x
+    // level[i]: the largest power 2^l (up to the root size) dividing all coordinates of
+    // anchor i, or -1 for a phantom; one byte per anchor for the scans below.
+    std::vector<size_t> runStart(size_t(extent[0]) + 2, n);
+    std::vector<int8_t> level(n);
+    std::vector<size_t> perLevel(size_t(maxLevel) + 2, 0); // [l + 1]: anchors of level l
+    for (size_t i = n; i-- > 0;) {
+        const Rel a(keys[i]);
+        runStart[a.x] = i;
+        const uint32_t c = a.x | a.y | a.z;
+        level[i] = int8_t(!a.real ? -1 : c ? std::min(maxLevel, __builtin_ctz(c)) : maxLevel);
+        ++perLevel[size_t(level[i] + 1)];
+    }
+    for (size_t x = size_t(extent[0]) + 1; x-- > 0;) runStart[x] = std::min(runStart[x], runStart[x + 1]);
+    const bool parents = predictor == Predictor::Parents;
+    const size_t maxDense = 4 * n + (size_t(1) << 16);
+    int64_t pred[3];
+    int ctx[3];
+    const int64_t* src[8];
+    auto visitNoPrediction = [&](size_t i) {
+        for (size_t c = 0; c < ch; ++c) {
+            pred[c] = 0;
+            ctx[c] = 0;
+        }
+        visit(i, pred, ctx);
+    };
+
+    // The root corners, each predicted by the previous one along x, else y, else z.
+    {
+        const uint32_t r = uint32_t(1) << maxLevel;
+        Plane<CH> planes[2];
+        for (auto& p : planes) p.reset(maxLevel, extent, maxDense);
+        for (uint32_t x = 0, m = 1; x <= uint32_t(extent[0]); x += r, ++m) {
+            Plane<CH>& cur = planes[m & 1];
+            const Plane<CH>& prev = planes[(m - 1) & 1];
+            cur.begin(m);
+            for (size_t i = runStart[x]; i < runStart[x + 1]; ++i) {
+                if (level[i] != maxLevel) continue;
+                const Rel a(keys[i]);
+                if (!parents) {
+                    visitNoPrediction(i);
+                    continue;
+                }
+                const size_t s = cur.slot(a.y, a.z);
+                const int64_t* q = prev.get(s);
+                if (!q && a.y) q = cur.get(s - cur.dimZ());
+                if (!q && a.z) q = cur.get(s - 1);
+                src[0] = q;
+                meanOf<CH>(src, q ? 1 : 0, pred, ctx);
+                visit(i, pred, ctx);
+                cur.put(s, &k[i * ch]);
+            }
+        }
+    }
+
+    // Each finer level: an anchor at an odd multiple of h on some axes sits in the middle of a
+    // cell of edge 2h of the coarser levels, whose 2, 4 or 8 corners predict it.
+    Plane<CH> planes[2];
+    for (int l = maxLevel - 1; l >= 0; --l) {
+        if (perLevel[size_t(l) + 1] == 0) continue;
+        const uint32_t h = uint32_t(1) << l, h2 = 2 * h;
+        if (parents)
+            for (auto& p : planes) p.reset(l + 1, extent, maxDense);
+        uint32_t filled = 0; // planes 1 .. filled hold x = 0, 2h, .. (filled - 1) 2h
+        auto fill = [&](uint32_t m) { // plane number m + 1: the coarser anchors at x = 2h m
+            Plane<CH>& p = planes[m & 1];
+            p.begin(m + 1);
+            const uint32_t x = m * h2;
+            for (size_t i = runStart[x]; i < runStart[x + 1]; ++i) {
+                if (level[i] <= l) continue;
+                const Rel a(keys[i]);
+                p.put(p.slot(a.y, a.z), &k[i * ch]);
+            }
+            filled = m + 1;
+        };
+        for (uint32_t x = 0; x <= uint32_t(extent[0]); x += h) {
+            const uint32_t m = x / h2;
+            const bool oddX = (x & h) != 0;
+            if (parents)
+                while (filled <= m + (oddX ? 1u : 0u)) fill(filled);
+            const Plane<CH>& p0 = planes[m & 1];
+            const Plane<CH>& p1 = planes[(m + 1) & 1];
+            for (size_t i = runStart[x]; i < runStart[x + 1]; ++i) {
+                if (level[i] != l) continue;
+                const Rel a(keys[i]);
+                if (!parents) {
+                    visitNoPrediction(i);
+                    continue;
+                }
+                const size_t s = p0.slot(a.y, a.z);
+                const size_t dy = (a.y & h) ? p0.dimZ() : 0, dz = (a.z & h) ? 1 : 0;
+                int count = 0;
+                auto take = [&](const Plane<CH>& p, size_t at) {
+                    if (const int64_t* v = p.get(at)) src[count++] = v;
+                };
+                take(p0, s);
+                if (dz) take(p0, s + dz);
+                if (dy) {
+                    take(p0, s + dy);
+                    if (dz) take(p0, s + dy + dz);
+                }
+                if (oddX) {
+                    take(p1, s);
+                    if (dz) take(p1, s + dz);
+                    if (dy) {
+                        take(p1, s + dy);
+                        if (dz) take(p1, s + dy + dz);
+                    }
+                }
+                meanOf<CH>(src, count, pred, ctx);
+                visit(i, pred, ctx);
+            }
+        }
+    }
+
+    // The phantoms, each predicted by the real anchor at its position (an adjacent key).
+    for (size_t i = 0; i < n; ++i) {
+        if (level[i] >= 0) continue;
+        const uint64_t want = (keys[i] & ~uint64_t(31)) | lattice::TLattice::kRealAnchorCode;
+        int count = 0;
+        for (size_t j = i; j-- > 0 && (keys[j] >> 5) == (want >> 5);)
+            if (keys[j] == want) src[count++] = &k[j * ch];
+        for (size_t j = i + 1; count == 0 && j < n && (keys[j] >> 5) == (want >> 5); ++j)
+            if (keys[j] == want) src[count++] = &k[j * ch];
+        meanOf<CH>(src, count, pred, ctx);
+        visit(i, pred, ctx);
+    }
+}
+
+template <typename Visit> void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, int64_t* k, Visit&& visit)
+{
+    switch (channels) {
+    case 1: sweepChannels<1>(lat, predictor, k, visit); break;
+    case 2: sweepChannels<2>(lat, predictor, k, visit); break;
+    default: sweepChannels<3>(lat, predictor, k, visit); break;
+    }
+}
 
 struct Cursor {
     const uint8_t* p;
@@ -205,34 +316,27 @@ struct Streams {
 
 /// The symbol streams of @a k under one configuration.
 Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k, Predictor predictor,
-                    bool contexts, bool threaded)
+                    bool contexts)
 {
-    const Plan plan(lat, predictor, threaded);
     const size_t ch = size_t(channels);
     Streams st;
     st.symbols.resize(contexts ? size_t(kContexts) * ch + 1 : 2);
     std::vector<uint8_t>& esc = st.symbols.back();
-    Predictions p;
-    for (size_t g = 0; g < plan.groupCount(); ++g) {
-        const auto [b, e] = plan.groupRange(g);
-        // Every group's predictions read only values of earlier groups (or, within the root
-        // corners, earlier root corners): all known to the encoder, so any order works here.
-        p.compute(plan, b, e, k.data(), channels, threaded);
-        for (size_t r = 0; r < e - b; ++r) {
-            const size_t i = plan.order()[b + r];
-            for (size_t c = 0; c < ch; ++c) {
-                const uint64_t z = zigzag(k[i * ch + c] - p.pred[r * ch + c]);
-                auto& s = st.symbols[contexts ? c * kContexts + size_t(p.ctx[r * ch + c]) : 0];
-                if (z < kEscape) {
-                    s.push_back(uint8_t(z));
-                } else {
-                    s.push_back(kEscape);
-                    detail::appendVarint(esc, z - kEscape);
-                    ++st.escapes;
-                }
+    // The sweep reads predictions from the values it visited: all known to the encoder.
+    std::vector<int64_t> values = k;
+    sweep(lat, predictor, channels, values.data(), [&](size_t i, const int64_t* pred, const int* ctx) {
+        for (size_t c = 0; c < ch; ++c) {
+            const uint64_t z = zigzag(k[i * ch + c] - pred[c]);
+            auto& s = st.symbols[contexts ? c * kContexts + size_t(ctx[c]) : 0];
+            if (z < kEscape) {
+                s.push_back(uint8_t(z));
+            } else {
+                s.push_back(kEscape);
+                detail::appendVarint(esc, z - kEscape);
+                ++st.escapes;
             }
         }
-    }
+    });
     return st;
 }
 
@@ -283,7 +387,7 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
                        : std::vector<Config>{{options.predictor, options.contexts}};
     std::vector<uint8_t> best;
     for (const Config& cf : configs) {
-        const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts, options.threaded);
+        const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts);
         double bits = 0.0;
         std::vector<uint8_t> out = packStreams(st, cf.predictor, cf.contexts, options.zstdLevel, options.threaded, &bits);
         if (best.empty() || out.size() < best.size()) {
@@ -348,13 +452,18 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
     for (uint8_t b : bad)
         if (b) in.fail("corrupt control value stream");
 
-    const Plan plan(lat, Predictor(pr), threaded);
     std::vector<int64_t> k(nvalues, 0);
-    std::vector<size_t> at(streams.size(), 0);
+    // the next symbol and the end of each stream
+    const uint8_t* at[size_t(kContexts) * 3 + 1];
+    const uint8_t* end[size_t(kContexts) * 3 + 1];
+    for (size_t s = 0; s < streams.size(); ++s) {
+        at[s] = streams[s].data();
+        end[s] = at[s] + streams[s].size();
+    }
     Cursor esc{streams.back().data(), streams.back().data() + streams.back().size(), where};
     auto next = [&](size_t s) -> int64_t {
-        if (at[s] >= streams[s].size()) in.fail("control value stream ends early");
-        uint64_t z = streams[s][at[s]++];
+        if (at[s] == end[s]) in.fail("control value stream ends early");
+        uint64_t z = *at[s]++;
         if (z == kEscape) {
             const uint64_t extra = esc.varint("control value escape");
             if (extra > (uint64_t(1) << 60)) in.fail("control value escape out of range");
@@ -362,32 +471,14 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
         }
         return unzigzag(z);
     };
-    auto store = [&](size_t i, size_t c, int64_t pred, int64_t r) {
-        const int64_t v = pred + r; // |pred| <= kMaxMagnitude, |r| <= 2^59: no overflow
-        if (v > kMaxMagnitude || v < -kMaxMagnitude) in.fail("decoded control value out of range");
-        k[i * ch + c] = v;
-    };
-    Predictions p;
-    for (size_t g = 0; g < plan.groupCount(); ++g) {
-        const auto [b, e] = plan.groupRange(g);
-        if (g == 0) { // root corners depend on earlier root corners: one at a time
-            int64_t pred[3];
-            int ctx[3];
-            Cursors cur(0);
-            for (size_t r = b; r < e; ++r) {
-                const size_t i = plan.order()[r];
-                plan.predict(i, k.data(), channels, pred, ctx, cur);
-                for (size_t c = 0; c < ch; ++c) store(i, c, pred[c], next(contexts ? c * kContexts + size_t(ctx[c]) : 0));
-            }
-            continue;
+    sweep(lat, Predictor(pr), channels, k.data(), [&](size_t i, const int64_t* pred, const int* ctx) {
+        for (size_t c = 0; c < ch; ++c) {
+            const int64_t v = pred[c] + next(contexts ? c * kContexts + size_t(ctx[c]) : 0);
+            // |pred| <= kMaxMagnitude, |r| <= 2^59: no overflow
+            if (v > kMaxMagnitude || v < -kMaxMagnitude) in.fail("decoded control value out of range");
+            k[i * ch + c] = v;
         }
-        p.compute(plan, b, e, k.data(), channels, threaded);
-        for (size_t r = 0; r < e - b; ++r) {
-            const size_t i = plan.order()[b + r];
-            for (size_t c = 0; c < ch; ++c)
-                store(i, c, p.pred[r * ch + c], next(contexts ? c * kContexts + size_t(p.ctx[r * ch + c]) : 0));
-        }
-    }
+    });
     return k;
 }
 

@@ -18,8 +18,12 @@
 /// levels, always present in an octree T-lattice) predict it by their rounded mean, as SZ3's
 /// interpolation predictor does on grids. Root corners are predicted by the previous root
 /// corner along x, y or z; phantom anchors (the boundary layers) by the real anchor at their
-/// position. Because every anchor below the root level depends only on coarser ones, a level
-/// is decoded in parallel (deterministically: the same values for any thread count).
+/// position. The coder finds the corners without searching: it walks each level's anchors x
+/// plane by x plane in index order and keeps the coarser anchors of the two x planes around
+/// them in dense y-z arrays of the corners' spacing, so each corner is one array lookup and
+/// memory is read front to back (two such planes: memory in proportion to the domain's y-z
+/// cross-section at the finest level, not to its volume). The values are the same for any
+/// thread count: only the zstd frames are decoded in parallel.
 ///
 /// Entropy coding: residual r = k - prediction, zig-zag mapped; each symbol goes to the stream
 /// of its context (how much the corners disagree, in 16 classes by bit length of their spread;
@@ -66,7 +70,8 @@ struct CodingReport {
 std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k,
                                      const CodingOptions& options = CodingOptions(), CodingReport* report = nullptr);
 
-/// Decode what encodeQuantised wrote. @throw FormatError naming @a where on malformed data.
+/// Decode what encodeQuantised wrote (with @a threaded, the streams' zstd frames in parallel).
+/// @throw FormatError naming @a where on malformed data.
 std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels, const uint8_t* data, size_t size,
                                      const std::string& where, bool threaded = true);
 

@@ -25,15 +25,17 @@ inline bool boxesMeet(const IntBox& s, const IntBox& b)
     return true;
 }
 
-constexpr int kKeyBits = 19; // per axis: domains up to 2^19 - 1 voxels per axis
+constexpr int kKeyBits = TLattice::kAnchorKeyBits; // per axis: domains up to 2^19 - 1 voxels per axis
 constexpr int64_t kMaxExtent = (int64_t(1) << kKeyBits) - 1;
 
 bool isPowerOfTwo(int64_t v) { return v > 0 && (v & (v - 1)) == 0; }
 
-int phantomCode(const std::array<int8_t, 3>& ph)
+constexpr int phantomCode(const std::array<int8_t, 3>& ph)
 {
     return (ph[0] + 1) + 3 * (ph[1] + 1) + 9 * (ph[2] + 1);
 }
+
+static_assert(phantomCode({{0, 0, 0}}) == int(TLattice::kRealAnchorCode), "real anchor code");
 
 std::string str(const Coord& c)
 {

@@ -176,6 +176,16 @@ public:
     /// @{
     const std::vector<Anchor>& anchors() const { return mAnchors; }
     size_t anchorCount() const { return mAnchors.size(); }
+    /// Bits per axis of an anchor key.
+    static constexpr int kAnchorKeyBits = 19;
+    /// Phantom code of a real anchor in an anchor key.
+    static constexpr uint64_t kRealAnchorCode = 13;
+    /// The anchors' keys, parallel to anchors() and strictly increasing:
+    /// ((x << 2B) | (y << B) | z) << 5 | code, where (x, y, z) is the position relative to
+    /// origin(), B = kAnchorKeyBits and code = (phantom[0] + 1) + 3 (phantom[1] + 1) +
+    /// 9 (phantom[2] + 1). Eight bytes per anchor: scans that need only positions read these
+    /// instead of the 76-byte anchors.
+    const std::vector<uint64_t>& anchorKeys() const { return mAnchorKeys; }
     /// Index of the anchor at @a position with phantom code @a phantom, or -1.
     int64_t findAnchor(const Coord& position, const std::array<int8_t, 3>& phantom = {{0, 0, 0}}) const;
     /// findAnchor for a real (not phantom) anchor, searching from the anchor index @a hint by
