@@ -46,8 +46,9 @@ int main(int argc, char** argv)
                     }
                 }
                 std::sort(t.begin(), t.end());
-                std::printf("%-14s %9zu values %8zu bytes  %s  decode %.4f s  %.1f M values/s\n", a.name().c_str(), k.size(),
-                            bytes.size(), threaded ? "threaded" : "1 thread", t[4], double(k.size()) / 1e6 / t[4]);
+                std::printf("%-14s %9zu values %8zu bytes  %s  decode %.4f s (min %.4f)  %.1f M values/s (max %.1f)\n",
+                            a.name().c_str(), k.size(), bytes.size(), threaded ? "threaded" : "1 thread", t[4], t[0],
+                            double(k.size()) / 1e6 / t[4], double(k.size()) / 1e6 / t[0]);
             }
         }
         return 0;

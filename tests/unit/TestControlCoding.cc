@@ -344,3 +344,22 @@ TEST(TestControlCoding, AHugeRootWithLittleRefinementDecodesWithoutDensePlanes)
     const std::vector<uint8_t> bytes = io::encodeQuantised(lat, 1, k);
     EXPECT_EQ(io::decodeQuantised(lat, 1, bytes.data(), bytes.size(), "huge"), k);
 }
+
+TEST(TestControlCoding, ALargeLevelDecodesInParallelChunksToTheSameValues)
+{
+    // 1-voxel cells on a 48^3 domain: about 100k anchors on the finest level, which the decoder
+    // splits into chunks decoded in parallel; the values must equal the serial decode's, and
+    // truncated or corrupted streams must still be FormatErrors.
+    TLattice lat(Coord(2, -4, 0), 8, Coord(6, 6, 6));
+    lat.refineUniform(1);
+    lat.build(false);
+    std::mt19937_64 rng(11);
+    for (int channels : {1, 3}) {
+        const std::vector<int64_t> k = netLike(rng, lat, channels);
+        const std::vector<uint8_t> bytes = io::encodeQuantised(lat, channels, k);
+        EXPECT_EQ(io::decodeQuantised(lat, channels, bytes.data(), bytes.size(), "big", /*threaded=*/true), k);
+        EXPECT_EQ(io::decodeQuantised(lat, channels, bytes.data(), bytes.size(), "big", /*threaded=*/false), k);
+        for (size_t cut : {bytes.size() / 3, bytes.size() - 1})
+            EXPECT_THROW(io::decodeQuantised(lat, channels, bytes.data(), cut, "cut"), FormatError) << cut;
+    }
+}

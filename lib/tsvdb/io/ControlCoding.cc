@@ -5,6 +5,8 @@
 #include <tsvdb/io/Varint.h>
 #include <tsvdb/util/Parallel.h>
 
+#include <tbb/task_arena.h>
+
 #include <zstd.h>
 
 #include <algorithm>
@@ -12,6 +14,7 @@
 #include <cmath>
 #include <cstring>
 #include <memory>
+#include <type_traits>
 #include <unordered_map>
 
 namespace tsvdb {
@@ -126,16 +129,26 @@ template <int CH> inline void meanOf(const int64_t* const* src, int count, int64
     }
 }
 
+/// A chunk of one level's anchors with their predictions: what the parallel decoder needs.
+template <int CH> struct ChunkPredictions {
+    std::vector<uint32_t> idx;
+    std::vector<int64_t> pred; ///< [r * CH + c]
+    std::vector<uint8_t> ctx;  ///< [r * CH + c]
+};
+
 /// Visit every anchor in the coding order with its prediction and context per channel, from
-/// the values @a k of the anchors visited before it; @a visit(i, pred, ctx) sets
-/// k[i * channels + c] (the decoder from the symbols, the encoder checks nothing).
+/// the values @a k of the anchors visited before it. The @a sink takes them in order:
+/// sink.one(i, pred, ctx) for one anchor, which sets k[i * CH + c] (the decoder from the
+/// symbols; the encoder has them already), or, for a level split into sink.chunks(count) > 1
+/// chunks, sink.many(chunks) for all the level's anchors at once, the chunks in order.
 ///
 /// The order: the root corners, then each finer level, then the phantoms; within each, by
 /// anchor index (x, then y, then z). A level's anchors are visited x plane by x plane: the
 /// coarser anchors of the planes that hold their parents are copied into dense y-z planes of
 /// the parents' spacing, so every parent is one array lookup and every access moves forward
-/// through memory.
-template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& lat, Predictor predictor, int64_t* k, Visit&& visit)
+/// through memory. A level's anchors depend only on coarser ones, so its chunks (ranges of x
+/// planes, each with its own two planes) are predicted in parallel.
+template <int CH, typename Sink> void sweepChannels(const lattice::TLattice& lat, Predictor predictor, int64_t* k, Sink& sink)
 {
     const std::vector<uint64_t>& keys = lat.anchorKeys();
     const size_t n = keys.size();
@@ -162,13 +175,8 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
     int64_t pred[3];
     int ctx[3];
     const int64_t* src[8];
-    auto visitNoPrediction = [&](size_t i) {
-        for (size_t c = 0; c < ch; ++c) {
-            pred[c] = 0;
-            ctx[c] = 0;
-        }
-        visit(i, pred, ctx);
-    };
+    const int zeroCtx[3] = {0, 0, 0};
+    const int64_t zeroPred[3] = {0, 0, 0};
 
     // The root corners, each predicted by the previous one along x, else y, else z.
     {
@@ -183,7 +191,7 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
                 if (level[i] != maxLevel) continue;
                 const Rel a(keys[i]);
                 if (!parents) {
-                    visitNoPrediction(i);
+                    sink.one(i, zeroPred, zeroCtx);
                     continue;
                 }
                 const size_t s = cur.slot(a.y, a.z);
@@ -192,7 +200,7 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
                 if (!q && a.z) q = cur.get(s - 1);
                 src[0] = q;
                 meanOf<CH>(src, q ? 1 : 0, pred, ctx);
-                visit(i, pred, ctx);
+                sink.one(i, pred, ctx);
                 cur.put(s, &k[i * ch]);
             }
         }
@@ -200,13 +208,13 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
 
     // Each finer level: an anchor at an odd multiple of h on some axes sits in the middle of a
     // cell of edge 2h of the coarser levels, whose 2, 4 or 8 corners predict it.
-    Plane<CH> planes[2];
-    for (int l = maxLevel - 1; l >= 0; --l) {
-        if (perLevel[size_t(l) + 1] == 0) continue;
+    // levelRange visits the level-l anchors of x planes [x0, x1) (multiples of h) in order.
+    auto levelRange = [&](int l, uint32_t x0, uint32_t x1, auto&& f) {
         const uint32_t h = uint32_t(1) << l, h2 = 2 * h;
+        Plane<CH> planes[2];
         if (parents)
             for (auto& p : planes) p.reset(l + 1, extent, maxDense);
-        uint32_t filled = 0; // planes 1 .. filled hold x = 0, 2h, .. (filled - 1) 2h
+        uint32_t filled = x0 / h2; // planes of x = 2h m for m < filled are in place
         auto fill = [&](uint32_t m) { // plane number m + 1: the coarser anchors at x = 2h m
             Plane<CH>& p = planes[m & 1];
             p.begin(m + 1);
@@ -218,7 +226,10 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
             }
             filled = m + 1;
         };
-        for (uint32_t x = 0; x <= uint32_t(extent[0]); x += h) {
+        int64_t lpred[3];
+        int lctx[3];
+        const int64_t* lsrc[8];
+        for (uint32_t x = x0; x < x1; x += h) {
             const uint32_t m = x / h2;
             const bool oddX = (x & h) != 0;
             if (parents)
@@ -227,16 +238,16 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
             const Plane<CH>& p1 = planes[(m + 1) & 1];
             for (size_t i = runStart[x]; i < runStart[x + 1]; ++i) {
                 if (level[i] != l) continue;
-                const Rel a(keys[i]);
                 if (!parents) {
-                    visitNoPrediction(i);
+                    f(i, zeroPred, zeroCtx);
                     continue;
                 }
+                const Rel a(keys[i]);
                 const size_t s = p0.slot(a.y, a.z);
                 const size_t dy = (a.y & h) ? p0.dimZ() : 0, dz = (a.z & h) ? 1 : 0;
                 int count = 0;
                 auto take = [&](const Plane<CH>& p, size_t at) {
-                    if (const int64_t* v = p.get(at)) src[count++] = v;
+                    if (const int64_t* v = p.get(at)) lsrc[count++] = v;
                 };
                 take(p0, s);
                 if (dz) take(p0, s + dz);
@@ -252,15 +263,54 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
                         if (dz) take(p1, s + dy + dz);
                     }
                 }
-                meanOf<CH>(src, count, pred, ctx);
-                visit(i, pred, ctx);
+                meanOf<CH>(lsrc, count, lpred, lctx);
+                f(i, lpred, lctx);
             }
         }
+    };
+    for (int l = maxLevel - 1; l >= 0; --l) {
+        const size_t count = perLevel[size_t(l) + 1];
+        if (count == 0) continue;
+        const uint32_t h = uint32_t(1) << l;
+        const uint32_t positions = uint32_t(extent[0]) / h + 1; // x planes 0, h, .. extent
+        const size_t nc = std::min<size_t>(sink.chunks(count), positions);
+        if (nc <= 1) {
+            levelRange(l, 0, positions * h, [&](size_t i, const int64_t* p, const int* c) { sink.one(i, p, c); });
+            continue;
+        }
+        std::vector<ChunkPredictions<CH>> chunks(nc);
+        util::forRange(nc, true, 1, [&](size_t b, size_t e) {
+            for (size_t c = b; c < e; ++c) {
+                auto& out = chunks[c];
+                out.idx.reserve(count / nc + 16);
+                levelRange(l, uint32_t(c * positions / nc) * h, uint32_t((c + 1) * positions / nc) * h,
+                           [&](size_t i, const int64_t* p, const int* cx) {
+                               out.idx.push_back(uint32_t(i));
+                               for (size_t q = 0; q < ch; ++q) {
+                                   out.pred.push_back(p[q]);
+                                   out.ctx.push_back(uint8_t(cx[q]));
+                               }
+                           });
+            }
+        });
+        sink.many(chunks);
     }
 
-    // The phantoms, each predicted by the real anchor at its position (an adjacent key).
-    for (size_t i = 0; i < n; ++i) {
-        if (level[i] >= 0) continue;
+    // The phantoms, each predicted by the real anchor at its position (an adjacent key). They
+    // lie on the domain's faces, scattered through the anchor order: their keys and values are
+    // fetched a few phantoms ahead.
+    std::vector<uint32_t> phantoms;
+    phantoms.reserve(perLevel[0]);
+    for (size_t i = 0; i < n; ++i)
+        if (level[i] < 0) phantoms.push_back(uint32_t(i));
+    constexpr size_t kAhead = 8;
+    for (size_t r = 0; r < phantoms.size(); ++r) {
+        if (r + kAhead < phantoms.size()) {
+            const size_t a = phantoms[r + kAhead];
+            __builtin_prefetch(&keys[a - std::min<size_t>(a, 4)]);
+            __builtin_prefetch(&k[(a - std::min<size_t>(a, 2)) * ch]);
+        }
+        const size_t i = phantoms[r];
         const uint64_t want = (keys[i] & ~uint64_t(31)) | lattice::TLattice::kRealAnchorCode;
         int count = 0;
         for (size_t j = i; j-- > 0 && (keys[j] >> 5) == (want >> 5);)
@@ -268,16 +318,7 @@ template <int CH, typename Visit> void sweepChannels(const lattice::TLattice& la
         for (size_t j = i + 1; count == 0 && j < n && (keys[j] >> 5) == (want >> 5); ++j)
             if (keys[j] == want) src[count++] = &k[j * ch];
         meanOf<CH>(src, count, pred, ctx);
-        visit(i, pred, ctx);
-    }
-}
-
-template <typename Visit> void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, int64_t* k, Visit&& visit)
-{
-    switch (channels) {
-    case 1: sweepChannels<1>(lat, predictor, k, visit); break;
-    case 2: sweepChannels<2>(lat, predictor, k, visit); break;
-    default: sweepChannels<3>(lat, predictor, k, visit); break;
+        sink.one(i, pred, ctx);
     }
 }
 
@@ -314,29 +355,70 @@ struct Streams {
     size_t escapes = 0;
 };
 
+/// The encoder's sink: each residual symbol appended to the stream of its context.
+struct Encoder {
+    const std::vector<int64_t>& k;
+    size_t ch;
+    bool contexts;
+    Streams& st;
+    size_t chunks(size_t) const { return 1; }
+    void one(size_t i, const int64_t* pred, const int* ctx)
+    {
+        for (size_t c = 0; c < ch; ++c) put(k[i * ch + c] - pred[c], c, size_t(ctx[c]));
+    }
+    template <int CH> void many(const std::vector<ChunkPredictions<CH>>& chunks)
+    {
+        for (const auto& cp : chunks)
+            for (size_t r = 0; r < cp.idx.size(); ++r)
+                for (size_t c = 0; c < ch; ++c)
+                    put(k[size_t(cp.idx[r]) * ch + c] - cp.pred[r * ch + c], c, cp.ctx[r * ch + c]);
+    }
+    void put(int64_t residual, size_t c, size_t ctx)
+    {
+        const uint64_t z = zigzag(residual);
+        auto& s = st.symbols[contexts ? c * kContexts + ctx : 0];
+        if (z < kEscape) {
+            s.push_back(uint8_t(z));
+        } else {
+            s.push_back(kEscape);
+            detail::appendVarint(st.symbols.back(), z - kEscape);
+            ++st.escapes;
+        }
+    }
+};
+
+/// sweepChannels for @a channels (1 to 3), with the sink made by @a makeSink for that count.
+template <typename MakeSink>
+void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, int64_t* k, MakeSink&& makeSink)
+{
+    switch (channels) {
+    case 1: {
+        decltype(auto) sink = makeSink(std::integral_constant<int, 1>());
+        sweepChannels<1>(lat, predictor, k, sink);
+        break;
+    }
+    case 2: {
+        decltype(auto) sink = makeSink(std::integral_constant<int, 2>());
+        sweepChannels<2>(lat, predictor, k, sink);
+        break;
+    }
+    default: {
+        decltype(auto) sink = makeSink(std::integral_constant<int, 3>());
+        sweepChannels<3>(lat, predictor, k, sink);
+        break;
+    }
+    }
+}
+
 /// The symbol streams of @a k under one configuration.
 Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k, Predictor predictor,
                     bool contexts)
 {
-    const size_t ch = size_t(channels);
     Streams st;
-    st.symbols.resize(contexts ? size_t(kContexts) * ch + 1 : 2);
-    std::vector<uint8_t>& esc = st.symbols.back();
+    st.symbols.resize(contexts ? size_t(kContexts) * size_t(channels) + 1 : 2);
     // The sweep reads predictions from the values it visited: all known to the encoder.
     std::vector<int64_t> values = k;
-    sweep(lat, predictor, channels, values.data(), [&](size_t i, const int64_t* pred, const int* ctx) {
-        for (size_t c = 0; c < ch; ++c) {
-            const uint64_t z = zigzag(k[i * ch + c] - pred[c]);
-            auto& s = st.symbols[contexts ? c * kContexts + size_t(ctx[c]) : 0];
-            if (z < kEscape) {
-                s.push_back(uint8_t(z));
-            } else {
-                s.push_back(kEscape);
-                detail::appendVarint(esc, z - kEscape);
-                ++st.escapes;
-            }
-        }
-    });
+    sweep(lat, predictor, channels, values.data(), [&](auto) { return Encoder{k, size_t(channels), contexts, st}; });
     return st;
 }
 
@@ -368,6 +450,124 @@ std::vector<uint8_t> packStreams(const Streams& st, Predictor predictor, bool co
     if (entropy) *entropy = bits;
     return out;
 }
+
+/// The decoder's sink: reads each anchor's symbols from the streams of their contexts. A
+/// level in chunks is decoded in parallel: the chunks' predictions give each chunk's count of
+/// symbols per stream, so their prefix sums place every chunk in every stream, and the escape
+/// values (parsed once) are taken by index.
+class Decoder {
+public:
+    Decoder(const std::vector<std::vector<uint8_t>>& streams, bool contexts, size_t ch, std::vector<int64_t>& k,
+            const std::string& where, bool threaded)
+        : mStreams(streams), mContexts(contexts), mCh(ch), mK(k), mWhere(where), mThreaded(threaded)
+    {
+        for (size_t s = 0; s < streams.size(); ++s) {
+            mAt[s] = streams[s].data();
+            mEnd[s] = mAt[s] + streams[s].size();
+        }
+        const uint8_t* p = streams.back().data();
+        const uint8_t* end = p + streams.back().size();
+        while (p != end) mEscapes.push_back(detail::readVarintOrThrow(p, end, where, "control value escape"));
+    }
+    Decoder(const Decoder&) = delete;
+
+    size_t chunks(size_t count) const
+    {
+        if (!mThreaded || count < (size_t(1) << 16)) return 1;
+        const size_t threads = size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
+        return std::min(4 * threads, count >> 14);
+    }
+
+    void one(size_t i, const int64_t* pred, const int* ctx)
+    {
+        for (size_t c = 0; c < mCh; ++c) {
+            const size_t s = stream(c, size_t(ctx[c]));
+            if (mAt[s] == mEnd[s]) fail("control value stream ends early");
+            mK[i * mCh + c] = value(pred[c], *mAt[s]++, mEscapeAt);
+        }
+    }
+
+    template <int CH> void many(const std::vector<ChunkPredictions<CH>>& chunks)
+    {
+        const size_t nc = chunks.size(), ns = mStreams.size();
+        // symbols per chunk and stream, then each chunk's first symbol in each stream
+        std::vector<std::array<size_t, kMaxStreams>> first(nc);
+        util::forRange(nc, true, 1, [&](size_t b, size_t e) {
+            for (size_t c = b; c < e; ++c) {
+                first[c].fill(0);
+                const auto& cp = chunks[c];
+                for (size_t r = 0; r < cp.idx.size(); ++r)
+                    for (size_t q = 0; q < mCh; ++q) ++first[c][stream(q, cp.ctx[r * mCh + q])];
+            }
+        });
+        for (size_t s = 0; s < ns; ++s) {
+            size_t at = size_t(mAt[s] - mStreams[s].data());
+            for (size_t c = 0; c < nc; ++c) {
+                const size_t count = first[c][s];
+                first[c][s] = at;
+                at += count;
+            }
+            if (at > mStreams[s].size()) fail("control value stream ends early");
+            mAt[s] = mStreams[s].data() + at;
+        }
+        // each chunk's first escape: the escapes among the symbols of the chunks before it
+        std::vector<size_t> escape(nc + 1, 0);
+        util::forRange(nc, true, 1, [&](size_t b, size_t e) {
+            for (size_t c = b; c < e; ++c) {
+                for (size_t s = 0; s < ns; ++s) {
+                    const size_t to = c + 1 < nc ? first[c + 1][s] : size_t(mAt[s] - mStreams[s].data());
+                    escape[c + 1] += size_t(std::count(mStreams[s].data() + first[c][s], mStreams[s].data() + to, kEscape));
+                }
+            }
+        });
+        escape[0] = mEscapeAt;
+        for (size_t c = 0; c < nc; ++c) escape[c + 1] += escape[c];
+        if (escape[nc] > mEscapes.size()) fail("control value escapes end early");
+        util::forRange(nc, true, 1, [&](size_t b, size_t e) {
+            for (size_t c = b; c < e; ++c) {
+                const auto& cp = chunks[c];
+                const uint8_t* at[kMaxStreams];
+                for (size_t s = 0; s < ns; ++s) at[s] = mStreams[s].data() + first[c][s];
+                size_t esc = escape[c];
+                for (size_t r = 0; r < cp.idx.size(); ++r)
+                    for (size_t q = 0; q < mCh; ++q)
+                        mK[size_t(cp.idx[r]) * mCh + q] =
+                            value(cp.pred[r * mCh + q], *at[stream(q, cp.ctx[r * mCh + q])]++, esc);
+            }
+        });
+        mEscapeAt = escape[nc];
+    }
+
+private:
+    static constexpr size_t kMaxStreams = size_t(kContexts) * 3 + 1;
+    [[noreturn]] void fail(const std::string& what) const { throw FormatError(mWhere + ": " + what); }
+    size_t stream(size_t c, size_t ctx) const { return mContexts ? c * kContexts + ctx : 0; }
+    /// The value of symbol @a z after prediction @a pred, taking escape @a esc if it is one.
+    int64_t value(int64_t pred, uint64_t z, size_t& esc) const
+    {
+        if (z == kEscape) {
+            if (esc >= mEscapes.size()) fail("control value escapes end early");
+            const uint64_t extra = mEscapes[esc++];
+            if (extra > (uint64_t(1) << 60)) fail("control value escape out of range");
+            z = kEscape + extra;
+        }
+        // |pred| <= kMaxMagnitude, |residual| <= 2^59: no overflow
+        const int64_t v = pred + unzigzag(z);
+        if (v > kMaxMagnitude || v < -kMaxMagnitude) fail("decoded control value out of range");
+        return v;
+    }
+
+    const std::vector<std::vector<uint8_t>>& mStreams;
+    bool mContexts;
+    size_t mCh;
+    std::vector<int64_t>& mK;
+    const std::string& mWhere;
+    bool mThreaded;
+    const uint8_t* mAt[kMaxStreams];
+    const uint8_t* mEnd[kMaxStreams];
+    std::vector<uint64_t> mEscapes;
+    size_t mEscapeAt = 0;
+};
 
 } // namespace
 
@@ -453,32 +653,8 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
         if (b) in.fail("corrupt control value stream");
 
     std::vector<int64_t> k(nvalues, 0);
-    // the next symbol and the end of each stream
-    const uint8_t* at[size_t(kContexts) * 3 + 1];
-    const uint8_t* end[size_t(kContexts) * 3 + 1];
-    for (size_t s = 0; s < streams.size(); ++s) {
-        at[s] = streams[s].data();
-        end[s] = at[s] + streams[s].size();
-    }
-    Cursor esc{streams.back().data(), streams.back().data() + streams.back().size(), where};
-    auto next = [&](size_t s) -> int64_t {
-        if (at[s] == end[s]) in.fail("control value stream ends early");
-        uint64_t z = *at[s]++;
-        if (z == kEscape) {
-            const uint64_t extra = esc.varint("control value escape");
-            if (extra > (uint64_t(1) << 60)) in.fail("control value escape out of range");
-            z = kEscape + extra;
-        }
-        return unzigzag(z);
-    };
-    sweep(lat, Predictor(pr), channels, k.data(), [&](size_t i, const int64_t* pred, const int* ctx) {
-        for (size_t c = 0; c < ch; ++c) {
-            const int64_t v = pred[c] + next(contexts ? c * kContexts + size_t(ctx[c]) : 0);
-            // |pred| <= kMaxMagnitude, |r| <= 2^59: no overflow
-            if (v > kMaxMagnitude || v < -kMaxMagnitude) in.fail("decoded control value out of range");
-            k[i * ch + c] = v;
-        }
-    });
+    Decoder dec(streams, contexts, ch, k, where, threaded);
+    sweep(lat, Predictor(pr), channels, k.data(), [&](auto) -> Decoder& { return dec; });
     return k;
 }
 

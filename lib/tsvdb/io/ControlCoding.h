@@ -22,8 +22,10 @@
 /// plane by x plane in index order and keeps the coarser anchors of the two x planes around
 /// them in dense y-z arrays of the corners' spacing, so each corner is one array lookup and
 /// memory is read front to back (two such planes: memory in proportion to the domain's y-z
-/// cross-section at the finest level, not to its volume). The values are the same for any
-/// thread count: only the zstd frames are decoded in parallel.
+/// cross-section at the finest level, not to its volume). A level's anchors depend only on
+/// coarser ones, so a large level is decoded in chunks of x planes in parallel: the chunks'
+/// contexts, known before any of their symbols is read, place each chunk in every stream. The
+/// values are the same for any thread count.
 ///
 /// Entropy coding: residual r = k - prediction, zig-zag mapped; each symbol goes to the stream
 /// of its context (how much the corners disagree, in 16 classes by bit length of their spread;
@@ -70,7 +72,8 @@ struct CodingReport {
 std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k,
                                      const CodingOptions& options = CodingOptions(), CodingReport* report = nullptr);
 
-/// Decode what encodeQuantised wrote (with @a threaded, the streams' zstd frames in parallel).
+/// Decode what encodeQuantised wrote (with @a threaded, the zstd frames and the large levels in
+/// parallel).
 /// @throw FormatError naming @a where on malformed data.
 std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels, const uint8_t* data, size_t size,
                                      const std::string& where, bool threaded = true);
