@@ -282,7 +282,10 @@ template <int CH, typename Sink> void sweepChannels(const lattice::TLattice& lat
         util::forRange(nc, true, 1, [&](size_t b, size_t e) {
             for (size_t c = b; c < e; ++c) {
                 auto& out = chunks[c];
-                out.idx.reserve(count / nc + 16);
+                const size_t expect = count / nc + count / (4 * nc) + 16; // room for an uneven split
+                out.idx.reserve(expect);
+                out.pred.reserve(expect * ch);
+                out.ctx.reserve(expect * ch);
                 levelRange(l, uint32_t(c * positions / nc) * h, uint32_t((c + 1) * positions / nc) * h,
                            [&](size_t i, const int64_t* p, const int* cx) {
                                out.idx.push_back(uint32_t(i));
