@@ -357,6 +357,9 @@ TEST(TestControlCoding, ALargeLevelDecodesInParallelChunksToTheSameValues)
     for (int channels : {1, 3}) {
         const std::vector<int64_t> k = netLike(rng, lat, channels);
         const std::vector<uint8_t> bytes = io::encodeQuantised(lat, channels, k);
+        io::CodingOptions serial;
+        serial.threaded = false;
+        EXPECT_EQ(io::encodeQuantised(lat, channels, k, serial), bytes); // the encoder's chunks too
         EXPECT_EQ(io::decodeQuantised(lat, channels, bytes.data(), bytes.size(), "big", /*threaded=*/true), k);
         EXPECT_EQ(io::decodeQuantised(lat, channels, bytes.data(), bytes.size(), "big", /*threaded=*/false), k);
         for (size_t cut : {bytes.size() / 3, bytes.size() - 1})

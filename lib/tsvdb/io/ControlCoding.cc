@@ -14,7 +14,6 @@
 #include <cmath>
 #include <cstring>
 #include <memory>
-#include <type_traits>
 #include <unordered_map>
 
 namespace tsvdb {
@@ -129,7 +128,17 @@ template <int CH> inline void meanOf(const int64_t* const* src, int count, int64
     }
 }
 
-/// A chunk of one level's anchors with their predictions: what the parallel decoder needs.
+/// How many chunks of x planes a level of @a count anchors is split into: one (the serial
+/// sweep) unless the level is large enough for its chunks to pay. The coded bytes and the
+/// decoded values do not depend on it.
+size_t levelChunks(size_t count, bool threaded)
+{
+    if (!threaded || count < (size_t(1) << 16)) return 1;
+    const size_t threads = size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
+    return std::min(4 * threads, count >> 14);
+}
+
+/// A chunk of one level's anchors with their predictions, for a sink that takes a level at once.
 template <int CH> struct ChunkPredictions {
     std::vector<uint32_t> idx;
     std::vector<int64_t> pred; ///< [r * CH + c]
@@ -148,7 +157,8 @@ template <int CH> struct ChunkPredictions {
 /// the parents' spacing, so every parent is one array lookup and every access moves forward
 /// through memory. A level's anchors depend only on coarser ones, so its chunks (ranges of x
 /// planes, each with its own two planes) are predicted in parallel.
-template <int CH, typename Sink> void sweepChannels(const lattice::TLattice& lat, Predictor predictor, int64_t* k, Sink& sink)
+template <int CH, typename Sink>
+void sweepChannels(const lattice::TLattice& lat, Predictor predictor, const int64_t* k, Sink& sink)
 {
     const std::vector<uint64_t>& keys = lat.anchorKeys();
     const size_t n = keys.size();
@@ -363,8 +373,9 @@ struct Encoder {
     const std::vector<int64_t>& k;
     size_t ch;
     bool contexts;
+    bool threaded;
     Streams& st;
-    size_t chunks(size_t) const { return 1; }
+    size_t chunks(size_t count) const { return levelChunks(count, threaded); }
     void one(size_t i, const int64_t* pred, const int* ctx)
     {
         for (size_t c = 0; c < ch; ++c) put(k[i * ch + c] - pred[c], c, size_t(ctx[c]));
@@ -390,38 +401,25 @@ struct Encoder {
     }
 };
 
-/// sweepChannels for @a channels (1 to 3), with the sink made by @a makeSink for that count.
-template <typename MakeSink>
-void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, int64_t* k, MakeSink&& makeSink)
+/// sweepChannels for @a channels (1 to 3).
+template <typename Sink> void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, const int64_t* k, Sink& sink)
 {
     switch (channels) {
-    case 1: {
-        decltype(auto) sink = makeSink(std::integral_constant<int, 1>());
-        sweepChannels<1>(lat, predictor, k, sink);
-        break;
-    }
-    case 2: {
-        decltype(auto) sink = makeSink(std::integral_constant<int, 2>());
-        sweepChannels<2>(lat, predictor, k, sink);
-        break;
-    }
-    default: {
-        decltype(auto) sink = makeSink(std::integral_constant<int, 3>());
-        sweepChannels<3>(lat, predictor, k, sink);
-        break;
-    }
+    case 1: sweepChannels<1>(lat, predictor, k, sink); break;
+    case 2: sweepChannels<2>(lat, predictor, k, sink); break;
+    default: sweepChannels<3>(lat, predictor, k, sink); break;
     }
 }
 
 /// The symbol streams of @a k under one configuration.
 Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vector<int64_t>& k, Predictor predictor,
-                    bool contexts)
+                    bool contexts, bool threaded)
 {
     Streams st;
     st.symbols.resize(contexts ? size_t(kContexts) * size_t(channels) + 1 : 2);
-    // The sweep reads predictions from the values it visited: all known to the encoder.
-    std::vector<int64_t> values = k;
-    sweep(lat, predictor, channels, values.data(), [&](auto) { return Encoder{k, size_t(channels), contexts, st}; });
+    // The sweep predicts from the values of the anchors visited before: all known here.
+    Encoder enc{k, size_t(channels), contexts, threaded, st};
+    sweep(lat, predictor, channels, k.data(), enc);
     return st;
 }
 
@@ -474,12 +472,7 @@ public:
     }
     Decoder(const Decoder&) = delete;
 
-    size_t chunks(size_t count) const
-    {
-        if (!mThreaded || count < (size_t(1) << 16)) return 1;
-        const size_t threads = size_t(std::max(1, tbb::this_task_arena::max_concurrency()));
-        return std::min(4 * threads, count >> 14);
-    }
+    size_t chunks(size_t count) const { return levelChunks(count, mThreaded); }
 
     void one(size_t i, const int64_t* pred, const int* ctx)
     {
@@ -590,7 +583,7 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
                        : std::vector<Config>{{options.predictor, options.contexts}};
     std::vector<uint8_t> best;
     for (const Config& cf : configs) {
-        const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts);
+        const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts, options.threaded);
         double bits = 0.0;
         std::vector<uint8_t> out = packStreams(st, cf.predictor, cf.contexts, options.zstdLevel, options.threaded, &bits);
         if (best.empty() || out.size() < best.size()) {
@@ -657,7 +650,7 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
 
     std::vector<int64_t> k(nvalues, 0);
     Decoder dec(streams, contexts, ch, k, where, threaded);
-    sweep(lat, Predictor(pr), channels, k.data(), [&](auto) -> Decoder& { return dec; });
+    sweep(lat, Predictor(pr), channels, k.data(), dec);
     return k;
 }
 
