@@ -19,6 +19,7 @@ add_library(tsvdb
   tsvdb/fit/SampleSource.cc
   tsvdb/fit/Fitter.cc
   tsvdb/fit/NormalEquations.cc
+  tsvdb/fit/SeparableTerms.cc
   tsvdb/fit/NormalMatrix.cc
   tsvdb/fit/ErrorMeasure.cc
   tsvdb/fit/LocalRefinement.cc

@@ -8,6 +8,7 @@ add_executable(tsvdb_unit
   unit/TestTsFile.cc
   unit/TestControlCoding.cc
   unit/TestFitter.cc
+  unit/TestSeparableTerms.cc
   unit/TestIncompleteCholesky.cc
   unit/TestKernels.cc
   unit/TestRender.cc

@@ -15,6 +15,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace tsvdb {
@@ -67,6 +68,88 @@ template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lo
         }
     });
 }
+
+/// forEachCoupled for many anchors, faster: the supports of every root's anchors are copied
+/// once into arrays beside the roots' anchor lists, relative to the root's corner (16 bits,
+/// clamped), so that the overlap tests run branch-free over a root's list and vectorise, and
+/// only the couplings found are visited. Same anchors, in the same order. Shared by threads
+/// (read only); forEach needs a per-thread scratch.
+class CoupledAnchors {
+public:
+    CoupledAnchors(const TLattice& lat, bool threaded) : mLat(&lat)
+    {
+        if (lat.rootSize() > 16384) return; // beyond 16 bits: forEachCoupled
+        mArrays = true;
+        const size_t nroot = size_t(lat.rootCount());
+        const size_t total = size_t(lat.rootAnchorsEnd(nroot - 1) - lat.rootAnchorsBegin(0));
+        for (int ax = 0; ax < 3; ++ax) {
+            mLo[ax].resize(total);
+            mHi[ax].resize(total);
+        }
+        const uint32_t* base = lat.rootAnchorsBegin(0);
+        forRange(nroot, threaded, 16, [&](size_t b, size_t e) {
+            for (size_t r = b; r < e; ++r) {
+                const lattice::Coord rlo = lat.rootBox(r).lo;
+                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) {
+                    const lattice::IntBox& sb = lat.support(*it);
+                    const size_t i = size_t(it - base);
+                    for (int ax = 0; ax < 3; ++ax) {
+                        mLo[ax][i] = clamp16(sb.lo[ax] - rlo[ax]);
+                        mHi[ax][i] = clamp16(sb.hi[ax] - rlo[ax]);
+                    }
+                }
+            }
+        });
+    }
+    template <typename F> void forEach(size_t a, bool lowerOnly, std::vector<uint8_t>& flags, F&& f) const
+    {
+        if (!mArrays) return forEachCoupled(*mLat, a, lowerOnly, f);
+        const lattice::IntBox sa = mLat->support(a);
+        const int32_t rs = mLat->rootSize();
+        const uint32_t* base = mLat->rootAnchorsBegin(0);
+        mLat->forEachRootMeeting(sa, [&](size_t root) {
+            const uint32_t* ids = mLat->rootAnchorsBegin(root);
+            const uint32_t* end = mLat->rootAnchorsEnd(root);
+            const size_t m = size_t((lowerOnly ? std::upper_bound(ids, end, uint32_t(a)) : end) - ids);
+            const size_t o = size_t(ids - base);
+            const lattice::Coord rlo = mLat->rootBox(root).lo;
+            flags.resize((m + 7) & ~size_t(7));
+            uint8_t* flag = flags.data();
+            // Relative to the root's corner; the overlap's low corner must lie in [0, rs).
+            const int32_t a0 = std::clamp(sa.lo[0] - rlo[0], -1, rs), b0 = std::clamp(sa.hi[0] - rlo[0], -1, rs + 1);
+            const int32_t a1 = std::clamp(sa.lo[1] - rlo[1], -1, rs), b1 = std::clamp(sa.hi[1] - rlo[1], -1, rs + 1);
+            const int32_t a2 = std::clamp(sa.lo[2] - rlo[2], -1, rs), b2 = std::clamp(sa.hi[2] - rlo[2], -1, rs + 1);
+            const int16_t *lx = mLo[0].data() + o, *ly = mLo[1].data() + o, *lz = mLo[2].data() + o;
+            const int16_t *hx = mHi[0].data() + o, *hy = mHi[1].data() + o, *hz = mHi[2].data() + o;
+            for (size_t i = 0; i < m; ++i) {
+                const int32_t ox = std::max(a0, int32_t(lx[i])), oy = std::max(a1, int32_t(ly[i])),
+                              oz = std::max(a2, int32_t(lz[i]));
+                const bool t = (ox < std::min(b0, int32_t(hx[i]))) & (oy < std::min(b1, int32_t(hy[i]))) &
+                               (oz < std::min(b2, int32_t(hz[i]))) & (ox >= 0) & (ox < rs) & (oy >= 0) & (oy < rs) &
+                               (oz >= 0) & (oz < rs);
+                flag[i] = uint8_t(t);
+            }
+            for (size_t i = m; i < flags.size(); ++i) flag[i] = 0;
+            for (size_t w = 0; w < flags.size(); w += 8) {
+                uint64_t bits;
+                std::memcpy(&bits, flag + w, 8);
+                while (bits) {
+                    const int byte = __builtin_ctzll(bits) >> 3;
+                    f(ids[w + size_t(byte)]);
+                    bits &= ~(uint64_t(0xff) << (8 * byte));
+                }
+            }
+        });
+    }
+
+private:
+    // Clamping keeps every test's outcome: the coordinates compared with [0, rs) and with
+    // each other lie in [-1, rs + 1] after clamping the row's side too.
+    static int16_t clamp16(int32_t v) { return int16_t(std::clamp(v, -1, 32767)); }
+    const TLattice* mLat;
+    bool mArrays = false;
+    std::vector<int16_t> mLo[3], mHi[3];
+};
 
 /// Grow @a rings rings of coupled anchors (forEachCoupled) around @a frontier: take(b) decides
 /// whether anchor b joins (and records it), returning whether it did; each ring's new anchors

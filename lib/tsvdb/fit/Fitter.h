@@ -14,8 +14,13 @@
 /// only through the slowly varying normaliser; this keeps the term separable and exact and
 /// still gives every control point (also those without samples) a well-posed value.
 ///
-/// Normal equations (A^T A + sigma S) p = A^T Q are assembled element by element into a
-/// precomputed sparse pattern of their lower triangle (the only part stored), in parallel over
+/// Normal equations (A^T A + sigma S) p = A^T Q are assembled into a precomputed sparse pattern
+/// of their lower triangle (the only part stored). Blending functions are products of 1-D
+/// B-splines, so the thin-plate term, and the data term wherever every position is a sample
+/// and the basis needs no normalisation, factor into 1-D sums and integrals of pairs of axis
+/// functions (fit/SeparableTerms.h): each entry is computed from a few table look-ups, row by
+/// row. Elements then add their right-hand sides, and, where a position lacks a sample or the
+/// basis is normalised, their exact data Gram minus the separable one, in parallel over
 /// spatial blocks of 125 colours that cannot share an anchor, so sums happen in a fixed order:
 /// results are bit-identical for any thread count. They are solved by conjugate gradients
 /// preconditioned with an incomplete Cholesky factor of the pruned matrix; the channels of a

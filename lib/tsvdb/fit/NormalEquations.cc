@@ -1,10 +1,12 @@
 // SPDX-License-Identifier: Apache-2.0
 /// @file NormalEquations.cc
-/// @brief The least-squares solve on a fixed lattice: element systems, the sparsity pattern,
-/// parallel deterministic assembly of the normal equations, and their solve (whole, local, or
-/// in spatial blocks).
+/// @brief The least-squares solve on a fixed lattice: the sparsity pattern, parallel
+/// deterministic assembly of the normal equations (entries from separable 1-D terms, plus the
+/// elements' right-hand sides and exceptions), and their solve (whole, local, or in spatial
+/// blocks).
 #include <tsvdb/fit/FitDetail.h>
 #include <tsvdb/fit/NormalMatrixDetail.h>
+#include <tsvdb/fit/SeparableTerms.h>
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/math/BSpline.h>
@@ -14,15 +16,15 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <iterator>
 #include <limits>
+#include <memory>
 #include <optional>
 #include <string>
-#include <type_traits>
-#include <unordered_map>
 
 #include <tbb/enumerable_thread_specific.h>
 
@@ -44,14 +46,10 @@ void detail::returnFreedMemory()
 
 namespace {
 
-/// Gauss-Legendre, 4 points on [0, 1]: exact for polynomials of degree <= 7.
-const double kGaussX[4] = {0.0694318442029737, 0.3300094782075719, 0.6699905217924281, 0.9305681557970263};
-const double kGaussW[4] = {0.1739274225687269, 0.3260725774312731, 0.3260725774312731, 0.1739274225687269};
-
 struct ElementSystem {
     std::vector<uint32_t> anchors;
-    Eigen::MatrixXd G; // data Gram + sigma * thin-plate (when not cached), upper triangle
-    const Eigen::MatrixXd* Gp = nullptr; // the element's matrix: &G or a cache entry
+    Eigen::MatrixXd G; // exact minus separable data Gram, upper triangle
+    const Eigen::MatrixXd* Gp = nullptr; // &G, or null where the separable terms are exact
     Eigen::MatrixXd b; // right-hand sides, nA x channels
 };
 
@@ -86,28 +84,23 @@ struct AxisFunctions {
     size_t size() const { return knots.size(); }
 };
 
-/// Local matrices of fully sampled polynomial elements by configuration: such a matrix depends
-/// only on the element's extent, its sample counts and its anchors' knots relative to it, and
-/// in uniformly refined regions most elements share one configuration. A cached matrix is the
-/// one the computation gives, so results do not depend on which thread filled the cache.
-struct ElementCache {
-    std::unordered_map<std::string, Eigen::MatrixXd> map;
-    std::string key;
-};
-
 /// elementSystem's working storage, kept from element to element by its caller: fresh
 /// vectors and matrices would cost dozens of allocations per element.
 struct ElementScratch {
     std::vector<int32_t> pos[3];
     AxisFunctions fn[3];
     math::CubicPieceCache pieces;
-    Eigen::MatrixXd T[3], D[3], M[3][3], F[3];
+    Eigen::MatrixXd T[3], D[3];
+    std::vector<double> basis, sum, samples;
+    std::vector<uint8_t> has;
 };
 
-/// Local normal equations of the element with box @a eb and anchors [abeg, aend) (ascending).
+/// The element's share of the normal equations beyond the separable terms (SeparableTerms):
+/// its right-hand sides, and, where the separable data term is not exact (a sample position
+/// without a sample, or a normalised basis), its exact data Gram minus the separable one.
+/// @a out.Gp is null for an element whose separable terms are exact.
 void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, const uint32_t* aend,
-                   SampleSource::Cursor& cur, int ch, double sigma, ElementSystem& out, Eigen::MatrixXd& phi,
-                   Eigen::MatrixXd& q, ElementCache* cache, ElementScratch& sc)
+                   SampleSource::Cursor& cur, int ch, ElementSystem& out, ElementScratch& sc)
 {
     const IntBox dom = lat.domain();
     out.anchors.assign(abeg, aend);
@@ -120,8 +113,6 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     math::CubicPieceCache& pieces = sc.pieces;
     auto& T = sc.T;
     auto& D = sc.D;
-    auto& M = sc.M;
-    auto& F = sc.F;
     for (int a = 0; a < 3; ++a) {
         axisPositions(eb.lo[a], eb.hi[a], dom.hi[a], pos[a]);
         fn[a].build(lat, out.anchors, a, eb.lo[a], eb.hi[a], pieces);
@@ -143,137 +134,94 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     const int* uy = fn[1].of.data();
     const int* uz = fn[2].of.data();
 
-    // Samples of the element.
+    // The basis at every sample position (phi, row-major: position x anchor; unnormalised),
+    // its sum W, and the sample where there is one.
     const size_t nx = pos[0].size(), ny = pos[1].size(), nz = pos[2].size();
     const size_t full = nx * ny * nz;
-    phi.resize(Eigen::Index(full), nA);
-    q.resize(Eigen::Index(full), ch);
-    size_t ns = 0;
-    bool unity = true;
-    double vals[3];
-    for (size_t k = 0; k < nz; ++k)
+    std::vector<double>& B = sc.basis;
+    std::vector<double>& W = sc.sum;
+    std::vector<uint8_t>& has = sc.has;
+    std::vector<double>& Q = sc.samples;
+    B.resize(full * size_t(nA));
+    W.resize(full);
+    has.resize(full);
+    Q.resize(full * size_t(ch));
+    size_t ns = 0, nonUnity = 0;
+    for (size_t k = 0, p = 0; k < nz; ++k)
         for (size_t j = 0; j < ny; ++j)
-            for (size_t i = 0; i < nx; ++i) {
-                if (!cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), vals)) continue;
+            for (size_t i = 0; i < nx; ++i, ++p) {
+                double* row = B.data() + p * size_t(nA);
                 double w = 0.0;
                 for (int a = 0; a < nA; ++a) {
                     const double v = T[0](ux[a], Eigen::Index(i)) * T[1](uy[a], Eigen::Index(j)) *
                                      T[2](uz[a], Eigen::Index(k));
-                    phi(Eigen::Index(ns), a) = v;
+                    row[a] = v;
                     w += v;
                 }
-                if (std::abs(w - 1.0) > 1e-12) unity = false;
-                const double iw = 1.0 / w;
-                for (int a = 0; a < nA; ++a) phi(Eigen::Index(ns), a) *= iw;
-                for (int c = 0; c < ch; ++c) q(Eigen::Index(ns), c) = vals[c];
-                ++ns;
-            }
-
-    const auto P = phi.topRows(Eigen::Index(ns));
-    out.b.noalias() = P.transpose() * q.topRows(Eigen::Index(ns));
-    // Fully sampled and polynomial: the data Gram is the product of 1-D Grams (separable).
-    const bool separable = ns == full && unity;
-    std::string* key = nullptr;
-    if (separable && cache) {
-        std::string& k = cache->key;
-        k.clear();
-        auto put = [&k](int32_t v) { k.append(reinterpret_cast<const char*>(&v), sizeof(v)); };
-        for (int a = 0; a < 3; ++a) {
-            put(eb.hi[a] - eb.lo[a]);
-            put(int32_t(pos[a].size()));
-        }
-        // The matrix is a function of the distinct 1-D functions and which one each anchor uses.
-        for (int a = 0; a < 3; ++a) {
-            put(int32_t(fn[a].size()));
-            for (const auto& kv : fn[a].knots)
-                for (int32_t t : kv) put(t - eb.lo[a]);
-            for (int i = 0; i < nA; ++i) k.push_back(char(fn[a].of[size_t(i)]));
-        }
-        const auto it = cache->map.find(k);
-        if (it != cache->map.end()) {
-            out.Gp = &it->second;
-            return;
-        }
-        key = &k;
-    }
-    // Symmetric Gram X X^T of the rows of a small matrix, summed in column order.
-    auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
-        const Eigen::Index n = X.rows(), m = X.cols();
-        out.resize(n, n);
-        for (Eigen::Index v = 0; v < n; ++v)
-            for (Eigen::Index u = v; u < n; ++u) {
-                double acc = 0.0;
-                for (Eigen::Index g = 0; g < m; ++g) acc += X(u, g) * X(v, g);
-                out(u, v) = acc;
-                out(v, u) = acc;
-            }
-    };
-    if (separable)
-        for (int a = 0; a < 3; ++a) gram(T[a], D[a]);
-    out.G.resize(nA, nA);
-    if (!separable && ns > 0) {
-        out.G.setZero();
-        out.G.selfadjointView<Eigen::Upper>().rankUpdate(P.transpose());
-    }
-
-    // Exact thin-plate integral of the numerator: 1-D moments of the distinct functions.
-    // M[axis][derivative order] = int f^(d)_u f^(d)_v
-    if (sigma > 0.0)
-        for (int a = 0; a < 3; ++a) {
-            const double h = double(eb.hi[a] - eb.lo[a]);
-            const Eigen::Index nu = Eigen::Index(fn[a].size());
-            for (int d = 0; d < 3; ++d) F[d].resize(nu, 4);
-            for (int g = 0; g < 4; ++g) {
-                double bb[4], db[4], ddb[4];
-                math::bernstein3(kGaussX[g], bb, db, ddb);
-                const double sw = std::sqrt(kGaussW[g] * h);
-                for (Eigen::Index u = 0; u < nu; ++u) {
-                    const auto& c = fn[a].bern[size_t(u)];
-                    F[0](u, g) = sw * (c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3]);
-                    F[1](u, g) = sw * (c[0] * db[0] + c[1] * db[1] + c[2] * db[2] + c[3] * db[3]) / h;
-                    F[2](u, g) = sw * (c[0] * ddb[0] + c[1] * ddb[1] + c[2] * ddb[2] + c[3] * ddb[3]) / (h * h);
+                W[p] = w;
+                has[p] = cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), Q.data() + p * size_t(ch)) ? 1 : 0;
+                if (has[p]) {
+                    ++ns;
+                    if (std::abs(w - 1.0) > 1e-12) ++nonUnity;
                 }
             }
-            for (int d = 0; d < 3; ++d) gram(F[d], M[a][d]);
+    // Right-hand sides: sum over the samples of the normalised basis phi = B / W times the data.
+    out.b.setZero(nA, ch);
+    for (size_t p = 0; p < full; ++p) {
+        if (!has[p]) continue;
+        const double* row = B.data() + p * size_t(nA);
+        const double iw = 1.0 / W[p];
+        for (int c = 0; c < ch; ++c) {
+            const double qc = iw * Q[p * size_t(ch) + size_t(c)];
+            double* bc = out.b.col(c).data();
+            for (int a = 0; a < nA; ++a) bc[a] += row[a] * qc;
         }
-
-    // One pass over the upper triangle (the only part read; column i holds rows j <= i, so
-    // that the group sum and the scatter, which go by rows of the normal matrix, read it
-    // contiguously): data Gram (separable case) + sigma * thin-plate. Per column i, the columns
-    // of the (symmetric) 1-D tables it reads are contiguous (column-major), so the inner loop
-    // indexes short arrays directly.
-    const bool tp = sigma > 0.0;
-    for (int i = 0; i < nA; ++i) {
-        const int xi = ux[i], yi = uy[i], zi = uz[i];
-        const double* dx = separable ? D[0].col(xi).data() : nullptr;
-        const double* dy = separable ? D[1].col(yi).data() : nullptr;
-        const double* dz = separable ? D[2].col(zi).data() : nullptr;
-        const double *mx0 = nullptr, *mx1 = nullptr, *mx2 = nullptr, *my0 = nullptr, *my1 = nullptr, *my2 = nullptr,
-                     *mz0 = nullptr, *mz1 = nullptr, *mz2 = nullptr;
-        if (tp) {
-            mx0 = M[0][0].col(xi).data(), mx1 = M[0][1].col(xi).data(), mx2 = M[0][2].col(xi).data();
-            my0 = M[1][0].col(yi).data(), my1 = M[1][1].col(yi).data(), my2 = M[1][2].col(yi).data();
-            mz0 = M[2][0].col(zi).data(), mz1 = M[2][1].col(zi).data(), mz2 = M[2][2].col(zi).data();
+    }
+    out.Gp = nullptr;
+    if (ns == full && nonUnity == 0) return; // the separable terms are exact here
+    // The exact data Gram minus the separable one, upper triangle (column i holds rows j <= i,
+    // so that the group sum and the scatter, which go by rows of the normal matrix, read it
+    // contiguously): sum over the positions of omega B_i B_j, with omega = 1 / W^2 - 1 at a
+    // sample where the basis is normalised, -1 at a position without a sample, else 0.
+    out.G.resize(nA, nA);
+    for (int i = 0; i < nA; ++i) std::fill_n(out.G.data() + size_t(i) * size_t(nA), i + 1, 0.0);
+    if (ns == 0) {
+        // No sample at all: minus the separable Gram, from the 1-D Grams of the positions.
+        auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
+            const Eigen::Index n = X.rows(), m = X.cols();
+            out.resize(n, n);
+            for (Eigen::Index v = 0; v < n; ++v)
+                for (Eigen::Index u = v; u < n; ++u) {
+                    double acc = 0.0;
+                    for (Eigen::Index g = 0; g < m; ++g) acc += X(u, g) * X(v, g);
+                    out(u, v) = acc;
+                    out(v, u) = acc;
+                }
+        };
+        for (int a = 0; a < 3; ++a) gram(T[a], D[a]);
+        for (int i = 0; i < nA; ++i) {
+            const double* dx = D[0].col(ux[i]).data();
+            const double* dy = D[1].col(uy[i]).data();
+            const double* dz = D[2].col(uz[i]).data();
+            double* col = out.G.data() + size_t(i) * size_t(nA);
+            for (int j = 0; j <= i; ++j) col[j] = -dx[ux[j]] * dy[uy[j]] * dz[uz[j]];
         }
-        double* col = out.G.data() + size_t(i) * size_t(nA);
-        for (int j = 0; j <= i; ++j) {
-            const int xj = ux[j], yj = uy[j], zj = uz[j];
-            double v = separable ? dx[xj] * dy[yj] * dz[zj] : (ns > 0 ? col[j] : 0.0);
-            if (tp) {
-                const double x0 = mx0[xj], x1 = mx1[xj], x2 = mx2[xj];
-                const double y0 = my0[yj], y1 = my1[yj], y2 = my2[yj];
-                const double z0 = mz0[zj], z1 = mz1[zj], z2 = mz2[zj];
-                v += sigma * (x2 * y0 * z0 + x0 * y2 * z0 + x0 * y0 * z2 +
-                              2.0 * (x1 * y1 * z0 + x1 * y0 * z1 + x0 * y1 * z1));
+    } else {
+        for (size_t p = 0; p < full; ++p) {
+            double omega = -1.0;
+            if (has[p]) {
+                if (!(std::abs(W[p] - 1.0) > 1e-12)) continue;
+                omega = 1.0 / (W[p] * W[p]) - 1.0;
             }
-            col[j] = v;
+            const double* row = B.data() + p * size_t(nA);
+            for (int i = 0; i < nA; ++i) {
+                const double wi = omega * row[i];
+                double* col = out.G.data() + size_t(i) * size_t(nA);
+                for (int j = 0; j <= i; ++j) col[j] += wi * row[j];
+            }
         }
     }
     out.Gp = &out.G;
-    if (key) {
-        if (cache->map.size() >= 256) cache->map.clear();
-        out.Gp = &cache->map.emplace(*key, out.G).first->second;
-    }
 }
 
 /// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
@@ -291,8 +239,10 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
     // capacities held up to twice the pattern (2.7 GB at d=256), and no counting pass (a
     // second walk over the candidates); the peak, pieces plus the whole, is that of the
     // finished matrix, whose values are allocated after the pieces are gone.
+    const CoupledAnchors coupled(lat, threaded);
+    tbb::enumerable_thread_specific<std::vector<uint8_t>> flags;
     auto forEachColumn = [&](size_t i, auto&& f) {
-        forEachCoupled(lat, free ? (*free)[i] : i, true, [&](uint32_t b) {
+        coupled.forEach(free ? (*free)[i] : i, true, flags.local(), [&](uint32_t b) {
             // Free positions keep the anchor order: the lower triangle's columns are b <= a.
             const int32_t c = free ? loc[b] : int32_t(b);
             if (c >= 0) f(c);
@@ -328,9 +278,11 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
     // as large as the column indices, are already held): values, the incomplete-Cholesky
     // factor and its pruned copy (up to 0.3 of the non-zeros each), and the solver's vectors.
     if (maxMemory) {
+        // Assembly in double (narrowed to float in place for a float matrix), then the solve.
         const double valueBytes = floatValues ? 4.0 : 8.0;
-        const double needed = double(nnz) * valueBytes + 2.0 * 0.3 * double(nnz) * (valueBytes + 4.0) +
-                              8.0 * double(n) * double(channels) * 8.0;
+        const double assembly = double(nnz) * 8.0;
+        const double solve = double(nnz) * valueBytes + 2.0 * 0.3 * double(nnz) * (valueBytes + 4.0);
+        const double needed = std::max(assembly, solve) + 8.0 * double(n) * double(channels) * 8.0;
         util::checkMemory(uint64_t(needed), util::residentBytes(), maxMemory,
                           "the solve for " + std::to_string(n) + " control values (" + std::to_string(nnz) +
                               " non-zeros)",
@@ -342,9 +294,10 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
         std::vector<int32_t>().swap(pieces[q]);
     }
     returnFreedMemory(); // the pieces (a few MB each) mostly came from the heap, not from mmap
-    A.single = floatValues;
-    if (floatValues) A.floatValues.assign(size_t(nnz), 0.0f); // after the rows are freed
-    else A.values.assign(size_t(nnz), 0.0);
+    // Assembled in double (after the rows are freed), also for a float matrix: an element's
+    // correction may cancel most of an entry's separable value (a sample position without a
+    // sample), which in float would leave the rounding of the separable value behind.
+    A.assignZeros();
 }
 
 /// The summed systems of a few neighbouring elements over the union of their anchors, so that
@@ -356,13 +309,15 @@ struct GroupSystem {
     Eigen::MatrixXd G;             ///< upper triangle (row <= column) used: column i, row by row of A
     Eigen::MatrixXd b;             ///< anchors x channels
     std::vector<int32_t> at;       ///< scratch: element anchor -> union position
+    bool hasMatrix = false;        ///< some element added a matrix (else G is zero)
 
     /// Start a group over @a sortedUnion (taken; the caller gets the previous union back).
     void reset(std::vector<uint32_t>& sortedUnion, Eigen::Index ch)
     {
         anchors.swap(sortedUnion);
         const Eigen::Index m = Eigen::Index(anchors.size());
-        G.setZero(m, m);
+        G.resize(m, m);
+        hasMatrix = false;
         b.setZero(m, ch);
     }
     void add(const ElementSystem& es)
@@ -374,22 +329,24 @@ struct GroupSystem {
             while (anchors[u] != es.anchors[size_t(i)]) ++u;
             at[size_t(i)] = int32_t(u);
         }
+        for (int i = 0; i < nA; ++i) b.row(at[size_t(i)]) += es.b.row(i);
+        if (!es.Gp) return;
+        if (!hasMatrix) G.setZero();
+        hasMatrix = true;
         const Eigen::MatrixXd& E = *es.Gp; // upper triangle
         for (int i = 0; i < nA; ++i) {
             double* gi = G.col(at[size_t(i)]).data();
             const double* ei = E.col(i).data();
             for (int j = 0; j <= i; ++j) gi[at[size_t(j)]] += ei[j];
         }
-        for (int i = 0; i < nA; ++i) b.row(at[size_t(i)]) += es.b.row(i);
     }
 };
 
 /// Add a group's system to the lower triangle of A and to B.
 /// With a local solve (@a loc non-null), rows and columns are positions of free anchors and a
 /// fixed anchor's coupling moves to the right-hand side with its value from @a fixedValues.
-template <typename T>
-void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd& B, const int32_t* loc,
-              const std::vector<double>* fixedValues)
+void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
+             const std::vector<double>* fixedValues)
 {
     const int nA = int(gs.anchors.size());
     const Eigen::MatrixXd& G = gs.G;
@@ -397,8 +354,10 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
     for (int i = 0; i < nA; ++i) {
         const int64_t r = loc ? loc[gs.anchors[size_t(i)]] : int64_t(gs.anchors[size_t(i)]);
         if (r < 0) continue;
+        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
+        if (!gs.hasMatrix) continue;
         const int32_t* cols = A.inner.data() + A.outer[size_t(r)];
-        T* vals = values + A.outer[size_t(r)];
+        double* vals = A.values() + A.outer[size_t(r)];
         // Both lists are sorted (positions in the free list keep the anchor order): one walk
         // along the row finds the group's columns. It never passes the row's end: the row ends
         // with its diagonal r, and only columns <= r are looked for.
@@ -417,17 +376,9 @@ void scatterT(const GroupSystem& gs, LowerMatrix& A, T* values, Eigen::MatrixXd&
             // their entry is zero.
             while (*c < col) ++c;
             if (*c != col) continue;
-            vals[c - cols] = T(vals[c - cols] + g);
+            vals[c - cols] += g;
         }
-        for (Eigen::Index k = 0; k < ch; ++k) B(r, k) += gs.b(i, k);
     }
-}
-
-void scatter(const GroupSystem& gs, LowerMatrix& A, Eigen::MatrixXd& B, const int32_t* loc,
-             const std::vector<double>* fixedValues)
-{
-    if (A.single) scatterT(gs, A, A.floatValues.data(), B, loc, fixedValues);
-    else scatterT(gs, A, A.values.data(), B, loc, fixedValues);
 }
 
 /// The cell of the 2-voxel grid that holds an element's lowest corner: elements of up to one
@@ -461,7 +412,42 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
-    // The elements to assemble, by spatial block of one root cell: all, or those in the
+    // The separable data and thin-plate terms, entry by entry (SeparableTerms): rows in
+    // parallel, each entry computed once, so nothing depends on the thread count. In a local
+    // solve, a free row's couplings with held anchors move to its right-hand side.
+    const SeparableTerms terms(lat, opts.threaded);
+    const CoupledAnchors coupled(lat, opts.threaded);
+    tbb::enumerable_thread_specific<std::vector<uint8_t>> flags;
+    const auto tTerms = Clock::now();
+    {
+        tbb::enumerable_thread_specific<std::unique_ptr<SeparableTerms::Row>> rows;
+        forRange(n, opts.threaded, 1024, [&](size_t b, size_t e) {
+            std::unique_ptr<SeparableTerms::Row>& slot = rows.local();
+            if (!slot) slot = std::make_unique<SeparableTerms::Row>(terms);
+            SeparableTerms::Row& row = *slot;
+            double* vals = A.values();
+            for (size_t r = b; r < e; ++r) {
+                const uint32_t a = free ? (*free)[r] : uint32_t(r);
+                row.set(a);
+                for (int32_t k = A.outer[r]; k < A.outer[r + 1]; ++k) {
+                    const uint32_t c = free ? (*free)[size_t(A.inner[size_t(k)])] : uint32_t(A.inner[size_t(k)]);
+                    vals[k] = row.entry(c, sigma);
+                }
+                if (free)
+                    coupled.forEach(a, false, flags.local(), [&](uint32_t c) {
+                        if (loc[c] >= 0) return;
+                        const double v = row.entry(c, sigma);
+                        for (int k = 0; k < ch; ++k)
+                            B(int64_t(r), k) -= v * (*guess)[size_t(c) * size_t(ch) + size_t(k)];
+                    });
+            }
+        });
+    }
+    const auto tSeparable = Clock::now();
+    std::atomic<size_t> elementsCounted{0}, exceptionalCounted{0};
+
+    // The elements' shares (right-hand sides, and corrections where the separable data term is
+    // not exact), by spatial block of one root cell: all elements, or those in the
     // support of a free anchor. A basis function's support is at most four root cells wide,
     // so blocks of one colour (block coordinates equal modulo 5) share no anchor and are
     // assembled in parallel; every matrix entry still sums its contributions in a fixed order
@@ -536,7 +522,6 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             const auto ca = lat.rootCells(a), cb = lat.rootCells(b);
             return ca.second - ca.first > cb.second - cb.first;
         });
-    tbb::enumerable_thread_specific<ElementCache> caches;
     tbb::enumerable_thread_specific<ElementScratch> scratches;
     for (int colour = 0; colour < kColours; ++colour) {
         const auto& list = byColour[colour];
@@ -545,14 +530,13 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             ElementSystem es;
             GroupSystem gs;
             std::vector<uint32_t> un, tmp;
-            Eigen::MatrixXd phi, q;
-            ElementCache& cache = caches.local();
             ElementScratch& scratch0 = scratches.local();
             std::vector<uint32_t> scratch[8];
             std::pair<const uint32_t*, const uint32_t*> anchorsOf[8];
             std::vector<ElementRef> els;
             CellLists lists;
             std::array<std::vector<int32_t>, 3> cuts;
+            size_t nElements = 0, nExceptional = 0;
             for (size_t i = b; i < e; ++i) {
                 listElements(list[i], els, lists, cuts, scratch[0]);
                 for (size_t g0 = 0, g1; g0 < els.size(); g0 = g1) {
@@ -570,28 +554,28 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                     gs.reset(un, ch);
                     for (size_t k = g0; k < g1; ++k) {
                         elementSystem(lat, els[k].box, anchorsOf[k - g0].first, anchorsOf[k - g0].second, *cur, ch,
-                                      sigma, es, phi, q, &cache, scratch0);
+                                      es, scratch0);
                         gs.add(es);
+                        ++nElements;
+                        if (es.Gp) ++nExceptional;
                     }
                     scatter(gs, A, B, free ? loc.data() : nullptr, guess);
                 }
             }
+            elementsCounted += nElements;
+            exceptionalCounted += nExceptional;
         });
     }
-    // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed.
-    // (In float it only survives where the diagonal is zero, which is where it is needed.)
-    auto addRidge = [&](auto* vals) {
-        using T = std::remove_pointer_t<decltype(vals)>;
+    // A tiny ridge keeps anchors without samples or curvature (sigma = 0) well posed. (Once
+    // narrowed to float it only survives where the diagonal is zero, which is where it is needed.)
+    {
+        double* vals = A.values();
         double diag = 0.0; // the diagonal is the last entry of each row
-        for (size_t r = 0; r < n; ++r) diag += double(vals[size_t(A.outer[r + 1] - 1)]);
+        for (size_t r = 0; r < n; ++r) diag += vals[size_t(A.outer[r + 1] - 1)];
         const double ridge = 1e-12 * std::max(diag / double(std::max<size_t>(n, 1)), 1e-300);
-        for (size_t r = 0; r < n; ++r) {
-            T& d = vals[size_t(A.outer[r + 1] - 1)];
-            d = T(d + ridge);
-        }
-    };
-    if (A.single) addRidge(A.floatValues.data());
-    else addRidge(A.values.data());
+        for (size_t r = 0; r < n; ++r) vals[size_t(A.outer[r + 1] - 1)] += ridge;
+    }
+    if (mixed) A.narrowToFloat();
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
@@ -614,14 +598,18 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         Eigen::MatrixXd AX;
         std::vector<double> scratch;
         multiplySymmetric(*op, X, AX, scratch, opts.threaded);
-        char line[256];
+        char line[384];
         std::snprintf(line, sizeof(line),
-                      "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, assembly %.2f s, "
+                      "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, separable terms %.2f s (tables %.2f s), "
+                      "elements %.2f s (%zu, %zu exceptional), "
                       "preconditioner %.2f s (%ld entries), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
                       "relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),
-                      std::chrono::duration<double>(tFactor - tAssemble).count(),
+                      std::chrono::duration<double>(tSeparable - tAssemble).count(),
+                      std::chrono::duration<double>(tTerms - tAssemble).count(),
+                      std::chrono::duration<double>(tFactor - tSeparable).count(), elementsCounted.load(),
+                      exceptionalCounted.load(),
                       std::chrono::duration<double>(tSolve - tFactor).count(), long(ic.outer()[ic.size()]), iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
                       op->blocks.size() - 1,

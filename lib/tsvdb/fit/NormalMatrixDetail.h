@@ -11,8 +11,12 @@
 #include <Eigen/Dense>
 #include <Eigen/Sparse>
 
+#include <algorithm>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <memory>
+#include <new>
 #include <vector>
 
 namespace tsvdb {
@@ -20,18 +24,53 @@ namespace fit {
 namespace detail {
 
 /// The lower triangle (diagonal last in each row) of the symmetric normal matrix, row-major.
-/// Its values are double, or with mixed precision float from the start: the assembly sums
-/// each entry's element contributions into float (in a fixed order), which holds the matrix at
-/// half the memory and leaves no transient double copy.
+/// Its values are assembled in double; with mixed precision they are then narrowed to float
+/// in place (narrowToFloat), which halves the matrix for the solve without a second copy.
 struct LowerMatrix {
     int32_t n = 0;
     std::vector<int32_t> outer; ///< n + 1 row starts
     std::vector<int32_t> inner; ///< columns, ascending per row
-    std::vector<double> values;
-    std::vector<float> floatValues;
-    bool single = false; ///< the values are floatValues (else values)
+    bool single = false;        ///< the values are float (else double)
     int32_t rows() const { return n; }
     int64_t nonZeros() const { return int64_t(inner.size()); }
+    double* values() { return single ? nullptr : static_cast<double*>(mValues.get()); }
+    const double* values() const { return single ? nullptr : static_cast<const double*>(mValues.get()); }
+    float* floatValues() { return single ? static_cast<float*>(mValues.get()) : nullptr; }
+    const float* floatValues() const { return single ? static_cast<const float*>(mValues.get()) : nullptr; }
+    /// Zeroed double values, one per non-zero.
+    void assignZeros()
+    {
+        const size_t nnz = std::max<size_t>(inner.size(), 1);
+        mValues.reset(std::calloc(nnz, sizeof(double)));
+        if (!mValues) throw std::bad_alloc();
+        single = false;
+    }
+    /// Double values to float, in place: float k takes bytes [4k, 4k + 4), which only held
+    /// doubles before k, already read. The block then shrinks to half (a large block:
+    /// remapped, not copied).
+    void narrowToFloat()
+    {
+        if (single) return;
+        char* bytes = static_cast<char*>(mValues.get());
+        for (size_t k = 0; k < inner.size(); ++k) {
+            double d;
+            std::memcpy(&d, bytes + 8 * k, sizeof(d));
+            const float f = float(d);
+            std::memcpy(bytes + 4 * k, &f, sizeof(f));
+        }
+        void* shrunk = std::realloc(mValues.get(), std::max<size_t>(inner.size(), 1) * sizeof(float));
+        if (shrunk) {
+            mValues.release();
+            mValues.reset(shrunk);
+        }
+        single = true;
+    }
+
+private:
+    struct Free {
+        void operator()(void* p) const { std::free(p); }
+    };
+    std::unique_ptr<void, Free> mValues;
 };
 
 /// Mixed precision (FitOptions::mixedPrecision) applies when the requested CG step accuracy,
@@ -54,8 +93,8 @@ public:
     /// triangular sweeps, which are serial and bound by reading the factor.
     void factorise(const LowerMatrix& A)
     {
-        if (A.single) factoriseT(A, A.floatValues.data());
-        else factoriseT(A, A.values.data());
+        if (A.single) factoriseT(A, A.floatValues());
+        else factoriseT(A, A.values());
     }
     /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
     /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
@@ -165,7 +204,7 @@ struct RowOperator {
     std::vector<size_t> blocks;
 
     explicit RowOperator(const LowerMatrix& A)
-        : n(size_t(A.rows())), outer(A.outer.data()), inner(A.inner.data()), vd(A.values.data())
+        : n(size_t(A.rows())), outer(A.outer.data()), inner(A.inner.data()), vd(A.values())
     {
         // g[x] = the smallest first column of rows >= x; block s + 1 starts at the first row
         // x >= b_s + kMinRows from which on every row's columns are >= b_s.
@@ -185,7 +224,7 @@ struct RowOperator {
     {
         RowOperator op(A);
         op.vd = nullptr;
-        op.vf = A.floatValues.data();
+        op.vf = A.floatValues();
         return op;
     }
 };
