@@ -88,7 +88,7 @@ TEST(TestSeparableTerms, MomentsMatchQuadratureOnUnitIntervals)
     EXPECT_GT(checked, 200);
 }
 
-TEST(TestSeparableTerms, SolvesMatchADenseSystemBuiltSampleBySample)
+TEST(TestSeparableTerms, GlobalAndLocalSolvesMatchADenseSystemBuiltSampleBySample)
 {
     // Random T-lattices (T-junctions, hence normalised bases) over 16^3 voxels, data in some
     // 8^3 leaves only (positions without samples), thin-plate smoothing on.
@@ -199,5 +199,37 @@ TEST(TestSeparableTerms, SolvesMatchADenseSystemBuiltSampleBySample)
         double worst = 0.0;
         for (size_t a = 0; a < n; ++a) worst = std::max(worst, std::abs(x[a] - ref[Eigen::Index(a)]));
         EXPECT_LT(worst, 1e-7) << "seed " << seed << ", " << n << " anchors, " << samples << " samples";
+
+        // A local solve: the anchors of the lower x half free, the others held at perturbed
+        // values; the reference solves the free block with the held couplings moved right.
+        std::vector<uint32_t> freeAnchors;
+        std::vector<double> held(n);
+        for (size_t a = 0; a < n; ++a) {
+            held[a] = ref[Eigen::Index(a)] + 0.05 * std::sin(double(a));
+            if (lat.anchors()[a].position[0] < 8) freeAnchors.push_back(uint32_t(a));
+        }
+        const Eigen::Index nf = Eigen::Index(freeAnchors.size());
+        ASSERT_GT(nf, 0);
+        ASSERT_LT(size_t(nf), n);
+        std::vector<uint8_t> isFree(n, 0);
+        for (uint32_t a : freeAnchors) isFree[a] = 1;
+        Eigen::MatrixXd Aff(nf, nf);
+        Eigen::VectorXd bf(nf);
+        for (Eigen::Index i = 0; i < nf; ++i) {
+            const Eigen::Index a = Eigen::Index(freeAnchors[size_t(i)]);
+            bf[i] = rhs[a];
+            for (size_t h = 0; h < n; ++h)
+                if (!isFree[h]) bf[i] -= A(a, Eigen::Index(h)) * held[h];
+            for (Eigen::Index j = 0; j < nf; ++j) Aff(i, j) = A(a, Eigen::Index(freeAnchors[size_t(j)]));
+        }
+        const Eigen::VectorXd localRef = Aff.ldlt().solve(bf);
+        const std::vector<double> y = fit::solveLocally(lat, *src, sigma, held, freeAnchors, opts);
+        double worstLocal = 0.0, worstHeld = 0.0;
+        for (Eigen::Index i = 0; i < nf; ++i)
+            worstLocal = std::max(worstLocal, std::abs(y[freeAnchors[size_t(i)]] - localRef[i]));
+        for (size_t h = 0; h < n; ++h)
+            if (!isFree[h]) worstHeld = std::max(worstHeld, std::abs(y[h] - held[h]));
+        EXPECT_LT(worstLocal, 1e-7) << "seed " << seed << ", " << nf << " free anchors";
+        EXPECT_EQ(worstHeld, 0.0);
     }
 }

@@ -228,29 +228,34 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
 /// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
 /// triangle is ever stored: the matrix is symmetric, and products read it once
 /// (multiplySymmetric). With @a free, only the free anchors are unknowns: rows and columns are
-/// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one).
-void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std::vector<uint32_t>* free,
-                  const std::vector<int32_t>& loc, bool floatValues, int channels, uint64_t maxMemory)
+/// their positions in @a free (@a loc maps an anchor to its position, or -1 for a fixed one),
+/// and row r's couplings with fixed anchors are heldAnchors[held[r], held[r + 1]).
+void buildPattern(const TLattice& lat, const CoupledAnchors& coupled, bool threaded, LowerMatrix& A,
+                  const std::vector<uint32_t>* free, const std::vector<int32_t>& loc, bool floatValues, int channels,
+                  uint64_t maxMemory, std::vector<uint32_t>& held, std::vector<uint32_t>& heldAnchors)
 {
     const size_t n = free ? free->size() : lat.anchorCount();
-    // Columns from forEachCoupled, one pass: fixed chunks of rows (by row count, so the result
+    // Columns from @a coupled (forEachCoupled), one pass: fixed chunks of rows (by row count, so the result
     // does not depend on the threads) fill their own trimmed arrays, which are then copied
     // into place and freed one by one. No per-row vectors, whose allocations and doubling
     // capacities held up to twice the pattern (2.7 GB at d=256), and no counting pass (a
     // second walk over the candidates); the peak, pieces plus the whole, is that of the
     // finished matrix, whose values are allocated after the pieces are gone.
-    const CoupledAnchors coupled(lat, threaded);
+    // With @a free, each row's couplings with fixed anchors are kept too, in the same pass.
     tbb::enumerable_thread_specific<std::vector<uint8_t>> flags;
-    auto forEachColumn = [&](size_t i, auto&& f) {
-        coupled.forEach(free ? (*free)[i] : i, true, flags.local(), [&](uint32_t b) {
+    auto forEachColumn = [&](size_t i, auto&& f, auto&& g) {
+        coupled.forEach(free ? (*free)[i] : i, !free, flags.local(), [&](uint32_t b) {
             // Free positions keep the anchor order: the lower triangle's columns are b <= a.
             const int32_t c = free ? loc[b] : int32_t(b);
-            if (c >= 0) f(c);
+            if (c < 0) g(b);
+            else if (size_t(c) <= i) f(c);
         });
     };
     constexpr size_t kRows = 2048;
     const size_t nChunks = (n + kRows - 1) / kRows;
     std::vector<std::vector<int32_t>> pieces(nChunks);
+    std::vector<std::vector<uint32_t>> heldPieces(free ? nChunks : 0);
+    if (free) held.assign(n + 1, 0);
     A.n = int32_t(n);
     A.outer.assign(n + 1, 0);
     forRange(nChunks, threaded, 1, [&](size_t b, size_t e) {
@@ -259,7 +264,10 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
             buf.clear();
             for (size_t i = q * kRows; i < std::min(n, (q + 1) * kRows); ++i) {
                 const size_t r0 = buf.size();
-                forEachColumn(i, [&buf](int32_t c) { buf.push_back(c); });
+                const size_t h0 = free ? heldPieces[q].size() : 0;
+                forEachColumn(
+                    i, [&buf](int32_t c) { buf.push_back(c); }, [&](uint32_t a) { heldPieces[q].push_back(a); });
+                if (free) held[i + 1] = uint32_t(heldPieces[q].size() - h0);
                 std::sort(buf.begin() + ptrdiff_t(r0), buf.end());
                 if (buf.size() == r0 || size_t(buf.back()) != i) // every anchor's support holds an element
                     throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
@@ -268,6 +276,15 @@ void buildPattern(const TLattice& lat, bool threaded, LowerMatrix& A, const std:
             pieces[q].assign(buf.begin(), buf.end()); // trimmed
         }
     });
+    if (free) {
+        for (size_t i = 0; i < n; ++i) held[i + 1] += held[i];
+        heldAnchors.clear();
+        heldAnchors.reserve(held[n]);
+        for (auto& piece : heldPieces) {
+            heldAnchors.insert(heldAnchors.end(), piece.begin(), piece.end());
+            std::vector<uint32_t>().swap(piece);
+        }
+    }
     int64_t nnz = 0;
     for (size_t i = 0; i < n; ++i) {
         nnz += A.outer[i + 1];
@@ -408,16 +425,31 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tPattern = Clock::now();
     const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
     LowerMatrix A;
-    buildPattern(lat, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes);
+    const CoupledAnchors coupled(lat, opts.threaded);
+    std::vector<uint32_t> held, heldAnchors; // local solve: each row's couplings with held anchors
+    buildPattern(lat, coupled, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes, held, heldAnchors);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
     // The separable data and thin-plate terms, entry by entry (SeparableTerms): rows in
     // parallel, each entry computed once, so nothing depends on the thread count. In a local
     // solve, a free row's couplings with held anchors move to its right-hand side.
-    const SeparableTerms terms(lat, opts.threaded);
-    const CoupledAnchors coupled(lat, opts.threaded);
-    tbb::enumerable_thread_specific<std::vector<uint8_t>> flags;
+    // Blocks that may hold an element to assemble: all, or (local solve) those a free anchor's
+    // support meets. Their anchors are all that a free anchor couples with.
+    const size_t nroot = size_t(lat.rootCount());
+    std::vector<uint8_t> wanted(nroot, free ? 0 : 1);
+    std::vector<uint32_t> nearFree;
+    if (free) {
+        for (uint32_t a : *free) lat.forEachRootMeeting(lat.support(a), [&](size_t r) { wanted[r] = 1; });
+        std::vector<uint8_t> near(nAll, 0);
+        for (size_t r = 0; r < nroot; ++r)
+            if (wanted[r])
+                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) near[*it] = 1;
+        for (size_t a = 0; a < nAll; ++a)
+            if (near[a]) nearFree.push_back(uint32_t(a));
+    }
+    const SeparableTerms terms(lat, opts.threaded, free ? &nearFree : nullptr);
+    std::vector<uint32_t>().swap(nearFree);
     const auto tTerms = Clock::now();
     {
         tbb::enumerable_thread_specific<std::unique_ptr<SeparableTerms::Row>> rows;
@@ -434,12 +466,12 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                     vals[k] = row.entry(c, sigma);
                 }
                 if (free)
-                    coupled.forEach(a, false, flags.local(), [&](uint32_t c) {
-                        if (loc[c] >= 0) return;
+                    for (uint32_t h = held[r]; h < held[r + 1]; ++h) {
+                        const uint32_t c = heldAnchors[h];
                         const double v = row.entry(c, sigma);
                         for (int k = 0; k < ch; ++k)
                             B(int64_t(r), k) -= v * (*guess)[size_t(c) * size_t(ch) + size_t(k)];
-                    });
+                    }
             }
         });
     }
@@ -467,7 +499,6 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
             return std::make_pair(lat.elementAnchorsBegin(r.index), lat.elementAnchorsEnd(r.index));
         return lat.cellElementAnchors(r.cell, r.box, r.index != 0, lists, scratch);
     };
-    const size_t nroot = size_t(lat.rootCount());
     // A block's elements (and its cell lists), made when it is assembled.
     auto listElements = [&](size_t r, std::vector<ElementRef>& list, CellLists& lists,
                             std::array<std::vector<int32_t>, 3>& cuts, std::vector<uint32_t>& scratch) {
@@ -499,11 +530,6 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         std::stable_sort(list.begin(), list.end(),
                          [](const ElementRef& a, const ElementRef& b) { return groupCell(a.box) < groupCell(b.box); });
     };
-    // Blocks that may hold an element to assemble: all, or (local solve) those a free anchor's
-    // support meets.
-    std::vector<uint8_t> wanted(nroot, free ? 0 : 1);
-    if (free)
-        for (uint32_t a : *free) lat.forEachRootMeeting(lat.support(a), [&](size_t r) { wanted[r] = 1; });
     constexpr int kPeriod = 5, kColours = kPeriod * kPeriod * kPeriod;
     std::vector<size_t> byColour[kColours];
     for (size_t r = 0; r < nroot; ++r) {

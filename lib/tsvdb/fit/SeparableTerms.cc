@@ -55,16 +55,19 @@ SeparableTerms::Moments SeparableTerms::moments(const lattice::IntKnots& f, cons
     return m;
 }
 
-SeparableTerms::SeparableTerms(const lattice::TLattice& lat, bool threaded)
+SeparableTerms::SeparableTerms(const lattice::TLattice& lat, bool threaded, const std::vector<uint32_t>* anchors)
 {
-    const size_t na = lat.anchorCount();
+    const size_t na = anchors ? anchors->size() : lat.anchorCount();
     const lattice::IntBox dom = lat.domain();
-    mFunctionOf.resize(na);
+    mFunctionOf.resize(lat.anchorCount());
     for (int ax = 0; ax < 3; ++ax) {
         Axis& A = mAxis[ax];
         std::vector<std::pair<lattice::IntKnots, uint32_t>> all(na);
         util::forRange(na, threaded, 16384, [&](size_t b, size_t e) {
-            for (size_t a = b; a < e; ++a) all[a] = {lat.anchors()[a].knots[ax], uint32_t(a)};
+            for (size_t i = b; i < e; ++i) {
+                const uint32_t a = anchors ? (*anchors)[i] : uint32_t(i);
+                all[i] = {lat.anchors()[a].knots[ax], a};
+            }
         });
         // Distinct knot vectors in ascending order: the same ids for any thread count.
         if (threaded) tbb::parallel_sort(all.begin(), all.end());

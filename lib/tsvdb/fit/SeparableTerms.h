@@ -44,7 +44,9 @@ public:
         double m2 = 0.0; ///< integral of f'' g''
     };
 
-    SeparableTerms(const lattice::TLattice& lat, bool threaded);
+    /// The tables for the anchors of @a lat, or (@a anchors non-null) for those listed only:
+    /// Row::set and Row::entry then take listed anchors only.
+    SeparableTerms(const lattice::TLattice& lat, bool threaded, const std::vector<uint32_t>* anchors = nullptr);
 
     /// The 1-D quantities of two knot vectors over the domain [lo, hi] of one axis (an
     /// independent computation, used by the tables and by tests).
