@@ -3,6 +3,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/fit/Fitter.h>
+#include <tsvdb/fit/FitDetail.h>
 #include <tsvdb/fit/Quantise.h>
 #include <tsvdb/sample/ProceduralVolume.h>
 
@@ -624,4 +625,69 @@ TEST(TestFitter, BlockErrorsFromTheMeasurementMatchAPassOverTheSamples)
         }
         EXPECT_GT(total, 0.0);
     }
+}
+
+TEST(TestFitter, AnchorsWithoutSamplesAreHeldAtTheBackground)
+{
+    // Data in two separated leaves of a 32^3 domain: anchorsNearSamples against a brute-force
+    // scan of every anchor's closed support, and the held anchors keep the background while
+    // the samples are fitted as closely as without holding them.
+    openvdb::FloatGrid::Ptr g = openvdb::FloatGrid::create(0.25f);
+    {
+        auto acc = g->getAccessor();
+        for (int i = 0; i < 8; ++i)
+            for (int j = 0; j < 8; ++j)
+                for (int k = 0; k < 8; ++k) {
+                    acc.setValue(openvdb::Coord(i, j, k), float(0.5 + 0.05 * i - 0.02 * j * k / 8.0));
+                    acc.setValue(openvdb::Coord(24 + i, 24 + j, 16 + k), float(0.9 - 0.03 * (i + j)));
+                }
+    }
+    auto src = fit::makeGridSource(g);
+    std::mt19937_64 rng(7);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(4, 4, 4), 20, 2);
+    lat.build();
+    const std::vector<uint32_t> near = fit::detail::anchorsNearSamples(lat, *src, true);
+    auto cur = src->cursor();
+    std::vector<uint32_t> brute;
+    for (size_t a = 0; a < lat.anchorCount(); ++a) {
+        const lattice::IntBox& sb = lat.support(a);
+        bool found = false;
+        double v;
+        for (int z = sb.lo[2]; z <= sb.hi[2] && !found; ++z)
+            for (int y = sb.lo[1]; y <= sb.hi[1] && !found; ++y)
+                for (int x = sb.lo[0]; x <= sb.hi[0] && !found; ++x) found = cur->at(Coord(x, y, z), &v);
+        if (found) brute.push_back(uint32_t(a));
+    }
+    EXPECT_EQ(near, brute);
+    ASSERT_LT(near.size(), lat.anchorCount() / 2);
+
+    auto domain = domainOf(*src, 8);
+    fit::FitOptions opts;
+    opts.tolerance = 0.005;
+    const model::Attribute held = fit::fitAttribute("f", *src, {0.25}, domain, opts);
+    opts.holdUnsampledAnchors = false;
+    const model::Attribute solved = fit::fitAttribute("f", *src, {0.25}, domain, opts);
+    EXPECT_LE(held.fitStats().maxError, opts.tolerance);
+    EXPECT_LE(held.fitStats().maxError, solved.fitStats().maxError + 1e-4);
+    // Where no solved anchor's function reaches, the held model is the background.
+    const lattice::TLattice& fl = held.lattice();
+    const std::vector<uint32_t> solvedFor = fit::detail::anchorsNearSamples(fl, *src, true);
+    const lattice::IntBox dom = fl.domain();
+    int checked = 0;
+    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
+        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
+            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) {
+                bool reached = false;
+                for (uint32_t a : solvedFor) {
+                    const lattice::IntBox& sb = fl.support(a);
+                    reached = reached || (sb.lo[0] < x + 1 && x - 1 < sb.hi[0] && sb.lo[1] < y + 1 && y - 1 < sb.hi[1] &&
+                                          sb.lo[2] < z + 1 && z - 1 < sb.hi[2]);
+                }
+                if (reached) continue;
+                model::EvalResult r;
+                held.field().eval(openvdb::Vec3d(x, y, z), 0, r);
+                EXPECT_NEAR(r.value[0], 0.25, 1e-6) << x << "," << y << "," << z;
+                ++checked;
+            }
+    EXPECT_GT(checked, 100);
 }

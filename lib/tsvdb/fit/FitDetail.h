@@ -241,6 +241,12 @@ struct CellSamples {
     }
 };
 
+/// The anchors whose closed support meets a region of @a src that may hold samples (ascending):
+/// the others see no sample, so the data term does not depend on them. Regions are VDB leaves
+/// and tiles, which are sampled at every voxel, so this is exact for grid sources (a superset
+/// where a view drops samples). Deterministic.
+std::vector<uint32_t> anchorsNearSamples(const TLattice& lat, const SampleSource& src, bool threaded);
+
 /// The least-squares solve (NormalEquations.cc) on all anchors, or on @a free only with the
 /// others held at their values in @a guess, sweeping over spatial blocks of
 /// FitOptions::solveBlockSize unknowns where there are more.

@@ -10,6 +10,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <iterator>
 #include <cmath>
 #include <cstdio>
 #include <memory>
@@ -20,6 +21,77 @@ namespace tsvdb {
 namespace fit {
 
 using namespace detail;
+
+std::vector<uint32_t> detail::anchorsNearSamples(const TLattice& lat, const SampleSource& src, bool threaded)
+{
+    // Leaf-sized regions as a sorted list of 8^3 block keys; larger ones (tiles) as boxes. With
+    // many large regions, every anchor counts (the test would cost more than it saves).
+    constexpr int kLog = 3;
+    constexpr size_t kMaxBoxes = 64;
+    const IntBox dom = lat.domain();
+    auto key = [&](int32_t x, int32_t y, int32_t z) {
+        return (uint64_t(uint32_t((x - dom.lo[0]) >> kLog)) << 42) | (uint64_t(uint32_t((y - dom.lo[1]) >> kLog)) << 21) |
+               uint64_t(uint32_t((z - dom.lo[2]) >> kLog));
+    };
+    std::vector<uint64_t> blocks;
+    std::vector<openvdb::CoordBBox> boxes;
+    const openvdb::CoordBBox domBox(openvdb::Coord(dom.lo[0], dom.lo[1], dom.lo[2]),
+                                    openvdb::Coord(dom.hi[0], dom.hi[1], dom.hi[2]));
+    for (openvdb::CoordBBox r : src.regions()) {
+        r.intersect(domBox);
+        if (r.empty()) continue;
+        const openvdb::Coord d = r.dim();
+        if (d[0] <= (1 << kLog) && d[1] <= (1 << kLog) && d[2] <= (1 << kLog)) {
+            // At most two blocks per axis.
+            for (int32_t z : {r.min()[2], r.max()[2]})
+                for (int32_t y : {r.min()[1], r.max()[1]})
+                    for (int32_t x : {r.min()[0], r.max()[0]}) blocks.push_back(key(x, y, z));
+        } else {
+            boxes.push_back(r);
+        }
+    }
+    std::vector<uint32_t> out;
+    const size_t na = lat.anchorCount();
+    if (boxes.size() > kMaxBoxes) {
+        out.resize(na);
+        for (size_t a = 0; a < na; ++a) out[a] = uint32_t(a);
+        return out;
+    }
+    std::sort(blocks.begin(), blocks.end());
+    blocks.erase(std::unique(blocks.begin(), blocks.end()), blocks.end());
+    std::vector<uint8_t> near(na, 0);
+    forRange(na, threaded, 4096, [&](size_t b, size_t e) {
+        for (size_t a = b; a < e; ++a) {
+            const IntBox& sb = lat.support(a);
+            int32_t lo[3], hi[3];
+            bool empty = false;
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = std::max(sb.lo[ax], dom.lo[ax]);
+                hi[ax] = std::min(sb.hi[ax], dom.hi[ax]);
+                empty = empty || lo[ax] > hi[ax];
+            }
+            if (empty) continue;
+            bool found = false;
+            for (const auto& r : boxes) {
+                bool meets = true;
+                for (int ax = 0; ax < 3; ++ax) meets = meets && r.min()[ax] <= hi[ax] && lo[ax] <= r.max()[ax];
+                if ((found = meets)) break;
+            }
+            // The blocks of the support: a block in the list holds a region that may meet the
+            // support only in part, so this is a superset (as it should err).
+            for (int32_t z = (lo[2] - dom.lo[2]) >> kLog; !found && z <= (hi[2] - dom.lo[2]) >> kLog; ++z)
+                for (int32_t y = (lo[1] - dom.lo[1]) >> kLog; !found && y <= (hi[1] - dom.lo[1]) >> kLog; ++y)
+                    for (int32_t x = (lo[0] - dom.lo[0]) >> kLog; !found && x <= (hi[0] - dom.lo[0]) >> kLog; ++x)
+                        found = std::binary_search(blocks.begin(), blocks.end(),
+                                                   (uint64_t(uint32_t(x)) << 42) | (uint64_t(uint32_t(y)) << 21) |
+                                                       uint64_t(uint32_t(z)));
+            near[a] = found;
+        }
+    });
+    for (size_t a = 0; a < na; ++a)
+        if (near[a]) out.push_back(uint32_t(a));
+    return out;
+}
 
 model::Attribute fitAttribute(const std::string& name, const SampleSource& src, const std::vector<double>& background,
                               const model::TSplineVolume& domainModel, const FitOptions& userOptions)
@@ -137,10 +209,35 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     // measurement takes its statistics from the previous round's (prevErr).
     std::vector<int32_t> sameAs;
     ErrorStats prevErr;
+    // Anchors whose support holds no sample are not solved for: the data do not see them, and
+    // only the weak thin-plate term would move them, which is what makes CG slow (the modes it
+    // corrects last); they keep their start, the background (or after a refinement, the model
+    // at their Greville points). The freed anchors are the others, or with a local solve those
+    // of its free set.
+    auto unknownsOf = [&](const std::vector<uint32_t>& freeSet, std::vector<uint32_t>& out) {
+        const std::vector<uint32_t> near = anchorsNearSamples(lat, src, opts.threaded);
+        out.clear();
+        if (freeSet.empty()) {
+            if (near.size() < lat.anchorCount()) out = near;
+            return near.size() < lat.anchorCount();
+        }
+        std::set_intersection(freeSet.begin(), freeSet.end(), near.begin(), near.end(), std::back_inserter(out));
+        return true;
+    };
+    std::vector<uint32_t> unknowns;
     for (int it = 1; it <= std::max(1, opts.maxIterations); ++it) {
         const auto ti = Clock::now();
+        const bool restricted = opts.holdUnsampledAnchors && unknownsOf(freeAnchors, unknowns);
         std::vector<double> values =
-            solveInBlocks(lat, src, opts.smoothing, guess, opts, range, freeAnchors.empty() ? nullptr : &freeAnchors);
+            restricted ? (unknowns.empty() ? guess : solveInBlocks(lat, src, opts.smoothing, guess, opts, range, &unknowns))
+                       : solveInBlocks(lat, src, opts.smoothing, guess, opts, range,
+                                       freeAnchors.empty() ? nullptr : &freeAnchors);
+        if (restricted && opts.log) {
+            char line[160];
+            std::snprintf(line, sizeof(line), "%zu anchors without samples in their support held",
+                          (freeAnchors.empty() ? lat.anchorCount() : freeAnchors.size()) - unknowns.size());
+            opts.log(line);
+        }
         const auto tExtract = Clock::now();
         // A lazy model, which extracts nothing until evaluated: the error measurement and the
         // next warm start stream its elements (BezierField::Streamer) from the cells' anchor

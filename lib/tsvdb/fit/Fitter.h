@@ -79,6 +79,11 @@ struct FitOptions {
     /// same or lower errors); the second ring mostly made the free set large enough for a
     /// global solve.
     int localRings = 1;
+    /// Anchors whose support holds no sample keep their start value (the background, or after
+    /// a refinement the model at their Greville points) instead of being solved for: the data
+    /// term does not depend on them, and the thin-plate term alone, which would move them,
+    /// leaves CG its slowest modes. The model there is the background, as in the source.
+    bool holdUnsampledAnchors = true;
     /// Keep the octree 2:1 graded after each refinement (no cell next to one more than twice
     /// its size), which avoids large errors where fine cells meet coarse ones.
     bool graded = true;
