@@ -74,7 +74,8 @@ struct Options {
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", band widening "
-          << (fit.localRefinement && fit.widenFinestBands ? "yes" : "no") << ", local rings "
+          << (fit.localRefinement && fit.widenFinestBands ? "yes" : "no") << ", unsampled control points "
+          << (fit.holdUnsampledAnchors ? "held" : "solved") << ", local rings "
           << fit.localRings << ", solve block "
           << (fit.solveBlockSize ? std::to_string(fit.solveBlockSize) : std::string("unlimited"))
           << ", concurrent attributes " << concurrent << ", max memory "
@@ -167,6 +168,10 @@ int main(int argc, char** argv)
     app.add_flag("!--no-band-widening", o.fit.widenFinestBands,
                  "after the local refinement, do not split the cells of twice the smallest edge that touch "
                  "the smallest cells (the split saves a refinement round and, quantised, bits)");
+    app.add_flag("!--solve-unsampled", o.fit.holdUnsampledAnchors,
+                 "also solve for the control points whose support holds no sample (the thin-plate term "
+                 "alone then extends the data smoothly there, at the cost of CG's slowest modes) instead of "
+                 "holding them at the background");
     app.add_option("--local-rings", o.fit.localRings,
                    "after a refinement re-solve the changed anchors and this many rings of neighbours "
                    "(0: re-solve every anchor)")

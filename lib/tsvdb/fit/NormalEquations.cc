@@ -181,12 +181,15 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     if (ns == full && nonUnity == 0) return; // the separable terms are exact here
     // The exact data Gram minus the separable one, upper triangle (column i holds rows j <= i,
     // so that the group sum and the scatter, which go by rows of the normal matrix, read it
-    // contiguously): sum over the positions of omega B_i B_j, with omega = 1 / W^2 - 1 at a
-    // sample where the basis is normalised, -1 at a position without a sample, else 0.
+    // contiguously): the sum over the positions of omega B_i B_j, with omega = 1 / W^2 - 1 at
+    // a sample where the basis is normalised, -1 at a position without a sample, else 0.
     out.G.resize(nA, nA);
     for (int i = 0; i < nA; ++i) std::fill_n(out.G.data() + size_t(i) * size_t(nA), i + 1, 0.0);
-    if (ns == 0) {
-        // No sample at all: minus the separable Gram, from the 1-D Grams of the positions.
+    // Positions to weight: the ones without a sample and the normalised samples. Where they
+    // outnumber the samples, the exact Gram over the samples (phi = B / W) minus the separable
+    // Gram (from the 1-D Grams of the positions) costs less.
+    const size_t weighted = (full - ns) + nonUnity;
+    if (weighted > ns) {
         auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
             const Eigen::Index n = X.rows(), m = X.cols();
             out.resize(n, n);
@@ -205,6 +208,16 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
             const double* dz = D[2].col(uz[i]).data();
             double* col = out.G.data() + size_t(i) * size_t(nA);
             for (int j = 0; j <= i; ++j) col[j] = -dx[ux[j]] * dy[uy[j]] * dz[uz[j]];
+        }
+        for (size_t p = 0; p < full; ++p) {
+            if (!has[p]) continue;
+            const double* row = B.data() + p * size_t(nA);
+            const double w2 = 1.0 / (W[p] * W[p]);
+            for (int i = 0; i < nA; ++i) {
+                const double wi = w2 * row[i];
+                double* col = out.G.data() + size_t(i) * size_t(nA);
+                for (int j = 0; j <= i; ++j) col[j] += wi * row[j];
+            }
         }
     } else {
         for (size_t p = 0; p < full; ++p) {
