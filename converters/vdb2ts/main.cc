@@ -183,7 +183,7 @@ int main(int argc, char** argv)
         ->capture_default_str();
     app.add_option("--solve-block", o.solveBlock,
                    "solves over more control points than this sweep over spatial blocks of about this many, "
-                   "which bounds memory (about 1.6 KB each; 0: no limit, faster where memory allows)")
+                   "which bounds memory (about 2 KB each; 0: no limit, faster where memory allows)")
         ->capture_default_str();
     app.add_option("--concurrent-attributes", o.concurrent,
                    "fit the grids at the same time: faster on few cores (one fit's serial steps overlap the "
