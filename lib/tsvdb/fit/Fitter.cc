@@ -29,9 +29,11 @@ std::vector<uint32_t> detail::anchorsNearSamples(const TLattice& lat, const Samp
     constexpr int kLog = 3;
     constexpr size_t kMaxBoxes = 64;
     const IntBox dom = lat.domain();
+    auto blockKey = [](int32_t bx, int32_t by, int32_t bz) {
+        return (uint64_t(uint32_t(bx)) << 42) | (uint64_t(uint32_t(by)) << 21) | uint64_t(uint32_t(bz));
+    };
     auto key = [&](int32_t x, int32_t y, int32_t z) {
-        return (uint64_t(uint32_t((x - dom.lo[0]) >> kLog)) << 42) | (uint64_t(uint32_t((y - dom.lo[1]) >> kLog)) << 21) |
-               uint64_t(uint32_t((z - dom.lo[2]) >> kLog));
+        return blockKey((x - dom.lo[0]) >> kLog, (y - dom.lo[1]) >> kLog, (z - dom.lo[2]) >> kLog);
     };
     std::vector<uint64_t> blocks;
     std::vector<openvdb::CoordBBox> boxes;
@@ -82,9 +84,7 @@ std::vector<uint32_t> detail::anchorsNearSamples(const TLattice& lat, const Samp
             for (int32_t z = (lo[2] - dom.lo[2]) >> kLog; !found && z <= (hi[2] - dom.lo[2]) >> kLog; ++z)
                 for (int32_t y = (lo[1] - dom.lo[1]) >> kLog; !found && y <= (hi[1] - dom.lo[1]) >> kLog; ++y)
                     for (int32_t x = (lo[0] - dom.lo[0]) >> kLog; !found && x <= (hi[0] - dom.lo[0]) >> kLog; ++x)
-                        found = std::binary_search(blocks.begin(), blocks.end(),
-                                                   (uint64_t(uint32_t(x)) << 42) | (uint64_t(uint32_t(y)) << 21) |
-                                                       uint64_t(uint32_t(z)));
+                        found = std::binary_search(blocks.begin(), blocks.end(), blockKey(x, y, z));
             near[a] = found;
         }
     });
