@@ -328,7 +328,29 @@ TEST(TestFitter, PrunedQuantisationTrialsAgreeWithFullMeasurements)
     EXPECT_GT(lo, 0); // neighbouring quantisation errors cancel: more than the guaranteed step
     EXPECT_LE(qr.err.maxError, tol);
     EXPECT_NEAR(qr.err.maxError, independentMaxError(a, *g, range), 1e-6);
-    EXPECT_LE(qr.candidateCells, uint64_t(qr.measurements - 1) * all.size());
+    EXPECT_LE(qr.candidateCells, uint64_t(qr.trials) * all.size());
+
+    // A tolerance far above the fit's error makes every cell a candidate: the trials are then
+    // measurements, and the last passing one at the chosen step is the statistics returned,
+    // bit for bit those of a measurement of the quantised model.
+    model::Attribute wide = a;
+    wide.setControlValues(exact);
+    const fit::QuantisationResult qw = fit::quantiseWithinTolerance(wide, *src, range, 0.2, fitErr);
+    EXPECT_FALSE(qw.finalMeasurement);
+    EXPECT_EQ(qw.candidateCells, uint64_t(qw.trials) * all.size());
+    const fit::ErrorStats m = fit::measureError(wide, *src, range);
+    EXPECT_LE(m.maxError, 0.2);
+    EXPECT_EQ(qw.err.maxError, m.maxError);
+    EXPECT_EQ(qw.err.meanError, m.meanError);
+    EXPECT_EQ(qw.err.rmse, m.rmse);
+    EXPECT_EQ(qw.err.samples, m.samples);
+    EXPECT_EQ(qw.err.cellMaxError, m.cellMaxError);
+    EXPECT_EQ(qw.err.cellSum, m.cellSum);
+    // measureErrorWithin: the full measurement within the tolerance, nothing above it
+    const auto within = fit::measureErrorWithin(wide, *src, range, m.maxError);
+    ASSERT_TRUE(within.has_value());
+    EXPECT_EQ(within->cellMaxError, m.cellMaxError);
+    EXPECT_FALSE(fit::measureErrorWithin(wide, *src, range, m.maxError * (1 - 1e-6)).has_value());
 }
 
 TEST(TestFitter, ASolveOverTheMemoryLimitIsRefusedBeforeItsAllocations)

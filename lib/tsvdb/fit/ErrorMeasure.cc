@@ -10,6 +10,7 @@
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <optional>
 
 namespace tsvdb {
 namespace fit {
@@ -53,8 +54,12 @@ SampleStats sampleStats(const SampleSource& src)
     return s;
 }
 
-ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded,
-                        const std::vector<int32_t>* sameAs, const ErrorStats* previous)
+namespace {
+
+/// measureError, stopping (and returning nothing) at the first sample whose error (as a float
+/// fraction of @a range, as the per-cell maxima are kept) is not at most @a abortAbove.
+std::optional<ErrorStats> measure(const model::Attribute& attr, const SampleSource& src, double range, bool threaded,
+                                  const std::vector<int32_t>* sameAs, const ErrorStats* previous, double abortAbove)
 {
     const TLattice& lat = attr.lattice();
     const IntBox dom = lat.domain();
@@ -73,11 +78,12 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
     // Root by root (a root's cells are consecutive and share its cell lists), each cell's
     // samples through a Streamer: the model's elements are extracted, evaluated and
     // forgotten (kept, they would take gigabytes at millions of control points).
+    std::atomic<bool> above{false};
     forRange(size_t(lat.rootCount()), threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
         model::BezierField::Streamer stream(attr.field());
         CellSamples cs;
-        for (size_t root = b; root < e; ++root)
+        for (size_t root = b; root < e && !above.load(std::memory_order_relaxed); ++root)
             for (size_t c = lat.rootCells(root).first; c < lat.rootCells(root).second; ++c) {
                 if (sameAs && (*sameAs)[c] >= 0) {
                     const size_t o = size_t((*sameAs)[c]);
@@ -101,8 +107,13 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
                 cellSum[c] = sum;
                 cellSq[c] = sq;
                 cellCount[c] = pts.size();
+                if (!(double(mx) <= abortAbove)) {
+                    above = true;
+                    break;
+                }
             }
     });
+    if (above) return std::nullopt;
     double sum = 0.0, sq = 0.0, mx = 0.0;
     for (size_t c = 0; c < ncell; ++c) {
         sum += cellSum[c];
@@ -116,6 +127,20 @@ ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, d
         out.rmse = std::sqrt(sq / double(out.samples * uint64_t(ch)));
     }
     return out;
+}
+
+} // namespace
+
+ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range, bool threaded,
+                        const std::vector<int32_t>* sameAs, const ErrorStats* previous)
+{
+    return *measure(attr, src, range, threaded, sameAs, previous, std::numeric_limits<double>::infinity());
+}
+
+std::optional<ErrorStats> measureErrorWithin(const model::Attribute& attr, const SampleSource& src, double range,
+                                             double tolerance, bool threaded)
+{
+    return measure(attr, src, range, threaded, nullptr, nullptr, tolerance);
 }
 
 bool errorWithin(const model::Attribute& attr, const SampleSource& src, double range, double tolerance,

@@ -427,10 +427,10 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         if (opts.log) {
             char line[256];
             std::snprintf(line, sizeof(line),
-                          "quantised: step %.4g%% of the range (%d trials checking %llu cells of %zu, and "
-                          "one measurement; %.2f s): max error %.4g%% -> %.4g%%",
-                          100.0 * qr.step / range, qr.measurements - 1, (unsigned long long)qr.candidateCells,
-                          best->lattice().cellCount(),
+                          "quantised: step %.4g%% of the range (%d trials checking %llu cells of %zu%s; %.2f s): "
+                          "max error %.4g%% -> %.4g%%",
+                          100.0 * qr.step / range, qr.trials, (unsigned long long)qr.candidateCells,
+                          best->lattice().cellCount(), qr.finalMeasurement ? ", and one measurement" : "",
                           std::chrono::duration<double>(Clock::now() - tq).count(), 100.0 * fitMax,
                           100.0 * bestErr.maxError);
             opts.log(line);

@@ -37,6 +37,7 @@
 #include <tsvdb/model/TSplineVolume.h>
 
 #include <functional>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -169,6 +170,11 @@ struct ErrorStats {
 ErrorStats measureError(const model::Attribute& attr, const SampleSource& src, double range,
                         bool threaded = true, const std::vector<int32_t>* sameAs = nullptr,
                         const ErrorStats* previous = nullptr);
+
+/// measureError where the model's error is at most @a tolerance at every sample (the same test
+/// as errorWithin's, so maxError <= tolerance then); nothing, stopping early, where it is not.
+std::optional<ErrorStats> measureErrorWithin(const model::Attribute& attr, const SampleSource& src, double range,
+                                             double tolerance, bool threaded = true);
 
 /// errorWithin visits this many cells of its list alone before the rest in parallel.
 constexpr size_t kErrorWithinSerialHead = 256;

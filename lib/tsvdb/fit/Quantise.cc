@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <numeric>
+#include <optional>
 
 namespace tsvdb {
 namespace fit {
@@ -33,21 +34,37 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
         attr.setControlValues(exact, threaded);
         attr.quantise(stepOf(j), threaded);
     };
+    // The measurement of the latest passing trial that evaluated every cell (its step lo's,
+    // when that trial was the last to pass), which the final measurement need not repeat.
+    std::optional<ErrorStats> passed;
+    int passedAt = -1;
     auto trial = [&](int j) {
         apply(j);
-        ++out.measurements;
+        ++out.trials;
         // A sample can pass the tolerance only where the fit's error exceeds tolerance - q / 2
         // (less a margin for the float per-cell maxima and evaluation rounding).
         const double threshold = tolerance - 0.5 * stepOf(j) / range - 1e-4 * tolerance;
         size_t n = 0;
         while (n < ncell && double(cellMax[byError[n]]) > threshold) ++n;
+        out.candidateCells += n;
         // The worst cells first (a failing step fails there), the rest in lattice order,
         // which keeps a root's cells together.
         const size_t head = std::min(n, kErrorWithinSerialHead);
-        std::vector<uint32_t> cells(byError.begin(), byError.begin() + std::ptrdiff_t(n));
-        std::sort(cells.begin() + std::ptrdiff_t(head), cells.end());
-        out.candidateCells += n;
-        return errorWithin(attr, src, range, tolerance, cells, threaded);
+        std::vector<uint32_t> cells(byError.begin(), byError.begin() + std::ptrdiff_t(head));
+        if (n < ncell) {
+            cells.insert(cells.end(), byError.begin() + std::ptrdiff_t(head), byError.begin() + std::ptrdiff_t(n));
+            std::sort(cells.begin() + std::ptrdiff_t(head), cells.end());
+            return errorWithin(attr, src, range, tolerance, cells, threaded);
+        }
+        // Every cell to check (a step large against what the fit left of the tolerance): after
+        // the worst cells, the whole measurement, which stops at the first sample above the
+        // tolerance as errorWithin does and, where the step passes, is the statistics to report.
+        if (!errorWithin(attr, src, range, tolerance, cells, threaded)) return false;
+        std::optional<ErrorStats> m = measureErrorWithin(attr, src, range, tolerance, threaded);
+        if (!m) return false;
+        passed = std::move(m);
+        passedAt = j;
+        return true;
     };
     // Bisection for the largest passing j: j = 0 passes by construction where the fit is
     // within the tolerance; kQuantisationSteps + 1 stands for "too large".
@@ -59,8 +76,12 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
     }
     apply(lo);
     out.step = stepOf(lo);
-    out.err = measureError(attr, src, range, threaded);
-    ++out.measurements;
+    if (passedAt == lo) {
+        out.err = std::move(*passed); // the same control values, measured by the same pass
+    } else {
+        out.err = measureError(attr, src, range, threaded);
+        out.finalMeasurement = true;
+    }
     return out;
 }
 

@@ -13,8 +13,9 @@ namespace fit {
 struct QuantisationResult {
     double step = 0.0; ///< value units
     ErrorStats err;    ///< of the quantised model, over every sample
-    int measurements = 0; ///< trials (each over the cells that could fail) and the final measurement
-    uint64_t candidateCells = 0; ///< cells the trials had to check (each trial stops at its first failing sample)
+    int trials = 0;               ///< steps tried (each over the cells that could fail)
+    bool finalMeasurement = false; ///< whether the chosen step was measured again (else its trial's measurement)
+    uint64_t candidateCells = 0;  ///< cells the trials had to check (each trial stops at its first failing sample)
 };
 
 /// Quantise the control values of @a attr (fitted to @a src; @a fitError its measurement,
@@ -30,9 +31,11 @@ struct QuantisationResult {
 /// A trial with step q evaluates only the cells whose fitted max error exceeds
 /// tolerance - q / 2 (no other sample can pass the tolerance, by the same bound), those with
 /// the largest errors first, and stops at the first sample above the tolerance: a failing
-/// step usually costs a few cells, a passing one the cells near the fit's worst. The chosen
-/// step's model is then measured over every sample once (the statistics returned).
-/// Deterministic.
+/// step usually costs a few cells, a passing one the cells near the fit's worst. Where every
+/// cell could fail (a step large against what the fit left of the tolerance), a trial past
+/// the worst cells is a measurement of every sample that stops at the first one above the
+/// tolerance; the statistics returned are then those of the last passing trial when it tried
+/// the chosen step, else of one more measurement of every sample. Deterministic.
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
                                            double tolerance, const ErrorStats& fitError, bool threaded = true);
 
