@@ -105,14 +105,15 @@ struct FitOptions {
     /// about this many (Morton order of root cells, each block with max(1, localRings) rings
     /// of overlap, the rest held at its latest value: multiplicative Schwarz): memory stays
     /// that of one block's system (about 2 KB per unknown: 12 bytes per matrix entry while it
-    /// is assembled in double, then 8 plus the factor) instead of growing with the volume. The overlap costs time: fog sphere
-    /// d=256 (1.89M unknowns, 2 blocks) 135 instead of 114 s, 2.4 instead of 3.9 GB, max
-    /// error 0.978% both. Results do not depend on the thread count.
+    /// is assembled in double, then 8 plus the factor) instead of growing with the volume.
+    /// The overlap costs time: fog sphere d=256 (1.89M unknowns, 2 blocks) 135 instead of
+    /// 114 s, 2.4 instead of 3.9 GB, max error 0.978% both. Results do not depend on the
+    /// thread count.
     size_t solveBlockSize = 1000000;
     /// The normal matrix is stored in float (assembled in double, then narrowed in place;
     /// products, vectors and the preconditioner stay double) when solverTolerance * tolerance
-    /// is at least 1e-5: float
-    /// rounding (about 1e-7 of each entry) is then far below the accuracy asked of the solve,
+    /// is at least 1e-5: float rounding (about 1e-7 of each entry) is then far below the
+    /// accuracy asked of the solve,
     /// the matrix takes half the memory, and each CG iteration reads 8 instead of 12 bytes per
     /// non-zero. Measured on fog d=128: the model changes by at most 9e-6 at the samples
     /// against double assembly, the same errors. Tighter solves (e.g. exact reproduction

@@ -189,6 +189,15 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     // outnumber the samples, the exact Gram over the samples (phi = B / W) minus the separable
     // Gram (from the 1-D Grams of the positions) costs less.
     const size_t weighted = (full - ns) + nonUnity;
+    // G += omega B B^T at position p (upper triangle).
+    auto addWeighted = [&](size_t p, double omega) {
+        const double* row = B.data() + p * size_t(nA);
+        for (int i = 0; i < nA; ++i) {
+            const double wi = omega * row[i];
+            double* col = out.G.data() + size_t(i) * size_t(nA);
+            for (int j = 0; j <= i; ++j) col[j] += wi * row[j];
+        }
+    };
     if (weighted > ns) {
         auto gram = [](const Eigen::MatrixXd& X, Eigen::MatrixXd& out) {
             const Eigen::Index n = X.rows(), m = X.cols();
@@ -209,29 +218,12 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
             double* col = out.G.data() + size_t(i) * size_t(nA);
             for (int j = 0; j <= i; ++j) col[j] = -dx[ux[j]] * dy[uy[j]] * dz[uz[j]];
         }
-        for (size_t p = 0; p < full; ++p) {
-            if (!has[p]) continue;
-            const double* row = B.data() + p * size_t(nA);
-            const double w2 = 1.0 / (W[p] * W[p]);
-            for (int i = 0; i < nA; ++i) {
-                const double wi = w2 * row[i];
-                double* col = out.G.data() + size_t(i) * size_t(nA);
-                for (int j = 0; j <= i; ++j) col[j] += wi * row[j];
-            }
-        }
+        for (size_t p = 0; p < full; ++p)
+            if (has[p]) addWeighted(p, 1.0 / (W[p] * W[p]));
     } else {
         for (size_t p = 0; p < full; ++p) {
-            double omega = -1.0;
-            if (has[p]) {
-                if (!(std::abs(W[p] - 1.0) > 1e-12)) continue;
-                omega = 1.0 / (W[p] * W[p]) - 1.0;
-            }
-            const double* row = B.data() + p * size_t(nA);
-            for (int i = 0; i < nA; ++i) {
-                const double wi = omega * row[i];
-                double* col = out.G.data() + size_t(i) * size_t(nA);
-                for (int j = 0; j <= i; ++j) col[j] += wi * row[j];
-            }
+            if (!has[p]) addWeighted(p, -1.0);
+            else if (std::abs(W[p] - 1.0) > 1e-12) addWeighted(p, 1.0 / (W[p] * W[p]) - 1.0);
         }
     }
     out.Gp = &out.G;
