@@ -3,6 +3,8 @@ configure_file(tsvdb/Version.h.in ${CMAKE_CURRENT_BINARY_DIR}/include/tsvdb/Vers
 
 add_library(tsvdb
   tsvdb/Version.cc
+  tsvdb/Api.cc
+  tsvdb/io/ModelInfo.cc
   tsvdb/util/Memory.cc
   tsvdb/math/BSpline.cc
   tsvdb/lattice/TLattice.cc

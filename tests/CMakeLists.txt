@@ -15,6 +15,7 @@ add_executable(tsvdb_unit
   unit/TestVdbBake.cc
   unit/TestRegionGrowing.cc
   unit/TestParse.cc
+  unit/TestApi.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB zstd::libzstd_shared)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)

@@ -6,6 +6,7 @@
 /// Exit codes: 0 success (also when the tolerance was not reached: that is reported), 1 error
 /// (bad input, unwritable output), 2 bad usage.
 
+#include <tsvdb/tsvdb.h>
 #include <tsvdb/Exception.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/util/Json.h>
@@ -94,14 +95,6 @@ double peakMemoryMB()
     return double(ru.ru_maxrss) / 1024.0;
 }
 
-std::vector<double> backgroundOf(const openvdb::GridBase& g)
-{
-    if (auto f = dynamic_cast<const openvdb::FloatGrid*>(&g)) return {double(f->background())};
-    if (auto d = dynamic_cast<const openvdb::DoubleGrid*>(&g)) return {d->background()};
-    if (auto v = dynamic_cast<const openvdb::Vec3SGrid*>(&g))
-        return {v->background()[0], v->background()[1], v->background()[2]};
-    return {0.0};
-}
 
 /// |model - data| (max over channels) at every sample, and the mask of voxels above 1% of range.
 void errorGrids(const model::Attribute& a, const fit::SampleSource& src, double range,
@@ -250,97 +243,44 @@ int main(int argc, char** argv)
                 if (g && fit::fittableChannels(*g)) grids.push_back(g);
             if (grids.empty()) throw ValueError(o.input + ": no float, double or vec3s grid to fit");
         }
-        for (const auto& g : grids) {
-            if (!g->transform().isLinear())
-                throw ValueError(o.input + ": grid '" + g->getName() + "' has a non-linear (" + g->transform().mapType() +
-                                 ") transform; only linear transforms are supported");
-            if (g->transform() != grids.front()->transform())
-                throw ValueError(o.input + ": grids '" + grids.front()->getName() + "' and '" + g->getName() +
-                                 "' have different transforms; fit them into separate models");
-            if (g->activeVoxelCount() == 0) throw ValueError(o.input + ": grid '" + g->getName() + "' is empty");
-        }
-
-        std::vector<std::unique_ptr<fit::SampleSource>> sources, finite;
-        openvdb::CoordBBox bbox;
-        openvdb::MaskGrid topology(false);
-        for (const auto& g : grids) {
-            sources.push_back(fit::makeGridSource(g));
-            if (o.skipNonFinite) finite.push_back(fit::skipNonFinite(*sources.back()));
-            bbox.expand(sources.back()->bbox());
-            if (auto f = openvdb::GridBase::grid<openvdb::FloatGrid>(g)) topology.tree().topologyUnion(f->tree());
-            else if (auto d = openvdb::GridBase::grid<openvdb::DoubleGrid>(g)) topology.tree().topologyUnion(d->tree());
-            else if (auto v = openvdb::GridBase::grid<openvdb::Vec3SGrid>(g)) topology.tree().topologyUnion(v->tree());
-        }
-        lattice::Coord origin, counts;
-        model::domainFor(bbox, o.fit.initialCell, origin, counts);
-        model::TSplineVolume m(origin, o.fit.initialCell, counts);
-        m.setTransform(grids.front()->transform());
-        m.activeBlocks().setFromTopology(topology.tree());
-        m.setActiveVoxelCount(topology.activeVoxelCount());
-
-        // Attributes at once or one at a time: every fit gives the same model either way (each
-        // is deterministic for any thread count); only the wall time and the peak memory differ.
-        // The fits' size: voxels that may be samples (those of active leaves and tiles).
-        uint64_t sampleVoxels = 0;
-        for (const auto& src : sources)
-            for (const auto& box : src->regions()) sampleVoxels += uint64_t(box.volume());
-        const bool together = grids.size() > 1 &&
-                              (o.concurrent == "on" ||
-                               (o.concurrent == "auto" && (o.fit.solveBlockSize == 0 ||
-                                                           sampleVoxels <= 2 * uint64_t(o.fit.solveBlockSize))));
-        if (o.verbose && grids.size() > 1)
-            std::fprintf(stderr, "%s: %zu grids, up to %llu samples in all: fitted %s\n", kProg, grids.size(),
-                         (unsigned long long)sampleVoxels, together ? "at the same time" : "one at a time");
+        FitOptions fo;
+        static_cast<fit::FitOptions&>(fo) = o.fit;
+        fo.skipNonFinite = o.skipNonFinite;
+        fo.concurrency = o.concurrent == "on"    ? FitOptions::Concurrency::Together
+                         : o.concurrent == "off" ? FitOptions::Concurrency::OneAtATime
+                                                 : FitOptions::Concurrency::Auto;
+        if (progress)
+            fo.progress = [](const std::string& name, int it, const model::IterationStats& s) {
+                std::fprintf(stderr, "%s: %s: iteration %d: %llu control points, max error %.3f%%, mean %.4f%%, %.2f s\n",
+                             kProg, name.c_str(), it, (unsigned long long)s.controlPoints, 100 * s.maxError,
+                             100 * s.meanError, s.seconds);
+            };
+        if (o.verbose)
+            fo.log = [](const std::string& name, const std::string& line) {
+                if (name.empty()) std::fprintf(stderr, "%s: %s\n", kProg, line.c_str());
+                else std::fprintf(stderr, "%s: %s: %s\n", kProg, name.c_str(), line.c_str());
+            };
+        model::TSplineVolume m = [&] {
+            try {
+                return fitGrids(grids, fo);
+            } catch (const ValueError& e) {
+                throw ValueError(o.input + ": " + e.what()); // name the file
+            }
+        }();
         openvdb::GridPtrVec errGrids;
-        std::vector<std::optional<model::Attribute>> fitted(grids.size());
-        tbb::task_group tg;
-        auto nameOf = [&grids](size_t i) {
-            return grids[i]->getName().empty() ? "grid" + std::to_string(i) : grids[i]->getName();
-        };
-        auto fitOne = [&](size_t i) {
-            const auto& g = grids[i];
-            const fit::SampleSource& src = o.skipNonFinite ? *finite[i] : *sources[i];
-            fit::FitOptions fo = o.fit;
-            const std::string name = nameOf(i);
-            if (progress)
-                fo.progress = [&](int it, const model::IterationStats& s) {
-                    std::fprintf(stderr, "%s: %s: iteration %d: %llu control points, max error %.3f%%, mean %.4f%%, %.2f s\n",
-                                 kProg, name.c_str(), it, (unsigned long long)s.controlPoints, 100 * s.maxError,
-                                 100 * s.meanError, s.seconds);
-                };
-            if (o.verbose)
-                fo.log = [&](const std::string& line) { std::fprintf(stderr, "%s: %s: %s\n", kProg, name.c_str(), line.c_str()); };
-            fitted[i].emplace(fit::fitAttribute(name, src, backgroundOf(*g), m, fo));
-        };
-        for (size_t i = 0; i < grids.size(); ++i) {
-            if (together) tg.run([&fitOne, i] { fitOne(i); });
-            else fitOne(i);
-        }
-        tg.wait(); // rethrows a fit's exception
-        for (size_t i = 0; i < grids.size(); ++i) {
-            const auto& g = grids[i];
-            const fit::SampleSource& src = o.skipNonFinite ? *finite[i] : *sources[i];
-            const std::string name = nameOf(i);
-            model::Attribute a = std::move(*fitted[i]);
-            if (!o.errorGrid.empty()) errorGrids(a, src, fit::sampleStats(src).range(), m.transform(), errGrids);
-            m.addAttribute(std::move(a));
-            // What ts2vdb needs to give the grid back as it came: value type and class.
-            m.setMeta("grid." + name + ".value_type", g->valueType());
-            m.setMeta("grid." + name + ".class", openvdb::GridBase::gridClassToString(g->getGridClass()));
-            // The renderer's default camera looks at the centre of this box, as vdb_render does.
-            const openvdb::CoordBBox abb = g->evalActiveVoxelBoundingBox();
-            m.setMeta("grid." + name + ".active_bbox",
-                      std::to_string(abb.min()[0]) + " " + std::to_string(abb.min()[1]) + " " +
-                          std::to_string(abb.min()[2]) + " " + std::to_string(abb.max()[0]) + " " +
-                          std::to_string(abb.max()[1]) + " " + std::to_string(abb.max()[2]));
-        }
+        if (!o.errorGrid.empty())
+            for (size_t i = 0; i < grids.size(); ++i) {
+                std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(grids[i]), finite;
+                if (o.skipNonFinite) finite = fit::skipNonFinite(*src);
+                const fit::SampleSource& s = finite ? *finite : *src;
+                errorGrids(m.attribute(i), s, fit::sampleStats(s).range(), m.transform(), errGrids);
+            }
         const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
 
         std::string cmd;
         for (int i = 0; i < argc; ++i) cmd += (i ? " " : "") + std::string(argv[i]);
         m.setMeta("command", cmd);
         m.setMeta("source", o.input);
-        m.setMeta("tsvdb_version", TSVDB_VERSION_STRING);
         m.setMeta("fit_seconds", std::to_string(seconds));
         const auto tw = Clock::now();
         io::writeModel(m, o.output);

@@ -45,4 +45,11 @@ public:
     using Exception::Exception;
 };
 
+/// The caller asked, through a cancel callback (fit::FitOptions::cancel,
+/// render::RenderSettings::cancel), for the work to stop; nothing was returned or written.
+class Cancelled : public Exception {
+public:
+    using Exception::Exception;
+};
+
 } // namespace tsvdb

@@ -22,6 +22,11 @@ namespace fit {
 
 using namespace detail;
 
+void throwIfCancelled(const FitOptions& opts)
+{
+    if (opts.cancel && opts.cancel()) throw Cancelled("fit cancelled");
+}
+
 std::vector<uint32_t> detail::anchorsNearSamples(const TLattice& lat, const SampleSource& src, bool threaded)
 {
     // Leaf-sized regions as a sorted list of 8^3 block keys; larger ones (tiles) as boxes. With
@@ -109,6 +114,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     if (!(opts.tolerance > 0.0)) throw ValueError("tolerance must be positive");
     if (!(opts.smoothing >= 0.0)) throw ValueError("smoothing must be >= 0");
 
+    throwIfCancelled(opts);
     const SampleStats ss = sampleStats(src);
     if (ss.nonFinite)
         throw ValueError("grid '" + name + "' has " + std::to_string(ss.nonFinite) + " NaN/Inf voxels (first at [" +
@@ -132,6 +138,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
     }
     lat.build(false); // no element anchor lists: the solves and the lazy model use the cells'
+    throwIfCancelled(opts);
     if (opts.localRefinement && opts.widenFinestBands) {
         const auto tWiden = Clock::now();
         const size_t firstNew = lat.nodes().size();
@@ -238,6 +245,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                           (freeAnchors.empty() ? lat.anchorCount() : freeAnchors.size()) - unknowns.size());
             opts.log(line);
         }
+        throwIfCancelled(opts);
         const auto tExtract = Clock::now();
         // A lazy model, which extracts nothing until evaluated: the error measurement and the
         // next warm start stream its elements (BezierField::Streamer) from the cells' anchor
@@ -281,6 +289,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
             if (opts.quantise) bestErr.cellMaxError = err.cellMaxError; // where quantisation may fail
         }
         if (err.maxError <= opts.tolerance || it == opts.maxIterations) break;
+        throwIfCancelled(opts);
 
         // Refine: split every cell whose error exceeds the tolerance. A cell already at the
         // minimum size cannot improve by itself: split instead the coarser cells within four
@@ -422,7 +431,8 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     if (opts.quantise) {
         const auto tq = Clock::now();
         const double fitMax = bestErr.maxError;
-        QuantisationResult qr = quantiseWithinTolerance(*best, src, range, userOptions.tolerance, bestErr, opts.threaded);
+        QuantisationResult qr = quantiseWithinTolerance(*best, src, range, userOptions.tolerance, bestErr, opts.threaded,
+                                                         opts.cancel);
         bestErr = std::move(qr.err);
         if (opts.log) {
             char line[256];

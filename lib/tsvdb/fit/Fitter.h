@@ -139,7 +139,14 @@ struct FitOptions {
     std::function<void(int, const model::IterationStats&)> progress;
     /// Called with one line of timing detail per phase (the library never prints).
     std::function<void(const std::string&)> log;
+    /// Polled between the fit's phases, per CG iteration and per quantisation trial (so at
+    /// least every few seconds); when it returns true the fit throws tsvdb::Cancelled. Fits of
+    /// several attributes at once poll it from their threads, so it must be thread-safe.
+    std::function<bool()> cancel;
 };
+
+/// Throws tsvdb::Cancelled when @a opts has a cancel callback that returns true.
+void throwIfCancelled(const FitOptions& opts);
 
 /// Sample statistics of a source: count, per-channel min/max, non-finite values.
 struct SampleStats {

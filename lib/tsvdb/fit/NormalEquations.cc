@@ -433,6 +433,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const CoupledAnchors coupled(lat, opts.threaded);
     std::vector<uint32_t> held, heldAnchors; // local solve: each row's couplings with held anchors
     buildPattern(lat, coupled, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes, held, heldAnchors);
+    throwIfCancelled(opts);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);
 
@@ -607,6 +608,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         for (size_t r = 0; r < n; ++r) vals[size_t(A.outer[r + 1] - 1)] += ridge;
     }
     if (mixed) A.narrowToFloat();
+    throwIfCancelled(opts);
 
     PrunedIncompleteCholesky ic;
     ic.setDropTolerance(opts.preconditionerDropTolerance);
@@ -614,6 +616,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     std::optional<RowOperator> op;
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
     ic.factorise(A);
+    throwIfCancelled(opts);
     returnFreedMemory(); // the factorisation's update lists and column scratch
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
@@ -623,7 +626,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         }
     const auto tSolve = Clock::now();
     const double stepTol = opts.solverTolerance * opts.tolerance * valueRange;
-    const int iters = solveMultiCG(*op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded);
+    const int iters = solveMultiCG(*op, ic, B, X, stepTol, opts.solverMaxIterations, opts.threaded, opts.cancel);
     if (cgIterations) *cgIterations = iters;
     if (opts.log) {
         Eigen::MatrixXd AX;
@@ -724,6 +727,7 @@ std::vector<double> detail::solveInBlocks(const TLattice& lat, const SampleSourc
             [] { return false; });
         std::sort(blockFree.begin(), blockFree.end());
         for (uint32_t a : blockFree) inBlock[a] = 0;
+        throwIfCancelled(opts);
         values = solveSystem(lat, src, sigma, &values, opts, nullptr, valueRange, &blockFree);
     }
     return values;

@@ -170,7 +170,7 @@ void applyPreconditioner(const PrunedIncompleteCholesky& M, const Eigen::MatrixX
 /// ||r|| / ||b||, this does not loosen with the size of the lattice, so a warm start after a
 /// local refinement still resolves the change. Returns the largest iteration count.
 int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
-                 double stepTol, int maxIter, bool threaded)
+                 double stepTol, int maxIter, bool threaded, const std::function<bool()>& cancel)
 {
     const int ch = int(B.cols());
     Eigen::MatrixXd R, Z, P, Q;
@@ -190,6 +190,7 @@ int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const 
     P = Z;
     int iters = 0;
     while (iters < maxIter && std::find(active.begin(), active.end(), true) != active.end()) {
+        if (cancel && cancel()) throw Cancelled("fit cancelled");
         multiplySymmetric(A, P, Q, scratch, threaded);
         ++iters;
         cols.clear();

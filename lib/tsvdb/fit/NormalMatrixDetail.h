@@ -5,6 +5,8 @@
 /// multi-column preconditioned conjugate gradients that solve it (NormalMatrix.cc).
 #pragma once
 
+#include <functional>
+
 #include <tsvdb/fit/IncompleteCholesky.h>
 #include <tsvdb/fit/Kernels.h>
 
@@ -234,8 +236,10 @@ void multiplySymmetric(const RowOperator& A, const Eigen::MatrixXd& X, Eigen::Ma
                        std::vector<double>& scratch, bool threaded);
 
 /// Preconditioned conjugate gradients for the columns of B together (see NormalMatrix.cc).
+/// @a cancel (may be empty) is polled once per iteration; when it returns true the solve throws
+/// tsvdb::Cancelled.
 int solveMultiCG(const RowOperator& A, const PrunedIncompleteCholesky& M, const Eigen::MatrixXd& B, Eigen::MatrixXd& X,
-                 double stepTol, int maxIter, bool threaded);
+                 double stepTol, int maxIter, bool threaded, const std::function<bool()>& cancel = {});
 
 } // namespace detail
 } // namespace fit

@@ -12,7 +12,8 @@ namespace tsvdb {
 namespace fit {
 
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
-                                           double tolerance, const ErrorStats& fitError, bool threaded)
+                                           double tolerance, const ErrorStats& fitError, bool threaded,
+                                           const std::function<bool()>& cancel)
 {
     const size_t ncell = attr.lattice().cellCount();
     if (fitError.cellMaxError.size() != ncell)
@@ -39,6 +40,7 @@ QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleS
     std::optional<ErrorStats> passed;
     int passedAt = -1;
     auto trial = [&](int j) {
+        if (cancel && cancel()) throw Cancelled("fit cancelled");
         apply(j);
         ++out.trials;
         // A sample can pass the tolerance only where the fit's error exceeds tolerance - q / 2

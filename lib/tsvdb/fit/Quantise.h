@@ -5,6 +5,8 @@
 /// quantised values compactly).
 #pragma once
 
+#include <functional>
+
 #include <tsvdb/fit/Fitter.h>
 
 namespace tsvdb {
@@ -36,8 +38,11 @@ struct QuantisationResult {
 /// the worst cells is a measurement of every sample that stops at the first one above the
 /// tolerance; the statistics returned are then those of the last passing trial when it tried
 /// the chosen step, else of one more measurement of every sample. Deterministic.
+/// @a cancel (may be empty) is polled before each trial; when it returns true this throws
+/// tsvdb::Cancelled.
 QuantisationResult quantiseWithinTolerance(model::Attribute& attr, const SampleSource& src, double range,
-                                           double tolerance, const ErrorStats& fitError, bool threaded = true);
+                                           double tolerance, const ErrorStats& fitError, bool threaded = true,
+                                           const std::function<bool()>& cancel = {});
 
 /// Steps per doubling in quantiseWithinTolerance's search (step j is q0 * 2^(j / this)).
 constexpr int kQuantisationStepsPerOctave = 8;

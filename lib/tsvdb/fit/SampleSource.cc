@@ -115,6 +115,15 @@ int fittableChannels(const openvdb::GridBase& grid)
     return 0;
 }
 
+std::vector<double> gridBackground(const openvdb::GridBase& g)
+{
+    if (auto f = dynamic_cast<const openvdb::FloatGrid*>(&g)) return {double(f->background())};
+    if (auto d = dynamic_cast<const openvdb::DoubleGrid*>(&g)) return {d->background()};
+    if (auto v = dynamic_cast<const openvdb::Vec3SGrid*>(&g))
+        return {v->background()[0], v->background()[1], v->background()[2]};
+    return {0.0};
+}
+
 std::unique_ptr<SampleSource> makeGridSource(openvdb::GridBase::ConstPtr grid)
 {
     if (auto g = openvdb::GridBase::constGrid<openvdb::FloatGrid>(grid))

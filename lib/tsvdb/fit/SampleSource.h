@@ -10,6 +10,7 @@
 
 #include <memory>
 #include <string>
+#include <vector>
 
 namespace tsvdb {
 namespace fit {
@@ -37,6 +38,9 @@ std::unique_ptr<SampleSource> makeGridSource(openvdb::GridBase::ConstPtr grid);
 
 /// A view of @a src in which voxels with a NaN or Inf channel are not samples.
 std::unique_ptr<SampleSource> skipNonFinite(const SampleSource& src);
+
+/// The background value of a float, double or vec3s grid, per channel ({0} for other types).
+std::vector<double> gridBackground(const openvdb::GridBase& grid);
 
 /// Whether a grid's value type can be fitted, and the channel count it gives (0 if not).
 int fittableChannels(const openvdb::GridBase& grid);

@@ -4,7 +4,9 @@
 #include <tsvdb/Exception.h>
 #include <tsvdb/util/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
+#include <limits>
 
 namespace tsvdb {
 namespace io {
@@ -20,17 +22,9 @@ openvdb::math::Transform::Ptr scaledTransform(const model::TSplineVolume& m, dou
         new openvdb::math::Transform(openvdb::math::simplify(openvdb::StaticPtrCast<openvdb::math::AffineMap>(map))));
 }
 
-namespace {
-
-/// Output voxels to evaluate, their model index positions, and where the values go.
-struct Targets {
-    std::vector<openvdb::Coord> voxels;
-    std::vector<openvdb::Vec3d> modelIndex;
-};
-
-Targets likeTargets(const model::TSplineVolume& m, const openvdb::GridBase& like)
+BakeTargets likeTargets(const model::TSplineVolume& m, const openvdb::GridBase& like)
 {
-    Targets t;
+    BakeTargets t;
     const openvdb::math::Transform& xf = like.transform();
     auto add = [&](const openvdb::Coord& ijk) {
         t.voxels.push_back(ijk);
@@ -56,9 +50,74 @@ Targets likeTargets(const model::TSplineVolume& m, const openvdb::GridBase& like
     return t;
 }
 
-Targets scaledTargets(const model::TSplineVolume& m, double scale)
+BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math::Transform& xform,
+                             const openvdb::CoordBBox& bbox, bool threaded)
 {
-    Targets t;
+    if (!xform.isLinear()) throw ValueError("bake: the output transform must be linear, got " + xform.mapType());
+    const model::ActiveBlocks& ab = m.activeBlocks();
+    const lattice::IntBox d = m.domain();
+    std::vector<openvdb::CoordBBox> regions; // model voxel boxes, each owning the voxels nearest to it
+    if (ab.empty())
+        regions.emplace_back(openvdb::Coord(d.lo[0], d.lo[1], d.lo[2]), openvdb::Coord(d.hi[0] - 1, d.hi[1] - 1, d.hi[2] - 1));
+    else
+        for (const openvdb::Coord& b : ab.sortedBlocks()) regions.push_back(ab.blockBox(b));
+    // Per region: the output voxels of its box's image (a model voxel box [lo, hi] covers index
+    // [lo - 0.5, hi + 0.5]) whose model index point rounds into the region, so that each output
+    // voxel belongs to one region, and lies in the domain (TSplineVolume::isActiveAt's test);
+    // concatenated in region order (deterministic).
+    std::vector<BakeTargets> parts(regions.size());
+    util::forRange(regions.size(), threaded, 16, [&](size_t b, size_t e) {
+        for (size_t k = b; k < e; ++k) {
+            const openvdb::CoordBBox& r = regions[k];
+            openvdb::Vec3d lo(std::numeric_limits<double>::max()), hi(-std::numeric_limits<double>::max());
+            for (int c = 0; c < 8; ++c) {
+                const openvdb::Vec3d p((c & 1) ? r.max()[0] + 0.5 : r.min()[0] - 0.5,
+                                       (c & 2) ? r.max()[1] + 0.5 : r.min()[1] - 0.5,
+                                       (c & 4) ? r.max()[2] + 0.5 : r.min()[2] - 0.5);
+                const openvdb::Vec3d q = xform.worldToIndex(m.indexToWorld(p));
+                lo = openvdb::math::minComponent(lo, q);
+                hi = openvdb::math::maxComponent(hi, q);
+            }
+            int32_t l[3], h[3];
+            bool empty = false;
+            for (int a = 0; a < 3; ++a) {
+                l[a] = std::max(bbox.min()[a], int32_t(std::floor(lo[a])));
+                h[a] = std::min(bbox.max()[a], int32_t(std::ceil(hi[a])));
+                empty = empty || l[a] > h[a];
+            }
+            if (empty) continue;
+            BakeTargets& t = parts[k];
+            for (int32_t x = l[0]; x <= h[0]; ++x)
+                for (int32_t y = l[1]; y <= h[1]; ++y)
+                    for (int32_t z = l[2]; z <= h[2]; ++z) {
+                        const openvdb::Coord ijk(x, y, z);
+                        const openvdb::Vec3d p = m.worldToIndex(xform.indexToWorld(ijk));
+                        if (!r.isInside(openvdb::Coord::round(p))) continue;
+                        bool inDomain = true; // as TSplineVolume::isActiveAt: the model is defined there
+                        for (int a = 0; a < 3; ++a) inDomain = inDomain && p[a] >= d.lo[a] && p[a] <= d.hi[a];
+                        if (!inDomain) continue;
+                        t.voxels.push_back(ijk);
+                        t.modelIndex.push_back(p);
+                    }
+        }
+    });
+    BakeTargets out;
+    size_t n = 0;
+    for (const auto& t : parts) n += t.voxels.size();
+    out.voxels.reserve(n);
+    out.modelIndex.reserve(n);
+    for (const auto& t : parts) {
+        out.voxels.insert(out.voxels.end(), t.voxels.begin(), t.voxels.end());
+        out.modelIndex.insert(out.modelIndex.end(), t.modelIndex.begin(), t.modelIndex.end());
+    }
+    return out;
+}
+
+namespace {
+
+BakeTargets scaledTargets(const model::TSplineVolume& m, double scale)
+{
+    BakeTargets t;
     const model::ActiveBlocks& ab = m.activeBlocks();
     std::vector<openvdb::CoordBBox> regions; // model voxel boxes
     if (ab.empty()) {
@@ -98,7 +157,7 @@ openvdb::GridPtrVec bakeAttribute(const model::TSplineVolume& m, size_t attr, co
     const model::Attribute& a = m.attribute(attr);
     const int ch = a.channels();
     openvdb::math::Transform::Ptr xform;
-    Targets t;
+    BakeTargets t;
     if (o.like) {
         t = likeTargets(m, *o.like);
         xform = o.like->transform().copy();

@@ -9,6 +9,7 @@
 #include <openvdb/openvdb.h>
 
 #include <functional>
+#include <vector>
 
 namespace tsvdb {
 namespace io {
@@ -33,6 +34,21 @@ struct BakeOptions {
 /// @return the value grid, then the gradient grid when asked.
 /// @throw ValueError for a bad scale or a non-uniform voxel size with a scale.
 openvdb::GridPtrVec bakeAttribute(const model::TSplineVolume& m, size_t attr, const BakeOptions& opts);
+
+/// Where a bake samples: output voxels and the model index points they sit at.
+struct BakeTargets {
+    std::vector<openvdb::Coord> voxels;
+    std::vector<openvdb::Vec3d> modelIndex;
+};
+/// The active voxels and tiles (voxel by voxel) of @a like, through its transform.
+/// @throw ValueError for a grid type other than float, double, vec3s, bool or mask.
+BakeTargets likeTargets(const model::TSplineVolume& m, const openvdb::GridBase& like);
+/// The voxels of index box @a bbox (inclusive) of @a xform whose model index point p is active
+/// (TSplineVolume::isActiveAt(p): in the domain and rounding into an active block), in block
+/// order.
+/// @throw ValueError for a non-linear transform.
+BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math::Transform& xform,
+                             const openvdb::CoordBBox& bbox, bool threaded = true);
 
 /// The output transform for @a scale: the model's index-to-world map with index units
 /// divided by @a scale.

@@ -105,6 +105,10 @@ public:
     /// gradients (n x channels x 3).
     void gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, double* gradients,
                         bool masked = true, bool threaded = true) const;
+    /// Turn the index-space derivatives (gradient for @a order >= 1, Hessian for 2) of the
+    /// first @a channels channels of @a r into world-space ones (chain rule through the
+    /// affine index-to-world map).
+    void derivativesToWorld(int channels, int order, EvalResult& r) const { toWorld(channels, order, r); }
     /// @}
 
 private:

@@ -600,24 +600,27 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
 
 Renderer::~Renderer() = default;
 
-Vec3d Renderer::defaultTarget() const
+openvdb::BBoxd activeIndexBox(const model::TSplineVolume& m, const std::string& attribute)
 {
-    const model::TSplineVolume& m = mImpl->model;
-    const std::string bb = m.meta("grid." + mImpl->scalar->name() + ".active_bbox");
+    const std::string bb = m.meta("grid." + attribute + ".active_bbox");
     std::istringstream is(bb);
     double v[6];
     bool ok = !bb.empty();
     for (int i = 0; i < 6 && ok; ++i) ok = bool(is >> v[i]);
-    if (ok) return m.indexToWorld(Vec3d(0.5 * (v[0] + v[3]), 0.5 * (v[1] + v[4]), 0.5 * (v[2] + v[5])));
-    // Fallback: the centre of the active blocks' voxels.
+    if (ok) return openvdb::BBoxd(Vec3d(v[0], v[1], v[2]), Vec3d(v[3], v[4], v[5]));
     const model::ActiveBlocks& ab = m.activeBlocks();
-    openvdb::CoordBBox box;
     if (ab.empty()) {
         const lattice::IntBox d = m.domain();
-        return m.indexToWorld(Vec3d(0.5 * (d.lo[0] + d.hi[0]), 0.5 * (d.lo[1] + d.hi[1]), 0.5 * (d.lo[2] + d.hi[2])) - Vec3d(0.5));
+        return openvdb::BBoxd(Vec3d(d.lo[0], d.lo[1], d.lo[2]), Vec3d(d.hi[0] - 1, d.hi[1] - 1, d.hi[2] - 1));
     }
+    openvdb::CoordBBox box;
     for (const openvdb::Coord& b : ab.sortedBlocks()) box.expand(ab.blockBox(b));
-    return m.indexToWorld(box.getCenter());
+    return openvdb::BBoxd(box.min().asVec3d(), box.max().asVec3d());
+}
+
+Vec3d Renderer::defaultTarget() const
+{
+    return mImpl->model.indexToWorld(activeIndexBox(mImpl->model, mImpl->scalar->name()).getCenter());
 }
 
 Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) const
@@ -645,6 +648,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
     const size_t ntiles = size_t(tilesX) * size_t(tilesY);
     std::atomic<uint64_t> aSamples{0}, aEvals{0}, aSolves{0}, aIters{0}, aFails{0};
     std::atomic<size_t> tilesDone{0};
+    std::atomic<bool> cancelled{false};
     std::mutex progressMutex;
     const double d1 = mD1, d2 = mD2;
 
@@ -654,6 +658,10 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         if (im.errorTree) acc.reset(new ErrorAccessor(*im.errorTree));
         Counters c;
         for (size_t tile = tb; tile < te; ++tile) {
+            if (cancelled.load(std::memory_order_relaxed) || (im.s.cancel && im.s.cancel())) {
+                cancelled = true;
+                break;
+            }
             const int tx = int(tile % size_t(tilesX)), ty = int(tile / size_t(tilesX));
             for (int y = w.y0 + ty * kTile; y <= std::min(w.y1, w.y0 + ty * kTile + kTile - 1); ++y)
                 for (int x = w.x0 + tx * kTile; x <= std::min(w.x1, w.x0 + tx * kTile + kTile - 1); ++x) {
@@ -684,6 +692,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         aFails += c.newtonFailures;
     };
     util::forRange(ntiles, threaded, 1, renderTiles);
+    if (cancelled) throw Cancelled("render cancelled");
 
     if (stats) {
         stats->rays = npx;

@@ -94,6 +94,9 @@ struct RenderSettings {
     std::vector<Vec3d> palette;
     /// Called with the fraction done, from the calling thread or a worker (serialised).
     std::function<void(double)> progress;
+    /// Polled once per 16 x 16 tile, from the workers (so it must be thread-safe); when it
+    /// returns true, the remaining tiles are skipped and render() throws tsvdb::Cancelled.
+    std::function<bool()> cancel;
 
     /// Empty if valid, else what is wrong.
     std::string validate() const;
@@ -111,6 +114,11 @@ struct AttributeChoice {
 /// scalar is the one named "opacity", "density", "alpha" or the first Float attribute; the
 /// colour "Cd", "color", "colour", "rgb" or the first Vec3. @throw LookupError / ValueError.
 AttributeChoice pickAttributes(const model::TSplineVolume& model, const RenderSettings& s);
+
+/// The index box (voxel centres, inclusive) of the active voxels of @a attribute's source
+/// grid: from the model's metadata (grid.NAME.active_bbox), else the active blocks, else the
+/// domain. Its centre is where tsrender's default camera looks.
+openvdb::BBoxd activeIndexBox(const model::TSplineVolume& model, const std::string& attribute);
 
 struct RenderStats {
     uint64_t rays = 0, samples = 0, evaluations = 0;

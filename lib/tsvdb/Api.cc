@@ -1,0 +1,286 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file Api.cc
+/// @brief The one-call API of tsvdb.h: fitGrids, read/write, bake, renderImage.
+#include <tsvdb/tsvdb.h>
+
+#include <tsvdb/util/Parallel.h>
+
+#include <tbb/task_group.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <memory>
+#include <optional>
+
+namespace tsvdb {
+
+namespace {
+
+std::string nameOf(const openvdb::GridBase& g, size_t i)
+{
+    return g.getName().empty() ? "grid" + std::to_string(i) : g.getName();
+}
+
+} // namespace
+
+TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& options)
+{
+    const auto t0 = std::chrono::steady_clock::now();
+    if (grids.empty()) throw ValueError("no grid to fit");
+    for (size_t i = 0; i < grids.size(); ++i) {
+        if (!grids[i]) throw ValueError("grid " + std::to_string(i) + " is null");
+        const openvdb::GridBase& g = *grids[i];
+        const std::string name = nameOf(g, i);
+        if (!fit::fittableChannels(g))
+            throw ValueError("grid '" + name + "' has unsupported value type " + g.valueType() +
+                             " (supported: float, double, vec3s)");
+        if (!g.transform().isLinear())
+            throw ValueError("grid '" + name + "' has a non-linear (" + g.transform().mapType() +
+                             ") transform; only linear transforms are supported");
+        if (g.transform() != grids.front()->transform())
+            throw ValueError("grids '" + nameOf(*grids.front(), 0) + "' and '" + name +
+                             "' have different transforms; fit them into separate models");
+        if (g.activeVoxelCount() == 0) throw ValueError("grid '" + name + "' is empty");
+        for (size_t j = 0; j < i; ++j)
+            if (nameOf(*grids[j], j) == name) throw ValueError("two grids are named '" + name + "'");
+    }
+
+    std::vector<std::unique_ptr<fit::SampleSource>> sources;
+    openvdb::CoordBBox bbox;
+    openvdb::MaskGrid topology(false);
+    for (const auto& g : grids) {
+        std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(g);
+        if (options.skipNonFinite) {
+            // The view refers to the source it filters: keep both.
+            std::unique_ptr<fit::SampleSource> view = fit::skipNonFinite(*src);
+            struct Owning : fit::SampleSource {
+                std::unique_ptr<fit::SampleSource> base, view;
+                int channels() const override { return view->channels(); }
+                std::unique_ptr<Cursor> cursor() const override { return view->cursor(); }
+                openvdb::CoordBBox bbox() const override { return view->bbox(); }
+                std::vector<openvdb::CoordBBox> regions() const override { return view->regions(); }
+            };
+            auto o = std::make_unique<Owning>();
+            o->base = std::move(src);
+            o->view = std::move(view);
+            src = std::move(o);
+        }
+        bbox.expand(src->bbox());
+        sources.push_back(std::move(src));
+        if (auto f = openvdb::GridBase::constGrid<openvdb::FloatGrid>(g)) topology.tree().topologyUnion(f->tree());
+        else if (auto d = openvdb::GridBase::constGrid<openvdb::DoubleGrid>(g)) topology.tree().topologyUnion(d->tree());
+        else if (auto v = openvdb::GridBase::constGrid<openvdb::Vec3SGrid>(g)) topology.tree().topologyUnion(v->tree());
+    }
+    lattice::Coord origin, counts;
+    model::domainFor(bbox, options.initialCell, origin, counts);
+    TSplineVolume m(origin, options.initialCell, counts);
+    m.setTransform(grids.front()->transform());
+    m.activeBlocks().setFromTopology(topology.tree());
+    m.setActiveVoxelCount(topology.activeVoxelCount());
+
+    // At once or one at a time: each fit is deterministic for any thread count, so the model
+    // is the same; only the wall time and the peak memory differ.
+    uint64_t sampleVoxels = 0;
+    for (const auto& src : sources)
+        for (const auto& box : src->regions()) sampleVoxels += uint64_t(box.volume());
+    const bool together =
+        grids.size() > 1 && (options.concurrency == FitOptions::Concurrency::Together ||
+                             (options.concurrency == FitOptions::Concurrency::Auto &&
+                              (options.solveBlockSize == 0 || sampleVoxels <= 2 * uint64_t(options.solveBlockSize))));
+    if (options.log && grids.size() > 1)
+        options.log("", std::to_string(grids.size()) + " grids, up to " + std::to_string(sampleVoxels) +
+                            " samples in all: fitted " + (together ? "at the same time" : "one at a time"));
+    std::vector<std::optional<model::Attribute>> fitted(grids.size());
+    auto fitOne = [&](size_t i) {
+        const openvdb::GridBase& g = *grids[i];
+        const std::string name = nameOf(g, i);
+        fit::FitOptions fo = options; // the attribute's options (the grid-level callbacks below)
+        fo.progress = nullptr;
+        fo.log = nullptr;
+        if (options.progress)
+            fo.progress = [&options, name](int it, const model::IterationStats& s) { options.progress(name, it, s); };
+        if (options.log) fo.log = [&options, name](const std::string& line) { options.log(name, line); };
+        fitted[i].emplace(fit::fitAttribute(name, *sources[i], fit::gridBackground(g), m, fo));
+    };
+    if (together) {
+        tbb::task_group tg;
+        for (size_t i = 0; i < grids.size(); ++i) tg.run([&fitOne, i] { fitOne(i); });
+        tg.wait(); // rethrows a fit's exception
+    } else {
+        for (size_t i = 0; i < grids.size(); ++i) fitOne(i);
+    }
+    for (size_t i = 0; i < grids.size(); ++i) {
+        const openvdb::GridBase& g = *grids[i];
+        const std::string name = nameOf(g, i);
+        m.addAttribute(std::move(*fitted[i]));
+        // What bake() and ts2vdb need to give the grid back as it came: value type and class.
+        m.setMeta("grid." + name + ".value_type", g.valueType());
+        m.setMeta("grid." + name + ".class", openvdb::GridBase::gridClassToString(g.getGridClass()));
+        // The renderer's default camera looks at the centre of this box, as vdb_render does.
+        const openvdb::CoordBBox abb = g.evalActiveVoxelBoundingBox();
+        m.setMeta("grid." + name + ".active_bbox",
+                  std::to_string(abb.min()[0]) + " " + std::to_string(abb.min()[1]) + " " + std::to_string(abb.min()[2]) +
+                      " " + std::to_string(abb.max()[0]) + " " + std::to_string(abb.max()[1]) + " " +
+                      std::to_string(abb.max()[2]));
+    }
+    m.setMeta("tsvdb_version", TSVDB_VERSION_STRING);
+    m.setMeta("fit_seconds", std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()));
+    return m;
+}
+
+TSplineVolume fitGrids(const openvdb::GridPtrVec& grids, const FitOptions& options)
+{
+    return fitGrids(openvdb::GridCPtrVec(grids.begin(), grids.end()), options);
+}
+
+TSplineVolume fitGrid(const openvdb::GridBase& grid, const FitOptions& options)
+{
+    // A non-owning pointer: the grid outlives the call, and nothing keeps it afterwards.
+    return fitGrids(openvdb::GridCPtrVec{openvdb::GridBase::ConstPtr(&grid, [](const openvdb::GridBase*) {})}, options);
+}
+
+TSplineVolume read(const std::string& path, const io::ReadOptions& options) { return io::readModel(path, options); }
+
+void write(const TSplineVolume& model, const std::string& path, const io::WriteOptions& options)
+{
+    io::writeModel(model, path, options);
+}
+
+namespace {
+
+template <typename GridT>
+typename GridT::Ptr bakeTargets(const TSplineVolume& m, const std::string& attribute, const io::BakeTargets& t,
+                                const openvdb::math::Transform& xform, double backgroundTolerance)
+{
+    using ValueT = typename GridT::ValueType;
+    constexpr bool kVector = openvdb::VecTraits<ValueT>::IsVec;
+    const size_t ai = m.attributeIndex(attribute);
+    const model::Attribute& a = m.attribute(ai);
+    const int ch = a.channels();
+    if (ch != (kVector ? 3 : 1))
+        throw ValueError("attribute '" + a.name() + "' has " + std::to_string(ch) + " channel(s); bake it into a " +
+                         (ch == 3 ? "Vec3SGrid or Vec3DGrid" : "FloatGrid or DoubleGrid"));
+    auto toValue = [](const double* v) {
+        if constexpr (kVector) {
+            using S = typename openvdb::VecTraits<ValueT>::ElementType;
+            return ValueT(S(v[0]), S(v[1]), S(v[2]));
+        } else {
+            return ValueT(v[0]);
+        }
+    };
+    const size_t n = t.voxels.size();
+    std::vector<double> values(n * size_t(ch));
+    m.valuesIndex(ai, t.modelIndex.data(), n, values.data(), /*masked=*/true, /*threaded=*/true);
+    const model::FitStats& fs = a.fitStats();
+    const double range = fs.valid && fs.valueMax > fs.valueMin ? fs.valueMax - fs.valueMin : 1.0;
+    const double tol = backgroundTolerance > 0.0 ? backgroundTolerance * range : -1.0;
+
+    typename GridT::Ptr g = GridT::create(toValue(a.background().data()));
+    auto acc = g->getAccessor();
+    for (size_t i = 0; i < n; ++i) {
+        const double* v = values.data() + i * size_t(ch);
+        if (tol >= 0.0) {
+            bool near = true;
+            for (int c = 0; c < ch; ++c) near = near && std::abs(v[c] - a.background()[size_t(c)]) <= tol;
+            if (near) continue;
+        }
+        acc.setValue(t.voxels[i], toValue(v));
+    }
+    g->setName(a.name());
+    g->setTransform(xform.copy());
+    const std::string cls = m.meta("grid." + a.name() + ".class");
+    if (!cls.empty()) g->setGridClass(openvdb::GridBase::stringToGridClass(cls));
+    return g;
+}
+
+} // namespace
+
+template <typename GridT>
+typename GridT::Ptr bake(const TSplineVolume& model, const std::string& attribute, const openvdb::GridBase& like)
+{
+    return bakeTargets<GridT>(model, attribute, io::likeTargets(model, like), like.transform(), 0.0);
+}
+
+template <typename GridT>
+typename GridT::Ptr bake(const TSplineVolume& model, const std::string& attribute, const openvdb::math::Transform& xform,
+                         const openvdb::CoordBBox& bbox, double backgroundTolerance)
+{
+    if (!(backgroundTolerance >= 0.0)) throw ValueError("bake: the background tolerance must be >= 0");
+    return bakeTargets<GridT>(model, attribute, io::transformTargets(model, xform, bbox), xform, backgroundTolerance);
+}
+
+#define TSVDB_BAKE(G)                                                                                              \
+    template G::Ptr bake<G>(const TSplineVolume&, const std::string&, const openvdb::GridBase&);                   \
+    template G::Ptr bake<G>(const TSplineVolume&, const std::string&, const openvdb::math::Transform&,              \
+                            const openvdb::CoordBBox&, double);
+TSVDB_BAKE(openvdb::FloatGrid)
+TSVDB_BAKE(openvdb::DoubleGrid)
+TSVDB_BAKE(openvdb::Vec3SGrid)
+TSVDB_BAKE(openvdb::Vec3DGrid)
+#undef TSVDB_BAKE
+
+namespace {
+
+render::CameraSettings cameraWithTarget(const TSplineVolume& model, const RenderOptions& o, const std::string& scalar,
+                                        const openvdb::Vec3d& target)
+{
+    render::CameraSettings cs = o.camera;
+    if (!cs.lookat && o.aimAtCentre) {
+        cs.lookat = true;
+        cs.target = target;
+    }
+    if (o.frame) {
+        // The bounding sphere of the active voxels (world units), seen whole within the smaller
+        // field of view: the camera backs off from the target along its view direction.
+        const openvdb::BBoxd box = render::activeIndexBox(model, scalar);
+        double radius = 0.0;
+        for (int c = 0; c < 8; ++c) {
+            const openvdb::Vec3d p((c & 1) ? box.max()[0] + 0.5 : box.min()[0] - 0.5,
+                                   (c & 2) ? box.max()[1] + 0.5 : box.min()[1] - 0.5,
+                                   (c & 4) ? box.max()[2] + 0.5 : box.min()[2] - 0.5);
+            radius = std::max(radius, (model.indexToWorld(p) - target).length());
+        }
+        const render::Camera probe(cs);
+        openvdb::Vec3d dir = probe.centreRay().dir;
+        if (cs.lookat) {
+            dir = cs.target - cs.translate;
+            if (dir.length() < 1e-12) dir = openvdb::Vec3d(0, 0, -1);
+            dir.normalize();
+        }
+        const double aspect = double(cs.height) / double(cs.width);
+        if (cs.perspective) {
+            const double halfH = std::atan(0.5 * cs.aperture / cs.focal); // horizontal half-angle
+            const double halfV = std::atan(std::tan(halfH) * aspect);
+            const double half = std::min(halfH, halfV);
+            cs.translate = target - dir * (radius / std::sin(half));
+        } else {
+            cs.frame = 2.0 * radius / std::min(1.0, aspect);
+            cs.translate = target - dir * (2.0 * radius + 1.0);
+        }
+        cs.lookat = true;
+        cs.target = target;
+    }
+    return cs;
+}
+
+} // namespace
+
+render::CameraSettings cameraFor(const TSplineVolume& model, const RenderOptions& options)
+{
+    const render::AttributeChoice ch = render::pickAttributes(model, options.settings);
+    const std::string scalar = model.attribute(size_t(ch.scalar)).name();
+    return cameraWithTarget(model, options, scalar, model.indexToWorld(render::activeIndexBox(model, scalar).getCenter()));
+}
+
+render::Image renderImage(const TSplineVolume& model, const RenderOptions& options)
+{
+    if (const std::string e = options.camera.validate(); !e.empty()) throw ValueError(e);
+    if (const std::string e = options.settings.validate(); !e.empty()) throw ValueError(e);
+    const render::Renderer renderer(model, options.settings, options.threaded);
+    const std::string scalar = model.attribute(size_t(renderer.choice().scalar)).name();
+    const render::Camera camera(cameraWithTarget(model, options, scalar, renderer.defaultTarget()));
+    return renderer.render(camera, options.stats, options.threaded);
+}
+
+} // namespace tsvdb

@@ -1,0 +1,306 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file TestApi.cc
+/// @brief The one-call API (tsvdb.h) and ModelSampler: fitGrid gives the model of the
+/// step-by-step set-up and meets its tolerance at every voxel (checked voxel by voxel here);
+/// the sampler resamples a grid like the ts2vdb bake and its gradients match finite
+/// differences; bake into another transform equals sampling; cancellation stops fits and
+/// renders; framing puts the whole volume in view.
+#include <tsvdb/tsvdb.h>
+
+#include <openvdb/tools/LevelSetSphere.h>
+#include <openvdb/tools/LevelSetUtil.h>
+#include <openvdb/tree/LeafManager.h>
+
+#include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
+
+#include <atomic>
+#include <cmath>
+#include <random>
+
+using namespace tsvdb;
+using openvdb::Vec3d;
+
+namespace {
+
+/// A fog sphere (values 0 outside to 1 inside over a 3-voxel ramp) of radius 5 world units at
+/// voxel size 0.5, centred off the origin.
+openvdb::FloatGrid::Ptr fogSphere()
+{
+    openvdb::initialize();
+    auto g = openvdb::tools::createLevelSetSphere<openvdb::FloatGrid>(5.0f, openvdb::Vec3f(1.0f, -2.0f, 0.5f), 0.5f, 3.0f);
+    openvdb::tools::sdfToFogVolume(*g);
+    g->setName("density");
+    return g;
+}
+
+FitOptions quickOptions()
+{
+    FitOptions o;
+    o.tolerance = 0.01;
+    return o;
+}
+
+/// The model's error at every sample of @a g (METHOD.md section 5: every voxel of a leaf,
+/// inactive ones at the background, and every voxel of an active tile), as a fraction of the
+/// value range with the background included (as the fit reports it), by one-point sampling.
+double maxSampleError(const TSplineVolume& m, const openvdb::FloatGrid& g)
+{
+    ModelSampler<double> s(m, g.getName());
+    std::vector<std::pair<openvdb::Coord, float>> samples;
+    for (auto leaf = g.tree().cbeginLeaf(); leaf; ++leaf)
+        for (openvdb::Index i = 0; i < openvdb::FloatTree::LeafNodeType::SIZE; ++i)
+            samples.emplace_back(leaf->offsetToGlobalCoord(i), leaf->isValueOn(i) ? leaf->getValue(i) : g.background());
+    for (auto v = g.cbeginValueOn(); v; ++v) {
+        if (v.isVoxelValue()) continue;
+        openvdb::CoordBBox bb;
+        v.getBoundingBox(bb);
+        for (auto c = bb.begin(); c; ++c) samples.emplace_back(*c, *v);
+    }
+    float lo = samples.front().second, hi = lo;
+    for (const auto& q : samples) {
+        lo = std::min(lo, q.second);
+        hi = std::max(hi, q.second);
+    }
+    double worst = 0.0;
+    for (const auto& q : samples) worst = std::max(worst, std::abs(s.isSample(q.first.asVec3d()) - double(q.second)));
+    return worst / double(hi - lo);
+}
+
+} // namespace
+
+TEST(TestApi, FitGridEqualsTheStepByStepFitAndMeetsItsTolerance)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const FitOptions o = quickOptions();
+    const TSplineVolume m = fitGrid(*g, o);
+    ASSERT_EQ(m.attributeCount(), 1u);
+    EXPECT_EQ(m.attribute(0).name(), "density");
+    EXPECT_EQ(m.meta("grid.density.value_type"), "float");
+    EXPECT_EQ(m.meta("grid.density.class"), "fog volume");
+    EXPECT_GT(m.attribute(0).quantisationStep(), 0.0); // compact coding by default
+    EXPECT_EQ(m.activeVoxelCount(), g->activeVoxelCount());
+
+    // The set-up by hand (what the one call replaces).
+    std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(g);
+    lattice::Coord origin, counts;
+    model::domainFor(src->bbox(), o.initialCell, origin, counts);
+    TSplineVolume ref(origin, o.initialCell, counts);
+    ref.setTransform(g->transform());
+    ref.activeBlocks().setFromTopology(g->tree());
+    const model::Attribute a = fit::fitAttribute("density", *src, {0.0}, ref, o);
+    EXPECT_EQ(a.lattice().anchorCount(), m.attribute(0).lattice().anchorCount());
+    EXPECT_EQ(a.controlValues(), m.attribute(0).controlValues());
+    EXPECT_EQ(ref.domain().lo, m.domain().lo);
+    EXPECT_EQ(ref.domain().hi, m.domain().hi);
+
+    // The stored statistics, and an independent measurement voxel by voxel.
+    const double err = maxSampleError(m, *g);
+    EXPECT_LE(err, o.tolerance);
+    EXPECT_NEAR(err, m.attribute(0).fitStats().maxError, 1e-6);
+}
+
+TEST(TestApi, FitGridRejectsBadGridsByName)
+{
+    openvdb::initialize();
+    auto empty = openvdb::FloatGrid::create();
+    empty->setName("nothing");
+    try {
+        fitGrid(*empty);
+        FAIL() << "an empty grid was fitted";
+    } catch (const ValueError& e) {
+        EXPECT_NE(std::string(e.what()).find("'nothing'"), std::string::npos) << e.what();
+    }
+    auto ints = openvdb::Int32Grid::create();
+    ints->setName("labels");
+    ints->tree().setValue(openvdb::Coord(1), 3);
+    EXPECT_THROW(fitGrid(*ints), ValueError);
+    auto a = fogSphere(), b = fogSphere();
+    b->setName("other");
+    b->setTransform(openvdb::math::Transform::createLinearTransform(0.25));
+    EXPECT_THROW(fitGrids(openvdb::GridPtrVec{a, b}), ValueError);
+}
+
+TEST(TestApi, SamplerResamplesAGridAsTheBakeDoesInParallel)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    // A grid of the same topology, its voxels set through per-thread copies of one sampler.
+    openvdb::FloatGrid::Ptr out = openvdb::FloatGrid::create(0.0f);
+    out->setTransform(g->transform().copy());
+    out->tree().topologyUnion(g->tree());
+    out->tree().voxelizeActiveTiles();
+    const ModelSampler<float> proto(m, "density");
+    const openvdb::math::Transform& xf = out->transform();
+    openvdb::tree::LeafManager<openvdb::FloatTree> leaves(out->tree());
+    tbb::parallel_for(leaves.leafRange(), [&](const openvdb::tree::LeafManager<openvdb::FloatTree>::LeafRange& r) {
+        ModelSampler<float> s = proto;
+        for (auto leaf = r.begin(); leaf; ++leaf)
+            for (auto v = leaf->beginValueOn(); v; ++v) v.setValue(s.wsSample(xf.indexToWorld(v.getCoord())));
+    });
+    // ts2vdb's bake at the same voxels.
+    io::BakeOptions bo;
+    bo.like = g;
+    const openvdb::GridPtrVec baked = io::bakeAttribute(m, 0, bo);
+    const auto ref = openvdb::GridBase::grid<openvdb::FloatGrid>(baked[0]);
+    ASSERT_TRUE(ref);
+    EXPECT_EQ(ref->activeVoxelCount(), out->activeVoxelCount());
+    auto acc = ref->getConstAccessor();
+    size_t n = 0;
+    for (auto v = out->cbeginValueOn(); v; ++v, ++n) {
+        ASSERT_TRUE(acc.isValueOn(v.getCoord()));
+        ASSERT_EQ(*v, acc.getValue(v.getCoord())) << v.getCoord();
+    }
+    EXPECT_EQ(n, g->activeVoxelCount());
+    // And bake<FloatGrid>(like) of tsvdb.h.
+    const openvdb::FloatGrid::Ptr b = bake<openvdb::FloatGrid>(m, "density", *g);
+    EXPECT_EQ(b->activeVoxelCount(), out->activeVoxelCount());
+    auto bacc = b->getConstAccessor();
+    for (auto v = out->cbeginValueOn(); v; ++v) ASSERT_EQ(*v, bacc.getValue(v.getCoord()));
+    EXPECT_EQ(b->getName(), "density");
+    EXPECT_EQ(b->getGridClass(), openvdb::GRID_FOG_VOLUME);
+}
+
+TEST(TestApi, SamplerBatchesAndGradientsMatchPointsAndFiniteDifferences)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    ModelSampler<double> s(m, "density");
+    std::mt19937_64 rng(7);
+    std::uniform_real_distribution<double> u(-6.0, 6.0);
+    std::vector<Vec3d> p(2000);
+    for (auto& q : p) q = Vec3d(1.0 + u(rng), -2.0 + u(rng), 0.5 + u(rng));
+    std::vector<double> v(p.size()), vb(p.size());
+    std::vector<ModelSampler<double>::GradientType> gr(p.size());
+    s.wsSample(p.data(), p.size(), v.data());
+    s.wsGradient(p.data(), p.size(), gr.data(), vb.data());
+    size_t checked = 0;
+    for (size_t i = 0; i < p.size(); ++i) {
+        EXPECT_EQ(v[i], s.wsSample(p[i]));
+        EXPECT_EQ(vb[i], v[i]);
+        const auto g1 = s.wsGradient(p[i]);
+        EXPECT_EQ(g1, gr[i]);
+        // Central differences in world units (h = 0.01 world = 0.02 voxels: the float
+        // coefficients' rounding, about 1e-7, stays far below the tolerance), where the
+        // stencil stays in the active region.
+        const double h = 1e-2;
+        bool active = true;
+        for (int a = 0; a < 3; ++a)
+            for (double sg : {-1.0, 1.0}) {
+                Vec3d q = p[i];
+                q[a] += sg * h;
+                active = active && s.isActive(m.worldToIndex(q));
+            }
+        if (!active) continue;
+        ++checked;
+        for (int a = 0; a < 3; ++a) {
+            Vec3d q0 = p[i], q1 = p[i];
+            q0[a] -= h;
+            q1[a] += h;
+            const double fd = (s.wsSample(q1) - s.wsSample(q0)) / (2 * h);
+            EXPECT_NEAR(g1[a], fd, 1e-3) << p[i] << " axis " << a;
+        }
+    }
+    EXPECT_GT(checked, 500u);
+    // Outside the active blocks: the background and a zero gradient.
+    const Vec3d far(40.0, 40.0, 40.0);
+    EXPECT_EQ(s.wsSample(far), 0.0);
+    EXPECT_EQ(s.wsGradient(far), ModelSampler<double>::GradientType(0.0));
+    // The wrong value type for the attribute.
+    EXPECT_THROW(ModelSampler<openvdb::Vec3s>(m, "density"), ValueError);
+    EXPECT_THROW(ModelSampler<float>(m, "colour"), LookupError);
+}
+
+TEST(TestApi, BakeIntoAnotherTransformEqualsSampling)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    // Twice the resolution, shifted by a quarter voxel: every output voxel's value is the
+    // model at its world point; every voxel of the box inside the active region near the
+    // sphere is there.
+    auto xf = openvdb::math::Transform::createLinearTransform(0.25);
+    xf->postTranslate(Vec3d(0.0625, 0.0, -0.0625));
+    const openvdb::CoordBBox box(openvdb::Coord(-40), openvdb::Coord(40));
+    const openvdb::DoubleGrid::Ptr d = bake<openvdb::DoubleGrid>(m, "density", *xf, box, 0.0);
+    ModelSampler<double> s(m, "density");
+    size_t n = 0, inside = 0;
+    for (auto v = d->cbeginValueOn(); v; ++v, ++n) {
+        ASSERT_TRUE(box.isInside(v.getCoord()));
+        ASSERT_EQ(*v, s.wsSample(xf->indexToWorld(v.getCoord())));
+    }
+    for (auto c = box.begin(); c; ++c) {
+        const Vec3d ijk = m.worldToIndex(xf->indexToWorld(*c));
+        if (m.isActiveAt(ijk)) {
+            ++inside;
+            ASSERT_TRUE(d->tree().isValueOn(*c)) << *c;
+        }
+    }
+    EXPECT_EQ(n, inside);
+    EXPECT_GT(n, 8 * g->activeVoxelCount() / 2);
+    // With the default tolerance, voxels at the background stay inactive.
+    const openvdb::FloatGrid::Ptr sparse = bake<openvdb::FloatGrid>(m, "density", *xf, box);
+    EXPECT_LT(sparse->activeVoxelCount(), d->activeVoxelCount());
+    EXPECT_THROW(bake<openvdb::Vec3SGrid>(m, "density", *xf, box), ValueError);
+}
+
+TEST(TestApi, CancelStopsAFitAndARender)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    FitOptions o = quickOptions();
+    std::atomic<int> polls{0};
+    o.cancel = [&] { return ++polls > 3; };
+    EXPECT_THROW(fitGrid(*g, o), Cancelled);
+    EXPECT_GT(polls.load(), 3);
+
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    RenderOptions ro;
+    ro.camera.width = 64;
+    ro.camera.height = 48;
+    ro.frame = true;
+    std::atomic<int> tiles{0};
+    ro.settings.cancel = [&] { return ++tiles > 2; };
+    EXPECT_THROW(renderImage(m, ro), Cancelled);
+}
+
+TEST(TestApi, FramedRenderShowsTheWholeVolume)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    RenderOptions ro;
+    ro.camera.width = 80;
+    ro.camera.height = 60;
+    ro.frame = true;
+    const render::Image img = renderImage(m, ro);
+    ASSERT_EQ(img.width(), 80);
+    ASSERT_EQ(img.height(), 60);
+    auto alpha = [&](int x, int y) { return img.rgba[(size_t(y) * 80 + size_t(x)) * 4 + 3]; };
+    EXPECT_GT(alpha(40, 30), 0.5f);
+    // The border rows and columns see no medium: the sphere is inside the frame.
+    for (int x = 0; x < 80; ++x) {
+        EXPECT_EQ(alpha(x, 0), 0.0f);
+        EXPECT_EQ(alpha(x, 59), 0.0f);
+    }
+    for (int y = 0; y < 60; ++y) {
+        EXPECT_EQ(alpha(0, y), 0.0f);
+        EXPECT_EQ(alpha(79, y), 0.0f);
+    }
+    // ... and fills a good part of it: its silhouette spans at least a third of the height.
+    int rows = 0;
+    for (int y = 0; y < 60; ++y) rows += alpha(40, y) > 0.0f;
+    EXPECT_GT(rows, 20);
+    // Without framing the camera stays at the world origin, inside the sphere's box.
+    const render::CameraSettings cs = cameraFor(m, RenderOptions());
+    EXPECT_EQ(cs.translate, Vec3d(0.0));
+    EXPECT_TRUE(cs.lookat);
+}
+
+TEST(TestApi, InfoWithoutAFileDescribesTheModel)
+{
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    const std::string j = io::modelInfoJson(m);
+    EXPECT_NE(j.find("\"file\": null"), std::string::npos);
+    EXPECT_NE(j.find("\"name\": \"density\""), std::string::npos);
+    EXPECT_NE(j.find("\"coding\": \"quantised\""), std::string::npos);
+    EXPECT_NE(j.find("\"tolerance_reached\": true"), std::string::npos);
+}
