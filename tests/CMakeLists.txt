@@ -59,5 +59,17 @@ endif()
 
 if(NOT TSVDB_SANITIZE) # an uninstrumented consumer cannot load the instrumented library
   add_test(NAME find_package.consumer
-           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/find_package/run.sh ${PROJECT_BINARY_DIR})
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/find_package/run.sh ${PROJECT_BINARY_DIR} ${PROJECT_SOURCE_DIR}/README.md)
+endif()
+
+# The Python module's tests (pytest with Debian's python3), and the README's Python example.
+if(TSVDB_HAVE_PYTHON)
+  add_test(NAME python.pytest
+           COMMAND ${Python_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/python)
+  set_tests_properties(python.pytest PROPERTIES
+                       ENVIRONMENT "PYTHONPATH=${PROJECT_BINARY_DIR}/python;TSVDB_README=${PROJECT_SOURCE_DIR}/README.md")
+else()
+  add_test(NAME python.pytest
+           COMMAND sh -c "echo 'skipped: the tsvdb Python module was not built (pybind11 or python3-dev missing; run scripts/setup.sh)'; exit 77")
+  set_tests_properties(python.pytest PROPERTIES SKIP_RETURN_CODE 77)
 endif()

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # SPDX-License-Identifier: Apache-2.0
 # Build and run the benchmarks; each prints medians and ratios against the peers it runs.
-#   scripts/bench/run.sh [all|eval|fit|render|compact]
+#   scripts/bench/run.sh [all|eval|python|fit|render|compact]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 "$root/scripts/setup.sh"
@@ -11,6 +11,10 @@ what=${1:-all}
 if [ "$what" = all ] || [ "$what" = eval ]; then
   echo "== evaluation: T-spline vs OpenVDB samplers (random points) =="
   "$build/scripts/bench/bench_eval" 128 2000000 5
+fi
+if [ "$what" = all ] || [ "$what" = python ]; then
+  echo "== Python: tsvdb.Model.sample against ModelSampler (1M random points, one thread) =="
+  "$root/scripts/bench/bench_python.sh" "${PYTHON_SIZE:-96}" "${PYTHON_POINTS:-1000000}"
 fi
 if [ "$what" = all ] || [ "$what" = fit ]; then
   echo "== fitting: vdb2ts at 1% =="

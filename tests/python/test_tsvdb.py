@@ -1,0 +1,195 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The Python module: fits from NumPy arrays and pyopenvdb grids meet their tolerance at every
+voxel (checked here, voxel by voxel), sampling and gradients are vectorised and agree with
+single points and finite differences, files round-trip, renders frame the volume, errors are
+Python exceptions with the C++ message, results do not depend on the thread count, and the
+README's Python example runs."""
+
+import os
+import re
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import tsvdb
+
+
+def fog_sphere(n=40, radius=13.0, ramp=3.0):
+    """A fog ball: 1 inside, 0 outside, a linear ramp of `ramp` voxels, with a smooth bump."""
+    x, y, z = np.mgrid[0:n, 0:n, 0:n].astype(np.float64)
+    c = (n - 1) / 2.0
+    r = np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2)
+    d = np.clip((radius - r) / ramp, 0.0, 1.0) * (0.8 + 0.2 * np.sin(0.3 * x) * np.cos(0.2 * y))
+    return d.astype(np.float32)
+
+
+VOXEL = 0.5
+ORIGIN = (-3.0, 1.0, 2.0)
+
+
+def world_of(ijk):
+    return np.asarray(ORIGIN) + VOXEL * np.asarray(ijk, dtype=np.float64)
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return fog_sphere()
+
+
+@pytest.fixture(scope="module")
+def model(sphere):
+    return tsvdb.fit(sphere, voxel_size=VOXEL, origin=ORIGIN, tolerance=0.01)
+
+
+def test_fit_meets_the_tolerance_at_every_voxel(sphere, model):
+    ijk = np.argwhere(np.ones(sphere.shape, bool))
+    values = model.sample(world_of(ijk))
+    err = np.abs(values - sphere[tuple(ijk.T)].astype(np.float64)).max()
+    value_range = max(sphere.max(), 0.0) - min(sphere.min(), 0.0)
+    assert err <= 0.01 * value_range
+    info = model.info()
+    assert info["attributes"][0]["name"] == "density"
+    assert info["attributes"][0]["fit"]["tolerance_reached"]
+    assert info["attributes"][0]["coding"] == "quantised"
+    assert info["file"] is None
+    assert info["voxel_size"] == [VOXEL, VOXEL, VOXEL]
+
+
+def test_index_and_world_points_agree(sphere, model):
+    rng = np.random.default_rng(3)
+    ijk = rng.uniform(-2, sphere.shape[0] + 2, size=(500, 3))
+    assert np.array_equal(model.sample(ijk, world=False), model.sample(world_of(ijk)))
+
+
+def test_batches_match_single_points_and_gradients_finite_differences(model):
+    rng = np.random.default_rng(1)
+    p = world_of(rng.uniform(0, 40, size=(3000, 3)))
+    v = model.sample(p)
+    assert v.shape == (3000,) and v.dtype == np.float64
+    for i in range(0, 3000, 300):
+        assert model.sample(p[i])[0] == v[i]
+    g = model.gradient(p)
+    assert g.shape == (3000, 3)
+    h = 1e-2  # world units; the float coefficients' rounding stays far below the tolerance
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        fd = (model.sample(p + e) - model.sample(p - e)) / (2 * h)
+        inside = model.sample(p + e, masked=False) == model.sample(p + e)  # both ends active
+        inside &= model.sample(p - e, masked=False) == model.sample(p - e)
+        assert inside.sum() > 1000
+        assert np.abs(g[inside, a] - fd[inside]).max() < 2e-3
+
+
+def test_write_read_round_trip(model, tmp_path):
+    p = world_of(np.random.default_rng(2).uniform(0, 40, size=(1000, 3)))
+    path = tmp_path / "m.ts"
+    tsvdb.write(model, path)
+    back = tsvdb.read(path)
+    assert back.attributes == ["density"]
+    assert np.array_equal(back.sample(p), model.sample(p))
+    info = back.info()
+    assert info["file_bytes"] == os.path.getsize(path)
+    assert info["format_version"] == 2
+    assert sum(s["bytes"] for s in info["sections"]) == info["file_bytes"] - 12  # magic + version
+
+
+def test_thread_count_does_not_change_results(sphere):
+    p = world_of(np.random.default_rng(4).uniform(0, 40, size=(20000, 3)))
+    m1 = tsvdb.fit(sphere, voxel_size=VOXEL, origin=ORIGIN, threads=1)
+    m2 = tsvdb.fit(sphere, voxel_size=VOXEL, origin=ORIGIN, threads=2)
+    assert np.array_equal(m1.sample(p, threads=1), m2.sample(p, threads=2))
+    assert np.array_equal(m1.gradient(p, threads=1), m1.gradient(p, threads=2))
+
+
+def test_colour_attribute():
+    d = fog_sphere(24, radius=8.0)
+    rgb = np.stack([d, 0.5 * d, np.full_like(d, 0.25) * (d > 0)], axis=-1)
+    m = tsvdb.fit(rgb, name="Cd")
+    ijk = np.argwhere(np.ones(d.shape, bool)).astype(np.float64)
+    v = m.sample(ijk, world=False)
+    assert v.shape == (ijk.shape[0], 3)
+    assert np.abs(v - rgb.reshape(-1, 3)).max() <= 0.01 * 1.0
+    with pytest.raises(ValueError, match="3 channels"):
+        m.gradient(ijk)
+
+
+def test_pyopenvdb_grid_gives_the_model_of_its_array(sphere):
+    vdb = pytest.importorskip("pyopenvdb")
+    g = vdb.FloatGrid()
+    g.copyFromArray(sphere)
+    g.transform = vdb.createLinearTransform(voxelSize=VOXEL)
+    g.name = "density"
+    m = tsvdb.fit(g)
+    ref = tsvdb.fit(sphere, voxel_size=VOXEL)
+    p = VOXEL * np.random.default_rng(5).uniform(0, 40, size=(5000, 3))
+    assert np.array_equal(m.sample(p), ref.sample(p))
+    assert m.info()["metadata"]["grid.density.value_type"] == "float"
+
+
+def test_render_frames_the_volume(model):
+    img = tsvdb.render(model, width=80, height=60)
+    assert img.shape == (60, 80, 4) and img.dtype == np.float32
+    assert img[30, 40, 3] > 0.5
+    assert not img[0, :, 3].any() and not img[-1, :, 3].any()
+    assert not img[:, 0, 3].any() and not img[:, -1, 3].any()
+    assert (img[:, 40, 3] > 0).sum() > 20
+
+
+def test_errors_are_python_exceptions(model, tmp_path):
+    with pytest.raises(KeyError, match="nope"):
+        model.sample(np.zeros((1, 3)), attribute="nope")
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        model.sample(np.zeros((4, 2)))
+    with pytest.raises(OSError, match="missing.ts"):
+        tsvdb.read(tmp_path / "missing.ts")
+    bad = tmp_path / "bad.ts"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.ts"):
+        tsvdb.read(bad)
+    with pytest.raises(ValueError, match="3-D"):
+        tsvdb.fit(np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="only the background"):
+        tsvdb.fit(np.zeros((8, 8, 8), np.float32))
+    with pytest.raises(ValueError, match="tolerance"):
+        tsvdb.fit(fog_sphere(16, 5.0), tolerance=2.0)
+    with pytest.raises(ValueError, match="shading"):
+        tsvdb.render(model, width=8, height=8, shading="toon")
+
+
+def test_progress_and_the_gil(sphere):
+    rounds = []
+    ticks = [0]
+    done = threading.Event()
+
+    def tick():
+        while not done.is_set():
+            ticks[0] += 1
+            time.sleep(0.001)
+
+    t = threading.Thread(target=tick)
+    t.start()
+    try:
+        tsvdb.fit(sphere, tolerance=0.005, progress=lambda name, s: rounds.append((name, s["max_error"])))
+    finally:
+        done.set()
+        t.join()
+    assert rounds and rounds[0][0] == "density"
+    # The fit ran with the GIL released: the other Python thread kept running.
+    assert ticks[0] > 50
+
+
+def test_readme_python_example(tmp_path):
+    readme = os.environ.get("TSVDB_README", os.path.join(os.path.dirname(__file__), "..", "..", "README.md"))
+    with open(readme) as f:
+        text = f.read()
+    m = re.search(r"<!-- example: python -->\s*```python\n(.*?)```", text, re.S)
+    assert m, "README.md has no Python example block"
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        exec(compile(m.group(1), "README.md", "exec"), {})
+    finally:
+        os.chdir(cwd)
