@@ -71,6 +71,7 @@ struct Options {
     std::string shading = "auto", transfer, sampling = "uniform", background = "0,0,0,0", crop, aov;
     std::string maxMemory;
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
+    double isovalue = std::numeric_limits<double>::quiet_NaN();
     int skipBox = 8;
     bool noSkip = false, noJitter = false, half = false, progress = false;
 };
@@ -152,7 +153,9 @@ int main(int argc, char** argv)
     opt("--shadowstep", o.shadowstep, "shadow step in voxels (where the precomputed shadow integral starts)");
     app.add_flag("-v", o.verbose, "print the effective settings and timings");
     // tsvdb's own
-    opt("--shading", o.shading, "auto, emission, transfer or scatter");
+    opt("--shading", o.shading,
+        "auto, emission, transfer, scatter or surface (the isosurface at --isovalue, lit with the model's exact normals)");
+    opt("--isovalue", o.isovalue, "surface shading: the isovalue (default: the middle of the attribute's value range)");
     opt("--transfer", o.transfer, "transfer function: 'V:R,G,B,A;...', 'ramp:LO:HI', or a table file");
     opt("--threshold", o.threshold, "boundary opacity for emission/transfer shading (Z and Newton)");
     opt("--opacity-scale", o.opacityScale, "multiply extinction (emission/transfer)");
@@ -163,7 +166,7 @@ int main(int argc, char** argv)
     opt("--skip-box", o.skipBox, "edge of the empty-space skipping boxes in voxels: 1, 2, 4 or 8");
     opt("--background", o.background, "premultiplied background R,G,B,A composited last");
     opt("--crop", o.crop, "render only pixels x0,x1,y0,y1 (inclusive): an EXR data window");
-    opt("--aov", o.aov, "extra EXR channels: samples,transmittance");
+    opt("--aov", o.aov, "extra EXR channels: samples,transmittance[,normal] (normal: N.x/N.y/N.z, surface shading)");
     opt("--max-memory", o.maxMemory,
         "refuse, before rendering, an image whose buffers would take tsrender past this size, e.g. 4G "
         "(default: the memory available at start plus what tsrender holds then)");
@@ -258,7 +261,10 @@ int main(int argc, char** argv)
         else if (o.shading == "emission") rs.shading = render::Shading::Emission;
         else if (o.shading == "transfer") rs.shading = render::Shading::Transfer;
         else if (o.shading == "scatter") rs.shading = render::Shading::Scatter;
-        else throw ValueError("--shading: expected auto, emission, transfer or scatter, got '" + o.shading + "'");
+        else if (o.shading == "surface") rs.shading = render::Shading::Surface;
+        else throw ValueError("--shading: expected auto, emission, transfer, scatter or surface, got '" + o.shading + "'");
+        if (app.count("--isovalue") && !std::isfinite(o.isovalue)) throw ValueError("--isovalue: expected a finite number");
+        rs.isovalue = o.isovalue;
         if (!o.transfer.empty()) {
             std::ifstream probe(o.transfer);
             rs.transfer = probe.good() ? render::TransferFunction::readTable(o.transfer)
@@ -291,8 +297,10 @@ int main(int argc, char** argv)
             std::stringstream ss(o.aov);
             std::string a;
             while (std::getline(ss, a, ','))
-                if (a != "samples" && a != "transmittance")
-                    throw ValueError("--aov: expected samples and/or transmittance, got '" + a + "'");
+                if (a != "samples" && a != "transmittance" && a != "normal")
+                    throw ValueError("--aov: expected samples, transmittance or normal, got '" + a + "'");
+                else if (a == "normal" && rs.shading != render::Shading::Surface)
+                    throw ValueError("--aov normal: needs --shading surface");
             rs.aovs = exr.writeAovs = true;
         }
         exr.half = o.half;
@@ -334,7 +342,7 @@ int main(int argc, char** argv)
             const bool crop = !rs.window.empty();
             const double pixels = crop ? double(rs.window.x1 - rs.window.x0 + 1) * double(rs.window.y1 - rs.window.y0 + 1)
                                        : double(cs.width) * double(cs.height);
-            const double channels = 5.0 + (rs.aovs ? 2.0 : 0.0);
+            const double channels = 5.0 + (rs.aovs ? (rs.shading == render::Shading::Surface ? 5.0 : 2.0) : 0.0);
             util::checkMemory(uint64_t(2.0 * pixels * channels * 4.0), util::residentBytes(), maxMemory,
                               "a " + std::to_string(cs.width) + "x" + std::to_string(cs.height) + " image",
                               "lower -res (or --crop), or raise --max-memory");

@@ -305,7 +305,8 @@ PYBIND11_MODULE(_core, mod)
             [](const PyModel& pm, int width, int height, const std::string& shading, std::optional<std::string> attribute,
                std::optional<std::string> color, bool frame, std::optional<std::vector<double>> translate,
                std::optional<std::vector<double>> rotate, std::optional<std::vector<double>> lookat, double fov,
-               double step, const std::string& sampling, std::vector<double> background, int threads) {
+               double step, const std::string& sampling, std::vector<double> background, int threads,
+               std::optional<double> isovalue) {
                 RenderOptions ro;
                 if (width < 1 || height < 1 || width > 65536 || height > 65536)
                     throw ValueError("width and height must be in [1, 65536]");
@@ -314,7 +315,9 @@ PYBIND11_MODULE(_core, mod)
                 if (shading == "auto") ro.settings.shading = render::Shading::Auto;
                 else if (shading == "emission") ro.settings.shading = render::Shading::Emission;
                 else if (shading == "scatter") ro.settings.shading = render::Shading::Scatter;
-                else throw ValueError("shading must be 'auto', 'emission' or 'scatter', got '" + shading + "'");
+                else if (shading == "surface") ro.settings.shading = render::Shading::Surface;
+                else throw ValueError("shading must be 'auto', 'emission', 'scatter' or 'surface', got '" + shading + "'");
+                if (isovalue) ro.settings.isovalue = *isovalue;
                 if (attribute) ro.settings.attribute = *attribute;
                 if (color) ro.settings.color = *color;
                 ro.frame = frame;
@@ -358,5 +361,6 @@ PYBIND11_MODULE(_core, mod)
             },
             py::arg("model"), py::arg("width"), py::arg("height"), py::arg("shading"), py::arg("attribute"),
             py::arg("color"), py::arg("frame"), py::arg("translate"), py::arg("rotate"), py::arg("lookat"),
-            py::arg("fov"), py::arg("step"), py::arg("sampling"), py::arg("background"), py::arg("threads"));
+            py::arg("fov"), py::arg("step"), py::arg("sampling"), py::arg("background"), py::arg("threads"),
+            py::arg("isovalue"));
 }

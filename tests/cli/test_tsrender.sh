@@ -100,6 +100,15 @@ expect_error "$tsrender" "no-such-dir" het.ts no-such-dir/out.exr
 [ -e out.exr ] && fail "an output was written for bad input"
 ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
 
+# surface shading: the 0.5 isosurface of the opacity, lit with the model's normals (their
+# accuracy is tested against a closed-form sphere in TestApi), normals as EXR channels
+"$tsrender" het.ts surf.exr "${cam[@]}" --shading surface --isovalue 0.5 --aov normal --stats surf.json
+[ "$(field shading surf.json)" = surface ] || fail "--shading surface was not used"
+for ch in N.x N.y N.z; do grep -aq "$ch" surf.exr || fail "the surface EXR lacks channel $ch"; done
+expect_error "$tsrender" "needs --shading surface" het.ts out.exr --aov normal
+expect_error "$tsrender" "expected auto, emission" het.ts out.exr --shading toon
+[ -e out.exr ] && fail "an output was written for bad input"
+
 # help and version
 "$tsrender" -h > help.txt; grep -q -- "-translate" help.txt || fail "-h lacks vdb_render's flags"
 "$tsrender" --version | grep -q "tsrender" || fail "--version"

@@ -193,3 +193,9 @@ def test_readme_python_example(tmp_path):
         exec(compile(m.group(1), "README.md", "exec"), {})
     finally:
         os.chdir(cwd)
+
+
+def test_surface_render(model):
+    img = tsvdb.render(model, width=64, height=48, shading="surface", isovalue=0.5)
+    assert img[24, 32, 3] == 1.0 and 0.0 < img[24, 32, 0] <= 1.0
+    assert not img[0, 0].any()

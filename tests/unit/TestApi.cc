@@ -304,3 +304,69 @@ TEST(TestApi, InfoWithoutAFileDescribesTheModel)
     EXPECT_NE(j.find("\"coding\": \"quantised\""), std::string::npos);
     EXPECT_NE(j.find("\"tolerance_reached\": true"), std::string::npos);
 }
+
+TEST(TestApi, SurfaceShadingNormalsMatchTheClosedFormSphere)
+{
+    // The fog sphere's 0.5 isosurface is the sphere of radius 5 - 0.5 x 1.5 (the fog ramp is
+    // -phi / 1.5 world units) about (1, -2, 0.5); its normals are radial. The rendered normal
+    // must be the model's gradient direction at the hit (checked against ModelSampler), and
+    // that is the sphere's normal up to the model's accuracy between samples. Lossless: the
+    // quantisation noise of compact coding (steps of 2.7% of the range here) would tilt the
+    // normals by a few degrees more.
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    FitOptions fo = quickOptions();
+    fo.quantise = false;
+    const TSplineVolume m = fitGrid(*g, fo);
+    RenderOptions ro;
+    ro.camera.width = 64;
+    ro.camera.height = 64;
+    ro.camera.perspective = false;
+    ro.frame = true;
+    ro.settings.shading = render::Shading::Surface;
+    ro.settings.isovalue = 0.5;
+    ro.settings.aovs = true;
+    ro.settings.jitter = false;
+    const render::Image img = renderImage(m, ro);
+    ASSERT_EQ(img.normal.size(), size_t(3 * 64 * 64));
+    const render::Camera cam(cameraFor(m, ro));
+    const ModelSampler<double> s(m, "density");
+    const Vec3d centre(1.0, -2.0, 0.5), light = ro.settings.lightDir.unitSafe();
+    auto degrees = [](const Vec3d& a, const Vec3d& b) { return std::acos(std::min(1.0, a.dot(b))) * 180.0 / M_PI; };
+    size_t hits = 0;
+    double worstModel = 0.0, worstShade = 0.0, worstSphere = 0.0, sumSphere = 0.0, worstRadius = 0.0, sumRadius = 0.0;
+    for (int y = 0; y < 64; ++y)
+        for (int x = 0; x < 64; ++x) {
+            const size_t o = size_t(y) * 64 + size_t(x);
+            if (!std::isfinite(img.depth[o])) {
+                EXPECT_EQ(img.rgba[4 * o + 3], 0.0f);
+                continue;
+            }
+            ++hits;
+            EXPECT_EQ(img.rgba[4 * o + 3], 1.0f);
+            const render::WorldRay r = cam.ray(x, y);
+            const Vec3d hit = r.eye + r.dir * double(img.depth[o]);
+            const Vec3d n(img.normal[3 * o], img.normal[3 * o + 1], img.normal[3 * o + 2]);
+            // The model's own normal: minus the gradient (the value falls outward), facing the camera.
+            Vec3d nm = -Vec3d(s.wsGradient(hit)).unitSafe();
+            if (nm.dot(r.dir) > 0.0) nm = -nm;
+            worstModel = std::max(worstModel, degrees(n, nm));
+            const double shade = 0.3 * std::abs(nm.dot(r.dir)) + 0.7 * std::max(0.0, nm.dot(light));
+            worstShade = std::max(worstShade, std::abs(double(img.rgba[4 * o]) - shade));
+            EXPECT_NEAR(s.wsSample(hit), 0.5, 1e-3);
+            const Vec3d exact = (hit - centre).unitSafe();
+            worstSphere = std::max(worstSphere, degrees(n, exact));
+            sumSphere += degrees(n, exact);
+            const double dr = (hit - centre).length() - 4.25;
+            worstRadius = std::max(worstRadius, std::abs(dr));
+            sumRadius += dr;
+        }
+    ASSERT_GT(hits, 500u);
+    EXPECT_LT(worstModel, 0.05); // degrees: the renderer's normal is the model's
+    EXPECT_LT(worstShade, 1e-4);
+    EXPECT_LT(sumSphere / double(hits), 1.0); // degrees, mean
+    EXPECT_LT(worstSphere, 5.0);
+    EXPECT_LT(std::abs(sumRadius / double(hits)), 0.005); // world units (voxel 0.5): no bias
+    EXPECT_LT(worstRadius, 0.08);
+    std::printf("surface: %zu hits; normals: model %.4f deg, sphere mean %.3f / max %.3f deg; radius bias %.4f, max %.4f\n",
+                hits, worstModel, sumSphere / double(hits), worstSphere, sumRadius / double(hits), worstRadius);
+}

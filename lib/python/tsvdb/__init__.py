@@ -168,12 +168,13 @@ def write(model, path):
 
 def render(model, width=640, height=480, shading="auto", attribute=None, color=None, frame=True, translate=None,
            rotate=None, lookat=None, fov=None, step=1.0, sampling="uniform", background=(0.0, 0.0, 0.0, 0.0),
-           threads=0):
+           threads=0, isovalue=None):
     """Ray-cast a model, as tsrender does; returns an (height, width, 4) float32 array of
     premultiplied linear RGBA, top row first.
 
     shading: "auto" (emission for a colour + opacity model, else vdb_render's scattering
-    look), "emission" or "scatter". attribute / color: the scalar and colour attributes
+    look), "emission", "scatter", or "surface": the isosurface at `isovalue` (default: the
+    middle of the attribute's value range) lit with the model's exact normals. attribute / color: the scalar and colour attributes
     (default: picked by name). frame: back the camera off along its view direction until
     the active region fills the view (False: the camera stays at translate, vdb_render's
     default being the world origin). translate, rotate (degrees) and lookat are vdb_render's
@@ -185,4 +186,5 @@ def render(model, width=640, height=480, shading="auto", attribute=None, color=N
                         None if rotate is None else [float(v) for v in rotate],
                         None if lookat is None else [float(v) for v in lookat],
                         -1.0 if fov is None else float(fov), float(step), sampling,
-                        [float(v) for v in background], int(threads))
+                        [float(v) for v in background], int(threads),
+                        None if isovalue is None else float(isovalue))

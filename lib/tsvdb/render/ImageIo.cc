@@ -62,6 +62,8 @@ void writeExr(const std::string& path, const Image& img, const ExrOptions& opts)
     if (aovs) {
         header.channels().insert("samples", Imf::Channel(Imf::FLOAT));
         header.channels().insert("transmittance", Imf::Channel(Imf::FLOAT));
+        if (!img.normal.empty())
+            for (const char* n : {"N.x", "N.y", "N.z"}) header.channels().insert(n, Imf::Channel(Imf::FLOAT));
     }
     const size_t W = size_t(img.width()), H = size_t(img.height());
     std::vector<half> hbuf;
@@ -91,6 +93,14 @@ void writeExr(const std::string& path, const Image& img, const ExrOptions& opts)
     if (aovs) {
         plane("samples", img.samples);
         plane("transmittance", img.transmittance);
+        if (!img.normal.empty()) { // interleaved x, y, z
+            const char* names3[3] = {"N.x", "N.y", "N.z"};
+            for (int c = 0; c < 3; ++c) {
+                char* base = reinterpret_cast<char*>(const_cast<float*>(img.normal.data()) + c) -
+                             origin * ptrdiff_t(3 * sizeof(float));
+                fb.insert(names3[c], Imf::Slice(Imf::FLOAT, base, 3 * sizeof(float), 3 * sizeof(float) * W));
+            }
+        }
     }
     // Compress scanline blocks on all cores (as vdb_render does); the file does not depend
     // on the thread count.

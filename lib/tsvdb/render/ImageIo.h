@@ -20,7 +20,7 @@ struct ExrOptions {
     ExrCompression compression = ExrCompression::Zip; ///< vdb_render's default
     bool half = false;      ///< RGBA as half floats (Z and AOVs stay float)
     bool writeDepth = true; ///< a Z channel
-    bool writeAovs = false; ///< "samples" and "transmittance" channels (when the image has them)
+    bool writeAovs = false; ///< "samples", "transmittance" and (Surface shading) "N.x/y/z" channels, when the image has them
     int threads = 0;        ///< compression threads (0 = all cores, 1 = none)
     /// String attributes for the header (e.g. the command line, the model checksum).
     std::vector<std::pair<std::string, std::string>> attributes;

@@ -30,6 +30,7 @@ const char* shadingName(Shading s)
     case Shading::Emission: return "emission";
     case Shading::Transfer: return "transfer";
     case Shading::Scatter: return "scatter";
+    case Shading::Surface: return "surface";
     }
     return "?";
 }
@@ -56,6 +57,7 @@ std::string RenderSettings::validate() const
         os << "expected a skip box size of 1, 2, 4 or 8 voxels, got " << skipBoxSize;
     else if (shading == Shading::Transfer && transfer.empty()) os << "transfer shading needs a transfer function";
     else if (labels && palette.empty()) os << "a label grid needs a palette";
+    else if (std::isinf(isovalue)) os << "expected a finite isovalue, got " << isovalue;
     return os.str();
 }
 
@@ -135,6 +137,10 @@ AttributeChoice pickAttributes(const model::TSplineVolume& m, const RenderSettin
         else c.color = findNamed(m, AttributeType::Vec3, {"Cd", "color", "colour", "rgb"});
         if (c.color < 0) throw LookupError("emission shading needs a colour (Vec3) attribute; the model has none");
     }
+    if (c.shading == Shading::Surface) { // a colour is optional
+        if (!s.color.empty()) c.color = namedOfType(m, s.color, AttributeType::Vec3, "the colour");
+        else c.color = findNamed(m, AttributeType::Vec3, {"Cd", "color", "colour", "rgb"});
+    }
     if (c.shading == Shading::Transfer && s.transfer.empty())
         throw ValueError("transfer shading needs a transfer function");
     return c;
@@ -152,6 +158,8 @@ struct Renderer::Impl {
     openvdb::FloatTree::Ptr errorTree; // block coordinate -> mean error (adaptive sampling)
     int log2Block = 3;
     double boundaryThreshold = 0.0;
+    /// Surface: the boundary field is surfSign (v - iso), non-negative inside.
+    double iso = 0.0, surfSign = 1.0;
     Vec3d ext{1.0}, albedo{1.0};
     uint64_t blocks = 0, visibleBlocks = 0;
     size_t shadowPoints = 0;
@@ -177,6 +185,10 @@ struct Renderer::Impl {
     double boundary(double v, double* dv = nullptr) const
     {
         if (choice.shading == Shading::Transfer) return s.transfer(v, dv)[3];
+        if (choice.shading == Shading::Surface) {
+            if (dv) *dv = surfSign;
+            return surfSign * (v - iso);
+        }
         if (dv) *dv = 1.0;
         return v;
     }
@@ -239,6 +251,7 @@ struct Renderer::Impl {
             }
             break;
         }
+        case Shading::Surface: break; // shaded once, at the hit (surfaceHit)
         case Shading::Scatter:
         default: {
             const double d = std::max(v, 0.0);
@@ -337,8 +350,38 @@ struct Renderer::Impl {
         double rgb[3] = {0, 0, 0};
         double T[3] = {1, 1, 1};
         double depth = std::numeric_limits<double>::infinity();
+        double normal[3] = {0, 0, 0};
         uint64_t samples = 0;
     };
+
+    /// Surface shading at the hit at index point p, seen along world direction wdir: the
+    /// exact gradient gives the normal; the pixel becomes opaque.
+    void surfaceHit(const Vec3d& p, const Vec3d& wdir, PixelResult& px, Counters& c) const
+    {
+        EvalResult& r = c.result;
+        scalarAt(p, 1, r, c);
+        model.derivativesToWorld(1, 1, r);
+        Vec3d n(-surfSign * r.grad[0][0], -surfSign * r.grad[0][1], -surfSign * r.grad[0][2]); // outward
+        const double gl = n.length();
+        n = gl > 0.0 ? n / gl : -wdir;
+        if (n.dot(wdir) > 0.0) n = -n; // two-sided: the side the camera sees
+        Vec3d rgb(1.0);
+        if (color) {
+            EvalResult col;
+            ++c.evaluations;
+            if (color->field().eval(p, 0, col, c.colorCursor))
+                for (int ch = 0; ch < 3; ++ch) rgb[ch] = std::max(0.0, col.value[ch]);
+            else
+                for (int ch = 0; ch < 3; ++ch) rgb[ch] = color->background()[size_t(ch)];
+        }
+        const double head = 0.3 * std::abs(n.dot(wdir));
+        const double lit = std::max(0.0, n.dot(s.lightDir.unitSafe()));
+        for (int ch = 0; ch < 3; ++ch) {
+            px.rgb[ch] = rgb[ch] * (head + s.lightColor[ch] * lit);
+            px.T[ch] = 0.0;
+            px.normal[ch] = n[ch];
+        }
+    }
 
     bool terminated(const double T[3]) const
     {
@@ -387,7 +430,16 @@ struct Renderer::Impl {
         }
         const double jit = s.jitter ? pixelJitter(x, y) : 0.0;
         bool hit = false;
+        const bool surface = choice.shading == Shading::Surface;
         auto visit = [&](const Node& a0, const Node& b0) {
+            if (surface) { // the first point inside: a crossing, or an interval that starts inside
+                if (hit || !(a0.medium || b0.medium)) return;
+                const Node m = a0.medium ? a0 : crossing(org, dir, a0, b0, s.newtonTolerance, c);
+                hit = true;
+                px.depth = m.t / len;
+                surfaceHit(org + dir * m.t, wr.dir, px, c);
+                return;
+            }
             // Refine a boundary crossing between a0 and b0, then composite.
             if (a0.medium == b0.medium) {
                 if (a0.medium && !hit) {
@@ -457,6 +509,13 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     im.scalar = &model.attribute(size_t(mChoice.scalar));
     if (mChoice.color >= 0) im.color = &model.attribute(size_t(mChoice.color));
     im.boundaryThreshold = mChoice.shading == Shading::Scatter ? settings.cutoff : settings.threshold;
+    if (mChoice.shading == Shading::Surface) {
+        const model::FitStats& fs = im.scalar->fitStats();
+        im.iso = std::isnan(settings.isovalue) ? (fs.valid ? 0.5 * (fs.valueMin + fs.valueMax) : 0.5) : settings.isovalue;
+        // Inside is the side of the isovalue the background is not on.
+        im.surfSign = im.scalar->background()[0] > im.iso ? -1.0 : 1.0;
+        im.boundaryThreshold = 0.0;
+    }
     im.ext = settings.scatter + settings.absorb;
     for (int c = 0; c < 3; ++c) im.albedo[c] = settings.lightColor[c] * settings.scatter[c] / im.ext[c];
 
@@ -492,8 +551,9 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                 const Vec3d hi = lo + Vec3d(sub);
                 double vmin = 0, vmax = 0;
                 if (!im.scalar->field().valueBounds(lo, hi, &vmin, &vmax)) continue;
-                const double omax =
-                    mChoice.shading == Shading::Transfer ? settings.transfer.maxOpacity(vmin, vmax) : vmax;
+                const double omax = mChoice.shading == Shading::Transfer  ? settings.transfer.maxOpacity(vmin, vmax)
+                                     : mChoice.shading == Shading::Surface ? (im.surfSign > 0 ? vmax - im.iso : im.iso - vmin)
+                                                                           : vmax;
                 visible[i * size_t(perBlock) + size_t(q)] = omax >= im.boundaryThreshold ? 1 : 0;
             }
         }
@@ -642,6 +702,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
     if (im.s.aovs) {
         img.samples.assign(npx, 0.0f);
         img.transmittance.assign(npx, 1.0f);
+        if (mChoice.shading == Shading::Surface) img.normal.assign(3 * npx, 0.0f);
     }
     constexpr int kTile = 16;
     const int tilesX = (img.width() + kTile - 1) / kTile, tilesY = (img.height() + kTile - 1) / kTile;
@@ -676,6 +737,8 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
                     if (im.s.aovs) {
                         img.samples[o] = float(px.samples);
                         img.transmittance[o] = float(Tm);
+                        if (!img.normal.empty())
+                            for (int ch = 0; ch < 3; ++ch) img.normal[3 * o + size_t(ch)] = float(px.normal[ch]);
                     }
                     c.samples += px.samples;
                 }

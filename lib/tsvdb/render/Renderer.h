@@ -21,6 +21,12 @@
 /// - Scatter: vdb_render's dense-volume model (single scattering of a directional light,
 ///   kappa_c = (scatter_c + absorb_c) density, emission = albedo * shadow transmittance),
 ///   with the shadow transmittance precomputed once (ShadowGrid).
+/// - Surface: the isosurface of the scalar at RenderSettings::isovalue, found by the same
+///   Newton crossing, lit with the normal from the model's exact gradient (no finite
+///   differences): colour = albedo (the colour attribute there, if the model has one, else
+///   white) x (0.3 |n . d| + lightColor max(0, n . l)), a headlight as in vdb_render's
+///   diffuse level-set shader plus the directional light. n faces the camera (two-sided).
+///   The inside is the side of the isovalue that the background is not on.
 ///
 /// Pixels are computed independently (TBB over 16 x 16 tiles, a deterministic per-pixel
 /// jitter of the sample offsets against banding): bit-identical for any thread count.
@@ -36,6 +42,7 @@
 #include <atomic>
 #include <cstdint>
 #include <functional>
+#include <limits>
 #include <memory>
 #include <string>
 #include <vector>
@@ -43,7 +50,7 @@
 namespace tsvdb {
 namespace render {
 
-enum class Shading { Auto, Emission, Transfer, Scatter };
+enum class Shading { Auto, Emission, Transfer, Scatter, Surface };
 enum class Sampling { Uniform, Adaptive };
 const char* shadingName(Shading s);
 
@@ -71,6 +78,9 @@ struct RenderSettings {
     /// @}
 
     double threshold = 1e-3;  ///< boundary opacity s of Emission / Transfer (Scatter: cutoff)
+    /// Surface shading: the isovalue (NaN: the middle of the scalar's value range, from the
+    /// fit statistics: 0.5 for a fog volume, about 0 for a level set).
+    double isovalue = std::numeric_limits<double>::quiet_NaN();
     double opacityScale = 1.0; ///< multiplies extinction in Emission / Transfer
     Sampling sampling = Sampling::Uniform;
     /// Adaptive sampling thresholds on the local fitting error (fractions of the range);
@@ -87,7 +97,7 @@ struct RenderSettings {
     int newtonMaxIterations = 20;
     std::array<double, 4> background{0.0, 0.0, 0.0, 0.0}; ///< premultiplied RGBA
     PixelWindow window;       ///< pixels to render (data window)
-    bool aovs = false;        ///< also fill samples and transmittance per pixel
+    bool aovs = false;        ///< also fill samples and transmittance (Surface: normals) per pixel
     /// Label grid (tsclassify): where set, the material takes the colour palette[label - 1]
     /// (cycled) and unlabelled voxels (0) are not rendered (thesis Fig. 13).
     openvdb::Int32Grid::ConstPtr labels;
@@ -137,6 +147,7 @@ struct Image {
     std::vector<float> depth;         ///< Z: world distance along the ray to the first boundary; +inf if none
     std::vector<float> samples;       ///< AOV: samples along the ray (when asked)
     std::vector<float> transmittance; ///< AOV: mean transmittance before the background
+    std::vector<float> normal;        ///< AOV, Surface shading: world normal (3 per pixel, facing the camera; 0 without a hit)
     int width() const { return window.x1 - window.x0 + 1; }
     int height() const { return window.y1 - window.y0 + 1; }
 };
