@@ -10,6 +10,7 @@
 /// Exit codes: 0 success, 1 error (unreadable model, unwritable output, ...), 2 bad usage.
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/tsvdb.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/io/VdbIo.h>
@@ -61,6 +62,7 @@ struct Options {
     std::string res = "1920x1080", camera = "perspective", translate, rotate, lookat, up = "0,1,0";
     double focal = 50.0, aperture = 41.2136, fov = 0.0, znear = 1e-3, zfar = std::numeric_limits<float>::max();
     double frame = 1.0;
+    bool autoframe = false;
     int cpus = 0;
     std::string compression = "zip", name, color;
     std::string absorb = "0.1", scatter = "1.5", light = "0.3,0.3,0,0.7,0.7,0.7";
@@ -139,6 +141,9 @@ int main(int argc, char** argv)
     opt("--near", o.znear, "near plane depth");
     opt("--far", o.zfar, "far plane depth");
     opt("--frame", o.frame, "orthographic frame width in world units");
+    app.add_flag("--autoframe", o.autoframe,
+                 "move the camera back along its view direction until the active region fills the image "
+                 "(-translate then only gives the direction it looks from, with -lookat or the default aim)");
     opt("--cpus", o.cpus, "rendering threads (0 = all, 1 = no threading)");
     opt("--compression", o.compression, "EXR compression: none, rle or zip");
     opt("--name", o.name, "scalar attribute to render (opacity, density or transfer input)");
@@ -354,6 +359,13 @@ int main(int argc, char** argv)
         } else if (!o.lookat.empty()) {
             cs.lookat = true;
             cs.target = parseVec3(o.lookat, "-lookat");
+        }
+        if (o.autoframe) {
+            RenderOptions ro;
+            ro.settings = rs;
+            ro.camera = cs;
+            ro.frame = true;
+            cs = cameraFor(m, ro);
         }
         const render::Camera camera(cs);
         if (o.verbose) {

@@ -15,6 +15,8 @@
 
 namespace tsvdb {
 
+using openvdb::Vec3d;
+
 namespace {
 
 std::string nameOf(const openvdb::GridBase& g, size_t i)
@@ -222,8 +224,7 @@ TSVDB_BAKE(openvdb::Vec3DGrid)
 
 namespace {
 
-render::CameraSettings cameraWithTarget(const TSplineVolume& model, const RenderOptions& o, const std::string& scalar,
-                                        const openvdb::Vec3d& target)
+render::CameraSettings cameraWithTarget(const TSplineVolume& model, const RenderOptions& o, const openvdb::Vec3d& target)
 {
     render::CameraSettings cs = o.camera;
     if (!cs.lookat && o.aimAtCentre) {
@@ -233,7 +234,18 @@ render::CameraSettings cameraWithTarget(const TSplineVolume& model, const Render
     if (o.frame) {
         // The bounding sphere of the active voxels (world units), seen whole within the smaller
         // field of view: the camera backs off from the target along its view direction.
-        const openvdb::BBoxd box = render::activeIndexBox(model, scalar);
+        // The region that can render: the active blocks (the source's active voxels may stop
+        // short of them, and the model may be faintly non-zero in the rest of a block).
+        openvdb::BBoxd box;
+        const model::ActiveBlocks& ab = model.activeBlocks();
+        if (ab.empty()) {
+            const lattice::IntBox d = model.domain();
+            box = openvdb::BBoxd(Vec3d(d.lo[0], d.lo[1], d.lo[2]), Vec3d(d.hi[0] - 1, d.hi[1] - 1, d.hi[2] - 1));
+        } else {
+            openvdb::CoordBBox cb;
+            for (const openvdb::Coord& b : ab.sortedBlocks()) cb.expand(ab.blockBox(b));
+            box = openvdb::BBoxd(cb.min().asVec3d(), cb.max().asVec3d());
+        }
         double radius = 0.0;
         for (int c = 0; c < 8; ++c) {
             const openvdb::Vec3d p((c & 1) ? box.max()[0] + 0.5 : box.min()[0] - 0.5,
@@ -241,6 +253,7 @@ render::CameraSettings cameraWithTarget(const TSplineVolume& model, const Render
                                    (c & 4) ? box.max()[2] + 0.5 : box.min()[2] - 0.5);
             radius = std::max(radius, (model.indexToWorld(p) - target).length());
         }
+        radius *= 1.05; // a margin: the sphere's outline would touch the frame
         const render::Camera probe(cs);
         openvdb::Vec3d dir = probe.centreRay().dir;
         if (cs.lookat) {
@@ -270,7 +283,7 @@ render::CameraSettings cameraFor(const TSplineVolume& model, const RenderOptions
 {
     const render::AttributeChoice ch = render::pickAttributes(model, options.settings);
     const std::string scalar = model.attribute(size_t(ch.scalar)).name();
-    return cameraWithTarget(model, options, scalar, model.indexToWorld(render::activeIndexBox(model, scalar).getCenter()));
+    return cameraWithTarget(model, options, model.indexToWorld(render::activeIndexBox(model, scalar).getCenter()));
 }
 
 render::Image renderImage(const TSplineVolume& model, const RenderOptions& options)
@@ -278,8 +291,7 @@ render::Image renderImage(const TSplineVolume& model, const RenderOptions& optio
     if (const std::string e = options.camera.validate(); !e.empty()) throw ValueError(e);
     if (const std::string e = options.settings.validate(); !e.empty()) throw ValueError(e);
     const render::Renderer renderer(model, options.settings, options.threaded);
-    const std::string scalar = model.attribute(size_t(renderer.choice().scalar)).name();
-    const render::Camera camera(cameraWithTarget(model, options, scalar, renderer.defaultTarget()));
+    const render::Camera camera(cameraWithTarget(model, options, renderer.defaultTarget()));
     return renderer.render(camera, options.stats, options.threaded);
 }
 

@@ -107,8 +107,8 @@ struct RenderOptions {
     /// tsrender does without -rotate or -lookat (false: use camera.rotate).
     bool aimAtCentre = true;
     /// Move the camera back from the target, along its view direction, until the bounding
-    /// sphere of the active region fills the smaller field of view (camera.translate is then
-    /// ignored). Off by default, as in vdb_render, whose camera stays where it is put.
+    /// sphere of the active region, with a 5% margin, fills the smaller field of view (the
+    /// camera's direction is kept; its distance is replaced). Off by default, as in vdb_render, whose camera stays where it is put.
     bool frame = false;
     bool threaded = true;
     /// When set, receives the render's statistics.

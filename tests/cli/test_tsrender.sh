@@ -109,6 +109,19 @@ expect_error "$tsrender" "needs --shading surface" het.ts out.exr --aov normal
 expect_error "$tsrender" "expected auto, emission" het.ts out.exr --shading toon
 [ -e out.exr ] && fail "an output was written for bad input"
 
+# --autoframe: the whole model in view, from vdb_render's default camera position
+"$tsrender" het.ts framed.ppm -res 64x48 --autoframe
+/usr/bin/python3 - framed.ppm <<'PY' || fail "--autoframe did not frame the model"
+import sys
+data = open(sys.argv[1], "rb").read()
+parts = data.split(maxsplit=4)  # P6 W H MAX pixels
+w, h, px = int(parts[1]), int(parts[2]), parts[4]
+at = lambda x, y: px[3 * (y * w + x): 3 * (y * w + x) + 3]
+border = [at(x, 0) for x in range(w)] + [at(x, h - 1) for x in range(w)] + [at(0, y) for y in range(h)] + [at(w - 1, y) for y in range(h)]
+assert all(p == b"\0\0\0" for p in border), "the model touches the border"
+assert any(c > 0 for c in at(w // 2, h // 2)), "nothing at the centre"
+PY
+
 # help and version
 "$tsrender" -h > help.txt; grep -q -- "-translate" help.txt || fail "-h lacks vdb_render's flags"
 "$tsrender" --version | grep -q "tsrender" || fail "--version"

@@ -318,8 +318,8 @@ TEST(TestApi, SurfaceShadingNormalsMatchTheClosedFormSphere)
     fo.quantise = false;
     const TSplineVolume m = fitGrid(*g, fo);
     RenderOptions ro;
-    ro.camera.width = 64;
-    ro.camera.height = 64;
+    ro.camera.width = 96;
+    ro.camera.height = 96;
     ro.camera.perspective = false;
     ro.frame = true;
     ro.settings.shading = render::Shading::Surface;
@@ -327,16 +327,16 @@ TEST(TestApi, SurfaceShadingNormalsMatchTheClosedFormSphere)
     ro.settings.aovs = true;
     ro.settings.jitter = false;
     const render::Image img = renderImage(m, ro);
-    ASSERT_EQ(img.normal.size(), size_t(3 * 64 * 64));
+    ASSERT_EQ(img.normal.size(), size_t(3 * 96 * 96));
     const render::Camera cam(cameraFor(m, ro));
     const ModelSampler<double> s(m, "density");
     const Vec3d centre(1.0, -2.0, 0.5), light = ro.settings.lightDir.unitSafe();
     auto degrees = [](const Vec3d& a, const Vec3d& b) { return std::acos(std::min(1.0, a.dot(b))) * 180.0 / M_PI; };
     size_t hits = 0;
     double worstModel = 0.0, worstShade = 0.0, worstSphere = 0.0, sumSphere = 0.0, worstRadius = 0.0, sumRadius = 0.0;
-    for (int y = 0; y < 64; ++y)
-        for (int x = 0; x < 64; ++x) {
-            const size_t o = size_t(y) * 64 + size_t(x);
+    for (int y = 0; y < 96; ++y)
+        for (int x = 0; x < 96; ++x) {
+            const size_t o = size_t(y) * 96 + size_t(x);
             if (!std::isfinite(img.depth[o])) {
                 EXPECT_EQ(img.rgba[4 * o + 3], 0.0f);
                 continue;
