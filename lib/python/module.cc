@@ -17,6 +17,7 @@
 #include <tbb/task_arena.h>
 
 #include <atomic>
+#include <cmath>
 #include <memory>
 #include <optional>
 
@@ -119,6 +120,21 @@ openvdb::GridBase::Ptr gridFromArray(const py::array& arr,
     openvdb::tools::Dense<ValueT, openvdb::tools::LayoutZYX> dense(
         bbox, reinterpret_cast<ValueT*>(const_cast<T*>(a.data())));
     openvdb::tools::copyFromDense(dense, *g, tol);
+    // copyFromDense's tolerance test makes NaN voxels inactive background samples; keep them as
+    // active NaN/Inf voxels instead, so that the fit refuses them or, with skip_nonfinite,
+    // drops them as samples, as vdb2ts does with a grid that holds them.
+    const T* v = a.data();
+    const size_t ny = size_t(a.shape(1)), nz = size_t(a.shape(2)), n = size_t(a.shape(0)) * ny * nz;
+    auto acc = g->getAccessor();
+    for (size_t i = 0; i < n; ++i) {
+        bool finite = true;
+        for (int c = 0; c < C; ++c) finite = finite && std::isfinite(v[i * size_t(C) + size_t(c)]);
+        if (finite) continue;
+        ValueT val;
+        if constexpr (C == 3) val = ValueT(float(v[3 * i]), float(v[3 * i + 1]), float(v[3 * i + 2]));
+        else val = ValueT(v[i]);
+        acc.setValueOn(openvdb::Coord(int32_t(i / (ny * nz)), int32_t((i / nz) % ny), int32_t(i % nz)), val);
+    }
     g->setTransform(xform);
     return g;
 }

@@ -159,6 +159,15 @@ def test_errors_are_python_exceptions(model, tmp_path):
         tsvdb.render(model, width=8, height=8, shading="toon")
 
 
+def test_nonfinite_voxels_are_refused_or_skipped():
+    d = fog_sphere(16, 5.0)
+    d[7, 8, 9] = np.nan
+    with pytest.raises(ValueError, match=r"1 NaN/Inf voxels \(first at \[7,8,9\]\)"):
+        tsvdb.fit(d)
+    m = tsvdb.fit(d, skip_nonfinite=True)
+    assert m.info()["attributes"][0]["fit"]["samples"] == d.size - 1
+
+
 def test_progress_and_the_gil(sphere):
     rounds = []
     ticks = [0]
