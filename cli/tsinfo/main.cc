@@ -51,14 +51,7 @@ int main(int argc, char** argv)
         size_t totalCp = 0;
         for (const auto& s : attrs) totalCp += s.controlPoints;
         const auto dom = m.domain();
-        openvdb::BBoxd world;
-        for (int c = 0; c < 8; ++c) {
-            const openvdb::Vec3d p((c & 1) ? dom.hi[0] : dom.lo[0], (c & 2) ? dom.hi[1] : dom.lo[1],
-                                   (c & 4) ? dom.hi[2] : dom.lo[2]);
-            const openvdb::Vec3d w = m.indexToWorld(p);
-            if (c == 0) world = openvdb::BBoxd(w, w);
-            else world.expand(w);
-        }
+        const openvdb::BBoxd world = io::worldDomain(m);
         const auto vs = m.transform()->voxelSize();
         const double bpav = m.activeVoxelCount() ? 8.0 * double(bytes.size()) / double(m.activeVoxelCount()) : 0.0;
         auto bitsPerVoxel = [&](uint64_t b) {

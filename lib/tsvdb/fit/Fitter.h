@@ -139,9 +139,11 @@ struct FitOptions {
     std::function<void(int, const model::IterationStats&)> progress;
     /// Called with one line of timing detail per phase (the library never prints).
     std::function<void(const std::string&)> log;
-    /// Polled between the fit's phases, per CG iteration and per quantisation trial (so at
-    /// least every few seconds); when it returns true the fit throws tsvdb::Cancelled. Fits of
-    /// several attributes at once poll it from their threads, so it must be thread-safe.
+    /// Polled between the fit's phases (one of which, the local refinement, the element pass or
+    /// the preconditioner of a block of a million unknowns, can take 10-20 s), per CG iteration,
+    /// per solve block and per quantisation trial; when it returns true the fit throws
+    /// tsvdb::Cancelled. Fits of several attributes at once poll it from their threads, so it
+    /// must be thread-safe.
     std::function<bool()> cancel;
 };
 

@@ -20,6 +20,20 @@ std::string num(double v)
 
 } // namespace
 
+openvdb::BBoxd worldDomain(const model::TSplineVolume& m)
+{
+    const auto dom = m.domain();
+    openvdb::BBoxd world;
+    for (int c = 0; c < 8; ++c) {
+        const openvdb::Vec3d p((c & 1) ? dom.hi[0] : dom.lo[0], (c & 2) ? dom.hi[1] : dom.lo[1],
+                               (c & 4) ? dom.hi[2] : dom.lo[2]);
+        const openvdb::Vec3d w = m.indexToWorld(p);
+        if (c == 0) world = openvdb::BBoxd(w, w);
+        else world.expand(w);
+    }
+    return world;
+}
+
 std::vector<AttributeSummary> summarize(const model::TSplineVolume& m, const ModelFileInfo* file)
 {
     std::vector<AttributeSummary> attrs;
@@ -55,14 +69,7 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
     size_t totalCp = 0;
     for (const auto& s : attrs) totalCp += s.controlPoints;
     const auto dom = m.domain();
-    openvdb::BBoxd world;
-    for (int c = 0; c < 8; ++c) {
-        const openvdb::Vec3d p((c & 1) ? dom.hi[0] : dom.lo[0], (c & 2) ? dom.hi[1] : dom.lo[1],
-                               (c & 4) ? dom.hi[2] : dom.lo[2]);
-        const openvdb::Vec3d w = m.indexToWorld(p);
-        if (c == 0) world = openvdb::BBoxd(w, w);
-        else world.expand(w);
-    }
+    const openvdb::BBoxd world = worldDomain(m);
     const auto vs = m.transform()->voxelSize();
     const auto& M = m.indexToWorld();
     auto bits = [&](uint64_t b) {

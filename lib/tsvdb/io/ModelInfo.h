@@ -33,6 +33,9 @@ struct AttributeSummary {
     uint64_t bytes = 0, structureBytes = 0, valueBytes = 0;
 };
 
+/// The world-space bounding box of the model's domain (its eight corners transformed).
+openvdb::BBoxd worldDomain(const model::TSplineVolume& m);
+
 /// One summary per attribute of @a m; byte counts from @a file when given.
 std::vector<AttributeSummary> summarize(const model::TSplineVolume& m, const ModelFileInfo* file = nullptr);
 

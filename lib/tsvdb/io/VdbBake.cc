@@ -78,19 +78,19 @@ BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math:
                 lo = openvdb::math::minComponent(lo, q);
                 hi = openvdb::math::maxComponent(hi, q);
             }
-            int32_t l[3], h[3];
+            int64_t l[3], h[3]; // clamped in double first: a far-away image would overflow
             bool empty = false;
             for (int a = 0; a < 3; ++a) {
-                l[a] = std::max(bbox.min()[a], int32_t(std::floor(lo[a])));
-                h[a] = std::min(bbox.max()[a], int32_t(std::ceil(hi[a])));
+                l[a] = int64_t(std::clamp(std::floor(lo[a]), double(bbox.min()[a]), double(bbox.max()[a]) + 1.0));
+                h[a] = int64_t(std::clamp(std::ceil(hi[a]), double(bbox.min()[a]) - 1.0, double(bbox.max()[a])));
                 empty = empty || l[a] > h[a];
             }
             if (empty) continue;
             BakeTargets& t = parts[k];
-            for (int32_t x = l[0]; x <= h[0]; ++x)
-                for (int32_t y = l[1]; y <= h[1]; ++y)
-                    for (int32_t z = l[2]; z <= h[2]; ++z) {
-                        const openvdb::Coord ijk(x, y, z);
+            for (int64_t x = l[0]; x <= h[0]; ++x)
+                for (int64_t y = l[1]; y <= h[1]; ++y)
+                    for (int64_t z = l[2]; z <= h[2]; ++z) {
+                        const openvdb::Coord ijk{int32_t(x), int32_t(y), int32_t(z)};
                         const openvdb::Vec3d p = m.worldToIndex(xform.indexToWorld(ijk));
                         if (!r.isInside(openvdb::Coord::round(p))) continue;
                         bool inDomain = true; // as TSplineVolume::isActiveAt: the model is defined there
