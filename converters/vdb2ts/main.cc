@@ -232,11 +232,7 @@ int main(int argc, char** argv)
         openvdb::GridPtrVec grids;
         if (!o.grids.empty()) {
             for (const auto& name : o.grids) {
-                openvdb::GridBase::Ptr g = io::findGrid(all, name, o.input);
-                if (!fit::fittableChannels(*g))
-                    throw ValueError(o.input + ": grid '" + name + "' has unsupported value type " + g->valueType() +
-                                     " (supported: float, double, vec3s)");
-                grids.push_back(g);
+                grids.push_back(io::findGrid(all, name, o.input)); // fitGrids checks the type
             }
         } else {
             for (const auto& g : all)

@@ -236,16 +236,7 @@ render::CameraSettings cameraWithTarget(const TSplineVolume& model, const Render
         // field of view: the camera backs off from the target along its view direction.
         // The region that can render: the active blocks (the source's active voxels may stop
         // short of them, and the model may be faintly non-zero in the rest of a block).
-        openvdb::BBoxd box;
-        const model::ActiveBlocks& ab = model.activeBlocks();
-        if (ab.empty()) {
-            const lattice::IntBox d = model.domain();
-            box = openvdb::BBoxd(Vec3d(d.lo[0], d.lo[1], d.lo[2]), Vec3d(d.hi[0] - 1, d.hi[1] - 1, d.hi[2] - 1));
-        } else {
-            openvdb::CoordBBox cb;
-            for (const openvdb::Coord& b : ab.sortedBlocks()) cb.expand(ab.blockBox(b));
-            box = openvdb::BBoxd(cb.min().asVec3d(), cb.max().asVec3d());
-        }
+        const openvdb::BBoxd box = render::activeBlocksIndexBox(model);
         double radius = 0.0;
         for (int c = 0; c < 8; ++c) {
             const openvdb::Vec3d p((c & 1) ? box.max()[0] + 0.5 : box.min()[0] - 0.5,

@@ -668,6 +668,11 @@ openvdb::BBoxd activeIndexBox(const model::TSplineVolume& m, const std::string& 
     bool ok = !bb.empty();
     for (int i = 0; i < 6 && ok; ++i) ok = bool(is >> v[i]);
     if (ok) return openvdb::BBoxd(Vec3d(v[0], v[1], v[2]), Vec3d(v[3], v[4], v[5]));
+    return activeBlocksIndexBox(m);
+}
+
+openvdb::BBoxd activeBlocksIndexBox(const model::TSplineVolume& m)
+{
     const model::ActiveBlocks& ab = m.activeBlocks();
     if (ab.empty()) {
         const lattice::IntBox d = m.domain();

@@ -129,6 +129,9 @@ AttributeChoice pickAttributes(const model::TSplineVolume& model, const RenderSe
 /// grid: from the model's metadata (grid.NAME.active_bbox), else the active blocks, else the
 /// domain. Its centre is where tsrender's default camera looks.
 openvdb::BBoxd activeIndexBox(const model::TSplineVolume& model, const std::string& attribute);
+/// The index box (voxel centres, inclusive) of the model's active blocks, or of its domain
+/// when it has no mask: where it can differ from the background.
+openvdb::BBoxd activeBlocksIndexBox(const model::TSplineVolume& model);
 
 struct RenderStats {
     uint64_t rays = 0, samples = 0, evaluations = 0;
