@@ -437,8 +437,10 @@ int main(int argc, char** argv)
               << ",\n  \"extracted_elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().extractedElementCount()
               << ",\n  \"cut_cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cutCellCount()
               << ",\n  \"cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cellCount()
-              << ",\n  \"setup_seconds\": " << st.setupSeconds << ",\n  \"render_seconds\": " << st.renderSeconds
-              << ",\n  \"seconds\": " << total << "\n}\n";
+              << ",\n  \"read_seconds\": " << readSeconds << ",\n  \"setup_seconds\": " << st.setupSeconds
+              << ",\n  \"render_seconds\": " << st.renderSeconds << ",\n  \"write_seconds\": " << writeSeconds
+              << ",\n  \"seconds\": " << total << ",\n  \"peak_memory_mb\": "
+              << double(util::peakResidentBytes()) / (1024.0 * 1024.0) << "\n}\n";
             const std::string s = j.str();
             io::writeFileAtomic(o.statsPath, s.data(), s.size());
         }

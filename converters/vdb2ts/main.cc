@@ -22,7 +22,6 @@
 #include <tbb/global_control.h>
 #include <tbb/task_group.h>
 
-#include <sys/resource.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -88,12 +87,7 @@ struct Options {
     }
 };
 
-double peakMemoryMB()
-{
-    struct rusage ru;
-    getrusage(RUSAGE_SELF, &ru);
-    return double(ru.ru_maxrss) / 1024.0;
-}
+double peakMemoryMB() { return double(util::peakResidentBytes()) / (1024.0 * 1024.0); }
 
 
 /// |model - data| (max over channels) at every sample, and the mask of voxels above 1% of range.

@@ -10,6 +10,7 @@
 #include <cstdio>
 #include <fstream>
 #include <sstream>
+#include <sys/resource.h>
 #include <unistd.h>
 
 namespace tsvdb {
@@ -81,6 +82,13 @@ uint64_t residentBytes()
     uint64_t size = 0, resident = 0;
     if (!(in >> size >> resident)) return 0;
     return resident * uint64_t(::sysconf(_SC_PAGESIZE));
+}
+
+uint64_t peakResidentBytes()
+{
+    struct rusage ru;
+    if (getrusage(RUSAGE_SELF, &ru) != 0) return 0;
+    return uint64_t(ru.ru_maxrss) * 1024u; // kilobytes on Linux
 }
 
 uint64_t parseMemorySize(const std::string& s, const std::string& what)

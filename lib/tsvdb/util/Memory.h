@@ -17,6 +17,9 @@ uint64_t availableMemoryBytes();
 /// Resident bytes of this process now (/proc/self/statm); 0 when unknown.
 uint64_t residentBytes();
 
+/// The largest resident size this process has had so far (getrusage's ru_maxrss).
+uint64_t peakResidentBytes();
+
 /// A size such as "4G", "512M", "1.5G", "800K", "2T" (powers of 1024; an optional trailing
 /// "B" or "iB") or plain bytes. @throw ValueError naming @a what unless it is a positive,
 /// finite size.
