@@ -38,7 +38,7 @@ inline void axisPositions(int32_t lo, int32_t hi, int32_t domainHi, std::vector<
 
 /// Hand the heap's free pages back to the system (glibc keeps freed blocks below its mmap
 /// threshold, which rises with use, so the transient pieces of a pass would otherwise stay
-/// resident beside the structures that follow: 0.4 GB at d=256).
+/// resident beside the structures that follow).
 void returnFreedMemory();
 
 /// f(b) for every anchor b coupled with anchor a (b <= a only, with @a lowerOnly), a itself

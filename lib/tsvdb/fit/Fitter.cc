@@ -155,7 +155,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         }
     }
     // Made with the first solve's values: a constant attribute here would be extracted once for
-    // nothing (about 5 s at 1.9M control points).
+    // nothing (seconds at millions of control points).
     std::optional<model::Attribute> current;
     std::vector<double> guess(lat.anchorCount() * size_t(ch));
     {
@@ -165,8 +165,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         // sample is missing: the nearest sample to the Greville point, or else the background
         // (what the volume holds where it has no samples). Anchors without data are moved
         // only by the weak thin-plate term, so CG corrects their start slowly: starting them
-        // at mid-range took fog d=128 38 CG iterations instead of 17 (and blocked solves 2-3
-        // times more), for the same errors.
+        // at mid-range about doubles the CG iterations, for the same errors.
         const double wq[3] = {-1.0 / 6.0, 8.0 / 6.0, -1.0 / 6.0};
         forRange(lat.anchorCount(), opts.threaded, 1024, [&](size_t b, size_t e) {
             auto cur = src.cursor();
@@ -315,7 +314,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         const auto tRefine = Clock::now();
         lat = cur;
         // Only the new leaves need grading against their neighbours (cur is graded): a full
-        // pass checked every leaf, 0.8 s at procedural 128^3 however few cells were split.
+        // pass checks every leaf, however few cells were split.
         const size_t firstNew = lat.nodes().size();
         for (int32_t nd : marked) lat.split(nd);
         if (opts.graded) lat.balance(firstNew);
@@ -379,8 +378,8 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
         freeAnchors.clear();
         if (opts.localRings > 0) {
             // Most of the anchors free: solve globally. The rings only grow the free set, so
-            // once it passes 80% they need not be grown further (at procedural 256^3, growing
-            // them around 2.3M changed anchors took 20 s to reach that decision).
+            // once it passes 80% they need not be grown further (growing them around millions
+            // of changed anchors only to reach that decision takes long).
             size_t nFree = changed;
             auto most = [&] { return nFree * 5 > na * 4; };
             growRings(

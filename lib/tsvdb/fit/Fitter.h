@@ -75,10 +75,8 @@ struct FitOptions {
     /// of neighbours around them (anchors sharing an element; each ring is about three knot
     /// intervals), holding the others; 0 re-solves globally. The error is always measured on
     /// the whole model afterwards. A local solve over more than 80% of the anchors runs globally.
-    /// One ring by default: against two, procedural 128^3 fits in 100 instead of 112 s at 2.8
-    /// instead of 3.5 GB with the same iterations and max errors within 0.02 points (64^3: the
-    /// same or lower errors); the second ring mostly made the free set large enough for a
-    /// global solve.
+    /// One ring by default: a second one gives the same iterations and errors at more time and
+    /// memory, mostly by making the free set large enough for a global solve.
     int localRings = 1;
     /// Anchors whose support holds no sample keep their start value (the background, or after
     /// a refinement the model at their Greville points) instead of being solved for: the data
@@ -90,15 +88,10 @@ struct FitOptions {
     bool graded = true;
     /// CG stops when the preconditioned residual's largest entry (the estimated largest
     /// control-value correction still to come) is at most solverTolerance * tolerance * the
-    /// value range: by default the error allowed. The estimate is very pessimistic: against
-    /// 0.3 (the earlier default), fog sphere d=256 needs 71 instead of 113 iterations and d=128
-    /// 38 instead of 58, with the same max and mean errors (0.975% / 0.0111%; 0.788% /
-    /// 0.0185% against 0.787%); procedural 64^3 keeps its control points and max errors
-    /// within 0.007 points, and 128^3 reaches 1% in 3 instead of 4 rounds for colour (534724
-    /// against 537190 control points, max 0.968% against 0.963%) and in 3 for opacity (max
-    /// 0.910% against 0.931%), its local re-solves taking 5 instead of 16-31 iterations. At 3
-    /// the mean errors start to rise (procedural 64^3: 0.0746% against 0.0718%). Between the
-    /// samples the d=256 models differ by at most 0.71% of the range inside active blocks.
+    /// value range: by default the error allowed. The estimate is very pessimistic, so tighter
+    /// values change the max and mean errors little and cost iterations; they do leave less
+    /// noise in the control values, which the quantised coding then stores in fewer bits.
+    /// Above about 3 the mean errors start to rise.
     double solverTolerance = 1.0;
     int solverMaxIterations = 5000;
     /// Solves over more unknowns than this (0: no limit) sweep once over spatial blocks of
@@ -106,22 +99,20 @@ struct FitOptions {
     /// of overlap, the rest held at its latest value: multiplicative Schwarz): memory stays
     /// that of one block's system (about 2 KB per unknown: 12 bytes per matrix entry while it
     /// is assembled in double, then 8 plus the factor) instead of growing with the volume.
-    /// The overlap costs time: fog sphere d=256 (1.89M unknowns, 2 blocks) 135 instead of
-    /// 114 s, 2.4 instead of 3.9 GB, max error 0.978% both. Results do not depend on the
-    /// thread count.
+    /// The overlap costs time against one solve of everything, at the same max error.
+    /// Results do not depend on the thread count.
     size_t solveBlockSize = 1000000;
     /// The normal matrix is stored in float (assembled in double, then narrowed in place;
     /// products, vectors and the preconditioner stay double) when solverTolerance * tolerance
     /// is at least 1e-5: float rounding (about 1e-7 of each entry) is then far below the
     /// accuracy asked of the solve,
     /// the matrix takes half the memory, and each CG iteration reads 8 instead of 12 bytes per
-    /// non-zero. Measured on fog d=128: the model changes by at most 9e-6 at the samples
-    /// against double assembly, the same errors. Tighter solves (e.g. exact reproduction
-    /// tests) always use double.
+    /// non-zero; the model moves by far less than the solver's accuracy against a double
+    /// assembly. Tighter solves (e.g. exact reproduction tests) always use double.
     bool mixedPrecision = true;
     /// The incomplete-Cholesky preconditioner factorises a copy of the normal matrix without
-    /// couplings weaker than this times sqrt(a_ii a_jj): a 5x cheaper factorisation for about
-    /// twice the CG iterations (measured: 2.3x faster solves). 0 keeps every entry.
+    /// couplings weaker than this times sqrt(a_ii a_jj): a several times cheaper factorisation
+    /// for about twice the CG iterations, so faster solves. 0 keeps every entry.
     double preconditionerDropTolerance = 5e-3;
     /// Compact storage: quantise the control values (see fit/Quantise.h and io/ControlCoding.h).
     /// The fit then aims for fitShare * tolerance, and the quantiser takes what the fit leaves
@@ -139,8 +130,8 @@ struct FitOptions {
     std::function<void(int, const model::IterationStats&)> progress;
     /// Called with one line of timing detail per phase (the library never prints).
     std::function<void(const std::string&)> log;
-    /// Polled between the fit's phases (one of which, the local refinement, the element pass or
-    /// the preconditioner of a block of a million unknowns, can take 10-20 s), per CG iteration,
+    /// Polled between the fit's phases (a phase, such as the local refinement, the element pass
+    /// or the preconditioner of a large solve block, can run for many seconds), per CG iteration,
     /// per solve block and per quantisation trial; when it returns true the fit throws
     /// tsvdb::Cancelled. Fits of several attributes at once poll it from their threads, so it
     /// must be thread-safe.

@@ -243,7 +243,7 @@ void buildPattern(const TLattice& lat, const CoupledAnchors& coupled, bool threa
     // Columns from @a coupled (forEachCoupled), one pass: fixed chunks of rows (by row count, so the result
     // does not depend on the threads) fill their own trimmed arrays, which are then copied
     // into place and freed one by one. No per-row vectors, whose allocations and doubling
-    // capacities held up to twice the pattern (2.7 GB at d=256), and no counting pass (a
+    // capacities held up to twice the pattern, and no counting pass (a
     // second walk over the candidates); the peak, pieces plus the whole, is that of the
     // finished matrix, whose values are allocated after the pieces are gone.
     // With @a free, each row's couplings with fixed anchors are kept too, in the same pass.
@@ -490,7 +490,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     // so blocks of one colour (block coordinates equal modulo 5) share no anchor and are
     // assembled in parallel; every matrix entry still sums its contributions in a fixed order
     // (colours in turn, a block's elements in order). The elements come from the cells' cuts
-    // (the lattice needs no element anchor lists, which at d=256 hold 1 GB): cells in order,
+    // (the lattice needs no element anchor lists, which would cost more than the matrix's
+    // values at millions of control points): cells in order,
     // a cell's elements x fastest, as the lattice numbers them.
     struct ElementRef {
         IntBox box;

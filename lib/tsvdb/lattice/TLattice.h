@@ -278,7 +278,8 @@ public:
     const uint32_t* cellAnchorsEnd(size_t cell) const;
     /// The cell anchor lists of one root made for the caller, not kept by the lattice: for a
     /// consumer that visits each root once, such as the fitter's assembly, so that the lists
-    /// of all roots (about 500 MB at d=256) are never held together. Without element anchors.
+    /// of all roots (hundreds of MB at millions of anchors) are never held together. Without
+    /// element anchors.
     struct RootCellLists {
         size_t root = 0, firstCell = 0;
         std::vector<uint64_t> offset; ///< per cell of the root, into anchors

@@ -75,8 +75,8 @@ private:
 
 /// Cubic Bernstein basis B_i(s), i = 0..3, and its first and second derivatives in s,
 /// computed in double and stored as T value by value (converting a double array afterwards
-/// compiles to scalar stores reloaded as pairs, which stall on store forwarding: measured at
-/// a third of an evaluation's time).
+/// compiles to scalar stores reloaded as pairs, which stall on store forwarding, a large
+/// share of an evaluation's time).
 template <typename T>
 inline void bernstein3(double s, T b[4], typename std::common_type<T>::type db[4],
                        typename std::common_type<T>::type ddb[4]) // T from b alone

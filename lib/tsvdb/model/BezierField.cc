@@ -340,8 +340,8 @@ template <int Order, typename T> void basisAt(const double s[3], Basis<T>& B)
 void BezierField::Buffer::allocate(size_t n, bool zero)
 {
     // No transparent-huge-page advice: on a machine whose free memory is fragmented, huge
-    // page faults stall on compaction (measured: 2 GB faulted in 0.3-5.8 s with the advice,
-    // 0.8-0.9 s without), and the render phase was not faster with it (fog d=128 and d=256).
+    // page faults stall on compaction (faulting in gigabytes took several times longer and
+    // varied widely with the advice), and the render phase was not faster with it.
     const size_t rounded = (std::max<size_t>(n, 1) + 63) / 64 * 64;
     void* p = std::aligned_alloc(64, rounded);
     if (!p) throw std::bad_alloc();

@@ -8,8 +8,8 @@
 /// with d the density (values below the cutoff count as empty) and s in voxels: vdb_render's
 /// shadow model, whose march scales each step by 1 / (1 + gain s). Its first shadow sample
 /// sits one shadow step out and the shadow density falls off along the ray near a surface,
-/// so its sum is closest to the integral from s0 = shadowstep (measured: 33.6 dB against
-/// vdb_render's image with s0 = shadowstep, 20.9 dB with s0 = shadowstep / 2).
+/// so its sum is closest to the integral from s0 = shadowstep (s0 = shadowstep / 2 gives an
+/// image much further from vdb_render's).
 /// The transmittance of channel c is then exp(-sigma_c tau(x)).
 ///
 /// How: w is approximated by a sum of K exponentials a_j exp(-lambda_j s) (least squares,
@@ -22,8 +22,8 @@
 ///
 /// Lazy mode (ShadowSettings::lazy, what the renderer uses): a column is computed from the
 /// light down to the deepest point looked up in it, on the first lookup that needs it. Only
-/// the part of the volume between the light and the visible samples is evaluated (13% of the
-/// grid points for the fog sphere of the render benchmark). The recursion is the same, so
+/// the part of the volume between the light and the visible samples is evaluated (a small
+/// share of the grid behind an opaque surface). The recursion is the same, so
 /// the values are bit-identical to the eager grid's, in any lookup order and thread count.
 #pragma once
 
