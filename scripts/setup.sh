@@ -10,7 +10,7 @@ PKGS=(
   libembree-dev libopenexr-dev libeigen3-dev libtbb-dev
   libgtest-dev libcli11-dev zlib1g-dev libpng-dev
   python3-openvdb libzstd-dev
-  pybind11-dev python3-dev python3-numpy python3-pytest
+  pybind11-dev python3-dev python3-numpy python3-pytest python3-venv
 )
 
 missing=()

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-# Benchmarks: not part of the test suite; run through scripts/bench/run.sh.
+# Benchmark programs: not part of the test suite; scripts/bench/run builds and runs them.
 add_executable(bench_eval bench_eval.cc)
 target_link_libraries(bench_eval PRIVATE tsvdb::tsvdb)
 add_executable(exrdiff exrdiff.cc)
