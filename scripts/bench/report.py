@@ -63,6 +63,7 @@ class Bench:
         os.makedirs(os.path.join(self.docs, "gallery"), exist_ok=True)
         self.md = []
         self.summary = []  # (what, tsvdb, peer, ratio) rows for the README's summary table
+        self.skipped = []  # volumes that could not be made (e.g. no network for PyPI), named in the report
 
     # ---- tools ---------------------------------------------------------------------------
     def tool(self, name):
@@ -164,7 +165,12 @@ class Bench:
                      ("fog sphere", 128), ("MRI (MNI T1 crop)", 128), ("fog sphere", 256)]
         rows, self.fits = [], {}
         for kind, n in cases:
-            vdb = {"procedural": self.procedural, "fog sphere": self.fog}.get(kind, self.mri)(n)
+            try:
+                vdb = {"procedural": self.procedural, "fog sphere": self.fog}.get(kind, self.mri)(n)
+            except Exception as ex:  # a fetch from PyPI that failed: the row says so
+                log(f"fit: {kind} {n}^3 skipped: {ex}")
+                self.skipped.append(f"{kind} {n}^3 (fit): {str(ex).splitlines()[0]}")
+                continue
             log(f"fit: {kind} {n}^3")
             st = self.fit(vdb, f"fit_{kind.split()[0].lower()}{n}", runs=self.runs)
             self.fits[(kind.split()[0].lower(), n)] = st
@@ -308,7 +314,12 @@ class Bench:
         md.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         curves = {}
         for label, kind, n in vols:
-            vdb = {"fog": self.fog, "mri": self.mri, "cloud": self.cloud, "procedural": self.procedural}[kind](n)
+            try:
+                vdb = {"fog": self.fog, "mri": self.mri, "cloud": self.cloud, "procedural": self.procedural}[kind](n)
+            except Exception as ex:
+                log(f"compact: {label} {n}^3 skipped: {ex}")
+                self.skipped.append(f"{label} {n}^3 (compactness): {str(ex).splitlines()[0]}")
+                continue
             dense = self.dense(vdb)
             vdb_half = {}
             for name, (arr, mask, g) in dense.items():
@@ -619,6 +630,8 @@ class Bench:
         head = self.header(started)
         summ = ["## Summary\n", "| measure | tsvdb | peer | ratio |", "| --- | --- | --- | --- |"]
         summ += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in self.summary]
+        if self.skipped:
+            summ += ["", "Skipped: " + "; ".join(self.skipped) + "."]
         text = "\n".join(head + summ + [""] + self.md) + "\n"
         path = os.path.join(self.docs, "BENCHMARKS.md")
         tmp = path + ".tmp"
