@@ -643,7 +643,7 @@ class Bench:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--build", required=True)
-    ap.add_argument("--quick", action="store_true", help="small volumes and images (about 5 minutes)")
+    ap.add_argument("--quick", action="store_true", help="small volumes and images (about 3 minutes)")
     ap.add_argument("--only", default="fit,compact,render,eval", help="comma-separated sections")
     ap.add_argument("--runs", type=int, default=0, help="runs per timed figure (default 3)")
     ap.add_argument("--out", default="", help="report directory (default: docs/ for a full run of every section, "
