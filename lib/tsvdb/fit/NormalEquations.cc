@@ -490,8 +490,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     // so blocks of one colour (block coordinates equal modulo 5) share no anchor and are
     // assembled in parallel; every matrix entry still sums its contributions in a fixed order
     // (colours in turn, a block's elements in order). The elements come from the cells' cuts
-    // (the lattice needs no element anchor lists, which would cost more than the matrix's
-    // values at millions of control points): cells in order,
+    // (the lattice needs no element anchor lists, whose memory grows with the anchors of
+    // every element): cells in order,
     // a cell's elements x fastest, as the lattice numbers them.
     struct ElementRef {
         IntBox box;
