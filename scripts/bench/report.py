@@ -167,7 +167,7 @@ class Bench:
         for kind, n in cases:
             try:
                 vdb = {"procedural": self.procedural, "fog sphere": self.fog}.get(kind, self.mri)(n)
-            except Exception as ex:  # a fetch from PyPI that failed: the row says so
+            except Exception as ex:  # a fetch from PyPI that failed: named under the summary
                 log(f"fit: {kind} {n}^3 skipped: {ex}")
                 self.skipped.append(f"{kind} {n}^3 (fit): {str(ex).splitlines()[0]}")
                 continue
