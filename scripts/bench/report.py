@@ -295,7 +295,9 @@ class Bench:
         if self.quick:
             vols, tols = [("fog sphere", "fog", 64), ("procedural", "procedural", 48)], [1, 3]
         else:
-            vols = [("fog sphere", "fog", 128), ("MRI (MNI T1 crop)", "mri", 128), ("cloud", "cloud", 96),
+            # The MRI at 96^3 here (128^3 in the fit table): its fits at 0.1% and 0.3% would take
+            # a third of the report's time budget at 128^3.
+            vols = [("fog sphere", "fog", 128), ("MRI (MNI T1 crop)", "mri", 96), ("cloud", "cloud", 96),
                     ("procedural", "procedural", 64)]
             tols = [0.1, 0.3, 1, 3]
         md = self.md
