@@ -415,6 +415,15 @@ class Bench:
         m = re.search(r"psnr_rgb ([-0-9.inf]+)", out)
         return float(m.group(1)) if m else float("nan")
 
+    def tsrender_once(self, model, tag, args, i=0):
+        """tsrender model -> tag.exr with args: (wall, peak MB, its --stats)."""
+        js = self.path(f"{tag}.{i}.json")
+        wall, rss, _ = self.run([self.tool("tsrender"), model, self.path(f"{tag}.exr")] + args + ["--stats", js])
+        return wall, rss, json.load(open(js))
+
+    def tsrender_runs(self, model, tag, args):
+        return [self.tsrender_once(model, tag, args, i) for i in range(self.runs)]
+
     def section_render(self):
         log("render: tsrender against vdb_render")
         d = 64 if self.quick else 256
@@ -444,13 +453,11 @@ class Bench:
             res = name.split(",")[0]
             cam = ["-translate", "0,0,3", "-res", res] + opts
             tag = re.sub(r"[^a-z0-9]", "_", name)
-            vr, ts, stats = [], [], []
-            for i in range(self.runs):
+            vr, ts = [], []
+            for i in range(self.runs):  # alternating: one run of each per round
                 vr.append(self.run(["vdb_render", vdb, self.path(f"vr_{tag}.exr")] + cam)[:2])
-                js = self.path(f"ts_{tag}.{i}.json")
-                ts.append(self.run([self.tool("tsrender"), model, self.path(f"ts_{tag}.exr")] + cam
-                                   + ["--stats", js, "-v"])[:2])
-                stats.append(json.load(open(js)))
+                ts.append(self.tsrender_once(model, f"ts_{tag}", cam, i))
+            stats = [x[2] for x in ts]
             tv = statistics.median(x[0] for x in vr)
             tt = statistics.median(x[0] for x in ts)
             psnr = self.exrdiff(self.path(f"vr_{tag}.exr"), self.path(f"ts_{tag}.exr"))
@@ -478,16 +485,13 @@ class Bench:
         render_phase = {}
         for name, opts in variants:
             tag = re.sub(r"[^a-z0-9]", "_", name)
-            walls, st_ = [], []
-            for i in range(self.runs):
-                js = self.path(f"var_{tag}.{i}.json")
-                walls.append(self.run([self.tool("tsrender"), model, self.path(f"var_{tag}.exr")] + cam + opts
-                                      + ["--stats", js])[0])
-                st_.append(json.load(open(js)))
+            runs_ = self.tsrender_runs(model, f"var_{tag}", cam + opts)
+            st_ = [x[2] for x in runs_]
             rp = statistics.median(x["render_seconds"] for x in st_)
             render_phase[name] = rp
-            md.append(f"| {name} | {statistics.median(walls):.2f} s | {rp:.2f} s | {st_[0]['samples_per_ray']:.1f} | "
-                      f"{st_[0]['evaluations']:,} | {self.exrdiff(ref, self.path(f'var_{tag}.exr')):.1f} dB |")
+            md.append(f"| {name} | {statistics.median(x[0] for x in runs_):.2f} s | {rp:.2f} s | "
+                      f"{st_[0]['samples_per_ray']:.1f} | {st_[0]['evaluations']:,} | "
+                      f"{self.exrdiff(ref, self.path(f'var_{tag}.exr')):.1f} dB |")
         md.append("")
         md.append(f"Render phase, 1 to 2 threads: {render_phase['one thread'] / render_phase['uniform, step 1 (default)']:.2f}x.\n")
         # Side-by-side images.
@@ -507,8 +511,9 @@ class Bench:
         n = 64 if self.quick else 128
         st = fits.get(("procedural", n)) or self.fit(self.procedural(n), f"render_procedural{n}")
         res = "480x270" if self.quick else "1920x1080"
-        view = ["--res", res, "-translate", f"{n * 11 // 10},{n * 85 // 100},{n * 125 // 100}", "--autoframe",
-                "--shading", "emission"]
+        look = ["-translate", f"{n * 11 // 10},{n * 85 // 100},{n * 125 // 100}", "--autoframe", "--shading",
+                "emission"]
+        view = ["--res", res] + look
         ref = self.path("sample_ref.exr")
         self.run([self.tool("tsrender"), st["model"], ref] + view + ["--step", "0.1"])
         md.append(f"The built-in colour + opacity sample ({n}^3, fitted at 1%) at {res} in emission mode, "
@@ -517,12 +522,7 @@ class Bench:
         md.append("| --- | --- | --- | --- | --- | --- |")
         for name, opts in (("uniform, step 1", []), ("adaptive", ["--sampling", "adaptive"])):
             tag = name.split(",")[0]
-            runs_ = []
-            for i in range(self.runs):
-                js = self.path(f"sample_{tag}.{i}.json")
-                w, m, _ = self.run([self.tool("tsrender"), st["model"], self.path(f"sample_{tag}.exr")] + view + opts
-                                   + ["--stats", js])
-                runs_.append((w, m, json.load(open(js))))
+            runs_ = self.tsrender_runs(st["model"], f"sample_{tag}", view + opts)
             md.append(f"| {name} | {statistics.median(x[0] for x in runs_):.2f} s | "
                       f"{statistics.median(x[2]['render_seconds'] for x in runs_):.2f} s | "
                       f"{runs_[0][2]['samples_per_ray']:.1f} | {max(x[1] for x in runs_):.0f} MB | "
@@ -530,8 +530,7 @@ class Bench:
         md.append("")
         # The gallery's view: thinner, so that the inclusions behind the faces show.
         self.run([self.tool("tsrender"), st["model"], os.path.join(self.docs, "gallery", "sample.png"),
-                  "--res", "960x540", "-translate", f"{n * 11 // 10},{n * 85 // 100},{n * 125 // 100}", "--autoframe",
-                  "--shading", "emission", "--opacity-scale", "0.03"])
+                  "--res", "960x540"] + look + ["--opacity-scale", "0.03"])
 
     # ---- evaluation ----------------------------------------------------------------------
     def section_eval(self):
