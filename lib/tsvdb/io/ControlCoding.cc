@@ -423,20 +423,41 @@ Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vecto
     return st;
 }
 
-std::vector<uint8_t> packStreams(const Streams& st, Predictor predictor, bool contexts, int level, bool threaded,
-                                 double* entropy)
+/// Each symbol stream of each of @a configs' streams compressed by zstd: every (configuration,
+/// stream) pair is one task, so the configurations' large streams compress at the same time
+/// (a configuration without contexts has one large stream). Each frame is made alone, so the
+/// bytes do not depend on the thread count.
+std::vector<std::vector<std::vector<uint8_t>>> compressStreams(const std::vector<Streams>& configs, int level,
+                                                               bool threaded)
 {
-    std::vector<std::vector<uint8_t>> packed(st.symbols.size());
-    util::forRange(st.symbols.size(), threaded, 1, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-            const auto& s = st.symbols[i];
-            if (s.empty()) continue;
-            packed[i].resize(ZSTD_compressBound(s.size()));
-            const size_t n = ZSTD_compress(packed[i].data(), packed[i].size(), s.data(), s.size(), level);
+    std::vector<std::vector<std::vector<uint8_t>>> packed(configs.size());
+    std::vector<std::pair<size_t, size_t>> tasks;
+    for (size_t c = 0; c < configs.size(); ++c) {
+        packed[c].resize(configs[c].symbols.size());
+        for (size_t i = 0; i < configs[c].symbols.size(); ++i)
+            if (!configs[c].symbols[i].empty()) tasks.push_back({c, i});
+    }
+    // Largest first, so that the longest compressions do not start last.
+    std::stable_sort(tasks.begin(), tasks.end(), [&](const auto& a, const auto& b) {
+        return configs[a.first].symbols[a.second].size() > configs[b.first].symbols[b.second].size();
+    });
+    util::forRange(tasks.size(), threaded, 1, [&](size_t b, size_t e) {
+        for (size_t t = b; t < e; ++t) {
+            const auto& s = configs[tasks[t].first].symbols[tasks[t].second];
+            std::vector<uint8_t>& out = packed[tasks[t].first][tasks[t].second];
+            out.resize(ZSTD_compressBound(s.size()));
+            const size_t n = ZSTD_compress(out.data(), out.size(), s.data(), s.size(), level);
             if (ZSTD_isError(n)) throw ValueError(std::string("zstd: ") + ZSTD_getErrorName(n));
-            packed[i].resize(n);
+            out.resize(n);
         }
     });
+    return packed;
+}
+
+/// The coded attribute: predictor, context flag, then per stream its symbol count and frame.
+std::vector<uint8_t> packStreams(const Streams& st, const std::vector<std::vector<uint8_t>>& packed,
+                                 Predictor predictor, bool contexts, double* entropy)
+{
     std::vector<uint8_t> out;
     out.push_back(uint8_t(predictor));
     out.push_back(uint8_t(contexts ? 1 : 0));
@@ -581,17 +602,22 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
     const std::vector<Config> configs =
         options.search ? std::vector<Config>{{Predictor::Parents, true}, {Predictor::Parents, false}, {Predictor::None, false}}
                        : std::vector<Config>{{options.predictor, options.contexts}};
+    // Every configuration's streams first (cheap), then all their frames at once.
+    std::vector<Streams> streams(configs.size());
+    for (size_t c = 0; c < configs.size(); ++c)
+        streams[c] = makeStreams(lat, channels, k, configs[c].predictor, configs[c].contexts, options.threaded);
+    const auto packed = compressStreams(streams, options.zstdLevel, options.threaded);
     std::vector<uint8_t> best;
-    for (const Config& cf : configs) {
-        const Streams st = makeStreams(lat, channels, k, cf.predictor, cf.contexts, options.threaded);
+    for (size_t c = 0; c < configs.size(); ++c) {
+        const Config& cf = configs[c];
         double bits = 0.0;
-        std::vector<uint8_t> out = packStreams(st, cf.predictor, cf.contexts, options.zstdLevel, options.threaded, &bits);
+        std::vector<uint8_t> out = packStreams(streams[c], packed[c], cf.predictor, cf.contexts, &bits);
         if (best.empty() || out.size() < best.size()) {
             best = std::move(out);
             if (report) {
                 report->bytes = best.size();
                 report->entropyBits = bits;
-                report->escapes = st.escapes;
+                report->escapes = streams[c].escapes;
                 report->predictor = cf.predictor;
                 report->contexts = cf.contexts;
             }
