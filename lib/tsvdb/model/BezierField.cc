@@ -543,8 +543,10 @@ struct BezierField::LazyState {
     /// Breakpoints of the cells cut so far (room for the most a cell can have, edge - 1 per axis).
     std::unique_ptr<int32_t[]> breaks;
     std::atomic<uint64_t> breaksUsed{0};
-    /// Per cell of several elements: its coefficients at the rational stride, then one state
-    /// byte per element (kPending, kBusy, kReady, kReadyRational).
+    /// Per cell of several elements: per element the arena offset of its coefficients (given
+    /// storage of its own size when it is first extracted, so that a cell a ray crosses at one
+    /// corner does not hold room for all its elements), then one state byte per element
+    /// (kPending, kBusy, kReady, kReadyRational).
     Arena arena;
     tbb::enumerable_thread_specific<ExtractScratch> scratch;
     tbb::enumerable_thread_specific<std::vector<double>> tmp;
@@ -638,7 +640,6 @@ BezierField::TreeEntry BezierField::ensureCell(size_t cell) const
             }
             const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
             const size_t tsize = mDouble ? 8 : 4;
-            const size_t stride = blockSize(true) * tsize;
             if (n == 1) { // extract it now: it is about to be evaluated
                 if (lat.hasElementAnchors()) {
                     const uint32_t e = lat.cellElements(cell).firstElement;
@@ -650,9 +651,9 @@ BezierField::TreeEntry BezierField::ensureCell(size_t cell) const
                 rec.rational = rat ? 1 : 0;
                 rec.offset = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
                 lz.store(mChannels, bs, mDouble, rat, lz.arena.at(rec.offset));
-            } else { // room for every element (at the rational stride) and their states
-                rec.offset = lz.arena.allocate(n * stride + n, sc.arenaNext, sc.arenaEnd);
-                uint8_t* states = lz.arena.at(rec.offset) + n * stride;
+            } else { // per element an arena offset (its storage comes when it is extracted), and its state
+                rec.offset = lz.arena.allocate(n * sizeof(uint64_t) + n, sc.arenaNext, sc.arenaEnd);
+                uint8_t* states = lz.arena.at(rec.offset) + n * sizeof(uint64_t);
                 for (size_t k = 0; k < n; ++k)
                     new (states + k) std::atomic<uint8_t>(LazyState::kPending);
                 rec.firstBreak = uint32_t(lz.breaksUsed.fetch_add(nb, std::memory_order_relaxed));
@@ -684,9 +685,8 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
     const CellRecord& rec = lz.cells[cell];
     const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
     const size_t tsize = mDouble ? 8 : 4;
-    const size_t stride = blockSize(true) * tsize;
     uint8_t* base = lz.arena.at(rec.offset);
-    std::atomic<uint8_t>& st = *reinterpret_cast<std::atomic<uint8_t>*>(base + n * stride + local);
+    std::atomic<uint8_t>& st = *reinterpret_cast<std::atomic<uint8_t>*>(base + n * sizeof(uint64_t) + local);
     uint8_t s = st.load(std::memory_order_acquire);
     if (s >= LazyState::kReady) return s == LazyState::kReadyRational;
     uint8_t expected = LazyState::kPending;
@@ -706,8 +706,11 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
                 std::tie(first, last) = lat.cellElementAnchors(cell, eb, false, sc.anchors);
             }
             rat = lz.extract(eb, first, last, mChannels, sc);
-            // Elements of a cell sit at the rational stride.
-            lz.store(mChannels, blockSize(rat), mDouble, rat, base + local * stride);
+            // Its own storage, of its own size; the offset is published by the state's release.
+            const size_t bs = blockSize(rat);
+            const uint64_t at = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
+            lz.store(mChannels, bs, mDouble, rat, lz.arena.at(at));
+            reinterpret_cast<uint64_t*>(base)[local] = at;
         } catch (...) {
             st.store(LazyState::kPending, std::memory_order_release); // others may retry
             throw;
@@ -1063,7 +1066,7 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
     const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
     if (mLazy) {
         loc.rational = ensureElement(t.info, local, elo, ehi);
-        loc.coeffs = mLazy->arena.at(rec.offset) + local * blockSize(true) * (mDouble ? 8 : 4);
+        loc.coeffs = mLazy->arena.at(reinterpret_cast<const uint64_t*>(mLazy->arena.at(rec.offset))[local]);
         return true;
     }
     loc.rational = rec.rational != 0;

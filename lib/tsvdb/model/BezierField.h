@@ -166,11 +166,11 @@ private:
         __atomic_load(&mTree[n], &t, __ATOMIC_ACQUIRE);
         return t;
     }
-    /// Lazy extraction: cut cell @a cell into elements, with storage for them (and when it is
+    /// Lazy extraction: cut cell @a cell into elements, with storage for it (and when it is
     /// one element, extract it), once; @return its leaf entry (kLeafSingle(Rational) or kLeafMulti).
     TreeEntry ensureCell(size_t cell) const;
     /// Lazy extraction: make sure element @a local (box [lo, hi]) of the cut cell @a cell, one of
-    /// several, is extracted (they sit at the rational stride); @return whether it is rational.
+    /// several, is extracted (each into storage of its own size); @return whether it is rational.
     bool ensureElement(size_t cell, size_t local, const int32_t lo[3], const int32_t hi[3]) const;
     /// Domain, channels and precision from @a lat, and with @a elements its breakpoints and
     /// element count (lazily they are made per cell).
