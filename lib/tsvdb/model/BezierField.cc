@@ -548,6 +548,13 @@ struct BezierField::LazyState {
     /// corner does not hold room for all its elements), then one state byte per element
     /// (kPending, kBusy, kReady, kReadyRational).
     Arena arena;
+    /// That layout, for a cell of @a n elements whose storage starts at @a base.
+    static size_t multiBytes(size_t n) { return n * sizeof(uint64_t) + n; }
+    static uint64_t* elementOffsets(uint8_t* base) { return reinterpret_cast<uint64_t*>(base); }
+    static std::atomic<uint8_t>* elementStates(uint8_t* base, size_t n)
+    {
+        return reinterpret_cast<std::atomic<uint8_t>*>(base + n * sizeof(uint64_t));
+    }
     tbb::enumerable_thread_specific<ExtractScratch> scratch;
     tbb::enumerable_thread_specific<std::vector<double>> tmp;
     std::atomic<size_t> elements{0}, rationalElements{0}, cellsCut{0}, elementsCut{0};
@@ -652,8 +659,8 @@ BezierField::TreeEntry BezierField::ensureCell(size_t cell) const
                 rec.offset = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
                 lz.store(mChannels, bs, mDouble, rat, lz.arena.at(rec.offset));
             } else { // per element an arena offset (its storage comes when it is extracted), and its state
-                rec.offset = lz.arena.allocate(n * sizeof(uint64_t) + n, sc.arenaNext, sc.arenaEnd);
-                uint8_t* states = lz.arena.at(rec.offset) + n * sizeof(uint64_t);
+                rec.offset = lz.arena.allocate(LazyState::multiBytes(n), sc.arenaNext, sc.arenaEnd);
+                std::atomic<uint8_t>* states = LazyState::elementStates(lz.arena.at(rec.offset), n);
                 for (size_t k = 0; k < n; ++k)
                     new (states + k) std::atomic<uint8_t>(LazyState::kPending);
                 rec.firstBreak = uint32_t(lz.breaksUsed.fetch_add(nb, std::memory_order_relaxed));
@@ -686,7 +693,7 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
     const size_t n = size_t(rec.count[0]) * rec.count[1] * rec.count[2];
     const size_t tsize = mDouble ? 8 : 4;
     uint8_t* base = lz.arena.at(rec.offset);
-    std::atomic<uint8_t>& st = *reinterpret_cast<std::atomic<uint8_t>*>(base + n * sizeof(uint64_t) + local);
+    std::atomic<uint8_t>& st = LazyState::elementStates(base, n)[local];
     uint8_t s = st.load(std::memory_order_acquire);
     if (s >= LazyState::kReady) return s == LazyState::kReadyRational;
     uint8_t expected = LazyState::kPending;
@@ -710,7 +717,7 @@ bool BezierField::ensureElement(size_t cell, size_t local, const int32_t lo[3], 
             const size_t bs = blockSize(rat);
             const uint64_t at = lz.arena.allocate(bs * tsize, sc.arenaNext, sc.arenaEnd);
             lz.store(mChannels, bs, mDouble, rat, lz.arena.at(at));
-            reinterpret_cast<uint64_t*>(base)[local] = at;
+            LazyState::elementOffsets(base)[local] = at;
         } catch (...) {
             st.store(LazyState::kPending, std::memory_order_release); // others may retry
             throw;
@@ -1066,7 +1073,7 @@ bool BezierField::locate(const Vec3d& p, Location& loc, double* boxLo, double* b
     const size_t local = size_t((idx[2] * rec.count[1] + idx[1]) * rec.count[0] + idx[0]);
     if (mLazy) {
         loc.rational = ensureElement(t.info, local, elo, ehi);
-        loc.coeffs = mLazy->arena.at(reinterpret_cast<const uint64_t*>(mLazy->arena.at(rec.offset))[local]);
+        loc.coeffs = mLazy->arena.at(LazyState::elementOffsets(mLazy->arena.at(rec.offset))[local]);
         return true;
     }
     loc.rational = rec.rational != 0;
