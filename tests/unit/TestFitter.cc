@@ -590,6 +590,72 @@ TEST(TestFitter, BlockSolvesAgreeWithTheGlobalSolve)
     EXPECT_EQ(serial.controlValues(), blocked.controlValues());
 }
 
+TEST(TestFitter, BlockBoundaryGrowsTheSameRing)
+{
+    // The ring of overlap around a solve block, grown from the block's anchors that share a
+    // root's list with an outside unknown (blockBoundary), against the ring grown from every
+    // anchor of the block, and against a brute-force ring (all pairs with overlapping
+    // supports), on random T-lattices and blocks of several shapes.
+    std::mt19937_64 rng(23);
+    size_t edgeTotal = 0, blockTotal = 0;
+    for (int trial = 0; trial < 6; ++trial) {
+        TLattice lat = randomLattice(rng, Coord(0), 8, Coord(6, 3, 2), 60, 2);
+        lat.build();
+        const size_t na = lat.anchorCount();
+        std::vector<uint8_t> unknown(na), inBlock(na, 0);
+        std::vector<uint32_t> block;
+        const int32_t cut = 16 + int32_t(rng() % 16);
+        for (size_t a = 0; a < na; ++a) {
+            unknown[a] = rng() % 8 != 0; // some anchors held
+            const Coord p = lat.anchors()[a].position;
+            const bool in = trial % 2 ? p[0] < cut : p[0] + p[2] < cut + 8; // a slab, a wedge
+            if (in && unknown[a]) {
+                block.push_back(uint32_t(a));
+                inBlock[a] = 1;
+            }
+        }
+        ASSERT_FALSE(block.empty());
+        auto outside = [&](uint32_t b) { return unknown[b] && !inBlock[b]; };
+        const std::vector<uint32_t> edge = fit::detail::blockBoundary(lat, block, outside, true);
+        edgeTotal += edge.size(); // roots away from the cut hold block anchors only (unless
+        blockTotal += block.size(); // coarse anchors' supports reach them)
+        auto ring = [&](const std::vector<uint32_t>& from) {
+            std::vector<uint8_t> taken(na, 0);
+            std::vector<uint32_t> out;
+            fit::detail::growRings(
+                lat, from, 1, true, outside,
+                [&](uint32_t b) {
+                    if (taken[b]) return false;
+                    taken[b] = 1;
+                    out.push_back(b);
+                    return true;
+                },
+                [] { return false; });
+            std::sort(out.begin(), out.end());
+            return out;
+        };
+        const std::vector<uint32_t> fromEdge = ring(edge), fromAll = ring(block);
+        std::vector<uint32_t> brute;
+        for (size_t b = 0; b < na; ++b) {
+            if (!outside(uint32_t(b))) continue;
+            const lattice::IntBox sb = lat.support(b);
+            bool coupled = false;
+            for (uint32_t a : block) {
+                const lattice::IntBox sa = lat.support(a);
+                bool meet = true;
+                for (int ax = 0; ax < 3; ++ax)
+                    meet = meet && std::max(sa.lo[ax], sb.lo[ax]) < std::min(sa.hi[ax], sb.hi[ax]);
+                if ((coupled = meet)) break;
+            }
+            if (coupled) brute.push_back(uint32_t(b));
+        }
+        EXPECT_FALSE(brute.empty());
+        EXPECT_EQ(fromAll, brute);
+        EXPECT_EQ(fromEdge, brute);
+    }
+    EXPECT_LT(edgeTotal, blockTotal * 3 / 4);
+}
+
 TEST(TestFitter, LocalRoundsKeepTheErrorsOfUnchangedCells)
 {
     // Smooth, with one small sharp-edged inclusion: after the first round only anchors near

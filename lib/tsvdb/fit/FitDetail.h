@@ -200,6 +200,39 @@ void growRings(const TLattice& lat, std::vector<uint32_t> frontier, int rings, b
     }
 }
 
+/// The anchors of @a block that may couple with an anchor outside it for which @a outside(b)
+/// holds: those in a root's anchor list that also holds such an anchor. Two coupled anchors
+/// both meet the root that holds the low corner of their supports' overlap (forEachCoupled),
+/// so the block's other anchors couple with none of them, and growRings from the result
+/// gives the same ring as from the whole block. In the order of @a block.
+template <typename Outside>
+std::vector<uint32_t> blockBoundary(const TLattice& lat, const std::vector<uint32_t>& block, Outside&& outside,
+                                    bool threaded)
+{
+    std::vector<uint8_t> in(lat.anchorCount(), 0), edge(lat.anchorCount(), 0);
+    for (uint32_t a : block) in[a] = 1;
+    const size_t nroot = size_t(lat.rootCount());
+    std::vector<uint8_t> mixed(nroot, 0);
+    forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            bool out = false, inside = false;
+            const uint32_t* end = lat.rootAnchorsEnd(r);
+            for (const uint32_t* it = lat.rootAnchorsBegin(r); it != end && !(out && inside); ++it) {
+                out = out || (!in[*it] && outside(*it));
+                inside = inside || in[*it];
+            }
+            mixed[r] = out && inside;
+        }
+    });
+    for (size_t r = 0; r < nroot; ++r)
+        if (mixed[r])
+            for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) edge[*it] = in[*it];
+    std::vector<uint32_t> out;
+    for (uint32_t a : block)
+        if (edge[a]) out.push_back(a);
+    return out;
+}
+
 /// Error of the model at sample @a i: the largest |model - data| over its @a ch channels;
 /// adds the channels' squared differences to @a sq where given.
 inline double sampleError(const std::vector<double>& val, const std::vector<double>& q, size_t i, int ch,

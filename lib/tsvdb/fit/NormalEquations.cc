@@ -716,30 +716,10 @@ std::vector<double> detail::solveInBlocks(const TLattice& lat, const SampleSourc
             inBlock[order[i].second] = 1;
             blockFree.push_back(order[i].second);
         }
-        // The ring grows only from the block's anchors that share a root's list with an
-        // unknown outside the block: two coupled anchors both meet the root holding their
-        // supports' overlap, so the others couple with none. The same ring as from the whole
-        // block, for a fraction of the coupling queries (a block's boundary layer).
-        const size_t nroot = size_t(lat.rootCount());
-        std::vector<uint8_t> mixed(nroot, 0), edge(nAll, 0);
-        forRange(nroot, opts.threaded, 64, [&](size_t b, size_t e) {
-            for (size_t r = b; r < e; ++r) {
-                bool outside = false, inside = false;
-                const uint32_t* end = lat.rootAnchorsEnd(r);
-                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != end && !(outside && inside); ++it) {
-                    outside = outside || (isUnknown[*it] && !inBlock[*it]);
-                    inside = inside || inBlock[*it];
-                }
-                mixed[r] = outside && inside;
-            }
-        });
-        for (size_t r = 0; r < nroot; ++r)
-            if (mixed[r])
-                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it)
-                    if (inBlock[*it]) edge[*it] = 1;
-        std::vector<uint32_t> frontier;
-        for (uint32_t a : blockFree)
-            if (edge[a]) frontier.push_back(a);
+        // The ring grows only from the block's anchors that can couple with an unknown outside
+        // it: the same ring as from the whole block, for a fraction of the coupling queries.
+        std::vector<uint32_t> frontier =
+            blockBoundary(lat, blockFree, [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; }, opts.threaded);
         growRings(
             lat, std::move(frontier), std::max(1, opts.localRings), opts.threaded,
             [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; },
