@@ -718,13 +718,12 @@ std::vector<double> detail::solveInBlocks(const TLattice& lat, const SampleSourc
         }
         // The ring grows only from the block's anchors that can couple with an unknown outside
         // it: the same ring as from the whole block, for a fraction of the coupling queries.
-        std::vector<uint32_t> frontier =
-            blockBoundary(lat, blockFree, [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; }, opts.threaded);
+        auto outside = [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; };
         growRings(
-            lat, std::move(frontier), std::max(1, opts.localRings), opts.threaded,
-            [&](uint32_t b) { return isUnknown[b] && !inBlock[b]; },
+            lat, blockBoundary(lat, blockFree, outside, opts.threaded), std::max(1, opts.localRings), opts.threaded,
+            outside,
             [&](uint32_t b) {
-                if (!isUnknown[b] || inBlock[b]) return false;
+                if (!outside(b)) return false;
                 inBlock[b] = 1;
                 blockFree.push_back(b);
                 return true;
