@@ -11,6 +11,7 @@ add_library(tsvdb
   tsvdb/model/ActiveBlocks.cc
   tsvdb/model/Attribute.cc
   tsvdb/model/BezierField.cc
+  tsvdb/model/BrickField.cc
   tsvdb/model/TSplineVolume.cc
   tsvdb/io/TsFile.cc
   tsvdb/io/VdbIo.cc

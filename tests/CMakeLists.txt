@@ -5,6 +5,7 @@ add_executable(tsvdb_unit
   unit/TestBSpline.cc
   unit/TestTLattice.cc
   unit/TestTSplineVolume.cc
+  unit/TestBrickField.cc
   unit/TestTsFile.cc
   unit/TestControlCoding.cc
   unit/TestFitter.cc

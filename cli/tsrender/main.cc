@@ -414,14 +414,8 @@ int main(int argc, char** argv)
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
                          (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
                          (unsigned long long)st.newtonFailures);
-            for (size_t i = 0; i < m.attributeCount(); ++i) {
-                const model::BezierField& f = m.attribute(i).field();
-                std::fprintf(stderr,
-                             "%s: attribute '%s': %zu Bezier elements extracted, in %zu of %zu cells (%.1f%%), %.0f MB\n",
-                             kProg, m.attribute(i).name().c_str(), f.extractedElementCount(), f.cutCellCount(),
-                             f.cellCount(), f.cellCount() ? 100.0 * double(f.cutCellCount()) / double(f.cellCount()) : 0.0,
-                             1e-6 * double(f.memoryBytes()));
-            }
+            std::fprintf(stderr, "%s: evaluation bricks: %zu of %zu blocks, %.0f MB\n", kProg, st.fieldBricks,
+                         st.fieldBlocks, 1e-6 * double(st.fieldBytes));
         }
         if (!o.statsPath.empty()) {
             std::ostringstream j;
@@ -434,9 +428,8 @@ int main(int argc, char** argv)
               << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"skip_boxes\": "
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
               << ",\n  \"shadow_grid_evaluated\": " << st.shadowGridEvaluated
-              << ",\n  \"extracted_elements\": " << m.attribute(size_t(renderer.choice().scalar)).field().extractedElementCount()
-              << ",\n  \"cut_cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cutCellCount()
-              << ",\n  \"cells\": " << m.attribute(size_t(renderer.choice().scalar)).field().cellCount()
+              << ",\n  \"field_blocks\": " << st.fieldBlocks << ",\n  \"field_bricks\": " << st.fieldBricks
+              << ",\n  \"field_mb\": " << 1e-6 * double(st.fieldBytes)
               << ",\n  \"read_seconds\": " << readSeconds << ",\n  \"setup_seconds\": " << st.setupSeconds
               << ",\n  \"render_seconds\": " << st.renderSeconds << ",\n  \"write_seconds\": " << writeSeconds
               << ",\n  \"seconds\": " << total << ",\n  \"peak_memory_mb\": "

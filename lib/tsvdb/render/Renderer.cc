@@ -1,6 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/render/Renderer.h>
 
+#include <tsvdb/model/BrickField.h>
+
 #include <tsvdb/Exception.h>
 #include <tsvdb/render/BlockScene.h>
 #include <tsvdb/render/ShadowGrid.h>
@@ -106,11 +108,9 @@ struct Node {
     double emit[3] = {0, 0, 0};
 };
 
-/// Per-task statistics, and the task's evaluation cursors (consecutive samples of a ray, and
-/// of neighbouring rays, mostly fall in the element of the previous one).
+/// Per-task statistics.
 struct Counters {
     uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
-    model::BezierField::Cursor scalarCursor, colorCursor;
     /// Evaluation output reused sample after sample (a fresh EvalResult zero-fills its 30
     /// doubles each time; not measurable on its own against this machine's noise).
     EvalResult result;
@@ -152,6 +152,8 @@ struct Renderer::Impl {
     AttributeChoice choice;
     const Attribute* scalar = nullptr;
     const Attribute* color = nullptr;
+    /// The attributes rendered, in the form evaluated along rays (see model/BrickField.h).
+    model::BrickField scalarField, colorField;
     std::unique_ptr<BlockScene> scene;
     Box domainBox;
     std::unique_ptr<ShadowGrid> shadow;
@@ -171,14 +173,18 @@ struct Renderer::Impl {
     void scalarAt(const Vec3d& p, int order, EvalResult& r, Counters& c) const
     {
         ++c.evaluations;
-        if (s.skip) {
-            if (!scalar->field().eval(p, order, r, c.scalarCursor)) {
-                r = EvalResult();
-                r.value[0] = scalar->background()[0];
-            }
-        } else {
-            model.evalIndex(size_t(choice.scalar), p, order, r, true);
+        // With skipping, samples lie in visible boxes, inside active blocks; without it, the
+        // background outside them, as the model's masked evaluation gives.
+        if (!((s.skip || model.isActiveAt(p)) && scalarField.eval(p, order, r))) {
+            r = EvalResult();
+            r.value[0] = scalar->background()[0];
         }
+    }
+
+    /// The colour at @a p (the background outside the active blocks when not skipping).
+    bool colorAt(const Vec3d& p, EvalResult& col) const
+    {
+        return (s.skip || model.isActiveAt(p)) && colorField.eval(p, 0, col);
     }
 
     /// Boundary field from the scalar value (and its derivative with respect to the value).
@@ -232,9 +238,7 @@ struct Renderer::Impl {
             const double k = opacityToKappa(v) * s.opacityScale;
             EvalResult col;
             ++c.evaluations;
-            bool in = s.skip ? color->field().eval(p, 0, col, c.colorCursor)
-                             : model.evalIndex(size_t(choice.color), p, 0, col, true);
-            if (!in)
+            if (!colorAt(p, col))
                 for (int ch = 0; ch < 3; ++ch) col.value[ch] = color->background()[size_t(ch)];
             for (int ch = 0; ch < 3; ++ch) {
                 n.kappa[ch] = k;
@@ -369,7 +373,7 @@ struct Renderer::Impl {
         if (color) {
             EvalResult col;
             ++c.evaluations;
-            if (color->field().eval(p, 0, col, c.colorCursor))
+            if (colorAt(p, col))
                 for (int ch = 0; ch < 3; ++ch) rgb[ch] = std::max(0.0, col.value[ch]);
             else
                 for (int ch = 0; ch < 3; ++ch) rgb[ch] = color->background()[size_t(ch)];
@@ -516,6 +520,10 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         im.surfSign = im.scalar->background()[0] > im.iso ? -1.0 : 1.0;
         im.boundaryThreshold = 0.0;
     }
+    // The scalar (and colour) as bricks of uniform B-spline coefficients, exact to float
+    // rounding: no Bezier extraction while rendering, and memory in proportion to the blocks.
+    im.scalarField.build(im.scalar->lattice(), im.scalar->controlValues().data(), im.scalar->channels(), threaded);
+    if (im.color) im.colorField.build(im.color->lattice(), im.color->controlValues().data(), im.color->channels(), threaded);
     im.ext = settings.scatter + settings.absorb;
     for (int c = 0; c < 3; ++c) im.albedo[c] = settings.lightColor[c] * settings.scatter[c] / im.ext[c];
 
@@ -550,7 +558,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                                vb.min()[2] - 0.5 + sub * (q / (per * per)));
                 const Vec3d hi = lo + Vec3d(sub);
                 double vmin = 0, vmax = 0;
-                if (!im.scalar->field().valueBounds(lo, hi, &vmin, &vmax)) continue;
+                if (!im.scalarField.valueBounds(lo, hi, &vmin, &vmax)) continue;
                 const double omax = mChoice.shading == Shading::Transfer  ? settings.transfer.maxOpacity(vmin, vmax)
                                      : mChoice.shading == Shading::Surface ? (im.surfSign > 0 ? vmax - im.iso : im.iso - vmin)
                                                                            : vmax;
@@ -624,9 +632,11 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         ss.spacing = settings.shadowGrid;
         ss.cutoff = settings.cutoff;
         ss.lazy = true; // columns from the light down to the visible samples only
-        const size_t attr = size_t(mChoice.scalar);
-        auto density = [&model, attr](const Vec3d* p, size_t n, double* out) {
-            model.valuesIndex(attr, p, n, out, /*masked=*/true, /*threaded=*/false);
+        const model::BrickField* field = &im.scalarField;
+        const double bg = im.scalar->background()[0];
+        auto density = [&model, field, bg](const Vec3d* p, size_t n, double* out) {
+            EvalResult r;
+            for (size_t i = 0; i < n; ++i) out[i] = model.isActiveAt(p[i]) && field->eval(p[i], 0, r) ? r.value[0] : bg;
         };
         im.shadow.reset(new ShadowGrid(bounds, ss, density, threaded));
         im.shadowPoints = im.shadow->pointCount();
@@ -774,6 +784,9 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->shadowGridPoints = im.shadowPoints;
         stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
+        stats->fieldBlocks = im.scalarField.blockCount() + im.colorField.blockCount();
+        stats->fieldBricks = im.scalarField.brickCount() + im.colorField.brickCount();
+        stats->fieldBytes = im.scalarField.memoryBytes() + im.colorField.memoryBytes();
         stats->renderSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }
     return img;

@@ -140,6 +140,9 @@ struct RenderStats {
     double setupSeconds = 0.0, renderSeconds = 0.0;
     size_t shadowGridPoints = 0;
     size_t shadowGridEvaluated = 0; ///< of those, points whose density was evaluated (lazy columns)
+    /// The rendered attributes' evaluation form (model/BrickField.h): 8^3 blocks, of those the
+    /// blocks with a brick of coefficients (not constant), and the bytes they hold.
+    size_t fieldBlocks = 0, fieldBricks = 0, fieldBytes = 0;
 };
 
 /// Rendered pixels of the data window (row-major, top row first).

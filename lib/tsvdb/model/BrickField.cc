@@ -1,0 +1,632 @@
+// SPDX-License-Identifier: Apache-2.0
+#include <tsvdb/model/BrickField.h>
+
+#include <tsvdb/Exception.h>
+#include <tsvdb/math/BSpline.h>
+#include <tsvdb/util/Parallel.h>
+
+#include <Eigen/Dense>
+#include <tbb/enumerable_thread_specific.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <unordered_map>
+
+namespace tsvdb {
+namespace model {
+
+namespace {
+
+/// Knot i of the clamped knot vector of spacing @a s on an axis [0, n] (relative to the domain
+/// origin): 0 four times, s, 2s, ..., n four times. Function j has knots i = j..j+4; its
+/// coefficient index is g = j - 1, so that an interior function's index is its centre knot / s.
+inline int32_t levelKnot(int32_t n, int32_t s, int32_t i) { return std::min(std::max((i - 3) * s, 0), n); }
+
+/// Coefficients w[q] of one anchor's univariate B-spline in the basis of spacing s, for the
+/// functions g0 + q.
+struct Alpha {
+    int32_t g0 = 0;
+    std::vector<double> w;
+};
+
+/// alpha for knots @a t (relative to the origin, multiples of @a s) on [0, n]: the functions
+/// of spacing s supported inside [t0, t4] (the others must vanish: the basis is locally
+/// linearly independent), from values at four points of every interval of the support. The
+/// system is consistent (the knots are knots of the finer basis), so its residual is rounding;
+/// it is checked.
+Alpha solveAlpha(const std::array<int32_t, 5>& t, int32_t s, int32_t n)
+{
+    const int32_t L = n / s;
+    std::vector<int32_t> js;
+    for (int32_t j = 0; j <= L + 2; ++j) {
+        const int32_t a = levelKnot(n, s, j), b = levelKnot(n, s, j + 4);
+        if (a >= t[0] && b <= t[4] && a < b) js.push_back(j);
+    }
+    std::vector<double> pts;
+    for (int32_t i = 3; i < L + 3; ++i) {
+        const int32_t a = levelKnot(n, s, i), b = levelKnot(n, s, i + 1);
+        if (a < t[0] || b > t[4]) continue;
+        for (double f : {0.125, 0.375, 0.625, 0.875}) pts.push_back(a + f * (b - a));
+    }
+    if (js.empty() || pts.size() < js.size()) throw ValueError("BrickField: an anchor's knots are not knots of its block");
+    Eigen::MatrixXd A(Eigen::Index(pts.size()), Eigen::Index(js.size()));
+    Eigen::VectorXd rhs(Eigen::Index(pts.size()));
+    const math::KnotVector tk{double(t[0]), double(t[1]), double(t[2]), double(t[3]), double(t[4])};
+    for (size_t p = 0; p < pts.size(); ++p) {
+        rhs[Eigen::Index(p)] = math::evalCubicBasis(tk, pts[p]).value;
+        for (size_t q = 0; q < js.size(); ++q) {
+            const int32_t j = js[q];
+            const math::KnotVector fk{double(levelKnot(n, s, j)), double(levelKnot(n, s, j + 1)),
+                                      double(levelKnot(n, s, j + 2)), double(levelKnot(n, s, j + 3)),
+                                      double(levelKnot(n, s, j + 4))};
+            A(Eigen::Index(p), Eigen::Index(q)) = math::evalCubicBasis(fk, pts[p]).value;
+        }
+    }
+    const Eigen::VectorXd x = A.colPivHouseholderQr().solve(rhs);
+    if (!((A * x - rhs).cwiseAbs().maxCoeff() <= 1e-10))
+        throw ValueError("BrickField: an anchor's blending function is not in its block's space");
+    Alpha out;
+    out.g0 = js.front() - 1;
+    out.w.assign(size_t(js.back() - js.front() + 1), 0.0);
+    for (size_t q = 0; q < js.size(); ++q)
+        out.w[size_t(js[q] - js.front())] = std::abs(x[Eigen::Index(q)]) < 1e-14 ? 0.0 : x[Eigen::Index(q)];
+    return out;
+}
+
+struct KeyHash {
+    size_t operator()(const std::array<int32_t, 7>& k) const
+    {
+        uint64_t h = 1469598103934665603ull;
+        for (int32_t v : k) h = (h ^ uint32_t(v)) * 1099511628211ull;
+        return size_t(h ^ (h >> 29));
+    }
+};
+
+/// alpha per knot pattern, per thread. Away from the domain faces alpha only shifts with the
+/// knots (by multiples of s), so it is keyed by the knots relative to t0 (a few hundred
+/// patterns, found through a small direct-mapped table); at the faces, where the basis is
+/// clamped, by the knots themselves. The values depend on the key alone, so the cache never
+/// changes a result.
+class AlphaCache {
+public:
+    AlphaCache() : mSlots(kSlots) {}
+    /// alpha of knots @a t in the basis of spacing @a s on [0, n], g0 absolute.
+    const Alpha& get(const std::array<int32_t, 5>& t, int32_t s, int32_t n, int32_t& g0)
+    {
+        const bool interior = t[0] > 0 && t[4] < n && t[4] - t[0] < 1024 && s < 1024;
+        if (interior) {
+            const uint64_t key = uint64_t(t[1] - t[0]) | uint64_t(t[2] - t[0]) << 10 | uint64_t(t[3] - t[0]) << 20 |
+                                 uint64_t(t[4] - t[0]) << 30 | uint64_t(s) << 40;
+            Slot& slot = mSlots[size_t((key * 0x9E3779B97F4A7C15ull) >> 52) & (kSlots - 1)];
+            if (slot.key != key) {
+                auto it = mInterior.find(key);
+                if (it == mInterior.end()) {
+                    // The pattern placed where it cannot meet a face: at 3s, on [0, t4 - t0 + 6s].
+                    const std::array<int32_t, 5> u{{3 * s, t[1] - t[0] + 3 * s, t[2] - t[0] + 3 * s,
+                                                    t[3] - t[0] + 3 * s, t[4] - t[0] + 3 * s}};
+                    Alpha a = solveAlpha(u, s, t[4] - t[0] + 6 * s);
+                    a.g0 -= 3;
+                    it = mInterior.emplace(key, std::move(a)).first;
+                }
+                slot.key = key;
+                slot.alpha = &it->second;
+            }
+            g0 = slot.alpha->g0 + t[0] / s;
+            return *slot.alpha;
+        }
+        const std::array<int32_t, 7> key{{t[0], t[1], t[2], t[3], t[4], s, n}};
+        auto it = mFace.find(key);
+        if (it == mFace.end()) it = mFace.emplace(key, solveAlpha(t, s, n)).first;
+        g0 = it->second.g0;
+        return it->second;
+    }
+
+private:
+    static constexpr size_t kSlots = 4096;
+    struct Slot {
+        uint64_t key = ~uint64_t(0);
+        const Alpha* alpha = nullptr;
+    };
+    std::vector<Slot> mSlots;
+    std::unordered_map<uint64_t, Alpha> mInterior; // node-based: pointers stay valid
+    std::unordered_map<std::array<int32_t, 7>, Alpha, KeyHash> mFace;
+};
+
+/// Cubic B-spline weights of the four functions of spacing s non-zero on interval k at @a x
+/// (relative coordinate), with first and second derivatives in index units.
+inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals, double inv, double w[3][4])
+{
+    if (k >= 3 && k <= intervals - 4) {
+        const double t = x * inv - k, r = 1.0 - t, t2 = t * t, t3 = t2 * t;
+        w[0][0] = r * r * r / 6.0;
+        w[0][1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0;
+        w[0][2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0;
+        w[0][3] = t3 / 6.0;
+        w[1][0] = -0.5 * r * r * inv;
+        w[1][1] = (1.5 * t2 - 2.0 * t) * inv;
+        w[1][2] = (-1.5 * t2 + t + 0.5) * inv;
+        w[1][3] = 0.5 * t2 * inv;
+        const double i2 = inv * inv;
+        w[2][0] = r * i2;
+        w[2][1] = (3.0 * t - 2.0) * i2;
+        w[2][2] = (1.0 - 3.0 * t) * i2;
+        w[2][3] = t * i2;
+        return;
+    }
+    for (int q = 0; q < 4; ++q) { // near a face the knots are clamped
+        const int32_t j = k + q;
+        const math::KnotVector fk{double(levelKnot(n, s, j)), double(levelKnot(n, s, j + 1)), double(levelKnot(n, s, j + 2)),
+                                  double(levelKnot(n, s, j + 3)), double(levelKnot(n, s, j + 4))};
+        const math::BasisValue b = math::evalCubicBasis(fk, x);
+        w[0][q] = b.value;
+        w[1][q] = b.d1;
+        w[2][q] = b.d2;
+    }
+}
+
+/// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
+/// at @a c (x fastest, rows @a sy apart, layers @a sz apart), as BezierField contracts:
+/// r: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
+template <int Order> inline void contract(const float* c, size_t sy, size_t sz, const double (&w)[3][3][4], double* r)
+{
+    double tz[Order + 1][16];
+    for (int f = 0; f <= Order; ++f)
+        for (int y = 0; y < 4; ++y)
+            for (int x = 0; x < 4; ++x) {
+                const float* p = c + x + sy * size_t(y);
+                tz[f][x + 4 * y] = p[0] * w[2][f][0] + p[sz] * w[2][f][1] + p[2 * sz] * w[2][f][2] + p[3 * sz] * w[2][f][3];
+            }
+    double ty[Order + 1][Order + 1][4];
+    for (int f = 0; f <= Order; ++f)
+        for (int e = 0; e + f <= Order; ++e)
+            for (int i = 0; i < 4; ++i)
+                ty[f][e][i] = tz[f][i] * w[1][e][0] + tz[f][4 + i] * w[1][e][1] + tz[f][8 + i] * w[1][e][2] +
+                              tz[f][12 + i] * w[1][e][3];
+    auto x = [&](int d, int e, int f) {
+        const double* t = ty[f][e];
+        return t[0] * w[0][d][0] + t[1] * w[0][d][1] + t[2] * w[0][d][2] + t[3] * w[0][d][3];
+    };
+    r[0] = x(0, 0, 0);
+    if (Order >= 1) {
+        r[1] = x(1, 0, 0);
+        r[2] = x(0, 1, 0);
+        r[3] = x(0, 0, 1);
+    }
+    if (Order >= 2) {
+        r[4] = x(2, 0, 0);
+        r[5] = x(0, 2, 0);
+        r[6] = x(0, 0, 2);
+        r[7] = x(1, 1, 0);
+        r[8] = x(1, 0, 1);
+        r[9] = x(0, 1, 1);
+    }
+}
+
+/// The largest power of two (at most @a cap) dividing every knot of anchor @a a relative to
+/// @a origin: the spacing of the coarsest uniform basis holding its blending function.
+inline int32_t anchorSpacing(const lattice::Anchor& a, const lattice::Coord& origin, int32_t cap)
+{
+    int32_t common = 0;
+    for (int ax = 0; ax < 3; ++ax)
+        for (int32_t k : a.knots[size_t(ax)]) common |= k - origin[ax];
+    int32_t s = cap;
+    while (s > 1 && (common & (s - 1)) != 0) s >>= 1;
+    return s;
+}
+
+/// One spacing's sums over a block: the functions non-zero on it, indices g0 .. g0 + m - 1
+/// per axis (x fastest), numerators per channel then the denominator.
+struct Level {
+    int32_t g0[3] = {0, 0, 0}, m[3] = {0, 0, 0};
+    size_t vol = 0;
+    std::vector<double> num, den;
+    bool used = false;
+};
+
+struct Scratch {
+    AlphaCache alpha;
+    std::vector<uint32_t> list;
+    std::vector<double> num, den;
+    std::array<Level, 32> levels;
+    std::vector<double> r[3], t0, t1; // refinement matrices and passes
+};
+
+/// Add the sums @a coarse (spacing @a S) to @a fine (spacing @a s, a divisor), refined by knot
+/// insertion: per axis, coarse function G is sum_g R(g, G) fine functions, R from alpha of its
+/// knots at spacing s; applied as three one-axis passes.
+void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int channels, Scratch& sc, const int32_t size[3])
+{
+    for (int a = 0; a < 3; ++a) {
+        std::vector<double>& R = sc.r[a];
+        R.assign(size_t(fine.m[a]) * size_t(coarse.m[a]), 0.0);
+        for (int32_t G = 0; G < coarse.m[a]; ++G) {
+            const int32_t j = coarse.g0[a] + G + 1; // coarse function index
+            const std::array<int32_t, 5> t{{levelKnot(size[a], S, j), levelKnot(size[a], S, j + 1), levelKnot(size[a], S, j + 2),
+                                            levelKnot(size[a], S, j + 3), levelKnot(size[a], S, j + 4)}};
+            int32_t a0 = 0;
+            const Alpha& al = sc.alpha.get(t, s, size[a], a0);
+            for (size_t q = 0; q < al.w.size(); ++q) {
+                const int32_t g = a0 + int32_t(q) - fine.g0[a];
+                if (g >= 0 && g < fine.m[a]) R[size_t(g) * size_t(coarse.m[a]) + size_t(G)] = al.w[q];
+            }
+        }
+    }
+    const int32_t* cm = coarse.m;
+    const int32_t* fm = fine.m;
+    for (int c = 0; c <= channels; ++c) {
+        const double* src = c < channels ? coarse.num.data() + size_t(c) * coarse.vol : coarse.den.data();
+        double* dst = c < channels ? fine.num.data() + size_t(c) * fine.vol : fine.den.data();
+        // x: (cm0, cm1, cm2) -> (fm0, cm1, cm2)
+        sc.t0.assign(size_t(fm[0]) * size_t(cm[1]) * size_t(cm[2]), 0.0);
+        for (int32_t z = 0; z < cm[2]; ++z)
+            for (int32_t y = 0; y < cm[1]; ++y) {
+                const double* in = src + (size_t(z) * size_t(cm[1]) + size_t(y)) * size_t(cm[0]);
+                double* out = sc.t0.data() + (size_t(z) * size_t(cm[1]) + size_t(y)) * size_t(fm[0]);
+                for (int32_t g = 0; g < fm[0]; ++g) {
+                    const double* row = sc.r[0].data() + size_t(g) * size_t(cm[0]);
+                    double v = 0.0;
+                    for (int32_t G = 0; G < cm[0]; ++G) v += row[G] * in[G];
+                    out[g] = v;
+                }
+            }
+        // y: -> (fm0, fm1, cm2)
+        sc.t1.assign(size_t(fm[0]) * size_t(fm[1]) * size_t(cm[2]), 0.0);
+        for (int32_t z = 0; z < cm[2]; ++z)
+            for (int32_t g = 0; g < fm[1]; ++g) {
+                const double* row = sc.r[1].data() + size_t(g) * size_t(cm[1]);
+                double* out = sc.t1.data() + (size_t(z) * size_t(fm[1]) + size_t(g)) * size_t(fm[0]);
+                for (int32_t G = 0; G < cm[1]; ++G) {
+                    const double w = row[G];
+                    if (w == 0.0) continue;
+                    const double* in = sc.t0.data() + (size_t(z) * size_t(cm[1]) + size_t(G)) * size_t(fm[0]);
+                    for (int32_t x = 0; x < fm[0]; ++x) out[x] += w * in[x];
+                }
+            }
+        // z: -> (fm0, fm1, fm2), added to the fine sums
+        const size_t plane = size_t(fm[0]) * size_t(fm[1]);
+        for (int32_t g = 0; g < fm[2]; ++g) {
+            const double* row = sc.r[2].data() + size_t(g) * size_t(cm[2]);
+            double* out = dst + size_t(g) * plane;
+            for (int32_t G = 0; G < cm[2]; ++G) {
+                const double w = row[G];
+                if (w == 0.0) continue;
+                const double* in = sc.t1.data() + size_t(G) * plane;
+                for (size_t i = 0; i < plane; ++i) out[i] += w * in[i];
+            }
+        }
+    }
+}
+
+} // namespace
+
+void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
+{
+    if (!lat.isBuilt()) throw ValueError("BrickField: the lattice is not built");
+    if (channels < 1 || channels > kMaxChannels) throw ValueError("BrickField: bad channel count");
+    mChannels = channels;
+    const lattice::IntBox dom = lat.domain();
+    mOrigin = dom.lo;
+    for (int a = 0; a < 3; ++a) {
+        mSize[size_t(a)] = dom.hi[a] - dom.lo[a];
+        mBlockCounts[size_t(a)] = (mSize[size_t(a)] + 7) / 8;
+    }
+    const size_t nb = size_t(mBlockCounts[0]) * size_t(mBlockCounts[1]) * size_t(mBlockCounts[2]);
+    mBlocks.assign(nb, Block());
+    std::vector<std::vector<float>> bricks(nb);
+    const auto& anchors = lat.anchors();
+    const int32_t cap = lat.rootSize();
+    const bool oneRoot = cap % 8 == 0; // a block lies inside one root: its anchors are that root's
+
+    // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
+    // from the faces (most anchors), when its function is the single basis function centred
+    // on its position at that spacing: 8 bytes read per anchor and block instead of 100.
+    struct Compact {
+        int32_t shift = 0; ///< log2 of the spacing; + 16 when uniform
+    };
+    std::vector<Compact> compact(anchors.size());
+    util::forRange(anchors.size(), threaded, 4096, [&](size_t b, size_t e) {
+        for (size_t a = b; a < e; ++a) {
+            const int32_t s = anchorSpacing(anchors[a], mOrigin, cap);
+            int32_t shift = 0;
+            while ((1 << shift) < s) ++shift;
+            bool uniform = true;
+            for (int ax = 0; ax < 3 && uniform; ++ax) {
+                const auto& k = anchors[a].knots[size_t(ax)];
+                uniform = k[1] - k[0] == s && k[2] - k[1] == s && k[3] - k[2] == s && k[4] - k[3] == s &&
+                          k[0] - mOrigin[ax] >= 0 && k[4] - mOrigin[ax] <= mSize[size_t(ax)];
+            }
+            compact[a].shift = shift + (uniform ? 16 : 0);
+        }
+    });
+
+    tbb::enumerable_thread_specific<Scratch> scratch;
+    util::forRange(nb, threaded, 8, [&](size_t b, size_t e) {
+        Scratch& sc = scratch.local();
+        for (size_t bi = b; bi < e; ++bi) {
+            const int32_t bc[3] = {int32_t(bi % size_t(mBlockCounts[0])),
+                                   int32_t((bi / size_t(mBlockCounts[0])) % size_t(mBlockCounts[1])),
+                                   int32_t(bi / (size_t(mBlockCounts[0]) * size_t(mBlockCounts[1])))};
+            lattice::IntBox box;
+            for (int a = 0; a < 3; ++a) {
+                box.lo[a] = mOrigin[a] + 8 * bc[a];
+                box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
+            }
+            // The anchors whose support meets the block's interior, ascending.
+            sc.list.clear();
+            lat.forEachRootMeeting(box, [&](size_t r) {
+                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) {
+                    const lattice::IntBox& s = lat.support(*it);
+                    if (s.lo[0] < box.hi[0] && box.lo[0] < s.hi[0] && s.lo[1] < box.hi[1] && box.lo[1] < s.hi[1] &&
+                        s.lo[2] < box.hi[2] && box.lo[2] < s.hi[2])
+                        sc.list.push_back(*it);
+                }
+            });
+            if (!oneRoot) {
+                std::sort(sc.list.begin(), sc.list.end());
+                sc.list.erase(std::unique(sc.list.begin(), sc.list.end()), sc.list.end());
+            }
+            Block& blk = mBlocks[bi];
+            if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
+                blk.flags = kConstant;
+                continue;
+            }
+            // The block's spacing is the finest of its anchors'. Each anchor is summed at its
+            // own spacing (one coefficient for most, whatever the block's spacing), and each
+            // coarser sum is then refined to the block's spacing, axis by axis, by knot
+            // insertion: a coarse anchor costs a few operations, not the hundreds of fine
+            // coefficients its function covers.
+            int shift = 30, top = 0;
+            for (uint32_t a : sc.list) {
+                shift = std::min(shift, compact[a].shift & 15);
+                top = std::max(top, compact[a].shift & 15);
+            }
+            blk.shift = uint8_t(shift);
+            Level* fine = nullptr;
+            for (int l = shift; l <= top; ++l) {
+                Level& L = sc.levels[size_t(l)];
+                const int32_t sl = 1 << l;
+                L.vol = 1;
+                for (int a = 0; a < 3; ++a) {
+                    // Functions of spacing sl non-zero on the block: intervals k0..k1, indices k0-1..k1+2.
+                    const int32_t k0 = (box.lo[a] - mOrigin[a]) / sl, k1 = (box.hi[a] - mOrigin[a] - 1) / sl;
+                    L.g0[a] = k0 - 1;
+                    L.m[a] = k1 - k0 + 4;
+                    L.vol *= size_t(L.m[a]);
+                }
+                L.num.assign(L.vol * size_t(channels), 0.0);
+                L.den.assign(L.vol, 0.0);
+                L.used = false;
+                if (l == shift) fine = &L;
+            }
+            for (uint32_t ai : sc.list) {
+                const int l = compact[ai].shift & 15;
+                Level& L = sc.levels[size_t(l)];
+                L.used = true;
+                const double* p = control + size_t(ai) * size_t(channels);
+                if (compact[ai].shift & 16) { // one function, at the anchor
+                    const lattice::Coord& pos = anchors[ai].position;
+                    int32_t q[3];
+                    bool inside = true;
+                    for (int ax = 0; ax < 3; ++ax) {
+                        q[ax] = ((pos[ax] - mOrigin[ax]) >> l) - L.g0[ax];
+                        inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
+                    }
+                    if (!inside) continue;
+                    const size_t i = (size_t(q[2]) * size_t(L.m[1]) + size_t(q[1])) * size_t(L.m[0]) + size_t(q[0]);
+                    L.den[i] += 1.0;
+                    for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
+                    continue;
+                }
+                const lattice::Anchor& an = anchors[ai];
+                const Alpha* al[3];
+                int32_t a0[3];
+                for (int ax = 0; ax < 3; ++ax) {
+                    std::array<int32_t, 5> t;
+                    for (int q = 0; q < 5; ++q) t[size_t(q)] = an.knots[size_t(ax)][size_t(q)] - mOrigin[ax];
+                    al[ax] = &sc.alpha.get(t, 1 << l, mSize[size_t(ax)], a0[ax]);
+                }
+                int32_t lo[3], hi[3];
+                bool empty = false;
+                for (int ax = 0; ax < 3; ++ax) {
+                    lo[ax] = std::max(a0[ax], L.g0[ax]);
+                    hi[ax] = std::min(a0[ax] + int32_t(al[ax]->w.size()), L.g0[ax] + L.m[ax]);
+                    empty = empty || lo[ax] >= hi[ax];
+                }
+                if (empty) continue;
+                for (int32_t z = lo[2]; z < hi[2]; ++z)
+                    for (int32_t y = lo[1]; y < hi[1]; ++y) {
+                        const double wyz = al[2]->w[size_t(z - a0[2])] * al[1]->w[size_t(y - a0[1])];
+                        const size_t row = (size_t(z - L.g0[2]) * size_t(L.m[1]) + size_t(y - L.g0[1])) * size_t(L.m[0]);
+                        for (int32_t x = lo[0]; x < hi[0]; ++x) {
+                            const double w = wyz * al[0]->w[size_t(x - a0[0])];
+                            const size_t i = row + size_t(x - L.g0[0]);
+                            L.den[i] += w;
+                            for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += w * p[c];
+                        }
+                    }
+            }
+            for (int l = shift + 1; l <= top; ++l) {
+                const Level& L = sc.levels[size_t(l)];
+                if (L.used) refineInto(L, 1 << l, *fine, 1 << shift, channels, sc, mSize.data());
+            }
+            const int32_t* m = fine->m;
+            const size_t vol = fine->vol;
+            for (int a = 0; a < 3; ++a) blk.dims[a] = uint8_t(m[a]);
+            sc.num.swap(fine->num);
+            sc.den.swap(fine->den);
+            // Constant where every coefficient ratio N_g / D_g is the same value v (then
+            // N = v D): outside a fog volume, say, where N is zero whatever D is.
+            bool unity = true, constant = true;
+            for (size_t i = 0; i < vol && unity; ++i) unity = std::abs(sc.den[i] - 1.0) <= 1e-12;
+            for (int c = 0; c < channels && constant; ++c) {
+                const double* nc = sc.num.data() + size_t(c) * vol;
+                double v = 0.0;
+                size_t i = 0;
+                while (i < vol && !(sc.den[i] > 0.0)) ++i;
+                if (i < vol) v = nc[i] / sc.den[i];
+                for (size_t j = 0; j < vol && constant; ++j) constant = std::abs(nc[j] - v * sc.den[j]) <= 1e-12 * (1.0 + std::abs(v));
+                blk.value[c] = float(v);
+            }
+            if (constant) {
+                blk.flags = kConstant;
+                continue;
+            }
+            blk.flags = unity ? 0 : kRational;
+            std::vector<float>& out = bricks[bi];
+            out.resize(vol * size_t(channels + (unity ? 0 : 1)));
+            for (size_t i = 0; i < vol * size_t(channels); ++i) out[i] = float(sc.num[i]);
+            if (!unity)
+                for (size_t i = 0; i < vol; ++i) out[vol * size_t(channels) + i] = float(sc.den[i]);
+        }
+    });
+    // Bricks in block order.
+    size_t total = 0;
+    mBrickCount = mRationalCount = 0;
+    for (size_t i = 0; i < nb; ++i) {
+        mBlocks[i].offset = total;
+        total += bricks[i].size();
+        if (!bricks[i].empty()) ++mBrickCount;
+        if (mBlocks[i].flags & kRational) ++mRationalCount;
+    }
+    mCoeffs.assign(total, 0.0f);
+    util::forRange(nb, threaded, 64, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+            std::copy(bricks[i].begin(), bricks[i].end(), mCoeffs.begin() + std::ptrdiff_t(mBlocks[i].offset));
+            std::vector<float>().swap(bricks[i]);
+        }
+    });
+}
+
+template <int Order>
+void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const
+{
+    const int32_t s = 1 << b.shift;
+    const double inv = 1.0 / s;
+    double w[3][3][4];
+    int32_t l[3];
+    for (int a = 0; a < 3; ++a) {
+        const int32_t intervals = mSize[size_t(a)] >> b.shift;
+        const int32_t k = std::min(std::max(int32_t(std::floor(x[a] * inv)), 0), intervals - 1);
+        weights(x[a], k, s, mSize[size_t(a)], intervals, inv, w[a]);
+        l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
+    }
+    const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
+    const float* base = mCoeffs.data() + b.offset + size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
+    double r[10];
+    double d[10] = {1, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+    const bool rational = (b.flags & kRational) != 0;
+    if (rational) contract<Order>(base + vol * size_t(mChannels), sy, sz, w, d);
+    for (int ch = 0; ch < mChannels; ++ch) {
+        contract<Order>(base + vol * size_t(ch), sy, sz, w, r);
+        if (!rational) {
+            out.value[ch] = r[0];
+            if (Order >= 1)
+                for (int a = 0; a < 3; ++a) out.grad[ch][a] = r[1 + a];
+            if (Order >= 2)
+                for (int h = 0; h < 6; ++h) out.hess[ch][h] = r[4 + h];
+            continue;
+        }
+        // Quotient rule for M = N / D.
+        const double iw = 1.0 / d[0];
+        const double v = r[0] * iw;
+        out.value[ch] = v;
+        if (Order >= 1) {
+            double g[3];
+            for (int a = 0; a < 3; ++a) g[a] = out.grad[ch][a] = (r[1 + a] - v * d[1 + a]) * iw;
+            if (Order >= 2) {
+                static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
+                for (int h = 0; h < 6; ++h)
+                    out.hess[ch][h] = (r[4 + h] - v * d[4 + h] - g[ha[h]] * d[1 + hb[h]] - g[hb[h]] * d[1 + ha[h]]) * iw;
+            }
+        }
+    }
+}
+
+bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
+{
+    double x[3];
+    int32_t vox[3];
+    for (int a = 0; a < 3; ++a) {
+        x[a] = p[a] - mOrigin[a];
+        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
+        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
+    }
+    const Block& b = mBlocks[blockAt(vox)];
+    if (b.flags & kConstant) {
+        out = EvalResult();
+        for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
+        return true;
+    }
+    if (order <= 0) evalT<0>(x, b, vox, out);
+    else if (order == 1) evalT<1>(x, b, vox, out);
+    else evalT<2>(x, b, vox, out);
+    return true;
+}
+
+bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const
+{
+    double x0[3], x1[3];
+    int32_t b0[3], b1[3];
+    for (int a = 0; a < 3; ++a) {
+        x0[a] = std::max(lo[a] - mOrigin[a], 0.0);
+        x1[a] = std::min(hi[a] - mOrigin[a], double(mSize[size_t(a)]));
+        if (!(x0[a] <= x1[a])) return false;
+        b0[a] = std::min(int32_t(x0[a]), mSize[size_t(a)] - 1) >> 3;
+        b1[a] = std::min(int32_t(x1[a]), mSize[size_t(a)] - 1) >> 3;
+    }
+    double mn[kMaxChannels], mx[kMaxChannels];
+    std::fill(mn, mn + kMaxChannels, std::numeric_limits<double>::infinity());
+    std::fill(mx, mx + kMaxChannels, -std::numeric_limits<double>::infinity());
+    for (int32_t bz = b0[2]; bz <= b1[2]; ++bz)
+        for (int32_t by = b0[1]; by <= b1[1]; ++by)
+            for (int32_t bx = b0[0]; bx <= b1[0]; ++bx) {
+                const int32_t vox[3] = {bx * 8, by * 8, bz * 8};
+                const Block& b = mBlocks[blockAt(vox)];
+                if (b.flags & kConstant) {
+                    for (int c = 0; c < mChannels; ++c) {
+                        mn[c] = std::min(mn[c], double(b.value[c]));
+                        mx[c] = std::max(mx[c], double(b.value[c]));
+                    }
+                    continue;
+                }
+                // The brick's functions non-zero on the part of the box inside the block.
+                int32_t g0[3], g1[3];
+                for (int a = 0; a < 3; ++a) {
+                    const int32_t intervals = mSize[size_t(a)] >> b.shift;
+                    const double inv = 1.0 / (1 << b.shift);
+                    const int32_t base = vox[a] >> b.shift; // interval of the brick's index 1
+                    const int32_t k0 = std::max(std::min(std::max(int32_t(std::floor(x0[a] * inv)), 0), intervals - 1), base);
+                    const int32_t k1 = std::min(std::min(std::max(int32_t(std::floor(x1[a] * inv)), 0), intervals - 1),
+                                                base + b.dims[a] - 4);
+                    g0[a] = k0 - base;
+                    g1[a] = k1 - base + 3;
+                }
+                const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
+                const float* c = mCoeffs.data() + b.offset;
+                const bool rational = (b.flags & kRational) != 0;
+                for (int32_t z = g0[2]; z <= g1[2]; ++z)
+                    for (int32_t y = g0[1]; y <= g1[1]; ++y)
+                        for (int32_t x = g0[0]; x <= g1[0]; ++x) {
+                            const size_t i = size_t(x) + sy * size_t(y) + sz * size_t(z);
+                            double d = 1.0;
+                            if (rational) {
+                                d = c[vol * size_t(mChannels) + i];
+                                if (!(d > 0.0)) continue;
+                            }
+                            for (int ch = 0; ch < mChannels; ++ch) {
+                                const double v = c[vol * size_t(ch) + i] / d;
+                                mn[ch] = std::min(mn[ch], v);
+                                mx[ch] = std::max(mx[ch], v);
+                            }
+                        }
+            }
+    for (int ch = 0; ch < mChannels; ++ch) {
+        vmin[ch] = mn[ch];
+        vmax[ch] = mx[ch];
+    }
+    return true;
+}
+
+} // namespace model
+} // namespace tsvdb

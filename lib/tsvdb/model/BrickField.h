@@ -1,0 +1,94 @@
+// SPDX-License-Identifier: Apache-2.0
+/// @file BrickField.h
+/// @brief A T-spline attribute rewritten, exactly, as one uniform cubic B-spline per
+/// 8^3-voxel block: the evaluation form of the renderer.
+///
+/// Every blending function of an octree T-lattice is a product of three univariate cubic
+/// B-splines with integer knots. If the knots of every anchor whose support meets a block are
+/// multiples of a power of two s (relative to the domain origin), each of those functions lies
+/// in the space of cubic B-splines with knots every s voxels (open, clamped at the domain
+/// faces like the lattice), and knot insertion gives its coefficients there: one per axis for
+/// an anchor of uniform spacing s, a few across a 2:1 grading step. On the block, then,
+///   M(x) = N(x) / D(x),  N = sum_a p_a B_a,  D = sum_a B_a
+/// with N and D uniform B-splines of spacing s, stored as a brick of (8 / s + 3)^3
+/// coefficients each: the functions non-zero on the block. Evaluation is a 4 x 4 x 4 read from
+/// the brick and the separable contraction of a Bezier element; nothing is extracted or
+/// searched at render time, and memory follows the blocks, not the Bezier expansion of the
+/// cells (64 coefficients per element and channel).
+///
+/// A block whose denominator coefficients are all one (the basis sums to one there, as
+/// everywhere away from T-junctions) stores no denominator and skips the division; a block
+/// whose values are constant stores no brick. Bounds over a box follow from the convex-hull
+/// property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
+/// non-zero in the box (all D_g >= 0), which are tighter than the control values around it.
+///
+/// Coefficients are float: values agree with the Bezier evaluation to float rounding
+/// (relative 1e-7), as float Bezier coefficients do.
+#pragma once
+
+#include <tsvdb/lattice/TLattice.h>
+#include <tsvdb/model/BezierField.h>
+
+#include <array>
+#include <cstdint>
+#include <vector>
+
+namespace tsvdb {
+namespace model {
+
+class BrickField {
+public:
+    BrickField() = default;
+
+    /// Rewrite the attribute with @a lattice (built, with or without element anchors) and
+    /// control values laid out anchor-major (control[a * channels + c]). The result does not
+    /// depend on the thread count.
+    /// @throw ValueError if an anchor's blending function is not in its block's space (it
+    /// always is for a valid octree T-lattice).
+    void build(const lattice::TLattice& lattice, const double* control, int channels, bool threaded = true);
+
+    int channels() const { return mChannels; }
+    size_t blockCount() const { return mBlocks.size(); }
+    /// Blocks with a brick (not constant), and of those with a denominator.
+    size_t brickCount() const { return mBrickCount; }
+    size_t rationalBrickCount() const { return mRationalCount; }
+    /// Coefficients stored in bricks.
+    size_t coefficientCount() const { return mCoeffs.size(); }
+    /// Bytes held (block records and bricks).
+    size_t memoryBytes() const { return mBlocks.size() * sizeof(Block) + mCoeffs.size() * sizeof(float); }
+
+    /// Evaluate at index point @a p (value for @a order 0, + gradient for 1, + Hessian for 2;
+    /// index-space derivatives, Hessian order xx, yy, zz, xy, xz, yz).
+    /// @return false (and @a out untouched) outside the domain (a closed box).
+    bool eval(const Vec3d& p, int order, EvalResult& out) const;
+    /// Bounds per channel over the index box [lo, hi] clipped to the domain (see the file
+    /// comment). @return false (outputs untouched) when the box misses the domain.
+    bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const;
+
+private:
+    struct Block {
+        uint64_t offset = 0;  ///< first coefficient in mCoeffs (N per channel, then D if rational)
+        uint8_t shift = 0;    ///< knot spacing 1 << shift
+        uint8_t flags = 0;    ///< kConstant, kRational
+        uint8_t dims[3] = {0, 0, 0}; ///< brick extent per axis: block voxels / spacing + 3
+        float value[kMaxChannels] = {0, 0, 0}; ///< the value of a constant block
+    };
+    static constexpr uint8_t kConstant = 1, kRational = 2;
+    size_t blockAt(const int32_t vox[3]) const
+    {
+        return (size_t(vox[2] >> 3) * size_t(mBlockCounts[1]) + size_t(vox[1] >> 3)) * size_t(mBlockCounts[0]) +
+               size_t(vox[0] >> 3);
+    }
+    template <int Order> void evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const;
+
+    int mChannels = 0;
+    lattice::Coord mOrigin;
+    std::array<int32_t, 3> mSize{{0, 0, 0}};        ///< domain extent (voxels)
+    std::array<int32_t, 3> mBlockCounts{{0, 0, 0}}; ///< blocks per axis (the last may be partial)
+    std::vector<Block> mBlocks;                     ///< x fastest
+    std::vector<float> mCoeffs;
+    size_t mBrickCount = 0, mRationalCount = 0;
+};
+
+} // namespace model
+} // namespace tsvdb

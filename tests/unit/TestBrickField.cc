@@ -1,0 +1,235 @@
+// SPDX-License-Identifier: Apache-2.0
+// BrickField (the renderer's evaluation form) against the brute-force T-spline sum over every
+// anchor (Cox-de Boor, independent of both Bezier extraction and knot insertion), finite
+// differences and closed forms.
+#include "TestUtil.h"
+
+#include <tsvdb/model/BrickField.h>
+
+#include <gtest/gtest.h>
+
+#include <cstring>
+
+using namespace tsvdb;
+using namespace tsvdb::test;
+using model::BrickField;
+using model::EvalResult;
+
+namespace {
+
+std::vector<double> randomControl(std::mt19937_64& rng, size_t n)
+{
+    std::uniform_real_distribution<double> u(-1.0, 2.0);
+    std::vector<double> c(n);
+    for (double& v : c) v = u(rng);
+    return c;
+}
+
+/// Points inside @a box, with its corners and some points on faces and on integer planes
+/// (knots, cell faces, block faces), where the tie rules matter.
+std::vector<Vec3d> testPoints(std::mt19937_64& rng, const lattice::IntBox& box, int n)
+{
+    std::vector<Vec3d> pts;
+    for (int i = 0; i < n; ++i) {
+        Vec3d p = randomPoint(rng, box);
+        if (i % 4 == 1) p[i % 3] = std::floor(p[i % 3]);
+        if (i % 16 == 3) p[(i + 1) % 3] = box.lo[(i + 1) % 3];
+        if (i % 16 == 5) p[(i + 2) % 3] = box.hi[(i + 2) % 3];
+        pts.push_back(p);
+    }
+    for (int c = 0; c < 8; ++c)
+        pts.emplace_back(c & 1 ? box.hi[0] : box.lo[0], c & 2 ? box.hi[1] : box.lo[1], c & 4 ? box.hi[2] : box.lo[2]);
+    return pts;
+}
+
+/// The quotient sum p B / sum B and its derivatives from the brute-force sums.
+void bruteQuotient(const BruteSums& s, int c, double& v, double g[3], double h[6])
+{
+    const double iw = 1.0 / s.w[0];
+    v = s.n[c][0] * iw;
+    for (int a = 0; a < 3; ++a) g[a] = (s.n[c][1 + a] - v * s.w[1 + a]) * iw;
+    static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
+    for (int q = 0; q < 6; ++q)
+        h[q] = (s.n[c][4 + q] - v * s.w[4 + q] - g[ha[q]] * s.w[1 + hb[q]] - g[hb[q]] * s.w[1 + ha[q]]) * iw;
+}
+
+struct Config {
+    Coord origin;
+    int rootSize;
+    Coord counts;
+    int splits;
+};
+
+} // namespace
+
+TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
+{
+    // Unbalanced random octrees (knot vectors mixing spacings 1..8), roots of 4 (blocks across
+    // roots, a partial last block), 8 and 16 (spacings wider than a block), negative origins.
+    const Config configs[] = {{Coord(0), 8, Coord(2, 2, 1), 30},
+                              {Coord(-8, 16, -24), 4, Coord(3, 2, 5), 40},
+                              {Coord(8, -16, 0), 16, Coord(1, 2, 1), 45},
+                              {Coord(0), 8, Coord(1, 1, 1), 0}};
+    std::mt19937_64 rng(23);
+    size_t rational = 0;
+    for (const Config& cf : configs)
+        for (int channels : {1, 3}) {
+            TLattice lat = randomLattice(rng, cf.origin, cf.rootSize, cf.counts, cf.splits);
+            ASSERT_TRUE(lat.validate().empty());
+            const std::vector<double> cv = randomControl(rng, lat.anchorCount() * size_t(channels));
+            BrickField f;
+            f.build(lat, cv.data(), channels);
+            EXPECT_EQ(f.channels(), channels);
+            rational += f.rationalBrickCount();
+            double ev = 0, eg = 0, eh = 0;
+            for (const Vec3d& p : testPoints(rng, lat.domain(), 600)) {
+                EvalResult r;
+                ASSERT_TRUE(f.eval(p, 2, r)) << p;
+                const BruteSums s = bruteSums(lat, cv, channels, p);
+                for (int c = 0; c < channels; ++c) {
+                    double v, g[3], h[6];
+                    bruteQuotient(s, c, v, g, h);
+                    ev = std::max(ev, std::abs(r.value[c] - v));
+                    for (int a = 0; a < 3; ++a) eg = std::max(eg, std::abs(r.grad[c][a] - g[a]));
+                    for (int q = 0; q < 6; ++q) eh = std::max(eh, std::abs(r.hess[c][q] - h[q]));
+                }
+                // Lower orders give the same value (and gradient).
+                EvalResult r0, r1;
+                f.eval(p, 0, r0);
+                f.eval(p, 1, r1);
+                for (int c = 0; c < channels; ++c) {
+                    EXPECT_EQ(r0.value[c], r.value[c]);
+                    EXPECT_EQ(r1.value[c], r.value[c]);
+                    for (int a = 0; a < 3; ++a) EXPECT_EQ(r1.grad[c][a], r.grad[c][a]);
+                }
+            }
+            // Float coefficients: values to about 1e-7 of their scale (control values in
+            // [-1, 2]); derivatives scale with 1 / cell size.
+            EXPECT_LT(ev, 2e-6) << "root " << cf.rootSize << ", channels " << channels;
+            EXPECT_LT(eg, 2e-5) << "root " << cf.rootSize << ", channels " << channels;
+            EXPECT_LT(eh, 2e-4) << "root " << cf.rootSize << ", channels " << channels;
+        }
+    EXPECT_GT(rational, 0u) << "T-junctions must give rational bricks";
+}
+
+TEST(TestBrickField, DerivativesMatchFiniteDifferences)
+{
+    std::mt19937_64 rng(5);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 1, 1), 25);
+    const std::vector<double> cv = randomControl(rng, lat.anchorCount());
+    BrickField f;
+    f.build(lat, cv.data(), 1);
+    const double h = 1e-4;
+    lattice::IntBox inner = lat.domain();
+    for (int a = 0; a < 3; ++a) {
+        inner.lo[a] += 1;
+        inner.hi[a] -= 1;
+    }
+    for (int i = 0; i < 300; ++i) {
+        const Vec3d p = randomPoint(rng, inner);
+        EvalResult r;
+        f.eval(p, 2, r);
+        for (int a = 0; a < 3; ++a) {
+            Vec3d lo = p, hi = p;
+            lo[a] -= h;
+            hi[a] += h;
+            EvalResult rl, rh;
+            f.eval(lo, 1, rl);
+            f.eval(hi, 1, rh);
+            // Central differences, except across a knot plane (C2 there, but the third
+            // derivative jumps): compared where both sides lie in the same unit interval.
+            if (std::floor(lo[a]) != std::floor(hi[a])) continue;
+            EXPECT_NEAR(r.grad[0][a], (rh.value[0] - rl.value[0]) / (2 * h), 2e-3);
+            EXPECT_NEAR(r.hess[0][a], (rh.grad[0][a] - rl.grad[0][a]) / (2 * h), 2e-2);
+        }
+    }
+}
+
+TEST(TestBrickField, BoundsHoldTheFieldAndAreTight)
+{
+    std::mt19937_64 rng(31);
+    TLattice lat = randomLattice(rng, Coord(0, 0, -16), 8, Coord(3, 2, 2), 35);
+    // Constant 0.5, except one anchor at 3: far from it the bounds must be exactly [0.5, 0.5].
+    std::vector<double> cv(lat.anchorCount(), 0.5);
+    size_t spike = 0;
+    for (size_t a = 0; a < lat.anchorCount(); ++a)
+        if (!lat.anchors()[a].isPhantom() && lat.anchors()[a].position == Coord(12, 4, 0)) spike = a;
+    cv[spike] = 3.0;
+    BrickField f;
+    f.build(lat, cv.data(), 1);
+    const lattice::IntBox& sup = lat.support(spike);
+    size_t far = 0, near = 0;
+    for (int i = 0; i < 400; ++i) {
+        const Vec3d lo = randomPoint(rng, lat.domain());
+        const Vec3d hi = lo + Vec3d(std::uniform_real_distribution<double>(0.1, 9.0)(rng));
+        double mn = 0, mx = 0;
+        ASSERT_TRUE(f.valueBounds(lo, hi, &mn, &mx));
+        EXPECT_GE(mn, 0.5 - 1e-6);
+        EXPECT_LE(mx, 3.0 + 1e-6);
+        for (int q = 0; q < 30; ++q) {
+            Vec3d p;
+            for (int a = 0; a < 3; ++a)
+                p[a] = std::min(std::uniform_real_distribution<double>(lo[a], hi[a])(rng), double(lat.domain().hi[a]));
+            EvalResult r;
+            f.eval(p, 0, r);
+            EXPECT_GE(r.value[0], mn - 1e-6);
+            EXPECT_LE(r.value[0], mx + 1e-6);
+        }
+        bool meets = true;
+        for (int a = 0; a < 3; ++a) meets = meets && lo[a] < sup.hi[a] + 4 && sup.lo[a] - 4 < hi[a];
+        if (!meets) {
+            ++far;
+            EXPECT_EQ(mn, 0.5);
+            EXPECT_EQ(mx, 0.5);
+        } else if (mx > 0.6) {
+            ++near;
+        }
+    }
+    EXPECT_GT(far, 50u);
+    EXPECT_GT(near, 0u);
+    double mn = 0, mx = 0;
+    EXPECT_FALSE(f.valueBounds(Vec3d(100), Vec3d(101), &mn, &mx));
+}
+
+TEST(TestBrickField, ConstantFieldsStoreNoBricks)
+{
+    std::mt19937_64 rng(2);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 2), 30);
+    const std::vector<double> cv(lat.anchorCount() * 3, 0.25);
+    BrickField f;
+    f.build(lat, cv.data(), 3);
+    EXPECT_EQ(f.brickCount(), 0u);
+    EXPECT_EQ(f.blockCount(), 8u);
+    for (const Vec3d& p : testPoints(rng, lat.domain(), 200)) {
+        EvalResult r;
+        ASSERT_TRUE(f.eval(p, 2, r));
+        for (int c = 0; c < 3; ++c) {
+            EXPECT_EQ(r.value[c], 0.25);
+            for (int a = 0; a < 3; ++a) EXPECT_EQ(r.grad[c][a], 0.0);
+        }
+    }
+}
+
+TEST(TestBrickField, SameBitsForAnyThreadCountAndFalseOutside)
+{
+    std::mt19937_64 rng(44);
+    TLattice lat = randomLattice(rng, Coord(-16, 0, 0), 8, Coord(4, 3, 2), 120);
+    const std::vector<double> cv = randomControl(rng, lat.anchorCount());
+    BrickField a, b;
+    a.build(lat, cv.data(), 1, true);
+    b.build(lat, cv.data(), 1, false);
+    ASSERT_EQ(a.coefficientCount(), b.coefficientCount());
+    ASSERT_EQ(a.brickCount(), b.brickCount());
+    for (const Vec3d& p : testPoints(rng, lat.domain(), 2000)) {
+        EvalResult ra, rb;
+        a.eval(p, 2, ra);
+        b.eval(p, 2, rb);
+        EXPECT_EQ(std::memcmp(&ra, &rb, sizeof(EvalResult)), 0) << p;
+    }
+    EvalResult r;
+    r.value[0] = 7.0;
+    EXPECT_FALSE(a.eval(Vec3d(-16.5, 1, 1), 0, r));
+    EXPECT_FALSE(a.eval(Vec3d(0, 24.001, 1), 0, r));
+    EXPECT_EQ(r.value[0], 7.0);
+    EXPECT_TRUE(a.eval(Vec3d(16, 24, 16), 0, r));
+}
