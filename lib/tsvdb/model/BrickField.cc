@@ -10,6 +10,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <unordered_map>
 
@@ -165,27 +166,35 @@ inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals
     }
 }
 
-/// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
-/// at @a c (x fastest, rows @a sy apart, layers @a sz apart), as BezierField contracts:
-/// r: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
-template <int Order> inline void contract(const float* c, size_t sy, size_t sz, const double (&w)[3][3][4], double* r)
+/// Four floats (GCC / Clang vector extension: SSE on x86-64, NEON on ARM).
+typedef float V4 __attribute__((vector_size(16)));
+
+inline V4 load4(const float* p)
 {
-    double tz[Order + 1][16];
-    for (int f = 0; f <= Order; ++f)
-        for (int y = 0; y < 4; ++y)
-            for (int x = 0; x < 4; ++x) {
-                const float* p = c + x + sy * size_t(y);
-                tz[f][x + 4 * y] = p[0] * w[2][f][0] + p[sz] * w[2][f][1] + p[2 * sz] * w[2][f][2] + p[3 * sz] * w[2][f][3];
-            }
-    double ty[Order + 1][Order + 1][4];
+    V4 v;
+    std::memcpy(&v, p, sizeof(V4)); // unaligned
+    return v;
+}
+
+/// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
+/// at @a c (x fastest, rows @a sy apart, layers @a sz apart), in float: each row of four x
+/// values is one vector, so z and y are contracted by whole rows and x by one dot product.
+/// r: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
+template <int Order> inline void contract(const float* c, size_t sy, size_t sz, const float (&w)[3][3][4], double* r)
+{
+    V4 tz[Order + 1][4] = {};
+    for (int z = 0; z < 4; ++z)
+        for (int y = 0; y < 4; ++y) {
+            const V4 row = load4(c + sy * size_t(y) + sz * size_t(z));
+            for (int f = 0; f <= Order; ++f) tz[f][y] += row * w[2][f][z];
+        }
+    V4 ty[Order + 1][Order + 1];
     for (int f = 0; f <= Order; ++f)
         for (int e = 0; e + f <= Order; ++e)
-            for (int i = 0; i < 4; ++i)
-                ty[f][e][i] = tz[f][i] * w[1][e][0] + tz[f][4 + i] * w[1][e][1] + tz[f][8 + i] * w[1][e][2] +
-                              tz[f][12 + i] * w[1][e][3];
+            ty[f][e] = tz[f][0] * w[1][e][0] + tz[f][1] * w[1][e][1] + tz[f][2] * w[1][e][2] + tz[f][3] * w[1][e][3];
     auto x = [&](int d, int e, int f) {
-        const double* t = ty[f][e];
-        return t[0] * w[0][d][0] + t[1] * w[0][d][1] + t[2] * w[0][d][2] + t[3] * w[0][d][3];
+        const V4 t = ty[f][e];
+        return double(t[0] * w[0][d][0] + t[1] * w[0][d][1] + t[2] * w[0][d][2] + t[3] * w[0][d][3]);
     };
     r[0] = x(0, 0, 0);
     if (Order >= 1) {
@@ -232,23 +241,35 @@ struct Scratch {
     std::vector<double> r[3], t0, t1; // refinement matrices and passes
 };
 
-/// Add the sums @a coarse (spacing @a S) to @a fine (spacing @a s, a divisor), refined by knot
-/// insertion: per axis, coarse function G is sum_g R(g, G) fine functions, R from alpha of its
-/// knots at spacing s; applied as three one-axis passes.
-void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int channels, Scratch& sc, const int32_t size[3])
+/// Add the sums @a coarse (spacing 2s) to @a fine (spacing s), refined by knot insertion: per
+/// axis, coarse function G is sum_g R(g, G) fine functions, R from alpha of its knots at
+/// spacing s (a band of at most three coarse functions per fine one: 1/8 (1, 6, 1) and
+/// 1/2 (1, 1) inside, other weights at the clamped faces); applied as three one-axis passes.
+/// The levels of a block are refined one halving at a time, coarsest first, so each is
+/// refined through every finer one: the cost is that of the last, finest step.
+void refineInto(const Level& coarse, Level& fine, int32_t s, int channels, Scratch& sc, const int32_t size[3])
 {
+    int32_t band[3][32][2]; // per axis and fine index: the coarse range [first, last]
     for (int a = 0; a < 3; ++a) {
         std::vector<double>& R = sc.r[a];
         R.assign(size_t(fine.m[a]) * size_t(coarse.m[a]), 0.0);
+        for (int32_t g = 0; g < fine.m[a]; ++g) {
+            band[a][g][0] = coarse.m[a];
+            band[a][g][1] = -1;
+        }
         for (int32_t G = 0; G < coarse.m[a]; ++G) {
             const int32_t j = coarse.g0[a] + G + 1; // coarse function index
+            const int32_t S = 2 * s;
             const std::array<int32_t, 5> t{{levelKnot(size[a], S, j), levelKnot(size[a], S, j + 1), levelKnot(size[a], S, j + 2),
                                             levelKnot(size[a], S, j + 3), levelKnot(size[a], S, j + 4)}};
             int32_t a0 = 0;
             const Alpha& al = sc.alpha.get(t, s, size[a], a0);
             for (size_t q = 0; q < al.w.size(); ++q) {
                 const int32_t g = a0 + int32_t(q) - fine.g0[a];
-                if (g >= 0 && g < fine.m[a]) R[size_t(g) * size_t(coarse.m[a]) + size_t(G)] = al.w[q];
+                if (g < 0 || g >= fine.m[a] || al.w[q] == 0.0) continue;
+                R[size_t(g) * size_t(coarse.m[a]) + size_t(G)] = al.w[q];
+                band[a][g][0] = std::min(band[a][g][0], G);
+                band[a][g][1] = std::max(band[a][g][1], G);
             }
         }
     }
@@ -258,7 +279,7 @@ void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int chan
         const double* src = c < channels ? coarse.num.data() + size_t(c) * coarse.vol : coarse.den.data();
         double* dst = c < channels ? fine.num.data() + size_t(c) * fine.vol : fine.den.data();
         // x: (cm0, cm1, cm2) -> (fm0, cm1, cm2)
-        sc.t0.assign(size_t(fm[0]) * size_t(cm[1]) * size_t(cm[2]), 0.0);
+        sc.t0.resize(size_t(fm[0]) * size_t(cm[1]) * size_t(cm[2]));
         for (int32_t z = 0; z < cm[2]; ++z)
             for (int32_t y = 0; y < cm[1]; ++y) {
                 const double* in = src + (size_t(z) * size_t(cm[1]) + size_t(y)) * size_t(cm[0]);
@@ -266,7 +287,7 @@ void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int chan
                 for (int32_t g = 0; g < fm[0]; ++g) {
                     const double* row = sc.r[0].data() + size_t(g) * size_t(cm[0]);
                     double v = 0.0;
-                    for (int32_t G = 0; G < cm[0]; ++G) v += row[G] * in[G];
+                    for (int32_t G = band[0][g][0]; G <= band[0][g][1]; ++G) v += row[G] * in[G];
                     out[g] = v;
                 }
             }
@@ -276,9 +297,8 @@ void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int chan
             for (int32_t g = 0; g < fm[1]; ++g) {
                 const double* row = sc.r[1].data() + size_t(g) * size_t(cm[1]);
                 double* out = sc.t1.data() + (size_t(z) * size_t(fm[1]) + size_t(g)) * size_t(fm[0]);
-                for (int32_t G = 0; G < cm[1]; ++G) {
+                for (int32_t G = band[1][g][0]; G <= band[1][g][1]; ++G) {
                     const double w = row[G];
-                    if (w == 0.0) continue;
                     const double* in = sc.t0.data() + (size_t(z) * size_t(cm[1]) + size_t(G)) * size_t(fm[0]);
                     for (int32_t x = 0; x < fm[0]; ++x) out[x] += w * in[x];
                 }
@@ -288,9 +308,8 @@ void refineInto(const Level& coarse, int32_t S, Level& fine, int32_t s, int chan
         for (int32_t g = 0; g < fm[2]; ++g) {
             const double* row = sc.r[2].data() + size_t(g) * size_t(cm[2]);
             double* out = dst + size_t(g) * plane;
-            for (int32_t G = 0; G < cm[2]; ++G) {
+            for (int32_t G = band[2][g][0]; G <= band[2][g][1]; ++G) {
                 const double w = row[G];
-                if (w == 0.0) continue;
                 const double* in = sc.t1.data() + size_t(G) * plane;
                 for (size_t i = 0; i < plane; ++i) out[i] += w * in[i];
             }
@@ -317,6 +336,9 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
     const auto& anchors = lat.anchors();
     const int32_t cap = lat.rootSize();
     const bool oneRoot = cap % 8 == 0; // a block lies inside one root: its anchors are that root's
+    const std::vector<uint64_t>& keys = lat.anchorKeys();
+    constexpr int kb = lattice::TLattice::kAnchorKeyBits;
+    constexpr uint64_t kbMask = (uint64_t(1) << kb) - 1;
 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
@@ -405,11 +427,14 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
                 L.used = true;
                 const double* p = control + size_t(ai) * size_t(channels);
                 if (compact[ai].shift & 16) { // one function, at the anchor
-                    const lattice::Coord& pos = anchors[ai].position;
+                    // The position relative to the origin from the anchor's key (8 bytes, not
+                    // the anchor's 76).
+                    const uint64_t key = keys[ai] >> 5;
+                    const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
                     int32_t q[3];
                     bool inside = true;
                     for (int ax = 0; ax < 3; ++ax) {
-                        q[ax] = ((pos[ax] - mOrigin[ax]) >> l) - L.g0[ax];
+                        q[ax] = (rel[ax] >> l) - L.g0[ax];
                         inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
                     }
                     if (!inside) continue;
@@ -446,9 +471,12 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
                         }
                     }
             }
-            for (int l = shift + 1; l <= top; ++l) {
-                const Level& L = sc.levels[size_t(l)];
-                if (L.used) refineInto(L, 1 << l, *fine, 1 << shift, channels, sc, mSize.data());
+            for (int l = top; l > shift; --l) {
+                Level& L = sc.levels[size_t(l)];
+                if (!L.used) continue;
+                Level& F = sc.levels[size_t(l - 1)];
+                refineInto(L, F, 1 << (l - 1), channels, sc, mSize.data());
+                F.used = true;
             }
             const int32_t* m = fine->m;
             const size_t vol = fine->vol;
@@ -503,12 +531,15 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
 {
     const int32_t s = 1 << b.shift;
     const double inv = 1.0 / s;
-    double w[3][3][4];
+    float w[3][3][4];
     int32_t l[3];
     for (int a = 0; a < 3; ++a) {
         const int32_t intervals = mSize[size_t(a)] >> b.shift;
         const int32_t k = std::min(std::max(int32_t(std::floor(x[a] * inv)), 0), intervals - 1);
-        weights(x[a], k, s, mSize[size_t(a)], intervals, inv, w[a]);
+        double wd[3][4];
+        weights(x[a], k, s, mSize[size_t(a)], intervals, inv, wd);
+        for (int d = 0; d <= Order; ++d)
+            for (int q = 0; q < 4; ++q) w[a][d][q] = float(wd[d][q]);
         l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
     }
     const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
