@@ -325,9 +325,9 @@ int main(int argc, char** argv)
         const auto threads = tool::limitThreads(o.cpus);
         openvdb::initialize();
         const std::vector<uint8_t> bytes = io::readFileBytes(o.input);
-        // Lazy extraction: rays of an opaque volume touch a fraction of the model's cells.
+        // The attributes as bricks, the form the renderer evaluates: no Bezier elements.
         io::ReadOptions ro;
-        ro.extraction = model::Extraction::Lazy;
+        ro.extraction = model::Extraction::Bricks;
         const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input, ro);
         const uint32_t checksum = uint32_t(crc32(0L, bytes.data(), uInt(bytes.size())));
         if (!o.labels.empty()) {

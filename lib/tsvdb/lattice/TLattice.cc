@@ -1293,7 +1293,14 @@ std::vector<bool> TLattice::structureBits() const
 
 void TLattice::setStructureBits(const std::vector<bool>& bits)
 {
-    mNodes.resize(size_t(rootCount()));
+    // One bit per node, pre-order: a consistent structure has rootCount() + 8 x (ones) bits,
+    // and that many nodes, reserved at once (growth by doubling would leave up to half unused).
+    const size_t ones = size_t(std::count(bits.begin(), bits.end(), true));
+    if (bits.size() != size_t(rootCount()) + 8 * ones)
+        throw ValueError("lattice structure has " + std::to_string(bits.size()) + " bits for " +
+                         std::to_string(size_t(rootCount()) + 8 * ones) + " nodes");
+    mNodes.resize(size_t(rootCount())); // the roots (made by the constructor) stay
+    mNodes.reserve(bits.size());
     for (Node& n : mNodes) {
         n.firstChild = -1;
         n.leaf = -1;

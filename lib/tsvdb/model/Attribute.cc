@@ -105,15 +105,23 @@ void Attribute::setControlValues(std::vector<double> values, bool threaded)
     }
     mControl = std::move(values);
     mQuantStep = 0.0; // new values: quantise() marks them again
-    if (mExtraction == Extraction::Lazy)
+    mBricks.reset();
+    if (mExtraction == Extraction::Bricks) {
+        mField = BezierField();
+        auto bricks = std::make_shared<BrickField>();
+        bricks->build(*mLattice, mControl.data(), channels(), threaded);
+        mBricks = std::move(bricks);
+    } else if (mExtraction == Extraction::Lazy) {
         mField.buildLazy(mLattice, mControl.data(), channels(), mPrecision == Precision::Float64);
-    else
+    } else {
         mField.build(*mLattice, mControl.data(), channels(), mPrecision == Precision::Float64, threaded);
+    }
 }
 
 void Attribute::setLattice(lattice::TLattice lat, std::vector<double> values, bool threaded)
 {
-    lat.build(/*elementAnchors=*/mExtraction == Extraction::Eager); // lazy extraction filters cell anchors
+    // Lazy extraction filters cell anchors; bricks read the roots' anchor lists.
+    lat.build(/*elementAnchors=*/mExtraction == Extraction::Eager);
     mLattice = std::make_shared<const lattice::TLattice>(std::move(lat));
     setControlValues(std::move(values), threaded);
 }

@@ -6,6 +6,7 @@
 
 #include <tsvdb/lattice/TLattice.h>
 #include <tsvdb/model/BezierField.h>
+#include <tsvdb/model/BrickField.h>
 #include <tsvdb/model/FitStats.h>
 
 #include <memory>
@@ -87,7 +88,13 @@ public:
     const std::vector<float>& blockErrors() const { return mBlockErrors; }
     void setBlockErrors(std::vector<float> e) { mBlockErrors = std::move(e); }
 
+    /// The Bezier evaluation structures; empty when the attribute was made with
+    /// Extraction::Bricks (then bricks() evaluates it).
     const BezierField& field() const { return mField; }
+    /// With Extraction::Bricks, the attribute as bricks of uniform B-spline coefficients
+    /// (shared by copies); else null.
+    const BrickField* bricks() const { return mBricks.get(); }
+    Extraction extraction() const { return mExtraction; }
 
 private:
     /// @throw ValueError for an empty name or a background of the wrong channel count.
@@ -104,6 +111,7 @@ private:
     FitStats mStats;
     std::vector<float> mBlockErrors;
     BezierField mField;
+    std::shared_ptr<const BrickField> mBricks;
 };
 
 } // namespace model

@@ -37,9 +37,12 @@ using Vec3d = openvdb::math::Vec3d;
 /// Maximum channels of one attribute (scalar or RGB/vector).
 constexpr int kMaxChannels = 3;
 
-/// When the Bezier coefficients are computed: all when the field is built (Eager), or per
-/// element on the first evaluation inside it (Lazy; evaluation stays thread-safe).
-enum class Extraction : uint8_t { Eager = 0, Lazy = 1 };
+/// How an attribute is made ready for evaluation: Bezier coefficients for every element when
+/// it is built (Eager), or per element on the first evaluation inside it (Lazy; evaluation
+/// stays thread-safe); or no Bezier elements at all but bricks of uniform B-spline coefficients
+/// per 8^3 block (Bricks, see BrickField.h: float coefficients, memory in proportion to the
+/// blocks, nothing extracted while evaluating; what a renderer wants).
+enum class Extraction : uint8_t { Eager = 0, Lazy = 1, Bricks = 2 };
 
 /// Value and derivatives of all channels of an attribute at one point, in the coordinates
 /// the evaluation was asked in (index or world). Hessian order: xx, yy, zz, xy, xz, yz.

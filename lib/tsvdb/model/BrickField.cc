@@ -332,7 +332,8 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
     }
     const size_t nb = size_t(mBlockCounts[0]) * size_t(mBlockCounts[1]) * size_t(mBlockCounts[2]);
     mBlocks.assign(nb, Block());
-    std::vector<std::vector<float>> bricks(nb);
+    mBricks.assign(nb, std::vector<float>());
+    std::vector<std::vector<float>>& bricks = mBricks;
     const auto& anchors = lat.anchors();
     const int32_t cap = lat.rootSize();
     const bool oneRoot = cap % 8 == 0; // a block lies inside one root: its anchors are that root's
@@ -508,22 +509,13 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
                 for (size_t i = 0; i < vol; ++i) out[vol * size_t(channels) + i] = float(sc.den[i]);
         }
     });
-    // Bricks in block order.
-    size_t total = 0;
-    mBrickCount = mRationalCount = 0;
+    mCoefficients = mBrickCount = mRationalCount = 0;
     for (size_t i = 0; i < nb; ++i) {
-        mBlocks[i].offset = total;
-        total += bricks[i].size();
+        mBlocks[i].coeffs = bricks[i].empty() ? nullptr : bricks[i].data();
+        mCoefficients += bricks[i].size();
         if (!bricks[i].empty()) ++mBrickCount;
         if (mBlocks[i].flags & kRational) ++mRationalCount;
     }
-    mCoeffs.assign(total, 0.0f);
-    util::forRange(nb, threaded, 64, [&](size_t b, size_t e) {
-        for (size_t i = b; i < e; ++i) {
-            std::copy(bricks[i].begin(), bricks[i].end(), mCoeffs.begin() + std::ptrdiff_t(mBlocks[i].offset));
-            std::vector<float>().swap(bricks[i]);
-        }
-    });
 }
 
 template <int Order>
@@ -543,7 +535,7 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
         l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
     }
     const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
-    const float* base = mCoeffs.data() + b.offset + size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
+    const float* base = b.coeffs + size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
     double r[10];
     double d[10] = {1, 0, 0, 0, 0, 0, 0, 0, 0, 0};
     const bool rational = (b.flags & kRational) != 0;
@@ -634,7 +626,7 @@ bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, dou
                     g1[a] = k1 - base + 3;
                 }
                 const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
-                const float* c = mCoeffs.data() + b.offset;
+                const float* c = b.coeffs;
                 const bool rational = (b.flags & kRational) != 0;
                 for (int32_t z = g0[2]; z <= g1[2]; ++z)
                     for (int32_t y = g0[1]; y <= g1[1]; ++y)

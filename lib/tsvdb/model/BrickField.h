@@ -39,6 +39,11 @@ namespace model {
 class BrickField {
 public:
     BrickField() = default;
+    /// Blocks point into their bricks: movable, not copyable (share it through a pointer).
+    BrickField(const BrickField&) = delete;
+    BrickField& operator=(const BrickField&) = delete;
+    BrickField(BrickField&&) = default;
+    BrickField& operator=(BrickField&&) = default;
 
     /// Rewrite the attribute with @a lattice (built, with or without element anchors) and
     /// control values laid out anchor-major (control[a * channels + c]). The result does not
@@ -53,9 +58,12 @@ public:
     size_t brickCount() const { return mBrickCount; }
     size_t rationalBrickCount() const { return mRationalCount; }
     /// Coefficients stored in bricks.
-    size_t coefficientCount() const { return mCoeffs.size(); }
+    size_t coefficientCount() const { return mCoefficients; }
     /// Bytes held (block records and bricks).
-    size_t memoryBytes() const { return mBlocks.size() * sizeof(Block) + mCoeffs.size() * sizeof(float); }
+    size_t memoryBytes() const
+    {
+        return mBlocks.size() * sizeof(Block) + mBricks.size() * sizeof(std::vector<float>) + mCoefficients * sizeof(float);
+    }
 
     /// Evaluate at index point @a p (value for @a order 0, + gradient for 1, + Hessian for 2;
     /// index-space derivatives, Hessian order xx, yy, zz, xy, xz, yz).
@@ -67,7 +75,7 @@ public:
 
 private:
     struct Block {
-        uint64_t offset = 0;  ///< first coefficient in mCoeffs (N per channel, then D if rational)
+        const float* coeffs = nullptr; ///< the brick (N per channel, then D if rational), in mBricks
         uint8_t shift = 0;    ///< knot spacing 1 << shift
         uint8_t flags = 0;    ///< kConstant, kRational
         uint8_t dims[3] = {0, 0, 0}; ///< brick extent per axis: block voxels / spacing + 3
@@ -86,8 +94,8 @@ private:
     std::array<int32_t, 3> mSize{{0, 0, 0}};        ///< domain extent (voxels)
     std::array<int32_t, 3> mBlockCounts{{0, 0, 0}}; ///< blocks per axis (the last may be partial)
     std::vector<Block> mBlocks;                     ///< x fastest
-    std::vector<float> mCoeffs;
-    size_t mBrickCount = 0, mRationalCount = 0;
+    std::vector<std::vector<float>> mBricks;        ///< per block; empty for a constant one
+    size_t mCoefficients = 0, mBrickCount = 0, mRationalCount = 0;
 };
 
 } // namespace model

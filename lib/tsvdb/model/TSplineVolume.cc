@@ -116,7 +116,7 @@ bool TSplineVolume::evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResu
         fillBackground(a, out);
         return false;
     }
-    if (!a.field().eval(ijk, order, out)) {
+    if (!(a.bricks() ? a.bricks()->eval(ijk, order, out) : a.field().eval(ijk, order, out))) {
         fillBackground(a, out);
         return false;
     }
@@ -175,7 +175,10 @@ void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int 
     const Attribute& a = mAttributes.at(attr);
     util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
         uint8_t inside[kBatch];
-        a.field().evalBatch(ijk + first, m, order, out + first, inside);
+        if (const BrickField* b = a.bricks())
+            for (size_t i = 0; i < m; ++i) inside[i] = b->eval(ijk[first + i], order, out[first + i]) ? 1 : 0;
+        else
+            a.field().evalBatch(ijk + first, m, order, out + first, inside);
         for (size_t i = 0; i < m; ++i)
             if (!inside[i] || (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk[first + i])))
                 fillBackground(a, out[first + i]);

@@ -152,8 +152,11 @@ struct Renderer::Impl {
     AttributeChoice choice;
     const Attribute* scalar = nullptr;
     const Attribute* color = nullptr;
-    /// The attributes rendered, in the form evaluated along rays (see model/BrickField.h).
-    model::BrickField scalarField, colorField;
+    /// The attributes rendered, in the form evaluated along rays (see model/BrickField.h): the
+    /// attributes' own bricks (a model read with Extraction::Bricks), else built here.
+    const model::BrickField* scalarField = nullptr;
+    const model::BrickField* colorField = nullptr;
+    model::BrickField ownScalar, ownColor;
     std::unique_ptr<BlockScene> scene;
     Box domainBox;
     std::unique_ptr<ShadowGrid> shadow;
@@ -175,7 +178,7 @@ struct Renderer::Impl {
         ++c.evaluations;
         // With skipping, samples lie in visible boxes, inside active blocks; without it, the
         // background outside them, as the model's masked evaluation gives.
-        if (!((s.skip || model.isActiveAt(p)) && scalarField.eval(p, order, r))) {
+        if (!((s.skip || model.isActiveAt(p)) && scalarField->eval(p, order, r))) {
             r = EvalResult();
             r.value[0] = scalar->background()[0];
         }
@@ -184,7 +187,7 @@ struct Renderer::Impl {
     /// The colour at @a p (the background outside the active blocks when not skipping).
     bool colorAt(const Vec3d& p, EvalResult& col) const
     {
-        return (s.skip || model.isActiveAt(p)) && colorField.eval(p, 0, col);
+        return (s.skip || model.isActiveAt(p)) && colorField->eval(p, 0, col);
     }
 
     /// Boundary field from the scalar value (and its derivative with respect to the value).
@@ -522,8 +525,13 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     }
     // The scalar (and colour) as bricks of uniform B-spline coefficients, exact to float
     // rounding: no Bezier extraction while rendering, and memory in proportion to the blocks.
-    im.scalarField.build(im.scalar->lattice(), im.scalar->controlValues().data(), im.scalar->channels(), threaded);
-    if (im.color) im.colorField.build(im.color->lattice(), im.color->controlValues().data(), im.color->channels(), threaded);
+    auto bricksOf = [threaded](const Attribute& a, model::BrickField& own) {
+        if (a.bricks()) return a.bricks();
+        own.build(a.lattice(), a.controlValues().data(), a.channels(), threaded);
+        return static_cast<const model::BrickField*>(&own);
+    };
+    im.scalarField = bricksOf(*im.scalar, im.ownScalar);
+    if (im.color) im.colorField = bricksOf(*im.color, im.ownColor);
     im.ext = settings.scatter + settings.absorb;
     for (int c = 0; c < 3; ++c) im.albedo[c] = settings.lightColor[c] * settings.scatter[c] / im.ext[c];
 
@@ -558,7 +566,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                                vb.min()[2] - 0.5 + sub * (q / (per * per)));
                 const Vec3d hi = lo + Vec3d(sub);
                 double vmin = 0, vmax = 0;
-                if (!im.scalarField.valueBounds(lo, hi, &vmin, &vmax)) continue;
+                if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax)) continue;
                 const double omax = mChoice.shading == Shading::Transfer  ? settings.transfer.maxOpacity(vmin, vmax)
                                      : mChoice.shading == Shading::Surface ? (im.surfSign > 0 ? vmax - im.iso : im.iso - vmin)
                                                                            : vmax;
@@ -632,7 +640,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         ss.spacing = settings.shadowGrid;
         ss.cutoff = settings.cutoff;
         ss.lazy = true; // columns from the light down to the visible samples only
-        const model::BrickField* field = &im.scalarField;
+        const model::BrickField* field = im.scalarField;
         const double bg = im.scalar->background()[0];
         auto density = [&model, field, bg](const Vec3d* p, size_t n, double* out) {
             EvalResult r;
@@ -784,9 +792,12 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->shadowGridPoints = im.shadowPoints;
         stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
-        stats->fieldBlocks = im.scalarField.blockCount() + im.colorField.blockCount();
-        stats->fieldBricks = im.scalarField.brickCount() + im.colorField.brickCount();
-        stats->fieldBytes = im.scalarField.memoryBytes() + im.colorField.memoryBytes();
+        for (const model::BrickField* f : {im.scalarField, im.colorField})
+            if (f && (f != im.colorField || im.colorField != im.scalarField)) {
+                stats->fieldBlocks += f->blockCount();
+                stats->fieldBricks += f->brickCount();
+                stats->fieldBytes += f->memoryBytes();
+            }
         stats->renderSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }
     return img;
