@@ -343,27 +343,57 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
-    // on its position at that spacing: 8 bytes read per anchor and block instead of 100.
+    // on its position at that spacing; for the others, their coefficients at that spacing
+    // (alpha per axis). A block then reads 4 bytes per uniform anchor (and its key), 40 per
+    // other one, instead of the 100 of the anchor and its support, for each block it meets.
     struct Compact {
         int32_t shift = 0; ///< log2 of the spacing; + 16 when uniform
+        uint32_t other = 0; ///< not uniform: index into others
     };
+    struct Other {
+        const Alpha* alpha[3];
+        int32_t g0[3];
+    };
+    tbb::enumerable_thread_specific<Scratch> scratch;
     std::vector<Compact> compact(anchors.size());
-    util::forRange(anchors.size(), threaded, 4096, [&](size_t b, size_t e) {
-        for (size_t a = b; a < e; ++a) {
-            const int32_t s = anchorSpacing(anchors[a], mOrigin, cap);
-            int32_t shift = 0;
-            while ((1 << shift) < s) ++shift;
-            bool uniform = true;
-            for (int ax = 0; ax < 3 && uniform; ++ax) {
-                const auto& k = anchors[a].knots[size_t(ax)];
-                uniform = k[1] - k[0] == s && k[2] - k[1] == s && k[3] - k[2] == s && k[4] - k[3] == s &&
-                          k[0] - mOrigin[ax] >= 0 && k[4] - mOrigin[ax] <= mSize[size_t(ax)];
+    constexpr size_t kRange = 65536; // fixed ranges: others in anchor order for any thread count
+    const size_t nrange = (anchors.size() + kRange - 1) / kRange;
+    std::vector<size_t> otherAt(nrange + 1, 0);
+    util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r)
+            for (size_t a = r * kRange; a < std::min(anchors.size(), (r + 1) * kRange); ++a) {
+                const int32_t s = anchorSpacing(anchors[a], mOrigin, cap);
+                int32_t shift = 0;
+                while ((1 << shift) < s) ++shift;
+                bool uniform = true;
+                for (int ax = 0; ax < 3 && uniform; ++ax) {
+                    const auto& k = anchors[a].knots[size_t(ax)];
+                    uniform = k[1] - k[0] == s && k[2] - k[1] == s && k[3] - k[2] == s && k[4] - k[3] == s &&
+                              k[0] - mOrigin[ax] >= 0 && k[4] - mOrigin[ax] <= mSize[size_t(ax)];
+                }
+                compact[a].shift = shift + (uniform ? 16 : 0);
+                if (!uniform) ++otherAt[r + 1];
             }
-            compact[a].shift = shift + (uniform ? 16 : 0);
+    });
+    for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] += otherAt[r];
+    std::vector<Other> others(otherAt[nrange]);
+    util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
+        Scratch& sc = scratch.local();
+        for (size_t r = b; r < e; ++r) {
+            size_t o = otherAt[r];
+            for (size_t a = r * kRange; a < std::min(anchors.size(), (r + 1) * kRange); ++a) {
+                if (compact[a].shift & 16) continue;
+                Other& ot = others[o];
+                compact[a].other = uint32_t(o++);
+                for (int ax = 0; ax < 3; ++ax) {
+                    std::array<int32_t, 5> t;
+                    for (int q = 0; q < 5; ++q) t[size_t(q)] = anchors[a].knots[size_t(ax)][size_t(q)] - mOrigin[ax];
+                    ot.alpha[ax] = &sc.alpha.get(t, 1 << compact[a].shift, mSize[size_t(ax)], ot.g0[ax]);
+                }
+            }
         }
     });
 
-    tbb::enumerable_thread_specific<Scratch> scratch;
     util::forRange(nb, threaded, 8, [&](size_t b, size_t e) {
         Scratch& sc = scratch.local();
         for (size_t bi = b; bi < e; ++bi) {
@@ -444,14 +474,9 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
                     for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
                     continue;
                 }
-                const lattice::Anchor& an = anchors[ai];
-                const Alpha* al[3];
-                int32_t a0[3];
-                for (int ax = 0; ax < 3; ++ax) {
-                    std::array<int32_t, 5> t;
-                    for (int q = 0; q < 5; ++q) t[size_t(q)] = an.knots[size_t(ax)][size_t(q)] - mOrigin[ax];
-                    al[ax] = &sc.alpha.get(t, 1 << l, mSize[size_t(ax)], a0[ax]);
-                }
+                const Other& ot = others[compact[ai].other];
+                const Alpha* const* al = ot.alpha;
+                const int32_t* a0 = ot.g0;
                 int32_t lo[3], hi[3];
                 bool empty = false;
                 for (int ax = 0; ax < 3; ++ax) {
