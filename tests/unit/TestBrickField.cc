@@ -4,11 +4,14 @@
 // differences and closed forms.
 #include "TestUtil.h"
 
+#include <tsvdb/io/TsFile.h>
 #include <tsvdb/model/BrickField.h>
+#include <tsvdb/model/TSplineVolume.h>
 
 #include <gtest/gtest.h>
 
 #include <cstring>
+#include <unistd.h>
 
 using namespace tsvdb;
 using namespace tsvdb::test;
@@ -232,4 +235,66 @@ TEST(TestBrickField, SameBitsForAnyThreadCountAndFalseOutside)
     EXPECT_FALSE(a.eval(Vec3d(0, 24.001, 1), 0, r));
     EXPECT_EQ(r.value[0], 7.0);
     EXPECT_TRUE(a.eval(Vec3d(16, 24, 16), 0, r));
+}
+
+TEST(TestBrickField, NoRationalBricksWithoutTJunctions)
+{
+    // A uniform lattice is the clamped tensor-product B-spline: the basis sums to one and
+    // every brick is polynomial (no denominator).
+    std::mt19937_64 rng(8);
+    TLattice lat(Coord(-4, 8, 0), 4, Coord(3, 2, 2));
+    lat.refineUniform(2);
+    lat.build();
+    const std::vector<double> cv = randomControl(rng, lat.anchorCount());
+    BrickField f;
+    f.build(lat, cv.data(), 1);
+    EXPECT_GT(f.brickCount(), 0u);
+    EXPECT_EQ(f.rationalBrickCount(), 0u);
+    for (const Vec3d& p : testPoints(rng, lat.domain(), 300)) {
+        EvalResult r;
+        f.eval(p, 0, r);
+        const BruteSums s = bruteSums(lat, cv, 1, p);
+        EXPECT_NEAR(s.w[0], 1.0, 1e-12);
+        EXPECT_NEAR(r.value[0], s.n[0][0], 2e-6);
+    }
+}
+
+TEST(TestBrickField, ModelReadAsBricksEvaluatesLikeBezier)
+{
+    // Extraction::Bricks through the model's API (masked and batched evaluation, a .ts read)
+    // agrees with the eager Bezier model to float rounding.
+    std::mt19937_64 rng(12);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 30);
+    const std::vector<double> cv = randomControl(rng, lat.anchorCount() * 3);
+    model::TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    m.activeBlocks().setActive(openvdb::Coord(0, 0, 0));
+    m.activeBlocks().setActive(openvdb::Coord(1, 1, 0));
+    m.addAttribute(model::Attribute("Cd", model::AttributeType::Vec3, lat, {0.1, 0.2, 0.3}, cv,
+                                    model::Precision::Float32, true, model::Extraction::Eager));
+    const std::string path = ::testing::TempDir() + "bricks_" + std::to_string(::getpid()) + ".ts";
+    io::writeModel(m, path);
+    io::ReadOptions ro;
+    ro.extraction = model::Extraction::Bricks;
+    const model::TSplineVolume b = io::readModel(path, ro);
+    std::remove(path.c_str());
+    ASSERT_NE(b.attribute(0).bricks(), nullptr);
+    EXPECT_EQ(b.attribute(0).extraction(), model::Extraction::Bricks);
+    EXPECT_EQ(m.attribute(0).bricks(), nullptr);
+    const std::vector<Vec3d> pts = testPoints(rng, lat.domain(), 500);
+    std::vector<EvalResult> rb(pts.size()), re(pts.size());
+    b.evalIndexBatch(0, pts.data(), pts.size(), 1, rb.data(), true);
+    m.evalIndexBatch(0, pts.data(), pts.size(), 1, re.data(), true);
+    size_t background = 0;
+    for (size_t i = 0; i < pts.size(); ++i) {
+        EvalResult one;
+        EXPECT_EQ(b.evalIndex(0, pts[i], 1, one, true), m.isActiveAt(pts[i]));
+        if (!m.isActiveAt(pts[i])) ++background;
+        for (int c = 0; c < 3; ++c) {
+            EXPECT_EQ(one.value[c], rb[i].value[c]);
+            EXPECT_NEAR(rb[i].value[c], re[i].value[c], 2e-6) << pts[i];
+            for (int a = 0; a < 3; ++a) EXPECT_NEAR(rb[i].grad[c][a], re[i].grad[c][a], 2e-5);
+        }
+    }
+    EXPECT_GT(background, 50u);
+    EXPECT_LT(background, pts.size() - 50);
 }
