@@ -135,24 +135,29 @@ private:
 };
 
 /// Cubic B-spline weights of the four functions of spacing s non-zero on interval k at @a x
-/// (relative coordinate), with first and second derivatives in index units.
-inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals, double inv, double w[3][4])
+/// (relative coordinate), and their derivatives up to @a Order in index units, as float.
+template <int Order>
+inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals, double inv, float w[3][4])
 {
     if (k >= 3 && k <= intervals - 4) {
         const double t = x * inv - k, r = 1.0 - t, t2 = t * t, t3 = t2 * t;
-        w[0][0] = r * r * r / 6.0;
-        w[0][1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0;
-        w[0][2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0;
-        w[0][3] = t3 / 6.0;
-        w[1][0] = -0.5 * r * r * inv;
-        w[1][1] = (1.5 * t2 - 2.0 * t) * inv;
-        w[1][2] = (-1.5 * t2 + t + 0.5) * inv;
-        w[1][3] = 0.5 * t2 * inv;
-        const double i2 = inv * inv;
-        w[2][0] = r * i2;
-        w[2][1] = (3.0 * t - 2.0) * i2;
-        w[2][2] = (1.0 - 3.0 * t) * i2;
-        w[2][3] = t * i2;
+        w[0][0] = float(r * r * r / 6.0);
+        w[0][1] = float((3.0 * t3 - 6.0 * t2 + 4.0) / 6.0);
+        w[0][2] = float((-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0);
+        w[0][3] = float(t3 / 6.0);
+        if (Order >= 1) {
+            w[1][0] = float(-0.5 * r * r * inv);
+            w[1][1] = float((1.5 * t2 - 2.0 * t) * inv);
+            w[1][2] = float((-1.5 * t2 + t + 0.5) * inv);
+            w[1][3] = float(0.5 * t2 * inv);
+        }
+        if (Order >= 2) {
+            const double i2 = inv * inv;
+            w[2][0] = float(r * i2);
+            w[2][1] = float((3.0 * t - 2.0) * i2);
+            w[2][2] = float((1.0 - 3.0 * t) * i2);
+            w[2][3] = float(t * i2);
+        }
         return;
     }
     for (int q = 0; q < 4; ++q) { // near a face the knots are clamped
@@ -160,9 +165,9 @@ inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals
         const math::KnotVector fk{double(levelKnot(n, s, j)), double(levelKnot(n, s, j + 1)), double(levelKnot(n, s, j + 2)),
                                   double(levelKnot(n, s, j + 3)), double(levelKnot(n, s, j + 4))};
         const math::BasisValue b = math::evalCubicBasis(fk, x);
-        w[0][q] = b.value;
-        w[1][q] = b.d1;
-        w[2][q] = b.d2;
+        w[0][q] = float(b.value);
+        if (Order >= 1) w[1][q] = float(b.d1);
+        if (Order >= 2) w[2][q] = float(b.d2);
     }
 }
 
@@ -177,38 +182,47 @@ inline V4 load4(const float* p)
 }
 
 /// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
-/// at @a c (x fastest, rows @a sy apart, layers @a sz apart), in float: each row of four x
-/// values is one vector, so z and y are contracted by whole rows and x by one dot product.
-/// r: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
-template <int Order> inline void contract(const float* c, size_t sy, size_t sz, const float (&w)[3][3][4], double* r)
+/// of @a K bricks at @a c + k @a stride (x fastest, rows @a sy apart, layers @a sz apart), in
+/// float: each row of four x values is one vector, so z and y are contracted by whole rows
+/// and x by one dot product; the K sets (channels, then the denominator) share the weights
+/// and the addressing. r[k]: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
+template <int Order, int K>
+inline void contract(const float* c, size_t stride, size_t sy, size_t sz, const float (&w)[3][3][4], double (*r)[10])
 {
-    V4 tz[Order + 1][4] = {};
+    V4 tz[K][Order + 1][4] = {};
     for (int z = 0; z < 4; ++z)
         for (int y = 0; y < 4; ++y) {
-            const V4 row = load4(c + sy * size_t(y) + sz * size_t(z));
-            for (int f = 0; f <= Order; ++f) tz[f][y] += row * w[2][f][z];
+            const float* row = c + sy * size_t(y) + sz * size_t(z);
+            for (int k = 0; k < K; ++k) {
+                const V4 v = load4(row + stride * size_t(k));
+                for (int f = 0; f <= Order; ++f) tz[k][f][y] += v * w[2][f][z];
+            }
         }
-    V4 ty[Order + 1][Order + 1];
-    for (int f = 0; f <= Order; ++f)
-        for (int e = 0; e + f <= Order; ++e)
-            ty[f][e] = tz[f][0] * w[1][e][0] + tz[f][1] * w[1][e][1] + tz[f][2] * w[1][e][2] + tz[f][3] * w[1][e][3];
-    auto x = [&](int d, int e, int f) {
-        const V4 t = ty[f][e];
-        return double(t[0] * w[0][d][0] + t[1] * w[0][d][1] + t[2] * w[0][d][2] + t[3] * w[0][d][3]);
-    };
-    r[0] = x(0, 0, 0);
-    if (Order >= 1) {
-        r[1] = x(1, 0, 0);
-        r[2] = x(0, 1, 0);
-        r[3] = x(0, 0, 1);
-    }
-    if (Order >= 2) {
-        r[4] = x(2, 0, 0);
-        r[5] = x(0, 2, 0);
-        r[6] = x(0, 0, 2);
-        r[7] = x(1, 1, 0);
-        r[8] = x(1, 0, 1);
-        r[9] = x(0, 1, 1);
+    for (int k = 0; k < K; ++k) {
+        V4 ty[Order + 1][Order + 1];
+        for (int f = 0; f <= Order; ++f)
+            for (int e = 0; e + f <= Order; ++e)
+                ty[f][e] = tz[k][f][0] * w[1][e][0] + tz[k][f][1] * w[1][e][1] + tz[k][f][2] * w[1][e][2] +
+                           tz[k][f][3] * w[1][e][3];
+        auto x = [&](int d, int e, int f) {
+            const V4 t = ty[f][e];
+            return double(t[0] * w[0][d][0] + t[1] * w[0][d][1] + t[2] * w[0][d][2] + t[3] * w[0][d][3]);
+        };
+        double* o = r[k];
+        o[0] = x(0, 0, 0);
+        if (Order >= 1) {
+            o[1] = x(1, 0, 0);
+            o[2] = x(0, 1, 0);
+            o[3] = x(0, 0, 1);
+        }
+        if (Order >= 2) {
+            o[4] = x(2, 0, 0);
+            o[5] = x(0, 2, 0);
+            o[6] = x(0, 0, 2);
+            o[7] = x(1, 1, 0);
+            o[8] = x(1, 0, 1);
+            o[9] = x(0, 1, 1);
+        }
     }
 }
 
@@ -344,8 +358,8 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
     // on its position at that spacing; for the others, their coefficients at that spacing
-    // (alpha per axis). A block then reads 4 bytes per uniform anchor (and its key), 40 per
-    // other one, instead of the 100 of the anchor and its support, for each block it meets.
+    // (alpha per axis). A block then reads 16 bytes per uniform anchor (this and its key), 48
+    // per other one, instead of the 100 of the anchor and its support, for each block it meets.
     struct Compact {
         int32_t shift = 0; ///< log2 of the spacing; + 16 when uniform
         uint32_t other = 0; ///< not uniform: index into others
@@ -553,20 +567,23 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     for (int a = 0; a < 3; ++a) {
         const int32_t intervals = mSize[size_t(a)] >> b.shift;
         const int32_t k = std::min(std::max(int32_t(std::floor(x[a] * inv)), 0), intervals - 1);
-        double wd[3][4];
-        weights(x[a], k, s, mSize[size_t(a)], intervals, inv, wd);
-        for (int d = 0; d <= Order; ++d)
-            for (int q = 0; q < 4; ++q) w[a][d][q] = float(wd[d][q]);
+        weights<Order>(x[a], k, s, mSize[size_t(a)], intervals, inv, w[a]);
         l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
     }
     const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
     const float* base = b.coeffs + size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
-    double r[10];
-    double d[10] = {1, 0, 0, 0, 0, 0, 0, 0, 0, 0};
     const bool rational = (b.flags & kRational) != 0;
-    if (rational) contract<Order>(base + vol * size_t(mChannels), sy, sz, w, d);
+    // The channels' numerators, then the denominator if the block stores one.
+    double rr[kMaxChannels + 1][10];
+    switch (mChannels + (rational ? 1 : 0)) {
+    case 1: contract<Order, 1>(base, vol, sy, sz, w, rr); break;
+    case 2: contract<Order, 2>(base, vol, sy, sz, w, rr); break;
+    case 3: contract<Order, 3>(base, vol, sy, sz, w, rr); break;
+    default: contract<Order, 4>(base, vol, sy, sz, w, rr); break;
+    }
+    const double* d = rr[mChannels];
     for (int ch = 0; ch < mChannels; ++ch) {
-        contract<Order>(base + vol * size_t(ch), sy, sz, w, r);
+        const double* r = rr[ch];
         if (!rational) {
             out.value[ch] = r[0];
             if (Order >= 1)
