@@ -438,6 +438,21 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
                 blk.flags = kConstant;
                 continue;
             }
+            // Every anchor meeting the block has the same value: the field is that value there
+            // (a convex combination of them), as outside and deep inside a fog volume.
+            {
+                const double* p0 = control + size_t(sc.list.front()) * size_t(channels);
+                bool same = true;
+                for (size_t i = 1; i < sc.list.size() && same; ++i) {
+                    const double* p = control + size_t(sc.list[i]) * size_t(channels);
+                    for (int c = 0; c < channels; ++c) same = same && p[c] == p0[c];
+                }
+                if (same) {
+                    blk.flags = kConstant;
+                    for (int c = 0; c < channels; ++c) blk.value[c] = float(p0[c]);
+                    continue;
+                }
+            }
             // The block's spacing is the finest of its anchors'. Each anchor is summed at its
             // own spacing (one coefficient for most, whatever the block's spacing), and each
             // coarser sum is then refined to the block's spacing, axis by axis, by knot
