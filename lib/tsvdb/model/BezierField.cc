@@ -304,28 +304,7 @@ void evalElement(const T* coeffs, int channels, bool rational, const Basis<T>& B
         double r[10];
         contract<Order>(coeffs + 64 * c, B, rr);
         widen(rr, r);
-        if (!rational) {
-            out.value[c] = r[0];
-            if (Order >= 1)
-                for (int a = 0; a < 3; ++a) out.grad[c][a] = r[1 + a];
-            if (Order >= 2)
-                for (int h = 0; h < 6; ++h) out.hess[c][h] = r[4 + h];
-            continue;
-        }
-        // Quotient rule for M = N / W.
-        const double iw = 1.0 / w[0];
-        const double m = r[0] * iw;
-        out.value[c] = m;
-        if (Order >= 1) {
-            double g[3];
-            for (int a = 0; a < 3; ++a) g[a] = out.grad[c][a] = (r[1 + a] - m * w[1 + a]) * iw;
-            if (Order >= 2) {
-                static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
-                for (int h = 0; h < 6; ++h)
-                    out.hess[c][h] = (r[4 + h] - m * w[4 + h] - g[ha[h]] * w[1 + hb[h]] -
-                                      g[hb[h]] * w[1 + ha[h]]) * iw;
-            }
-        }
+        storeQuotient<Order>(r, rational ? w : nullptr, c, out);
     }
 }
 

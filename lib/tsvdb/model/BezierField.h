@@ -52,6 +52,34 @@ struct EvalResult {
     double hess[kMaxChannels][6] = {};
 };
 
+/// Channel @a c of @a out from the sums @a r of the numerator (value, x, y, z, xx, yy, zz, xy,
+/// xz, yz) and, unless @a d is null (the basis sums to one), the same sums of the denominator:
+/// M = N / D by the quotient rule, derivatives up to @a Order. Shared by the evaluation forms
+/// so that they divide alike.
+template <int Order> inline void storeQuotient(const double* r, const double* d, int c, EvalResult& out)
+{
+    if (!d) {
+        out.value[c] = r[0];
+        if (Order >= 1)
+            for (int a = 0; a < 3; ++a) out.grad[c][a] = r[1 + a];
+        if (Order >= 2)
+            for (int h = 0; h < 6; ++h) out.hess[c][h] = r[4 + h];
+        return;
+    }
+    const double iw = 1.0 / d[0];
+    const double m = r[0] * iw;
+    out.value[c] = m;
+    if (Order >= 1) {
+        double g[3];
+        for (int a = 0; a < 3; ++a) g[a] = out.grad[c][a] = (r[1 + a] - m * d[1 + a]) * iw;
+        if (Order >= 2) {
+            static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
+            for (int h = 0; h < 6; ++h)
+                out.hess[c][h] = (r[4 + h] - m * d[4 + h] - g[ha[h]] * d[1 + hb[h]] - g[hb[h]] * d[1 + ha[h]]) * iw;
+        }
+    }
+}
+
 class BezierField {
 public:
     BezierField() = default;

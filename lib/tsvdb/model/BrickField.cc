@@ -596,31 +596,7 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     case 3: contract<Order, 3>(base, vol, sy, sz, w, rr); break;
     default: contract<Order, 4>(base, vol, sy, sz, w, rr); break;
     }
-    const double* d = rr[mChannels];
-    for (int ch = 0; ch < mChannels; ++ch) {
-        const double* r = rr[ch];
-        if (!rational) {
-            out.value[ch] = r[0];
-            if (Order >= 1)
-                for (int a = 0; a < 3; ++a) out.grad[ch][a] = r[1 + a];
-            if (Order >= 2)
-                for (int h = 0; h < 6; ++h) out.hess[ch][h] = r[4 + h];
-            continue;
-        }
-        // Quotient rule for M = N / D.
-        const double iw = 1.0 / d[0];
-        const double v = r[0] * iw;
-        out.value[ch] = v;
-        if (Order >= 1) {
-            double g[3];
-            for (int a = 0; a < 3; ++a) g[a] = out.grad[ch][a] = (r[1 + a] - v * d[1 + a]) * iw;
-            if (Order >= 2) {
-                static const int ha[6] = {0, 1, 2, 0, 0, 1}, hb[6] = {0, 1, 2, 1, 2, 2};
-                for (int h = 0; h < 6; ++h)
-                    out.hess[ch][h] = (r[4 + h] - v * d[4 + h] - g[ha[h]] * d[1 + hb[h]] - g[hb[h]] * d[1 + ha[h]]) * iw;
-            }
-        }
-    }
+    for (int ch = 0; ch < mChannels; ++ch) storeQuotient<Order>(rr[ch], rational ? rr[mChannels] : nullptr, ch, out);
 }
 
 bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
