@@ -793,7 +793,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
         for (const model::BrickField* f : {im.scalarField, im.colorField})
-            if (f && (f != im.colorField || im.colorField != im.scalarField)) {
+            if (f) { // two attributes: the scalar and the colour are distinct
                 stats->fieldBlocks += f->blockCount();
                 stats->fieldBricks += f->brickCount();
                 stats->fieldBytes += f->memoryBytes();
