@@ -9,6 +9,8 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstring>
+#include <memory>
 #include <mutex>
 #include <sstream>
 
@@ -101,6 +103,7 @@ void TLattice::split(int32_t node)
     }
     mNodes[size_t(node)].firstChild = first;
     mBuilt = false;
+    mKeysBuilt = false;
 }
 
 void TLattice::refineUniform(int32_t cellSize)
@@ -180,10 +183,21 @@ void TLattice::build(bool elementAnchors)
     if (!mBuilt) {
         mLeaves.clear();
         for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
-        buildAnchors();
+        buildAnchors(/*keysOnly=*/false);
     }
     buildElements(elementAnchors);
     mBuilt = true;
+    mKeysBuilt = true;
+}
+
+void TLattice::buildKeys()
+{
+    if (mKeysBuilt) return;
+    mLeaves.clear();
+    for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
+    buildAnchors(/*keysOnly=*/true);
+    std::vector<int32_t>().swap(mLeaves); // cells are for a build()
+    mKeysBuilt = true;
 }
 
 int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const
@@ -452,7 +466,7 @@ void TLattice::leavesAroundVertex(const Coord& p, int32_t out[8]) const
     }
 }
 
-void TLattice::buildAnchors()
+std::vector<uint64_t, DefaultInitAllocator<uint64_t>> TLattice::vertexKeys() const
 {
     auto key = [this](const Coord& p) {
         return (uint64_t(p[0] - mOrigin[0]) << (2 * kKeyBits)) |
@@ -508,6 +522,12 @@ void TLattice::buildAnchors()
     tbb::parallel_sort(vertexKeys.begin(), vertexKeys.end()); // integers: same result as std::sort
     vertexKeys.erase(std::unique(vertexKeys.begin(), vertexKeys.end()), vertexKeys.end());
 
+    return vertexKeys;
+}
+
+void TLattice::buildAnchors(bool keysOnly)
+{
+    const std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys = this->vertexKeys();
     const IntBox dom = domain();
     const uint64_t mask = (uint64_t(1) << kKeyBits) - 1;
     // The anchors of vertex vk: the vertex, plus phantom copies on the boundary faces, in
@@ -534,94 +554,10 @@ void TLattice::buildAnchors()
         return nph;
     };
     const size_t nv = vertexKeys.size();
-    auto posOf = [&](uint64_t vk) {
-        return Coord(mOrigin[0] + int32_t(vk >> (2 * kKeyBits)), mOrigin[1] + int32_t((vk >> kKeyBits) & mask),
-                     mOrigin[2] + int32_t(vk & mask));
-    };
-    // Knots, per vertex (a boundary vertex's phantom copies share the knots of the axes they
-    // are not phantom in). near[v][2 a] / [2 a + 1]: the first knot below / above the vertex
-    // on axis a, the nearest face of the four leaves along the line there (the walk's first
-    // step: the eight leaves around the vertex serve all six).
-    std::vector<std::array<int32_t, 6>> near(nv), far(nv);
-    util::forRange(nv, true, 1024, [&](size_t b, size_t e) {
-        for (size_t v = b; v < e; ++v) {
-            const Coord pos = posOf(vertexKeys[v]);
-            int32_t oct[8]; // octant q: bit a set = the + side along axis a
-            leavesAroundVertex(pos, oct);
-            for (int axis = 0; axis < 3; ++axis)
-                for (int up = 0; up < 2; ++up) {
-                    const int32_t bound = up ? dom.hi[axis] : dom.lo[axis];
-                    int32_t next = bound; // clamped end: the boundary repeats
-                    if (pos[axis] != bound)
-                        for (int q = 0; q < 8; ++q) {
-                            if (((q >> axis) & 1) != up || oct[q] < 0) continue;
-                            const Node& nd = mNodes[size_t(oct[q])];
-                            next = up ? std::min(next, nd.origin[axis] + nd.size) : std::max(next, nd.origin[axis]);
-                        }
-                    near[v][size_t(2 * axis + up)] = next;
-                }
-        }
-    });
-    // The walk's second step from the vertex is its first step from the point q the first
-    // reached: where q is a vertex, that vertex's near knot. No vertex lies strictly between
-    // (the four leaves along the line span it), so q is the next vertex on the line in an
-    // order in which the axis varies fastest, or there is none at q (q on a leaf's face or
-    // edge only: then walk, rarely).
-    struct Keyed {
-        uint64_t key; // the line (the other two coordinates), then the axis coordinate
-        uint32_t v;
-        bool operator<(const Keyed& o) const { return key < o.key; }
-    };
-    std::vector<Keyed> order;
-    for (int axis = 2; axis >= 0; --axis) {
-        if (axis < 2) { // z is fastest in the vertex order itself
-            const int b = axis == 0 ? 1 : 0; // the line's slower coordinate; z is the middle one
-            order.resize(nv);
-            util::forRange(nv, true, 4096, [&](size_t lo, size_t hi) {
-                for (size_t v = lo; v < hi; ++v) {
-                    const uint64_t vk = vertexKeys[v];
-                    const uint64_t c[3] = {vk >> (2 * kKeyBits), (vk >> kKeyBits) & mask, vk & mask};
-                    order[v] = {(c[b] << (2 * kKeyBits)) | (c[2] << kKeyBits) | c[axis], uint32_t(v)};
-                }
-            });
-            tbb::parallel_sort(order.begin(), order.end()); // distinct keys: a unique order
-        }
-        auto keyAt = [&](size_t i) { return axis == 2 ? vertexKeys[i] : order[i].key; };
-        auto vertexAt = [&](size_t i) { return axis == 2 ? i : size_t(order[i].v); };
-        util::forRange(nv, true, 1024, [&](size_t lo, size_t hi) {
-            for (size_t i = lo; i < hi; ++i) {
-                const size_t v = vertexAt(i);
-                const uint64_t line = keyAt(i) >> kKeyBits;
-                for (int up = 0; up < 2; ++up) {
-                    const size_t slot = size_t(2 * axis + up);
-                    const int32_t t = near[v][slot];
-                    if (t == (up ? dom.hi[axis] : dom.lo[axis])) { // reached the boundary: it repeats
-                        far[v][slot] = t;
-                        continue;
-                    }
-                    const uint64_t want = (line << kKeyBits) | uint64_t(t - mOrigin[axis]);
-                    const bool found = up ? (i + 1 < nv && keyAt(i + 1) == want) : (i > 0 && keyAt(i - 1) == want);
-                    if (found) {
-                        far[v][slot] = near[vertexAt(up ? i + 1 : i - 1)][slot];
-                    } else { // q is no vertex: the four leaves along the line beyond it
-                        Coord q = posOf(vertexKeys[v]);
-                        q[axis] = t;
-                        int32_t leaves[4];
-                        leavesAround(q, axis, up ? 1 : -1, leaves);
-                        int32_t next = up ? dom.hi[axis] : dom.lo[axis];
-                        for (int32_t n : leaves) {
-                            if (n < 0) continue;
-                            const Node& nd = mNodes[size_t(n)];
-                            next = up ? std::min(next, nd.origin[axis] + nd.size) : std::max(next, nd.origin[axis]);
-                        }
-                        far[v][slot] = next;
-                    }
-                }
-            }
-        });
-    }
-    std::vector<Keyed>().swap(order);
-
+    // Knots per vertex, each on its own from a few leaf lookups (a boundary vertex's phantom
+    // copies share the knots of the axes they are not phantom in).
+    std::unique_ptr<LeafLocator> locator;
+    if (!keysOnly) locator.reset(new LeafLocator(*this));
     // Two passes over fixed vertex ranges: anchor counts, then each range fills its slots.
     constexpr size_t kRange = 65536;
     const size_t nr = (nv + kRange - 1) / kRange;
@@ -634,11 +570,14 @@ void TLattice::buildAnchors()
                 rangeStart[r + 1] += size_t(anchorsOf(vertexKeys[v], pos, phs));
     });
     for (size_t r = 0; r < nr; ++r) rangeStart[r + 1] += rangeStart[r];
-    mAnchors.clear();
+    std::vector<Anchor>().swap(mAnchors);
+    std::vector<IntBox>().swap(mSupports);
     mAnchorKeys.clear();
-    mAnchors.resize(rangeStart[nr]);
     mAnchorKeys.resize(rangeStart[nr]);
-    mSupports.resize(rangeStart[nr]); // all written below
+    if (!keysOnly) {
+        mAnchors.resize(rangeStart[nr]);
+        mSupports.resize(rangeStart[nr]); // all written below
+    }
     util::forRange(nr, true, 1, [&](size_t b, size_t e) {
         Coord pos;
         std::array<std::array<int8_t, 3>, 8> phs;
@@ -646,25 +585,210 @@ void TLattice::buildAnchors()
             size_t out = rangeStart[r];
             for (size_t v = r * kRange; v < std::min(nv, (r + 1) * kRange); ++v) {
                 const int nph = anchorsOf(vertexKeys[v], pos, phs);
+                if (keysOnly) {
+                    for (int q = 0; q < nph; ++q, ++out)
+                        mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
+                    continue;
+                }
+                std::array<IntKnots, 3> vk;
+                locator->vertexKnots(pos, vk);
                 for (int q = 0; q < nph; ++q, ++out) {
                     Anchor& an = mAnchors[out];
                     an.position = pos;
                     an.phantom = phs[size_t(q)];
                     mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
                     for (int a = 0; a < 3; ++a) {
-                        const int32_t dn = near[v][size_t(2 * a)], un = near[v][size_t(2 * a + 1)];
+                        const IntKnots& k = vk[size_t(a)];
                         if (an.phantom[size_t(a)] < 0)
-                            an.knots[size_t(a)] = {dom.lo[a], dom.lo[a], dom.lo[a], dom.lo[a], un};
+                            an.knots[size_t(a)] = {dom.lo[a], dom.lo[a], dom.lo[a], dom.lo[a], k[3]};
                         else if (an.phantom[size_t(a)] > 0)
-                            an.knots[size_t(a)] = {dn, dom.hi[a], dom.hi[a], dom.hi[a], dom.hi[a]};
+                            an.knots[size_t(a)] = {k[1], dom.hi[a], dom.hi[a], dom.hi[a], dom.hi[a]};
                         else
-                            an.knots[size_t(a)] = {far[v][size_t(2 * a)], dn, pos[a], un, far[v][size_t(2 * a + 1)]};
+                            an.knots[size_t(a)] = k;
                     }
                     mSupports[out] = {an.supportMin(), an.supportMax()};
                 }
             }
         }
     });
+}
+
+LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
+    : mLattice(&lat), mOrigin(lat.origin()), mRootCounts(lat.rootCounts()), mDomain(lat.domain())
+{
+    const int32_t R = lat.rootSize();
+    while ((int32_t(1) << mLog2Root) < R) ++mLog2Root;
+    mMapped = R <= kMaxMappedRoot;
+    if (!mMapped) return;
+    const std::vector<Node>& nodes = lat.nodes();
+    const size_t nroot = size_t(lat.rootCount()), vol = size_t(R) * size_t(R) * size_t(R);
+    mRootAt.assign(nroot, -1);
+    const size_t rc[3] = {size_t(mRootCounts[0]), size_t(mRootCounts[1]), size_t(mRootCounts[2])};
+    auto latticeRoot = [&](size_t i) { // our root i (z fastest) as the lattice's index (x fastest)
+        const size_t z = i % rc[2], y = (i / rc[2]) % rc[1], x = i / (rc[2] * rc[1]);
+        return (z * rc[1] + y) * rc[0] + x;
+    };
+    // Per root, the sizes of its leaves: one (no map) or several.
+    util::forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
+        std::vector<int32_t> stack;
+        for (size_t i = b; i < e; ++i) {
+            int32_t lo = 31, hi = 0;
+            stack.assign(1, int32_t(latticeRoot(i)));
+            while (!stack.empty()) {
+                const Node& nd = nodes[size_t(stack.back())];
+                stack.pop_back();
+                if (!nd.isLeaf()) {
+                    for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
+                    continue;
+                }
+                const int32_t lg = 31 - __builtin_clz(uint32_t(nd.size));
+                lo = std::min(lo, lg);
+                hi = std::max(hi, lg);
+            }
+            mRootAt[i] = lo == hi ? -1 - lo : 0;
+        }
+    });
+    int32_t at = 0;
+    for (size_t i = 0; i < nroot; ++i)
+        if (mRootAt[i] >= 0) mRootAt[i] = at++;
+    mLevels.resize(size_t(at) * vol);
+    util::forRange(nroot, threaded, 16, [&](size_t b, size_t e) {
+        std::vector<int32_t> stack;
+        for (size_t i = b; i < e; ++i) {
+            if (mRootAt[i] < 0) continue;
+            uint8_t* map = mLevels.data() + size_t(mRootAt[i]) * vol;
+            const size_t r = latticeRoot(i);
+            const Coord ro = nodes[r].origin;
+            stack.assign(1, int32_t(r));
+            while (!stack.empty()) {
+                const Node& nd = nodes[size_t(stack.back())];
+                stack.pop_back();
+                if (!nd.isLeaf()) {
+                    for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
+                    continue;
+                }
+                int lg = 0;
+                while ((int32_t(1) << lg) < nd.size) ++lg;
+                const Coord o = nd.origin - ro;
+                for (int32_t x = o[0]; x < o[0] + nd.size; ++x)
+                    for (int32_t y = o[1]; y < o[1] + nd.size; ++y)
+                        std::memset(map + (size_t(x) * size_t(R) + size_t(y)) * size_t(R) + size_t(o[2]), lg,
+                                    size_t(nd.size));
+            }
+        }
+    });
+}
+
+void LeafLocator::descend(const Coord& v, Coord& lo, int32_t& size) const
+{
+    const std::vector<Node>& nodes = mLattice->nodes();
+    const int32_t R = mLattice->rootSize();
+    size_t n = size_t((((v[2] - mOrigin[2]) / R) * mRootCounts[1] + (v[1] - mOrigin[1]) / R) * mRootCounts[0] +
+                      (v[0] - mOrigin[0]) / R);
+    while (!nodes[n].isLeaf()) { // the voxel [v, v + 1) lies in one child of every node
+        const Node& nd = nodes[n];
+        const int32_t half = nd.size / 2;
+        int c = 0;
+        for (int a = 0; a < 3; ++a)
+            if (v[a] >= nd.origin[a] + half) c |= 1 << a;
+        n = size_t(nd.firstChild + c);
+    }
+    lo = nodes[n].origin;
+    size = nodes[n].size;
+}
+
+int32_t LeafLocator::step(const Coord& p, int axis, int sgn) const
+{
+    switch (axis) {
+    case 0: return stepAlong<0>(p, sgn);
+    case 1: return stepAlong<1>(p, sgn);
+    default: return stepAlong<2>(p, sgn);
+    }
+}
+
+template <int A> int32_t LeafLocator::stepAlong(const Coord& p, int sgn) const
+{
+    // The axis is a constant: the voxel's coordinates stay in registers (an array filled one
+    // variable axis at a time and read back whole stalls on store forwarding).
+    constexpr int B = (A + 1) % 3, C = (A + 2) % 3;
+    const int32_t bound = sgn > 0 ? mDomain.hi[A] : mDomain.lo[A];
+    if (p[A] == bound) return bound; // clamped end: the boundary repeats
+    int32_t next = bound;
+    const int32_t va = (sgn > 0 ? p[A] : p[A] - 1) - mOrigin[A];
+    const int32_t eb = mDomain.hi[B] - mDomain.lo[B], ec = mDomain.hi[C] - mDomain.lo[C];
+    for (int q = 0; q < 4; ++q) { // the voxels on the sgn side of p around the line
+        int32_t v[3];
+        v[A] = va;
+        v[B] = p[B] - mOrigin[B] - ((q & 1) ? 0 : 1);
+        v[C] = p[C] - mOrigin[C] - ((q & 2) ? 0 : 1);
+        if (v[B] < 0 || v[B] >= eb || v[C] < 0 || v[C] >= ec) continue;
+        int32_t lo, size;
+        if (mMapped) {
+            size = int32_t(1) << log2Edge(v);
+            lo = mOrigin[A] + (va & ~(size - 1));
+        } else {
+            Coord lc;
+            descend(Coord(mOrigin[0] + v[0], mOrigin[1] + v[1], mOrigin[2] + v[2]), lc, size);
+            lo = lc[A];
+        }
+        next = sgn > 0 ? std::min(next, lo + size) : std::max(next, lo);
+    }
+    return next;
+}
+
+void LeafLocator::vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const
+{
+    // The eight voxels around the vertex give its first knot on each side of every axis (the
+    // four leaves along the line on that side); the second step starts where the first ended.
+    int32_t lo[8][3], size[8];
+    bool in[8];
+    for (int q = 0; q < 8; ++q) {
+        int32_t v[3];
+        in[q] = true;
+        for (int a = 0; a < 3; ++a) {
+            v[a] = pos[a] - mOrigin[a] - (((q >> a) & 1) ? 0 : 1);
+            in[q] = in[q] && v[a] >= 0 && v[a] < mDomain.hi[a] - mDomain.lo[a];
+        }
+        if (!in[q]) continue;
+        if (mMapped) {
+            size[q] = int32_t(1) << log2Edge(v);
+            for (int a = 0; a < 3; ++a) lo[q][a] = mOrigin[a] + (v[a] & ~(size[q] - 1));
+        } else {
+            Coord lc;
+            descend(Coord(mOrigin[0] + v[0], mOrigin[1] + v[1], mOrigin[2] + v[2]), lc, size[q]);
+            for (int a = 0; a < 3; ++a) lo[q][a] = lc[a];
+        }
+    }
+    for (int a = 0; a < 3; ++a) {
+        int32_t first[2];
+        for (int up = 0; up < 2; ++up) {
+            const int32_t bound = up ? mDomain.hi[a] : mDomain.lo[a];
+            int32_t next = bound;
+            if (pos[a] != bound)
+                for (int q = 0; q < 8; ++q) {
+                    if (((q >> a) & 1) != up || !in[q]) continue;
+                    next = up ? std::min(next, lo[q][a] + size[q]) : std::max(next, lo[q][a]);
+                }
+            first[up] = next;
+        }
+        Coord p = pos;
+        p[a] = first[0];
+        const int32_t down2 = step(p, a, -1);
+        p[a] = first[1];
+        const int32_t up2 = step(p, a, +1);
+        out[size_t(a)] = {down2, first[0], pos[a], first[1], up2};
+    }
+}
+
+void LeafLocator::knots(const Coord& pos, const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const
+{
+    vertexKnots(pos, out);
+    for (int a = 0; a < 3; ++a) {
+        const IntKnots k = out[size_t(a)];
+        const int32_t lo = mDomain.lo[a], hi = mDomain.hi[a];
+        if (phantom[size_t(a)] < 0) out[size_t(a)] = {lo, lo, lo, lo, k[3]};
+        else if (phantom[size_t(a)] > 0) out[size_t(a)] = {k[1], hi, hi, hi, hi};
+    }
 }
 
 int64_t TLattice::findAnchor(const Coord& p, const std::array<int8_t, 3>& phantom) const
@@ -1306,6 +1430,7 @@ void TLattice::setStructureBits(const std::vector<bool>& bits)
         n.leaf = -1;
     }
     mBuilt = false;
+    mKeysBuilt = false;
     size_t pos = 0;
     std::vector<int32_t> stack;
     for (int32_t r = 0; r < rootCount(); ++r) {

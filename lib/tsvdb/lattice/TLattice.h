@@ -148,6 +148,12 @@ public:
     /// a later build(true), which completes the lattice.
     void build(bool elementAnchors = true);
     bool isBuilt() const { return mBuilt; }
+    /// Compute only the anchor keys (anchorKeys(), anchorCount()): no cells, knots or elements.
+    /// For consumers that need to know which anchors exist but evaluate through another form
+    /// (a BrickField, with its own knot lookups); a build() does this too.
+    void buildKeys();
+    /// Whether anchorKeys() is current (after build() or buildKeys()).
+    bool hasAnchorKeys() const { return mKeysBuilt; }
     /// Whether the elements and their anchor lists are available (a full build).
     bool hasElementAnchors() const { return mBuilt && !mCellAnchorsOnly; }
 
@@ -175,7 +181,8 @@ public:
     /// @name Anchors; valid after build()
     /// @{
     const std::vector<Anchor>& anchors() const { return mAnchors; }
-    size_t anchorCount() const { return mAnchors.size(); }
+    /// Anchors of the lattice (after build() or buildKeys()).
+    size_t anchorCount() const { return mAnchorKeys.size(); }
     /// Bits per axis of an anchor key.
     static constexpr int kAnchorKeyBits = 19;
     /// Phantom code of a real anchor in an anchor key.
@@ -352,7 +359,11 @@ private:
     int32_t rootToward(const Coord& p, const std::array<int, 3>& dir) const;
     /// The leaf under node @a n holding p + eps dir (p inside n's box, ties by dir).
     int32_t descend(int32_t n, const Coord& p, const std::array<int, 3>& dir) const;
-    void buildAnchors();
+    /// The lattice vertices (the leaves' corners, mLeaves collected) as position keys
+    /// ((x << 2B) | (y << B) | z, relative to the origin), sorted.
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys() const;
+    /// mAnchorKeys, and unless @a keysOnly mAnchors and mSupports.
+    void buildAnchors(bool keysOnly);
     void buildElements(bool elementAnchors);
     /// Cells under @a node overlapping @a box.
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
@@ -393,6 +404,7 @@ private:
     Coord mRootCounts;
     std::vector<Node> mNodes;
     bool mBuilt = false;
+    bool mKeysBuilt = false; ///< mAnchorKeys is current
 
     std::vector<int32_t> mLeaves;
     std::vector<Anchor> mAnchors;
@@ -412,6 +424,63 @@ private:
     /// Without element anchors: the cell lists per root, made on demand (shared by copies,
     /// which have the same structure until they are rebuilt).
     std::shared_ptr<RootListCache> mRootLists;
+};
+
+/// The leaf holding any voxel of a lattice's octree, in constant time: per root whose leaves
+/// differ in size a dense map of log2 leaf edges, one byte per voxel (roots of up to
+/// kMaxMappedRoot voxels: at most 32 KB per such root, nothing for a root of one leaf size);
+/// for larger roots, a descent of the octree. Knot inference (TLattice::inferKnots) is a few such lookups per anchor, so the knots
+/// of any anchor can be found alone, in any order and in parallel, without the walks' octree
+/// descents or any order over all the anchors. Needs only the octree (not a build()); valid
+/// while the lattice's octree is unchanged.
+class LeafLocator {
+public:
+    static constexpr int32_t kMaxMappedRoot = 32;
+    explicit LeafLocator(const TLattice& lattice, bool threaded = true);
+
+    /// The leaf holding voxel @a v (inside the domain): its low corner @a lo and edge @a size.
+    void leaf(const Coord& v, Coord& lo, int32_t& size) const
+    {
+        if (!mMapped) return descend(v, lo, size);
+        const int32_t rel[3] = {v[0] - mOrigin[0], v[1] - mOrigin[1], v[2] - mOrigin[2]};
+        size = int32_t(1) << log2Edge(rel);
+        for (int a = 0; a < 3; ++a) lo[a] = mOrigin[a] + (rel[a] & ~(size - 1));
+    }
+    /// One step of the knot walk: from integer point @a p (on the line through an anchor), the
+    /// nearest face across @a axis beyond p in direction @a sgn of the (up to four) leaves
+    /// along the line there; the domain's face when p is on it (the boundary repeats).
+    int32_t step(const Coord& p, int axis, int sgn) const;
+    /// The knot vectors of the real anchor at lattice vertex @a pos, per axis: what
+    /// TLattice::inferKnots gives. A phantom copy's knots follow from them (see buildAnchors).
+    void vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const;
+    /// The knot vectors of anchor (@a pos, @a phantom): TLattice::inferKnots for every axis.
+    void knots(const Coord& pos, const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const;
+
+private:
+    /// log2 of the edge of the leaf holding voxel @a rel (relative to the origin; mapped roots).
+    /// Scalars, not Coord arithmetic: the callers fill @a rel one axis at a time, and a vector
+    /// load of such an array stalls on store forwarding.
+    int log2Edge(const int32_t rel[3]) const
+    {
+        // Roots and voxels z fastest, as anchor keys: consecutive anchors read nearby bytes.
+        const int L = mLog2Root;
+        const size_t root = size_t(((rel[0] >> L) * mRootCounts[1] + (rel[1] >> L)) * mRootCounts[2] + (rel[2] >> L));
+        const int32_t at = mRootAt[root];
+        if (at < 0) return -1 - at; // a root whose leaves have one size
+        const int32_t m = (int32_t(1) << L) - 1;
+        return mLevels[(size_t(at) << (3 * L)) + ((size_t(rel[0] & m) << L | size_t(rel[1] & m)) << L | size_t(rel[2] & m))];
+    }
+    void descend(const Coord& v, Coord& lo, int32_t& size) const;
+    template <int A> int32_t stepAlong(const Coord& p, int sgn) const;
+    const TLattice* mLattice;
+    Coord mOrigin, mRootCounts;
+    IntBox mDomain;
+    int mLog2Root = 0;
+    bool mMapped = false;
+    /// Per root (z fastest): its map (mLevels from at << 3 log2(root size)) when its leaves
+    /// differ in size, else -1 - log2 of their one size (no map: most roots, read in cache).
+    std::vector<int32_t> mRootAt;
+    std::vector<uint8_t> mLevels; ///< per voxel of a refined root (z fastest): log2 of its leaf's edge
 };
 
 /// Knot vector as doubles.
