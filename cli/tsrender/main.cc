@@ -328,6 +328,7 @@ int main(int argc, char** argv)
         // The attributes as bricks, the form the renderer evaluates: no Bezier elements.
         io::ReadOptions ro;
         ro.extraction = model::Extraction::Bricks;
+        ro.evaluationOnly = true;
         const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), o.input, ro);
         const uint32_t checksum = uint32_t(crc32(0L, bytes.data(), uInt(bytes.size())));
         if (!o.labels.empty()) {

@@ -4,6 +4,7 @@
 // differences and closed forms.
 #include "TestUtil.h"
 
+#include <tsvdb/Exception.h>
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/model/BrickField.h>
 #include <tsvdb/model/TSplineVolume.h>
@@ -297,4 +298,44 @@ TEST(TestBrickField, ModelReadAsBricksEvaluatesLikeBezier)
     }
     EXPECT_GT(background, 50u);
     EXPECT_LT(background, pts.size() - 50);
+}
+
+TEST(TestBrickField, EvaluationOnlyReadHoldsTheSameBricksAndRefusesToWrite)
+{
+    // ReadOptions::evaluationOnly builds the bricks from the octree and anchor keys alone
+    // (knots from leaf lookups, no lattice build): the same values, bit for bit, as bricks
+    // built from the fully built lattice; the attribute keeps no control values.
+    std::mt19937_64 rng(31);
+    TLattice lat = randomLattice(rng, Coord(-8, 0, 8), 8, Coord(3, 2, 2), 60);
+    const std::vector<double> cv = randomControl(rng, lat.anchorCount());
+    model::TSplineVolume m(lat.origin(), lat.rootSize(), lat.rootCounts());
+    model::Attribute attr("density", model::AttributeType::Float, lat, {0.0}, cv);
+    attr.quantise(0.01); // the coded form vdb2ts writes
+    m.addAttribute(std::move(attr));
+    const std::string path = ::testing::TempDir() + "evalonly_" + std::to_string(::getpid()) + ".ts";
+    io::writeModel(m, path);
+    io::ReadOptions full, lean;
+    full.extraction = lean.extraction = model::Extraction::Bricks;
+    lean.evaluationOnly = true;
+    const model::TSplineVolume a = io::readModel(path, full), b = io::readModel(path, lean);
+    std::remove(path.c_str());
+    ASSERT_NE(b.attribute(0).bricks(), nullptr);
+    EXPECT_TRUE(b.attribute(0).isEvaluationOnly());
+    EXPECT_FALSE(a.attribute(0).isEvaluationOnly());
+    EXPECT_TRUE(b.attribute(0).controlValues().empty());
+    EXPECT_EQ(b.attribute(0).bricks()->coefficientCount(), a.attribute(0).bricks()->coefficientCount());
+    EXPECT_EQ(b.attribute(0).bricks()->brickCount(), a.attribute(0).bricks()->brickCount());
+    for (const Vec3d& p : testPoints(rng, lat.domain(), 400)) {
+        EvalResult ra, rb;
+        ASSERT_TRUE(a.attribute(0).bricks()->eval(p, 2, ra));
+        ASSERT_TRUE(b.attribute(0).bricks()->eval(p, 2, rb));
+        EXPECT_EQ(ra.value[0], rb.value[0]) << p;
+        for (int k = 0; k < 3; ++k) EXPECT_EQ(ra.grad[0][k], rb.grad[0][k]);
+        for (int k = 0; k < 6; ++k) EXPECT_EQ(ra.hess[0][k], rb.hess[0][k]);
+    }
+    EXPECT_THROW(io::writeModel(b, path + ".out"), ValueError);
+    EXPECT_NE(::access((path + ".out").c_str(), F_OK), 0) << "no file is left";
+    model::Attribute copy = b.attribute(0);
+    EXPECT_THROW(copy.setControlValues({}), ValueError);
+    EXPECT_THROW(copy.quantise(0.1), ValueError);
 }

@@ -387,9 +387,11 @@ void writeAttributeV2(Writer& w, const model::Attribute& a, const WriteOptions& 
     writeStats(w, a.fitStats());
 }
 
-model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_t version, model::Extraction extraction,
+model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_t version, const ReadOptions& options,
                                FileLayout::Attribute* layout)
 {
+    const model::Extraction extraction = options.extraction;
+    const bool evaluationOnly = options.evaluationOnly && extraction == model::Extraction::Bricks;
     std::string name = r.str("attribute name");
     if (name.empty()) r.fail("empty attribute name");
     const uint8_t type = r.u8("attribute type");
@@ -447,7 +449,9 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     // Each stored value takes at least a bit (v2: zstd frames, at most 32768-fold) or its bytes (v1).
     if (version < 2 ? nanchor > r.remaining() / (vsize * size_t(nc)) : nanchor / 32768 > r.remaining())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points exceed the section");
-    lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
+    // Evaluation only: the anchors' keys suffice to decode the values and build the bricks.
+    if (evaluationOnly) lat.buildKeys();
+    else lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
     if (nanchor != lat.anchorCount())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points stored, the lattice has " +
                std::to_string(lat.anchorCount()));
@@ -481,8 +485,12 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     const size_t statsStart = r.remaining();
     std::unique_ptr<model::Attribute> attr;
     try {
-        attr.reset(new model::Attribute(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
-                                        model::Precision(prec), /*threaded=*/true, extraction, step));
+        if (evaluationOnly)
+            attr.reset(new model::Attribute(model::Attribute::evaluationOnly(
+                std::move(name), atype, lat, std::move(bg), std::move(values), model::Precision(prec), step)));
+        else
+            attr.reset(new model::Attribute(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),
+                                            model::Precision(prec), /*threaded=*/true, extraction, step));
     } catch (const ValueError& e) {
         r.fail(e.what());
     }
@@ -541,6 +549,10 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
         section(out, "MASK", k);
     }
     for (size_t i = 0; i < m.attributeCount(); ++i) {
+        if (m.attribute(i).isEvaluationOnly())
+            throw ValueError("attribute '" + m.attribute(i).name() +
+                             "' was read for evaluation only and holds no control values: read the model "
+                             "without ReadOptions::evaluationOnly to write it");
         if (!v2 && m.attribute(i).quantisationStep() > 0.0)
             throw ValueError("attribute '" + m.attribute(i).name() + "' is quantised: format version 1 cannot hold it");
         Writer a;
@@ -676,7 +688,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                     options.layout->attributes.emplace_back();
                     lay = &options.layout->attributes.back();
                 }
-                model::Attribute a = readAttribute(s, *m, version, options.extraction, lay);
+                model::Attribute a = readAttribute(s, *m, version, options, lay);
                 if (m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
                 m->addAttribute(std::move(a));
             } else if (t == "BERR") {

@@ -89,6 +89,11 @@ struct ReadOptions {
     /// Bezier extraction of the attributes: Eager (all at load) or Lazy (per cell at the first
     /// evaluation; cheaper for consumers that evaluate part of the model, such as a renderer).
     model::Extraction extraction = model::Extraction::Eager;
+    /// With Extraction::Bricks: build each attribute's bricks from its octree and anchor keys
+    /// alone and keep only them (Attribute::evaluationOnly): no knots, anchors or control values
+    /// are held, the least time and memory to a model that evaluates and renders. Such a
+    /// model cannot be written. Ignored with other extractions.
+    bool evaluationOnly = false;
     /// If set, receives where the file's bytes go.
     FileLayout* layout = nullptr;
 };

@@ -52,6 +52,60 @@ Attribute::Attribute(std::string name, AttributeType type, lattice::TLattice lat
     }
 }
 
+void Attribute::checkHasControl(const char* what) const
+{
+    if (mEvaluationOnly)
+        throw ValueError("attribute '" + mName + "' was made for evaluation only (no control values): cannot " + what);
+}
+
+Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const lattice::TLattice& lat,
+                                    std::vector<double> background, std::vector<double> controlValues,
+                                    Precision precision, double quantisationStep, bool threaded)
+{
+    Attribute a;
+    a.mName = std::move(name);
+    a.mType = type;
+    a.mPrecision = precision;
+    a.mExtraction = Extraction::Bricks;
+    a.mBackground = std::move(background);
+    a.checkHeader();
+    if (!lat.hasAnchorKeys()) throw ValueError("attribute '" + a.mName + "': the lattice has no anchor keys");
+    a.roundValues(controlValues, lat.anchorCount());
+    if (quantisationStep != 0.0) {
+        // Every value on the step's grid (as quantisedValues() checks for a full attribute).
+        const size_t nc = size_t(a.channels());
+        for (size_t i = 0; i < controlValues.size(); ++i) {
+            const double q = std::nearbyint((controlValues[i] - a.mBackground[i % nc]) / quantisationStep);
+            double back = a.mBackground[i % nc] + q * quantisationStep;
+            if (precision == Precision::Float32) back = double(float(back));
+            if (back != controlValues[i])
+                throw ValueError("attribute '" + a.mName + "': control value " + std::to_string(controlValues[i]) +
+                                 " is not quantised with step " + std::to_string(quantisationStep));
+        }
+    }
+    auto bricks = std::make_shared<BrickField>();
+    bricks->build(lat, controlValues.data(), a.channels(), threaded);
+    a.mBricks = std::move(bricks);
+    a.mLattice = std::make_shared<const lattice::TLattice>(lat.origin(), lat.rootSize(), lat.rootCounts());
+    a.mQuantStep = quantisationStep;
+    a.mEvaluationOnly = true;
+    return a;
+}
+
+void Attribute::roundValues(std::vector<double>& values, size_t anchors) const
+{
+    if (values.size() != anchors * size_t(channels()))
+        throw ValueError("attribute '" + mName + "': " + std::to_string(values.size()) +
+                         " control values for " + std::to_string(anchors) +
+                         " anchors x " + std::to_string(channels()) + " channels");
+    for (double& v : values) {
+        if (mPrecision == Precision::Float32 && std::isfinite(v)) v = double(float(v));
+        if (!std::isfinite(v))
+            throw ValueError("attribute '" + mName + "': control value is not finite" +
+                             (mPrecision == Precision::Float32 ? " in float precision" : ""));
+    }
+}
+
 namespace {
 /// |k| bound of quantised values: exact in double.
 constexpr double kMaxQuantised = 4503599627370496.0; // 2^52
@@ -59,6 +113,7 @@ constexpr double kMaxQuantised = 4503599627370496.0; // 2^52
 
 void Attribute::quantise(double step, bool threaded)
 {
+    checkHasControl("quantise it");
     if (!(step > 0.0) || !std::isfinite(step))
         throw ValueError("attribute '" + mName + "': quantisation step must be positive and finite");
     std::vector<double> values(mControl.size());
@@ -76,6 +131,7 @@ void Attribute::quantise(double step, bool threaded)
 
 std::vector<int64_t> Attribute::quantisedValues() const
 {
+    checkHasControl("give its quantised values");
     if (mQuantStep <= 0.0) throw LookupError("attribute '" + mName + "' is not quantised");
     const size_t nc = size_t(channels());
     std::vector<int64_t> k(mControl.size());
@@ -93,16 +149,8 @@ std::vector<int64_t> Attribute::quantisedValues() const
 
 void Attribute::setControlValues(std::vector<double> values, bool threaded)
 {
-    if (values.size() != mLattice->anchorCount() * size_t(channels()))
-        throw ValueError("attribute '" + mName + "': " + std::to_string(values.size()) +
-                         " control values for " + std::to_string(mLattice->anchorCount()) +
-                         " anchors x " + std::to_string(channels()) + " channels");
-    for (double& v : values) {
-        if (mPrecision == Precision::Float32 && std::isfinite(v)) v = double(float(v));
-        if (!std::isfinite(v))
-            throw ValueError("attribute '" + mName + "': control value is not finite" +
-                             (mPrecision == Precision::Float32 ? " in float precision" : ""));
-    }
+    checkHasControl("set its control values (give it a lattice with setLattice)");
+    roundValues(values, mLattice->anchorCount());
     mControl = std::move(values);
     mQuantStep = 0.0; // new values: quantise() marks them again
     mBricks.reset();
@@ -123,6 +171,7 @@ void Attribute::setLattice(lattice::TLattice lat, std::vector<double> values, bo
     // Lazy extraction filters cell anchors; bricks read the roots' anchor lists.
     lat.build(/*elementAnchors=*/mExtraction == Extraction::Eager);
     mLattice = std::make_shared<const lattice::TLattice>(std::move(lat));
+    mEvaluationOnly = false;
     setControlValues(std::move(values), threaded);
 }
 

@@ -48,6 +48,21 @@ public:
               Precision precision = Precision::Float32, bool threaded = true,
               Extraction extraction = Extraction::Eager, double quantisationStep = 0.0);
 
+    /// An attribute for evaluation only, made straight into bricks (Extraction::Bricks) from
+    /// @a lattice's octree and anchor keys (build() or buildKeys() it: no knots, cells or
+    /// elements are needed) and control values as the other constructor takes them (rounded to
+    /// @a precision, on the grid of @a quantisationStep when it is > 0). Neither is kept: the
+    /// attribute holds its bricks, so it evaluates and renders in the least memory, but it has
+    /// no control values, its lattice() is the unrefined domain, and it cannot be written,
+    /// quantised or given new values (setLattice makes it a full attribute again).
+    /// @throw ValueError as the other constructors.
+    static Attribute evaluationOnly(std::string name, AttributeType type, const lattice::TLattice& lattice,
+                                    std::vector<double> background, std::vector<double> controlValues,
+                                    Precision precision = Precision::Float32, double quantisationStep = 0.0,
+                                    bool threaded = true);
+    /// Whether this attribute was made with evaluationOnly().
+    bool isEvaluationOnly() const { return mEvaluationOnly; }
+
     const std::string& name() const { return mName; }
     AttributeType type() const { return mType; }
     int channels() const { return channelCount(mType); }
@@ -56,7 +71,8 @@ public:
     std::shared_ptr<const lattice::TLattice> latticePtr() const { return mLattice; }
     const std::vector<double>& background() const { return mBackground; }
 
-    /// Control values, anchor-major: controlValues()[a * channels() + c].
+    /// Control values, anchor-major: controlValues()[a * channels() + c] (empty when
+    /// isEvaluationOnly()).
     const std::vector<double>& controlValues() const { return mControl; }
     /// Replace the control values (size anchors x channels), rounding to precision(), and
     /// rebuild the Bezier extraction. @throw ValueError on a size mismatch or non-finite value.
@@ -97,12 +113,19 @@ public:
     Extraction extraction() const { return mExtraction; }
 
 private:
+    Attribute() = default;
     /// @throw ValueError for an empty name or a background of the wrong channel count.
     void checkHeader() const;
+    /// @throw ValueError when isEvaluationOnly(), naming @a what cannot be done.
+    void checkHasControl(const char* what) const;
+    /// Round @a values to precision() in place. @throw ValueError on a size mismatch with
+    /// @a anchors or a non-finite value.
+    void roundValues(std::vector<double>& values, size_t anchors) const;
 
     std::string mName;
-    AttributeType mType;
-    Precision mPrecision;
+    AttributeType mType = AttributeType::Float;
+    Precision mPrecision = Precision::Float32;
+    bool mEvaluationOnly = false;
     Extraction mExtraction = Extraction::Eager;
     std::shared_ptr<const lattice::TLattice> mLattice;
     std::vector<double> mBackground;

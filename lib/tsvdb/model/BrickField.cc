@@ -226,18 +226,6 @@ inline void contract(const float* c, size_t stride, size_t sy, size_t sz, const 
     }
 }
 
-/// The largest power of two (at most @a cap) dividing every knot of anchor @a a relative to
-/// @a origin: the spacing of the coarsest uniform basis holding its blending function.
-inline int32_t anchorSpacing(const lattice::Anchor& a, const lattice::Coord& origin, int32_t cap)
-{
-    int32_t common = 0;
-    for (int ax = 0; ax < 3; ++ax)
-        for (int32_t k : a.knots[size_t(ax)]) common |= k - origin[ax];
-    int32_t s = cap;
-    while (s > 1 && (common & (s - 1)) != 0) s >>= 1;
-    return s;
-}
-
 /// One spacing's sums over a block: the functions non-zero on it, indices g0 .. g0 + m - 1
 /// per axis (x fastest), numerators per channel then the denominator.
 struct Level {
@@ -335,7 +323,7 @@ void refineInto(const Level& coarse, Level& fine, int32_t s, int channels, Scrat
 
 void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
 {
-    if (!lat.isBuilt()) throw ValueError("BrickField: the lattice is not built");
+    if (!lat.hasAnchorKeys()) throw ValueError("BrickField: the lattice has no anchor keys (build() or buildKeys() it)");
     if (channels < 1 || channels > kMaxChannels) throw ValueError("BrickField: bad channel count");
     mChannels = channels;
     const lattice::IntBox dom = lat.domain();
@@ -348,221 +336,290 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
     mBlocks.assign(nb, Block());
     mBricks.assign(nb, std::vector<float>());
     std::vector<std::vector<float>>& bricks = mBricks;
-    const auto& anchors = lat.anchors();
-    const int32_t cap = lat.rootSize();
-    const bool oneRoot = cap % 8 == 0; // a block lies inside one root: its anchors are that root's
     const std::vector<uint64_t>& keys = lat.anchorKeys();
+    const size_t nanchor = keys.size();
+    const int32_t cap = lat.rootSize();
     constexpr int kb = lattice::TLattice::kAnchorKeyBits;
     constexpr uint64_t kbMask = (uint64_t(1) << kb) - 1;
+    // The knots of any anchor from a few leaf lookups: no anchor list, supports or per-root
+    // anchor lists of the lattice are needed, only its octree and anchor keys.
+    const lattice::LeafLocator locator(lat, threaded);
 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
-    // on its position at that spacing; for the others, their coefficients at that spacing
-    // (alpha per axis). A block then reads 16 bytes per uniform anchor (this and its key), 48
-    // per other one, instead of the 100 of the anchor and its support, for each block it meets.
+    // on its position at that spacing and its support is that position +- 2 spacings; for the
+    // others, their support and their coefficients at that spacing (alpha per axis). A block
+    // then reads 16 bytes per uniform anchor (this and its key), 72 per other one.
     struct Compact {
-        int32_t shift = 0; ///< log2 of the spacing; + 16 when uniform
+        int32_t shift = 0;  ///< log2 of the spacing; + 16 when uniform
         uint32_t other = 0; ///< not uniform: index into others
     };
     struct Other {
         const Alpha* alpha[3];
         int32_t g0[3];
+        int32_t lo[3], hi[3]; ///< support, relative to the origin
     };
     tbb::enumerable_thread_specific<Scratch> scratch;
-    std::vector<Compact> compact(anchors.size());
+    std::vector<Compact> compact(nanchor);
     constexpr size_t kRange = 65536; // fixed ranges: others in anchor order for any thread count
-    const size_t nrange = (anchors.size() + kRange - 1) / kRange;
-    std::vector<size_t> otherAt(nrange + 1, 0);
-    util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r)
-            for (size_t a = r * kRange; a < std::min(anchors.size(), (r + 1) * kRange); ++a) {
-                const int32_t s = anchorSpacing(anchors[a], mOrigin, cap);
-                int32_t shift = 0;
-                while ((1 << shift) < s) ++shift;
-                bool uniform = true;
-                for (int ax = 0; ax < 3 && uniform; ++ax) {
-                    const auto& k = anchors[a].knots[size_t(ax)];
-                    uniform = k[1] - k[0] == s && k[2] - k[1] == s && k[3] - k[2] == s && k[4] - k[3] == s &&
-                              k[0] - mOrigin[ax] >= 0 && k[4] - mOrigin[ax] <= mSize[size_t(ax)];
-                }
-                compact[a].shift = shift + (uniform ? 16 : 0);
-                if (!uniform) ++otherAt[r + 1];
-            }
-    });
-    for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] += otherAt[r];
-    std::vector<Other> others(otherAt[nrange]);
+    const size_t nrange = (nanchor + kRange - 1) / kRange;
+    std::vector<std::vector<Other>> rangeOthers(nrange);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         Scratch& sc = scratch.local();
-        for (size_t r = b; r < e; ++r) {
-            size_t o = otherAt[r];
-            for (size_t a = r * kRange; a < std::min(anchors.size(), (r + 1) * kRange); ++a) {
-                if (compact[a].shift & 16) continue;
-                Other& ot = others[o];
-                compact[a].other = uint32_t(o++);
-                for (int ax = 0; ax < 3; ++ax) {
-                    std::array<int32_t, 5> t;
-                    for (int q = 0; q < 5; ++q) t[size_t(q)] = anchors[a].knots[size_t(ax)][size_t(q)] - mOrigin[ax];
-                    ot.alpha[ax] = &sc.alpha.get(t, 1 << compact[a].shift, mSize[size_t(ax)], ot.g0[ax]);
+        uint64_t lastVertex = ~uint64_t(0);
+        std::array<lattice::IntKnots, 3> vk;
+        for (size_t r = b; r < e; ++r)
+            for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a) {
+                // The anchor's position and phantom code from its key; its knots from its
+                // vertex's (shared by the phantom copies, which follow the vertex).
+                const uint64_t vkey = keys[a] >> 5;
+                const uint32_t code = uint32_t(keys[a] & 31);
+                const int32_t rel[3] = {int32_t(vkey >> (2 * kb)), int32_t((vkey >> kb) & kbMask), int32_t(vkey & kbMask)};
+                if (vkey != lastVertex) {
+                    locator.vertexKnots(lattice::Coord(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]), vk);
+                    lastVertex = vkey;
                 }
+                const int ph[3] = {int(code % 3) - 1, int((code / 3) % 3) - 1, int(code / 9) - 1};
+                std::array<lattice::IntKnots, 3> kn; // relative to the origin
+                int32_t common = 0;
+                for (int ax = 0; ax < 3; ++ax) {
+                    const int32_t n = mSize[size_t(ax)];
+                    lattice::IntKnots& k = kn[size_t(ax)];
+                    for (int q = 0; q < 5; ++q) k[size_t(q)] = vk[size_t(ax)][size_t(q)] - mOrigin[ax];
+                    if (ph[ax] < 0) k = {0, 0, 0, 0, k[3]};
+                    else if (ph[ax] > 0) k = {k[1], n, n, n, n};
+                    for (int32_t t : k) common |= t;
+                }
+                // The largest power of two (at most the root size) dividing every knot: the
+                // spacing of the coarsest uniform basis holding the function.
+                int32_t sp = cap;
+                while (sp > 1 && (common & (sp - 1)) != 0) sp >>= 1;
+                int32_t shift = 0;
+                while ((1 << shift) < sp) ++shift;
+                bool uniform = true;
+                for (int ax = 0; ax < 3 && uniform; ++ax) {
+                    const auto& k = kn[size_t(ax)];
+                    uniform = k[1] - k[0] == sp && k[2] - k[1] == sp && k[3] - k[2] == sp && k[4] - k[3] == sp &&
+                              k[0] >= 0 && k[4] <= mSize[size_t(ax)];
+                }
+                compact[a].shift = shift + (uniform ? 16 : 0);
+                if (uniform) continue;
+                std::vector<Other>& ro = rangeOthers[r];
+                compact[a].other = uint32_t(ro.size()); // within the range; offset below
+                Other ot;
+                for (int ax = 0; ax < 3; ++ax) {
+                    ot.alpha[ax] = &sc.alpha.get(kn[size_t(ax)], sp, mSize[size_t(ax)], ot.g0[ax]);
+                    ot.lo[ax] = kn[size_t(ax)][0];
+                    ot.hi[ax] = kn[size_t(ax)][4];
+                }
+                ro.push_back(ot);
             }
+    });
+    std::vector<size_t> otherAt(nrange + 1, 0);
+    for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] = otherAt[r] + rangeOthers[r].size();
+    std::vector<Other> others(otherAt[nrange]);
+    util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t r = b; r < e; ++r) {
+            std::copy(rangeOthers[r].begin(), rangeOthers[r].end(), others.begin() + ptrdiff_t(otherAt[r]));
+            std::vector<Other>().swap(rangeOthers[r]);
+            for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a)
+                if (!(compact[a].shift & 16)) compact[a].other += uint32_t(otherAt[r]);
         }
     });
 
-    util::forRange(nb, threaded, 8, [&](size_t b, size_t e) {
-        Scratch& sc = scratch.local();
-        for (size_t bi = b; bi < e; ++bi) {
-            const int32_t bc[3] = {int32_t(bi % size_t(mBlockCounts[0])),
-                                   int32_t((bi / size_t(mBlockCounts[0])) % size_t(mBlockCounts[1])),
-                                   int32_t(bi / (size_t(mBlockCounts[0]) * size_t(mBlockCounts[1])))};
-            lattice::IntBox box;
+    // One block from its anchors (sc.list, ascending).
+    auto buildBlock = [&](size_t bi, const lattice::IntBox& box, Scratch& sc) {
+        Block& blk = mBlocks[bi];
+        if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
+            blk.flags = kConstant;
+            return;
+        }
+        // Every anchor meeting the block has the same value: the field is that value there
+        // (a convex combination of them), as outside and deep inside a fog volume.
+        {
+            const double* p0 = control + size_t(sc.list.front()) * size_t(channels);
+            bool same = true;
+            for (size_t i = 1; i < sc.list.size() && same; ++i) {
+                const double* p = control + size_t(sc.list[i]) * size_t(channels);
+                for (int c = 0; c < channels; ++c) same = same && p[c] == p0[c];
+            }
+            if (same) {
+                blk.flags = kConstant;
+                for (int c = 0; c < channels; ++c) blk.value[c] = float(p0[c]);
+                return;
+            }
+        }
+        // The block's spacing is the finest of its anchors'. Each anchor is summed at its
+        // own spacing (one coefficient for most, whatever the block's spacing), and each
+        // coarser sum is then refined to the block's spacing, axis by axis, by knot
+        // insertion: a coarse anchor costs a few operations, not the hundreds of fine
+        // coefficients its function covers.
+        int shift = 30, top = 0;
+        for (uint32_t a : sc.list) {
+            shift = std::min(shift, compact[a].shift & 15);
+            top = std::max(top, compact[a].shift & 15);
+        }
+        blk.shift = uint8_t(shift);
+        Level* fine = nullptr;
+        for (int l = shift; l <= top; ++l) {
+            Level& L = sc.levels[size_t(l)];
+            const int32_t sl = 1 << l;
+            L.vol = 1;
             for (int a = 0; a < 3; ++a) {
-                box.lo[a] = mOrigin[a] + 8 * bc[a];
-                box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
+                // Functions of spacing sl non-zero on the block: intervals k0..k1, indices k0-1..k1+2.
+                const int32_t k0 = (box.lo[a] - mOrigin[a]) / sl, k1 = (box.hi[a] - mOrigin[a] - 1) / sl;
+                L.g0[a] = k0 - 1;
+                L.m[a] = k1 - k0 + 4;
+                L.vol *= size_t(L.m[a]);
             }
-            // The anchors whose support meets the block's interior, ascending.
-            sc.list.clear();
-            lat.forEachRootMeeting(box, [&](size_t r) {
-                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) {
-                    const lattice::IntBox& s = lat.support(*it);
-                    if (s.lo[0] < box.hi[0] && box.lo[0] < s.hi[0] && s.lo[1] < box.hi[1] && box.lo[1] < s.hi[1] &&
-                        s.lo[2] < box.hi[2] && box.lo[2] < s.hi[2])
-                        sc.list.push_back(*it);
-                }
-            });
-            if (!oneRoot) {
-                std::sort(sc.list.begin(), sc.list.end());
-                sc.list.erase(std::unique(sc.list.begin(), sc.list.end()), sc.list.end());
-            }
-            Block& blk = mBlocks[bi];
-            if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
-                blk.flags = kConstant;
-                continue;
-            }
-            // Every anchor meeting the block has the same value: the field is that value there
-            // (a convex combination of them), as outside and deep inside a fog volume.
-            {
-                const double* p0 = control + size_t(sc.list.front()) * size_t(channels);
-                bool same = true;
-                for (size_t i = 1; i < sc.list.size() && same; ++i) {
-                    const double* p = control + size_t(sc.list[i]) * size_t(channels);
-                    for (int c = 0; c < channels; ++c) same = same && p[c] == p0[c];
-                }
-                if (same) {
-                    blk.flags = kConstant;
-                    for (int c = 0; c < channels; ++c) blk.value[c] = float(p0[c]);
-                    continue;
-                }
-            }
-            // The block's spacing is the finest of its anchors'. Each anchor is summed at its
-            // own spacing (one coefficient for most, whatever the block's spacing), and each
-            // coarser sum is then refined to the block's spacing, axis by axis, by knot
-            // insertion: a coarse anchor costs a few operations, not the hundreds of fine
-            // coefficients its function covers.
-            int shift = 30, top = 0;
-            for (uint32_t a : sc.list) {
-                shift = std::min(shift, compact[a].shift & 15);
-                top = std::max(top, compact[a].shift & 15);
-            }
-            blk.shift = uint8_t(shift);
-            Level* fine = nullptr;
-            for (int l = shift; l <= top; ++l) {
-                Level& L = sc.levels[size_t(l)];
-                const int32_t sl = 1 << l;
-                L.vol = 1;
-                for (int a = 0; a < 3; ++a) {
-                    // Functions of spacing sl non-zero on the block: intervals k0..k1, indices k0-1..k1+2.
-                    const int32_t k0 = (box.lo[a] - mOrigin[a]) / sl, k1 = (box.hi[a] - mOrigin[a] - 1) / sl;
-                    L.g0[a] = k0 - 1;
-                    L.m[a] = k1 - k0 + 4;
-                    L.vol *= size_t(L.m[a]);
-                }
-                L.num.assign(L.vol * size_t(channels), 0.0);
-                L.den.assign(L.vol, 0.0);
-                L.used = false;
-                if (l == shift) fine = &L;
-            }
-            for (uint32_t ai : sc.list) {
-                const int l = compact[ai].shift & 15;
-                Level& L = sc.levels[size_t(l)];
-                L.used = true;
-                const double* p = control + size_t(ai) * size_t(channels);
-                if (compact[ai].shift & 16) { // one function, at the anchor
-                    // The position relative to the origin from the anchor's key (8 bytes, not
-                    // the anchor's 76).
-                    const uint64_t key = keys[ai] >> 5;
-                    const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
-                    int32_t q[3];
-                    bool inside = true;
-                    for (int ax = 0; ax < 3; ++ax) {
-                        q[ax] = (rel[ax] >> l) - L.g0[ax];
-                        inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
-                    }
-                    if (!inside) continue;
-                    const size_t i = (size_t(q[2]) * size_t(L.m[1]) + size_t(q[1])) * size_t(L.m[0]) + size_t(q[0]);
-                    L.den[i] += 1.0;
-                    for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
-                    continue;
-                }
-                const Other& ot = others[compact[ai].other];
-                const Alpha* const* al = ot.alpha;
-                const int32_t* a0 = ot.g0;
-                int32_t lo[3], hi[3];
-                bool empty = false;
+            L.num.assign(L.vol * size_t(channels), 0.0);
+            L.den.assign(L.vol, 0.0);
+            L.used = false;
+            if (l == shift) fine = &L;
+        }
+        for (uint32_t ai : sc.list) {
+            const int l = compact[ai].shift & 15;
+            Level& L = sc.levels[size_t(l)];
+            L.used = true;
+            const double* p = control + size_t(ai) * size_t(channels);
+            if (compact[ai].shift & 16) { // one function, at the anchor
+                // The position relative to the origin from the anchor's key (8 bytes, not
+                // the anchor's 76).
+                const uint64_t key = keys[ai] >> 5;
+                const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
+                int32_t q[3];
+                bool inside = true;
                 for (int ax = 0; ax < 3; ++ax) {
-                    lo[ax] = std::max(a0[ax], L.g0[ax]);
-                    hi[ax] = std::min(a0[ax] + int32_t(al[ax]->w.size()), L.g0[ax] + L.m[ax]);
-                    empty = empty || lo[ax] >= hi[ax];
+                    q[ax] = (rel[ax] >> l) - L.g0[ax];
+                    inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
                 }
-                if (empty) continue;
-                for (int32_t z = lo[2]; z < hi[2]; ++z)
-                    for (int32_t y = lo[1]; y < hi[1]; ++y) {
-                        const double wyz = al[2]->w[size_t(z - a0[2])] * al[1]->w[size_t(y - a0[1])];
-                        const size_t row = (size_t(z - L.g0[2]) * size_t(L.m[1]) + size_t(y - L.g0[1])) * size_t(L.m[0]);
-                        for (int32_t x = lo[0]; x < hi[0]; ++x) {
-                            const double w = wyz * al[0]->w[size_t(x - a0[0])];
-                            const size_t i = row + size_t(x - L.g0[0]);
-                            L.den[i] += w;
-                            for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += w * p[c];
-                        }
-                    }
-            }
-            for (int l = top; l > shift; --l) {
-                Level& L = sc.levels[size_t(l)];
-                if (!L.used) continue;
-                Level& F = sc.levels[size_t(l - 1)];
-                refineInto(L, F, 1 << (l - 1), channels, sc, mSize.data());
-                F.used = true;
-            }
-            const int32_t* m = fine->m;
-            const size_t vol = fine->vol;
-            for (int a = 0; a < 3; ++a) blk.dims[a] = uint8_t(m[a]);
-            sc.num.swap(fine->num);
-            sc.den.swap(fine->den);
-            // Constant where every coefficient ratio N_g / D_g is the same value v (then
-            // N = v D): outside a fog volume, say, where N is zero whatever D is.
-            bool unity = true, constant = true;
-            for (size_t i = 0; i < vol && unity; ++i) unity = std::abs(sc.den[i] - 1.0) <= 1e-12;
-            for (int c = 0; c < channels && constant; ++c) {
-                const double* nc = sc.num.data() + size_t(c) * vol;
-                double v = 0.0;
-                size_t i = 0;
-                while (i < vol && !(sc.den[i] > 0.0)) ++i;
-                if (i < vol) v = nc[i] / sc.den[i];
-                for (size_t j = 0; j < vol && constant; ++j) constant = std::abs(nc[j] - v * sc.den[j]) <= 1e-12 * (1.0 + std::abs(v));
-                blk.value[c] = float(v);
-            }
-            if (constant) {
-                blk.flags = kConstant;
+                if (!inside) continue;
+                const size_t i = (size_t(q[2]) * size_t(L.m[1]) + size_t(q[1])) * size_t(L.m[0]) + size_t(q[0]);
+                L.den[i] += 1.0;
+                for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
                 continue;
             }
-            blk.flags = unity ? 0 : kRational;
-            std::vector<float>& out = bricks[bi];
-            out.resize(vol * size_t(channels + (unity ? 0 : 1)));
-            for (size_t i = 0; i < vol * size_t(channels); ++i) out[i] = float(sc.num[i]);
-            if (!unity)
-                for (size_t i = 0; i < vol; ++i) out[vol * size_t(channels) + i] = float(sc.den[i]);
+            const Other& ot = others[compact[ai].other];
+            const Alpha* const* al = ot.alpha;
+            const int32_t* a0 = ot.g0;
+            int32_t lo[3], hi[3];
+            bool empty = false;
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = std::max(a0[ax], L.g0[ax]);
+                hi[ax] = std::min(a0[ax] + int32_t(al[ax]->w.size()), L.g0[ax] + L.m[ax]);
+                empty = empty || lo[ax] >= hi[ax];
+            }
+            if (empty) continue;
+            for (int32_t z = lo[2]; z < hi[2]; ++z)
+                for (int32_t y = lo[1]; y < hi[1]; ++y) {
+                    const double wyz = al[2]->w[size_t(z - a0[2])] * al[1]->w[size_t(y - a0[1])];
+                    const size_t row = (size_t(z - L.g0[2]) * size_t(L.m[1]) + size_t(y - L.g0[1])) * size_t(L.m[0]);
+                    for (int32_t x = lo[0]; x < hi[0]; ++x) {
+                        const double w = wyz * al[0]->w[size_t(x - a0[0])];
+                        const size_t i = row + size_t(x - L.g0[0]);
+                        L.den[i] += w;
+                        for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += w * p[c];
+                    }
+                }
+        }
+        for (int l = top; l > shift; --l) {
+            Level& L = sc.levels[size_t(l)];
+            if (!L.used) continue;
+            Level& F = sc.levels[size_t(l - 1)];
+            refineInto(L, F, 1 << (l - 1), channels, sc, mSize.data());
+            F.used = true;
+        }
+        const int32_t* m = fine->m;
+        const size_t vol = fine->vol;
+        for (int a = 0; a < 3; ++a) blk.dims[a] = uint8_t(m[a]);
+        sc.num.swap(fine->num);
+        sc.den.swap(fine->den);
+        // Constant where every coefficient ratio N_g / D_g is the same value v (then
+        // N = v D): outside a fog volume, say, where N is zero whatever D is.
+        bool unity = true, constant = true;
+        for (size_t i = 0; i < vol && unity; ++i) unity = std::abs(sc.den[i] - 1.0) <= 1e-12;
+        for (int c = 0; c < channels && constant; ++c) {
+            const double* nc = sc.num.data() + size_t(c) * vol;
+            double v = 0.0;
+            size_t i = 0;
+            while (i < vol && !(sc.den[i] > 0.0)) ++i;
+            if (i < vol) v = nc[i] / sc.den[i];
+            for (size_t j = 0; j < vol && constant; ++j) constant = std::abs(nc[j] - v * sc.den[j]) <= 1e-12 * (1.0 + std::abs(v));
+            blk.value[c] = float(v);
+        }
+        if (constant) {
+            blk.flags = kConstant;
+            return;
+        }
+        blk.flags = unity ? 0 : kRational;
+        std::vector<float>& out = bricks[bi];
+        out.resize(vol * size_t(channels + (unity ? 0 : 1)));
+        for (size_t i = 0; i < vol * size_t(channels); ++i) out[i] = float(sc.num[i]);
+        if (!unity)
+            for (size_t i = 0; i < vol; ++i) out[vol * size_t(channels) + i] = float(sc.den[i]);
+    };
+    // The blocks slab by slab along x: a slab's anchors (those whose support meets it) lie
+    // within two root sizes of it, a contiguous range of the x-major keys, and are assigned to
+    // its blocks in ascending order; a block then sums its list as it is.
+    const size_t nbx = size_t(mBlockCounts[0]), nby = size_t(mBlockCounts[1]), nbz = size_t(mBlockCounts[2]);
+    struct SlabLists {
+        std::vector<std::vector<uint32_t>> lists;
+    };
+    tbb::enumerable_thread_specific<SlabLists> slabLists;
+    auto supportOf = [&](size_t a, int32_t lo[3], int32_t hi[3]) {
+        if (compact[a].shift & 16) {
+            const uint64_t key = keys[a] >> 5;
+            const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
+            const int32_t h = 2 << (compact[a].shift & 15);
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = rel[ax] - h;
+                hi[ax] = rel[ax] + h;
+            }
+        } else {
+            const Other& ot = others[compact[a].other];
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = ot.lo[ax];
+                hi[ax] = ot.hi[ax];
+            }
+        }
+    };
+    util::forRange(nbx, threaded, 1, [&](size_t sb, size_t se) {
+        Scratch& sc = scratch.local();
+        std::vector<std::vector<uint32_t>>& lists = slabLists.local().lists;
+        lists.resize(nby * nbz);
+        for (size_t bx = sb; bx < se; ++bx) {
+            for (auto& l : lists) l.clear();
+            const int32_t X0 = int32_t(8 * bx), X1 = std::min(X0 + 8, mSize[0]);
+            // Supports reach at most 2 root sizes from their anchor (two knot steps).
+            const int64_t xlo = std::max<int64_t>(0, int64_t(X0) - 2 * cap + 1);
+            const int64_t xhi = std::min<int64_t>(mSize[0], int64_t(X1) + 2 * cap - 1);
+            const auto first = std::lower_bound(keys.begin(), keys.end(), uint64_t(xlo) << (2 * kb + 5));
+            const auto last = std::lower_bound(first, keys.end(), uint64_t(xhi + 1) << (2 * kb + 5));
+            for (size_t a = size_t(first - keys.begin()); a < size_t(last - keys.begin()); ++a) {
+                int32_t lo[3], hi[3];
+                supportOf(a, lo, hi);
+                if (!(lo[0] < X1 && X0 < hi[0])) continue;
+                const int32_t by0 = std::max(lo[1], 0) >> 3, by1 = std::min((hi[1] - 1) >> 3, int32_t(nby) - 1);
+                const int32_t bz0 = std::max(lo[2], 0) >> 3, bz1 = std::min((hi[2] - 1) >> 3, int32_t(nbz) - 1);
+                for (int32_t bz = bz0; bz <= bz1; ++bz)
+                    for (int32_t by = by0; by <= by1; ++by) lists[size_t(bz) * nby + size_t(by)].push_back(uint32_t(a));
+            }
+            for (size_t bz = 0; bz < nbz; ++bz)
+                for (size_t by = 0; by < nby; ++by) {
+                    const size_t bi = (bz * nby + by) * nbx + bx;
+                    const int32_t bc[3] = {int32_t(bx), int32_t(by), int32_t(bz)};
+                    lattice::IntBox box;
+                    for (int a = 0; a < 3; ++a) {
+                        box.lo[a] = mOrigin[a] + 8 * bc[a];
+                        box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
+                    }
+                    sc.list.swap(lists[bz * nby + by]);
+                    buildBlock(bi, box, sc);
+                    sc.list.swap(lists[bz * nby + by]);
+                }
         }
     });
+
     mCoefficients = mBrickCount = mRationalCount = 0;
     for (size_t i = 0; i < nb; ++i) {
         mBlocks[i].coeffs = bricks[i].empty() ? nullptr : bricks[i].data();
