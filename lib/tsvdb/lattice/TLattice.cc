@@ -190,6 +190,14 @@ void TLattice::build(bool elementAnchors)
     mKeysBuilt = true;
 }
 
+std::vector<uint64_t> TLattice::releaseAnchorKeys()
+{
+    std::vector<uint64_t> keys;
+    keys.swap(mAnchorKeys);
+    mBuilt = mKeysBuilt = false;
+    return keys;
+}
+
 void TLattice::buildKeys()
 {
     if (mKeysBuilt) return;

@@ -193,6 +193,9 @@ public:
     /// 9 (phantom[2] + 1). Eight bytes per anchor: scans that need only positions read these
     /// instead of the 76-byte anchors.
     const std::vector<uint64_t>& anchorKeys() const { return mAnchorKeys; }
+    /// Hand the anchor keys over (a consumer that needs nothing else of the lattice); the
+    /// lattice is then as after a change of its octree: unbuilt, without keys.
+    std::vector<uint64_t> releaseAnchorKeys();
     /// Index of the anchor at @a position with phantom code @a phantom, or -1.
     int64_t findAnchor(const Coord& position, const std::array<int8_t, 3>& phantom = {{0, 0, 0}}) const;
     /// findAnchor for a real (not phantom) anchor, searching from the anchor index @a hint by
@@ -437,6 +440,9 @@ class LeafLocator {
 public:
     static constexpr int32_t kMaxMappedRoot = 32;
     explicit LeafLocator(const TLattice& lattice, bool threaded = true);
+    /// Whether the lattice must outlive the locator (roots above kMaxMappedRoot); otherwise
+    /// the locator holds all it needs.
+    bool needsLattice() const { return !mMapped; }
 
     /// The leaf holding voxel @a v (inside the domain): its low corner @a lo and edge @a size.
     void leaf(const Coord& v, Coord& lo, int32_t& size) const

@@ -58,7 +58,7 @@ void Attribute::checkHasControl(const char* what) const
         throw ValueError("attribute '" + mName + "' was made for evaluation only (no control values): cannot " + what);
 }
 
-Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const lattice::TLattice& lat,
+Attribute Attribute::evaluationOnly(std::string name, AttributeType type, lattice::TLattice lat,
                                     std::vector<double> background, std::vector<double> controlValues,
                                     Precision precision, double quantisationStep, bool threaded)
 {
@@ -83,10 +83,20 @@ Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const 
                                  " is not quantised with step " + std::to_string(quantisationStep));
         }
     }
-    auto bricks = std::make_shared<BrickField>();
-    bricks->build(lat, controlValues.data(), a.channels(), threaded);
-    a.mBricks = std::move(bricks);
     a.mLattice = std::make_shared<const lattice::TLattice>(lat.origin(), lat.rootSize(), lat.rootCounts());
+    const lattice::LeafLocator locator(lat, threaded);
+    const lattice::IntBox dom = lat.domain();
+    const int32_t rootSize = lat.rootSize();
+    std::vector<uint64_t> keys;
+    const std::vector<uint64_t>* kp = &lat.anchorKeys();
+    if (!locator.needsLattice()) { // free the octree before the bricks are made
+        keys = lat.releaseAnchorKeys();
+        kp = &keys;
+        lat = lattice::TLattice();
+    }
+    auto bricks = std::make_shared<BrickField>();
+    bricks->build(locator, *kp, dom, rootSize, controlValues.data(), a.channels(), threaded);
+    a.mBricks = std::move(bricks);
     a.mQuantStep = quantisationStep;
     a.mEvaluationOnly = true;
     return a;

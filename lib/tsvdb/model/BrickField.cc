@@ -324,9 +324,16 @@ void refineInto(const Level& coarse, Level& fine, int32_t s, int channels, Scrat
 void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
 {
     if (!lat.hasAnchorKeys()) throw ValueError("BrickField: the lattice has no anchor keys (build() or buildKeys() it)");
+    const lattice::LeafLocator locator(lat, threaded);
+    build(locator, lat.anchorKeys(), lat.domain(), lat.rootSize(), control, channels, threaded);
+}
+
+void BrickField::build(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys,
+                       const lattice::IntBox& dom, int32_t rootSize, const double* control, int channels,
+                       bool threaded)
+{
     if (channels < 1 || channels > kMaxChannels) throw ValueError("BrickField: bad channel count");
     mChannels = channels;
-    const lattice::IntBox dom = lat.domain();
     mOrigin = dom.lo;
     for (int a = 0; a < 3; ++a) {
         mSize[size_t(a)] = dom.hi[a] - dom.lo[a];
@@ -336,14 +343,12 @@ void BrickField::build(const lattice::TLattice& lat, const double* control, int 
     mBlocks.assign(nb, Block());
     mBricks.assign(nb, std::vector<float>());
     std::vector<std::vector<float>>& bricks = mBricks;
-    const std::vector<uint64_t>& keys = lat.anchorKeys();
     const size_t nanchor = keys.size();
-    const int32_t cap = lat.rootSize();
+    const int32_t cap = rootSize;
     constexpr int kb = lattice::TLattice::kAnchorKeyBits;
     constexpr uint64_t kbMask = (uint64_t(1) << kb) - 1;
-    // The knots of any anchor from a few leaf lookups: no anchor list, supports or per-root
-    // anchor lists of the lattice are needed, only its octree and anchor keys.
-    const lattice::LeafLocator locator(lat, threaded);
+    // The knots of any anchor from a few leaf lookups (the locator): no anchor list, supports
+    // or per-root anchor lists of the lattice are needed, only its octree and anchor keys.
 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred

@@ -50,7 +50,12 @@ public:
     /// depend on the thread count.
     /// @throw ValueError if an anchor's blending function is not in its block's space (it
     /// always is for a valid octree T-lattice).
+    /// Needs only the lattice's octree and anchor keys (TLattice::buildKeys() suffices).
     void build(const lattice::TLattice& lattice, const double* control, int channels, bool threaded = true);
+    /// The same from a lattice's leaf locator, anchor keys, domain and root size: the lattice
+    /// itself may be gone when the locator does not need it (LeafLocator::needsLattice()).
+    void build(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys, const lattice::IntBox& domain,
+               int32_t rootSize, const double* control, int channels, bool threaded = true);
 
     int channels() const { return mChannels; }
     size_t blockCount() const { return mBlocks.size(); }
