@@ -103,6 +103,33 @@ TEST(TestTLattice, KnotsAcrossRootsWithTJunction)
     EXPECT_EQ(ce.count[2], 2);
 }
 
+TEST(TestTLattice, KnotsInsideUniformRegionsMatchTheWalk)
+{
+    // Roots refined to one leaf edge with neighbours of the same edge take the locator's
+    // uniform shortcut; validate() checks every anchor's knots against inferKnots' walk, here
+    // next to a corner refined further (T-junctions) and at the domain's faces.
+    for (int32_t edge : {1, 2, 4}) {
+        TLattice lat(Coord(-8, 0, 8), 8, Coord(4, 3, 3));
+        lat.refineUniform(edge);
+        for (int round = 0; round < 2; ++round)
+            for (size_t n = 0, nn = lat.nodes().size(); n < nn; ++n) {
+                const lattice::Node& nd = lat.nodes()[n];
+                if (nd.isLeaf() && nd.size > 1 && nd.origin[0] < 0 && nd.origin[1] < 8 && nd.origin[2] < 16)
+                    lat.split(int32_t(n));
+            }
+        lat.balance();
+        lat.build();
+        const auto errs = lat.validate();
+        EXPECT_TRUE(errs.empty()) << "edge " << edge << ": " << errs.front();
+        // A vertex deep inside the uniform part: two steps of the edge each way.
+        const Coord p(-8 + 20, 12, 8 + 12);
+        EXPECT_EQ(knotsOf(lat, p, 0), (IntKnots{p[0] - 2 * edge, p[0] - edge, p[0], p[0] + edge, p[0] + 2 * edge}));
+        // At the high z face, clamped.
+        const Coord q(-8 + 20, 12, 32);
+        EXPECT_EQ(knotsOf(lat, q, 2), (IntKnots{32 - 2 * edge, 32 - edge, 32, 32, 32}));
+    }
+}
+
 TEST(TestTLattice, RandomLatticesAreValid)
 {
     std::mt19937_64 rng(11);

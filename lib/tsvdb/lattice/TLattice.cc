@@ -659,6 +659,23 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
     int32_t at = 0;
     for (size_t i = 0; i < nroot; ++i)
         if (mRootAt[i] >= 0) mRootAt[i] = at++;
+    mUniformAround.assign(nroot, 0);
+    util::forRange(nroot, threaded, 256, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i) {
+            const int32_t c[3] = {int32_t(i / (rc[2] * rc[1])), int32_t((i / rc[2]) % rc[1]), int32_t(i % rc[2])};
+            const int32_t lg = mRootAt[i] < 0 ? -1 - mRootAt[i] : -1;
+            bool same = lg >= 0 && (2 << lg) <= R;
+            for (int dx = -1; dx <= 1 && same; ++dx)
+                for (int dy = -1; dy <= 1 && same; ++dy)
+                    for (int dz = -1; dz <= 1 && same; ++dz) {
+                        const int32_t x = c[0] + dx, y = c[1] + dy, z = c[2] + dz;
+                        if (x < 0 || y < 0 || z < 0 || x >= int32_t(rc[0]) || y >= int32_t(rc[1]) || z >= int32_t(rc[2]))
+                            continue;
+                        same = mRootAt[(size_t(x) * rc[1] + size_t(y)) * rc[2] + size_t(z)] == -1 - lg;
+                    }
+            mUniformAround[i] = same ? uint8_t(lg + 1) : 0;
+        }
+    });
     mLevels.resize(size_t(at) * vol);
     util::forRange(nroot, threaded, 16, [&](size_t b, size_t e) {
         std::vector<int32_t> stack;
@@ -746,6 +763,25 @@ template <int A> int32_t LeafLocator::stepAlong(const Coord& p, int sgn) const
 
 void LeafLocator::vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const
 {
+    if (mMapped) {
+        // Inside a neighbourhood of roots with one leaf edge s (most vertices of a refined
+        // region), two steps of s each way, clamped at the domain's faces: no lookups.
+        int32_t rel[3];
+        size_t root = 0;
+        for (int a = 0; a < 3; ++a) {
+            rel[a] = pos[a] - mOrigin[a];
+            root = root * size_t(mRootCounts[a]) + size_t(std::min(rel[a] >> mLog2Root, mRootCounts[a] - 1));
+        }
+        if (const int f = mUniformAround[root]) {
+            const int32_t sp = int32_t(1) << (f - 1);
+            for (int a = 0; a < 3; ++a) {
+                const int32_t lo = mDomain.lo[a], hi = mDomain.hi[a], p = pos[a];
+                out[size_t(a)] = {std::max(p - 2 * sp, lo), std::max(p - sp, lo), p, std::min(p + sp, hi),
+                                  std::min(p + 2 * sp, hi)};
+            }
+            return;
+        }
+    }
     // The eight voxels around the vertex give its first knot on each side of every axis (the
     // four leaves along the line on that side); the second step starts where the first ended.
     int32_t lo[8][3], size[8];

@@ -487,6 +487,10 @@ private:
     /// differ in size, else -1 - log2 of their one size (no map: most roots, read in cache).
     std::vector<int32_t> mRootAt;
     std::vector<uint8_t> mLevels; ///< per voxel of a refined root (z fastest): log2 of its leaf's edge
+    /// Per root (z fastest): 1 + log2 of the one leaf edge s of it and its (up to 26)
+    /// neighbours when they share one and 2 s <= the root size, else 0: every vertex of such a
+    /// root has the knots of a uniform grid of spacing s, clamped at the domain's faces.
+    std::vector<uint8_t> mUniformAround;
 };
 
 /// Knot vector as doubles.
