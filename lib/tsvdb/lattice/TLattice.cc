@@ -636,23 +636,28 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
         const size_t z = i % rc[2], y = (i / rc[2]) % rc[1], x = i / (rc[2] * rc[1]);
         return (z * rc[1] + y) * rc[0] + x;
     };
+    // fn(leaf, log2 of its edge) for every leaf under root node r.
+    auto forEachLeaf = [&](size_t r, std::vector<int32_t>& stack, const auto& fn) {
+        stack.assign(1, int32_t(r));
+        while (!stack.empty()) {
+            const Node& nd = nodes[size_t(stack.back())];
+            stack.pop_back();
+            if (!nd.isLeaf()) {
+                for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
+                continue;
+            }
+            fn(nd, 31 - __builtin_clz(uint32_t(nd.size)));
+        }
+    };
     // Per root, the sizes of its leaves: one (no map) or several.
     util::forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
         std::vector<int32_t> stack;
         for (size_t i = b; i < e; ++i) {
             int32_t lo = 31, hi = 0;
-            stack.assign(1, int32_t(latticeRoot(i)));
-            while (!stack.empty()) {
-                const Node& nd = nodes[size_t(stack.back())];
-                stack.pop_back();
-                if (!nd.isLeaf()) {
-                    for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
-                    continue;
-                }
-                const int32_t lg = 31 - __builtin_clz(uint32_t(nd.size));
+            forEachLeaf(latticeRoot(i), stack, [&](const Node&, int32_t lg) {
                 lo = std::min(lo, lg);
                 hi = std::max(hi, lg);
-            }
+            });
             mRootAt[i] = lo == hi ? -1 - lo : 0;
         }
     });
@@ -684,22 +689,13 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
             uint8_t* map = mLevels.data() + size_t(mRootAt[i]) * vol;
             const size_t r = latticeRoot(i);
             const Coord ro = nodes[r].origin;
-            stack.assign(1, int32_t(r));
-            while (!stack.empty()) {
-                const Node& nd = nodes[size_t(stack.back())];
-                stack.pop_back();
-                if (!nd.isLeaf()) {
-                    for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
-                    continue;
-                }
-                int lg = 0;
-                while ((int32_t(1) << lg) < nd.size) ++lg;
+            forEachLeaf(r, stack, [&](const Node& nd, int32_t lg) {
                 const Coord o = nd.origin - ro;
                 for (int32_t x = o[0]; x < o[0] + nd.size; ++x)
                     for (int32_t y = o[1]; y < o[1] + nd.size; ++y)
                         std::memset(map + (size_t(x) * size_t(R) + size_t(y)) * size_t(R) + size_t(o[2]), lg,
                                     size_t(nd.size));
-            }
+            });
         }
     });
 }
