@@ -562,8 +562,7 @@ void TLattice::buildAnchors(bool keysOnly)
         return nph;
     };
     const size_t nv = vertexKeys.size();
-    // Knots per vertex, each on its own from a few leaf lookups (a boundary vertex's phantom
-    // copies share the knots of the axes they are not phantom in).
+    // Knots per anchor, each on its own from a few leaf lookups.
     std::unique_ptr<LeafLocator> locator;
     if (!keysOnly) locator.reset(new LeafLocator(*this));
     // Two passes over fixed vertex ranges: anchor counts, then each range fills its slots.
@@ -598,22 +597,12 @@ void TLattice::buildAnchors(bool keysOnly)
                         mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
                     continue;
                 }
-                std::array<IntKnots, 3> vk;
-                locator->vertexKnots(pos, vk);
                 for (int q = 0; q < nph; ++q, ++out) {
                     Anchor& an = mAnchors[out];
                     an.position = pos;
                     an.phantom = phs[size_t(q)];
                     mAnchorKeys[out] = (vertexKeys[v] << 5) | uint64_t(phantomCode(phs[size_t(q)]));
-                    for (int a = 0; a < 3; ++a) {
-                        const IntKnots& k = vk[size_t(a)];
-                        if (an.phantom[size_t(a)] < 0)
-                            an.knots[size_t(a)] = {dom.lo[a], dom.lo[a], dom.lo[a], dom.lo[a], k[3]};
-                        else if (an.phantom[size_t(a)] > 0)
-                            an.knots[size_t(a)] = {k[1], dom.hi[a], dom.hi[a], dom.hi[a], dom.hi[a]};
-                        else
-                            an.knots[size_t(a)] = k;
-                    }
+                    locator->knots(pos, an.phantom, an.knots);
                     mSupports[out] = {an.supportMin(), an.supportMax()};
                 }
             }

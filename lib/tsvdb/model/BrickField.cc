@@ -347,6 +347,13 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     const int32_t cap = rootSize;
     constexpr int kb = lattice::TLattice::kAnchorKeyBits;
     constexpr uint64_t kbMask = (uint64_t(1) << kb) - 1;
+    // An anchor's position relative to the origin, from its key.
+    auto relativePosition = [](uint64_t key, int32_t rel[3]) {
+        key >>= 5;
+        rel[0] = int32_t(key >> (2 * kb));
+        rel[1] = int32_t((key >> kb) & kbMask);
+        rel[2] = int32_t(key & kbMask);
+    };
     // The knots of any anchor from a few leaf lookups (the locator): no anchor list, supports
     // or per-root anchor lists of the lattice are needed, only its octree and anchor keys.
 
@@ -371,30 +378,20 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     std::vector<std::vector<Other>> rangeOthers(nrange);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         Scratch& sc = scratch.local();
-        uint64_t lastVertex = ~uint64_t(0);
-        std::array<lattice::IntKnots, 3> vk;
         for (size_t r = b; r < e; ++r)
             for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a) {
-                // The anchor's position and phantom code from its key; its knots from its
-                // vertex's (shared by the phantom copies, which follow the vertex).
-                const uint64_t vkey = keys[a] >> 5;
+                // The anchor's position and phantom code from its key, its knots from the
+                // locator, relative to the origin.
+                int32_t rel[3];
+                relativePosition(keys[a], rel);
                 const uint32_t code = uint32_t(keys[a] & 31);
-                const int32_t rel[3] = {int32_t(vkey >> (2 * kb)), int32_t((vkey >> kb) & kbMask), int32_t(vkey & kbMask)};
-                if (vkey != lastVertex) {
-                    locator.vertexKnots(lattice::Coord(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]), vk);
-                    lastVertex = vkey;
-                }
-                const int ph[3] = {int(code % 3) - 1, int((code / 3) % 3) - 1, int(code / 9) - 1};
-                std::array<lattice::IntKnots, 3> kn; // relative to the origin
+                const std::array<int8_t, 3> ph{{int8_t(int(code % 3) - 1), int8_t(int((code / 3) % 3) - 1),
+                                                int8_t(int(code / 9) - 1)}};
+                std::array<lattice::IntKnots, 3> kn;
+                locator.knots(lattice::Coord(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]), ph, kn);
                 int32_t common = 0;
-                for (int ax = 0; ax < 3; ++ax) {
-                    const int32_t n = mSize[size_t(ax)];
-                    lattice::IntKnots& k = kn[size_t(ax)];
-                    for (int q = 0; q < 5; ++q) k[size_t(q)] = vk[size_t(ax)][size_t(q)] - mOrigin[ax];
-                    if (ph[ax] < 0) k = {0, 0, 0, 0, k[3]};
-                    else if (ph[ax] > 0) k = {k[1], n, n, n, n};
-                    for (int32_t t : k) common |= t;
-                }
+                for (int ax = 0; ax < 3; ++ax)
+                    for (int32_t& t : kn[size_t(ax)]) common |= (t -= mOrigin[ax]);
                 // The largest power of two (at most the root size) dividing every knot: the
                 // spacing of the coarsest uniform basis holding the function.
                 int32_t sp = cap;
@@ -490,8 +487,8 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             if (compact[ai].shift & 16) { // one function, at the anchor
                 // The position relative to the origin from the anchor's key (8 bytes, not
                 // the anchor's 76).
-                const uint64_t key = keys[ai] >> 5;
-                const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
+                int32_t rel[3];
+                relativePosition(keys[ai], rel);
                 int32_t q[3];
                 bool inside = true;
                 for (int ax = 0; ax < 3; ++ax) {
@@ -573,8 +570,8 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     tbb::enumerable_thread_specific<SlabLists> slabLists;
     auto supportOf = [&](size_t a, int32_t lo[3], int32_t hi[3]) {
         if (compact[a].shift & 16) {
-            const uint64_t key = keys[a] >> 5;
-            const int32_t rel[3] = {int32_t(key >> (2 * kb)), int32_t((key >> kb) & kbMask), int32_t(key & kbMask)};
+            int32_t rel[3];
+            relativePosition(keys[a], rel);
             const int32_t h = 2 << (compact[a].shift & 15);
             for (int ax = 0; ax < 3; ++ax) {
                 lo[ax] = rel[ax] - h;
