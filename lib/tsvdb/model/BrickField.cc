@@ -359,25 +359,25 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
 
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
-    // on its position at that spacing and its support is that position +- 2 spacings; for the
-    // others, their support and their coefficients at that spacing (alpha per axis). A block
-    // then reads 16 bytes per uniform anchor (this and its key), 72 per other one.
-    struct Compact {
-        int32_t shift = 0;  ///< log2 of the spacing; + 16 when uniform
-        uint32_t other = 0; ///< not uniform: index into others
-    };
+    // on its position at that spacing and its support is that position +- 2 spacings. The
+    // others keep their knots, as distances from their position (the middle knot) in 24
+    // bytes; their coefficients at that spacing (alpha per axis) come from the alpha cache
+    // when a block sums them. A block reads a key and a byte per anchor, 24 more per other.
+    constexpr uint8_t kUniform = 16; // spec: log2 spacing in bits 0-3, kUniform
     struct Other {
-        const Alpha* alpha[3];
-        int32_t g0[3];
-        int32_t lo[3], hi[3]; ///< support, relative to the origin
+        uint16_t d[3][4]; ///< knots p - d0, p - d1, p, p + d2, p + d3 per axis
     };
     tbb::enumerable_thread_specific<Scratch> scratch;
-    std::vector<Compact> compact(nanchor);
-    constexpr size_t kRange = 65536; // fixed ranges: others in anchor order for any thread count
+    std::vector<uint8_t> spec(nanchor);
+    // Others in anchor order; other(a) = otherBase[a / 64] + the others before a in its group
+    // of 64 (otherBits).
+    const size_t ngroup = (nanchor + 63) / 64;
+    std::vector<uint64_t> otherBits(ngroup, 0);
+    std::vector<uint32_t> otherBase(ngroup + 1, 0);
+    constexpr size_t kRange = 65536; // fixed ranges, whole groups: the same for any thread count
     const size_t nrange = (nanchor + kRange - 1) / kRange;
     std::vector<std::vector<Other>> rangeOthers(nrange);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
-        Scratch& sc = scratch.local();
         for (size_t r = b; r < e; ++r)
             for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a) {
                 // The anchor's position and phantom code from its key, its knots from the
@@ -404,30 +404,45 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                     uniform = k[1] - k[0] == sp && k[2] - k[1] == sp && k[3] - k[2] == sp && k[4] - k[3] == sp &&
                               k[0] >= 0 && k[4] <= mSize[size_t(ax)];
                 }
-                compact[a].shift = shift + (uniform ? 16 : 0);
+                spec[a] = uint8_t(shift | (uniform ? kUniform : 0));
                 if (uniform) continue;
-                std::vector<Other>& ro = rangeOthers[r];
-                compact[a].other = uint32_t(ro.size()); // within the range; offset below
+                otherBits[a >> 6] |= uint64_t(1) << (a & 63);
                 Other ot;
                 for (int ax = 0; ax < 3; ++ax) {
-                    ot.alpha[ax] = &sc.alpha.get(kn[size_t(ax)], sp, mSize[size_t(ax)], ot.g0[ax]);
-                    ot.lo[ax] = kn[size_t(ax)][0];
-                    ot.hi[ax] = kn[size_t(ax)][4];
+                    const auto& k = kn[size_t(ax)];
+                    const int32_t d[4] = {rel[ax] - k[0], rel[ax] - k[1], k[3] - rel[ax], k[4] - rel[ax]};
+                    if (k[2] != rel[ax] || d[0] < d[1] || d[1] < 0 || d[2] < 0 || d[3] < d[2] || d[3] > 65535 || d[0] > 65535)
+                        throw ValueError("BrickField: an anchor's knots do not bracket its position");
+                    for (int q = 0; q < 4; ++q) ot.d[ax][q] = uint16_t(d[q]);
                 }
-                ro.push_back(ot);
+                rangeOthers[r].push_back(ot);
             }
     });
     std::vector<size_t> otherAt(nrange + 1, 0);
     for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] = otherAt[r] + rangeOthers[r].size();
+    if (otherAt[nrange] > size_t(std::numeric_limits<uint32_t>::max()))
+        throw ValueError("BrickField: too many anchors of irregular knots");
     std::vector<Other> others(otherAt[nrange]);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r) {
             std::copy(rangeOthers[r].begin(), rangeOthers[r].end(), others.begin() + ptrdiff_t(otherAt[r]));
             std::vector<Other>().swap(rangeOthers[r]);
-            for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a)
-                if (!(compact[a].shift & 16)) compact[a].other += uint32_t(otherAt[r]);
+            uint32_t at = uint32_t(otherAt[r]);
+            for (size_t g = r * (kRange / 64); g < std::min(ngroup, (r + 1) * (kRange / 64)); ++g) {
+                otherBase[g] = at;
+                at += uint32_t(__builtin_popcountll(otherBits[g]));
+            }
         }
     });
+    auto otherOf = [&](size_t a) -> const Other& {
+        const uint64_t below = otherBits[a >> 6] & ((uint64_t(1) << (a & 63)) - 1);
+        return others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+    };
+    // The knots of other anchor a (relative to the origin) on axis ax.
+    auto otherKnots = [&](const Other& ot, const int32_t rel[3], int ax) {
+        const uint16_t* d = ot.d[ax];
+        return std::array<int32_t, 5>{{rel[ax] - d[0], rel[ax] - d[1], rel[ax], rel[ax] + d[2], rel[ax] + d[3]}};
+    };
 
     // One block from its anchors (sc.list, ascending).
     auto buildBlock = [&](size_t bi, const lattice::IntBox& box, Scratch& sc) {
@@ -458,8 +473,8 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
         // coefficients its function covers.
         int shift = 30, top = 0;
         for (uint32_t a : sc.list) {
-            shift = std::min(shift, compact[a].shift & 15);
-            top = std::max(top, compact[a].shift & 15);
+            shift = std::min(shift, spec[a] & 15);
+            top = std::max(top, spec[a] & 15);
         }
         blk.shift = uint8_t(shift);
         Level* fine = nullptr;
@@ -480,15 +495,14 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             if (l == shift) fine = &L;
         }
         for (uint32_t ai : sc.list) {
-            const int l = compact[ai].shift & 15;
+            const int l = spec[ai] & 15;
             Level& L = sc.levels[size_t(l)];
             L.used = true;
             const double* p = control + size_t(ai) * size_t(channels);
-            if (compact[ai].shift & 16) { // one function, at the anchor
-                // The position relative to the origin from the anchor's key (8 bytes, not
-                // the anchor's 76).
-                int32_t rel[3];
-                relativePosition(keys[ai], rel);
+            // The position relative to the origin from the anchor's key.
+            int32_t rel[3];
+            relativePosition(keys[ai], rel);
+            if (spec[ai] & kUniform) { // one function, at the anchor
                 int32_t q[3];
                 bool inside = true;
                 for (int ax = 0; ax < 3; ++ax) {
@@ -501,9 +515,10 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                 for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
                 continue;
             }
-            const Other& ot = others[compact[ai].other];
-            const Alpha* const* al = ot.alpha;
-            const int32_t* a0 = ot.g0;
+            const Other& ot = otherOf(ai);
+            const Alpha* al[3];
+            int32_t a0[3];
+            for (int ax = 0; ax < 3; ++ax) al[ax] = &sc.alpha.get(otherKnots(ot, rel, ax), 1 << l, mSize[size_t(ax)], a0[ax]);
             int32_t lo[3], hi[3];
             bool empty = false;
             for (int ax = 0; ax < 3; ++ax) {
@@ -569,19 +584,19 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     };
     tbb::enumerable_thread_specific<SlabLists> slabLists;
     auto supportOf = [&](size_t a, int32_t lo[3], int32_t hi[3]) {
-        if (compact[a].shift & 16) {
-            int32_t rel[3];
-            relativePosition(keys[a], rel);
-            const int32_t h = 2 << (compact[a].shift & 15);
+        int32_t rel[3];
+        relativePosition(keys[a], rel);
+        if (spec[a] & kUniform) {
+            const int32_t h = 2 << (spec[a] & 15);
             for (int ax = 0; ax < 3; ++ax) {
                 lo[ax] = rel[ax] - h;
                 hi[ax] = rel[ax] + h;
             }
         } else {
-            const Other& ot = others[compact[a].other];
+            const Other& ot = otherOf(a);
             for (int ax = 0; ax < 3; ++ax) {
-                lo[ax] = ot.lo[ax];
-                hi[ax] = ot.hi[ax];
+                lo[ax] = rel[ax] - ot.d[ax][0];
+                hi[ax] = rel[ax] + ot.d[ax][3];
             }
         }
     };
