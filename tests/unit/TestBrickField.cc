@@ -75,7 +75,7 @@ TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
                               {Coord(8, -16, 0), 16, Coord(1, 2, 1), 45},
                               {Coord(0), 8, Coord(1, 1, 1), 0}};
     std::mt19937_64 rng(23);
-    size_t rational = 0;
+    size_t rational = 0, quantised = 0;
     for (const Config& cf : configs)
         for (int channels : {1, 3}) {
             TLattice lat = randomLattice(rng, cf.origin, cf.rootSize, cf.counts, cf.splits);
@@ -85,7 +85,13 @@ TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
             f.build(lat, cv.data(), channels);
             EXPECT_EQ(f.channels(), channels);
             rational += f.rationalBrickCount();
-            double ev = 0, eg = 0, eh = 0;
+            quantised += f.quantisedBrickCount();
+            double ev = 0, eg = 0, eh = 0, q = 0, raw = 0;
+            for (int c = 0; c < channels; ++c) q = std::max(q, f.quantisationError(c));
+            // 16-bit coefficients: about 1/131068 of a set's range (here up to 3) per
+            // coefficient, more through a denominator.
+            EXPECT_GT(q, 0.0);
+            EXPECT_LT(q, 2e-4) << "root " << cf.rootSize << ", channels " << channels;
             for (const Vec3d& p : testPoints(rng, lat.domain(), 600)) {
                 EvalResult r;
                 ASSERT_TRUE(f.eval(p, 2, r)) << p;
@@ -93,7 +99,8 @@ TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
                 for (int c = 0; c < channels; ++c) {
                     double v, g[3], h[6];
                     bruteQuotient(s, c, v, g, h);
-                    ev = std::max(ev, std::abs(r.value[c] - v));
+                    ev = std::max(ev, std::abs(r.value[c] - v) - f.quantisationError(c));
+                    raw = std::max(raw, std::abs(r.value[c] - v));
                     for (int a = 0; a < 3; ++a) eg = std::max(eg, std::abs(r.grad[c][a] - g[a]));
                     for (int q = 0; q < 6; ++q) eh = std::max(eh, std::abs(r.hess[c][q] - h[q]));
                 }
@@ -107,13 +114,16 @@ TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
                     for (int a = 0; a < 3; ++a) EXPECT_EQ(r1.grad[c][a], r.grad[c][a]);
                 }
             }
-            // Float coefficients: values to about 1e-7 of their scale (control values in
-            // [-1, 2]); derivatives scale with 1 / cell size.
+            // Values within the quantisation bound plus float rounding (about 1e-7 of their
+            // scale: control values in [-1, 2]); derivatives: the coefficients' errors times
+            // the sums of the weights' derivatives, which scale with 1 / cell size.
             EXPECT_LT(ev, 2e-6) << "root " << cf.rootSize << ", channels " << channels;
-            EXPECT_LT(eg, 2e-5) << "root " << cf.rootSize << ", channels " << channels;
-            EXPECT_LT(eh, 2e-4) << "root " << cf.rootSize << ", channels " << channels;
+            EXPECT_GT(raw, 0.25 * q) << "the reported bound is not loose";
+            EXPECT_LT(eg, 2e-5 + 8 * q) << "root " << cf.rootSize << ", channels " << channels;
+            EXPECT_LT(eh, 2e-4 + 32 * q) << "root " << cf.rootSize << ", channels " << channels;
         }
     EXPECT_GT(rational, 0u) << "T-junctions must give rational bricks";
+    EXPECT_GT(quantised, 0u);
 }
 
 TEST(TestBrickField, DerivativesMatchFiniteDifferences)
@@ -161,6 +171,8 @@ TEST(TestBrickField, BoundsHoldTheFieldAndAreTight)
     cv[spike] = 3.0;
     BrickField f;
     f.build(lat, cv.data(), 1);
+    const double q = f.quantisationError(0); // bounds hold the quantised field
+    EXPECT_LT(q, 1e-4);
     const lattice::IntBox& sup = lat.support(spike);
     size_t far = 0, near = 0;
     for (int i = 0; i < 400; ++i) {
@@ -168,8 +180,8 @@ TEST(TestBrickField, BoundsHoldTheFieldAndAreTight)
         const Vec3d hi = lo + Vec3d(std::uniform_real_distribution<double>(0.1, 9.0)(rng));
         double mn = 0, mx = 0;
         ASSERT_TRUE(f.valueBounds(lo, hi, &mn, &mx));
-        EXPECT_GE(mn, 0.5 - 1e-6);
-        EXPECT_LE(mx, 3.0 + 1e-6);
+        EXPECT_GE(mn, 0.5 - q - 1e-6);
+        EXPECT_LE(mx, 3.0 + q + 1e-6);
         for (int q = 0; q < 30; ++q) {
             Vec3d p;
             for (int a = 0; a < 3; ++a)
@@ -183,8 +195,8 @@ TEST(TestBrickField, BoundsHoldTheFieldAndAreTight)
         for (int a = 0; a < 3; ++a) meets = meets && lo[a] < sup.hi[a] + 4 && sup.lo[a] - 4 < hi[a];
         if (!meets) {
             ++far;
-            EXPECT_EQ(mn, 0.5);
-            EXPECT_EQ(mx, 0.5);
+            EXPECT_NEAR(mn, 0.5, q);
+            EXPECT_NEAR(mx, 0.5, q);
         } else if (mx > 0.6) {
             ++near;
         }
@@ -256,14 +268,14 @@ TEST(TestBrickField, NoRationalBricksWithoutTJunctions)
         f.eval(p, 0, r);
         const BruteSums s = bruteSums(lat, cv, 1, p);
         EXPECT_NEAR(s.w[0], 1.0, 1e-12);
-        EXPECT_NEAR(r.value[0], s.n[0][0], 2e-6);
+        EXPECT_NEAR(r.value[0], s.n[0][0], f.quantisationError(0) + 2e-6);
     }
 }
 
 TEST(TestBrickField, ModelReadAsBricksEvaluatesLikeBezier)
 {
     // Extraction::Bricks through the model's API (masked and batched evaluation, a .ts read)
-    // agrees with the eager Bezier model to float rounding.
+    // agrees with the eager Bezier model to the 16-bit bound plus float rounding.
     std::mt19937_64 rng(12);
     TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 30);
     const std::vector<double> cv = randomControl(rng, lat.anchorCount() * 3);
@@ -292,8 +304,9 @@ TEST(TestBrickField, ModelReadAsBricksEvaluatesLikeBezier)
         if (!m.isActiveAt(pts[i])) ++background;
         for (int c = 0; c < 3; ++c) {
             EXPECT_EQ(one.value[c], rb[i].value[c]);
-            EXPECT_NEAR(rb[i].value[c], re[i].value[c], 2e-6) << pts[i];
-            for (int a = 0; a < 3; ++a) EXPECT_NEAR(rb[i].grad[c][a], re[i].grad[c][a], 2e-5);
+            const double q = b.attribute(0).bricks()->quantisationError(c);
+            EXPECT_NEAR(rb[i].value[c], re[i].value[c], q + 2e-6) << pts[i];
+            for (int a = 0; a < 3; ++a) EXPECT_NEAR(rb[i].grad[c][a], re[i].grad[c][a], 2e-5 + 8 * q);
         }
     }
     EXPECT_GT(background, 50u);

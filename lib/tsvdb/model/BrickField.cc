@@ -174,27 +174,39 @@ inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals
 /// Four floats (GCC / Clang vector extension: SSE on x86-64, NEON on ARM).
 typedef float V4 __attribute__((vector_size(16)));
 
-inline V4 load4(const float* p)
+/// Four signed 16-bit integers.
+typedef int16_t S4 __attribute__((vector_size(8)));
+
+/// Four coefficients of type T at @a p (unaligned), as float.
+template <typename T> inline V4 load4(const uint8_t* p);
+template <> inline V4 load4<float>(const uint8_t* p)
 {
     V4 v;
-    std::memcpy(&v, p, sizeof(V4)); // unaligned
+    std::memcpy(&v, p, sizeof(V4));
     return v;
+}
+template <> inline V4 load4<int16_t>(const uint8_t* p)
+{
+    S4 v;
+    std::memcpy(&v, p, sizeof(S4));
+    return __builtin_convertvector(v, V4); // exact: |q| < 2^24
 }
 
 /// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
-/// of @a K bricks at @a c + k @a stride (x fastest, rows @a sy apart, layers @a sz apart), in
-/// float: each row of four x values is one vector, so z and y are contracted by whole rows
-/// and x by one dot product; the K sets (channels, then the denominator) share the weights
-/// and the addressing. r[k]: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy, 6 zz, 7 xy, 8 xz, 9 yz.
-template <int Order, int K>
-inline void contract(const float* c, size_t stride, size_t sy, size_t sz, const float (&w)[3][3][4], double (*r)[10])
+/// of @a K bricks of coefficients T at @a c + k @a stride (x fastest, rows @a sy apart, layers
+/// @a sz apart; all in coefficients), in float: each row of four x values is one vector, so z
+/// and y are contracted by whole rows and x by one dot product; the K sets (channels, then the
+/// denominator) share the weights and the addressing. r[k]: 0 v, 1 x, 2 y, 3 z, 4 xx, 5 yy,
+/// 6 zz, 7 xy, 8 xz, 9 yz.
+template <int Order, int K, typename T>
+inline void contract(const uint8_t* c, size_t stride, size_t sy, size_t sz, const float (&w)[3][3][4], double (*r)[10])
 {
     V4 tz[K][Order + 1][4] = {};
     for (int z = 0; z < 4; ++z)
         for (int y = 0; y < 4; ++y) {
-            const float* row = c + sy * size_t(y) + sz * size_t(z);
+            const uint8_t* row = c + (sy * size_t(y) + sz * size_t(z)) * sizeof(T);
             for (int k = 0; k < K; ++k) {
-                const V4 v = load4(row + stride * size_t(k));
+                const V4 v = load4<T>(row + stride * size_t(k) * sizeof(T));
                 for (int f = 0; f <= Order; ++f) tz[k][f][y] += v * w[2][f][z];
             }
         }
@@ -241,6 +253,7 @@ struct Scratch {
     std::vector<double> num, den;
     std::array<Level, 32> levels;
     std::vector<double> r[3], t0, t1; // refinement matrices and passes
+    double quantError[kMaxChannels] = {0, 0, 0};
 };
 
 /// Add the sums @a coarse (spacing 2s) to @a fine (spacing s), refined by knot insertion: per
@@ -341,8 +354,7 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     }
     const size_t nb = size_t(mBlockCounts[0]) * size_t(mBlockCounts[1]) * size_t(mBlockCounts[2]);
     mBlocks.assign(nb, Block());
-    mBricks.assign(nb, std::vector<float>());
-    std::vector<std::vector<float>>& bricks = mBricks;
+    mStore.assign(size_t(mBlockCounts[0]), std::vector<uint8_t>());
     const size_t nanchor = keys.size();
     const int32_t cap = rootSize;
     constexpr int kb = lattice::TLattice::kAnchorKeyBits;
@@ -445,11 +457,14 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     };
 
     // One block from its anchors (sc.list, ascending).
-    auto buildBlock = [&](size_t bi, const lattice::IntBox& box, Scratch& sc) {
+    // One block from its anchors (sc.list, ascending); its brick is appended to @a store and
+    // its offset there returned (npos for none).
+    constexpr size_t npos = ~size_t(0);
+    auto buildBlock = [&](size_t bi, const lattice::IntBox& box, Scratch& sc, std::vector<uint8_t>& store) -> size_t {
         Block& blk = mBlocks[bi];
         if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
             blk.flags = kConstant;
-            return;
+            return npos;
         }
         // Every anchor meeting the block has the same value: the field is that value there
         // (a convex combination of them), as outside and deep inside a fog volume.
@@ -463,7 +478,7 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             if (same) {
                 blk.flags = kConstant;
                 for (int c = 0; c < channels; ++c) blk.value[c] = float(p0[c]);
-                return;
+                return npos;
             }
         }
         // The block's spacing is the finest of its anchors'. Each anchor is summed at its
@@ -566,14 +581,66 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
         }
         if (constant) {
             blk.flags = kConstant;
-            return;
+            return npos;
         }
         blk.flags = unity ? 0 : kRational;
-        std::vector<float>& out = bricks[bi];
-        out.resize(vol * size_t(channels + (unity ? 0 : 1)));
-        for (size_t i = 0; i < vol * size_t(channels); ++i) out[i] = float(sc.num[i]);
+        // 16 bits per coefficient, unless the denominator comes near zero (see the header).
+        const int sets = channels + (unity ? 0 : 1);
+        double dmin = 1.0;
         if (!unity)
-            for (size_t i = 0; i < vol; ++i) out[vol * size_t(channels) + i] = float(sc.den[i]);
+            for (size_t i = 0; i < vol; ++i) dmin = std::min(dmin, sc.den[i]);
+        const bool quantise = dmin >= 1.0 / 16;
+        const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
+        const size_t at = (store.size() + 3) & ~size_t(3);
+        store.resize(at + vol * size_t(sets) * bytes);
+        uint8_t* dst = store.data() + at;
+        double err[kMaxChannels + 1] = {0, 0, 0, 0};
+        for (int k = 0; k < sets; ++k) {
+            const double* src = k < channels ? sc.num.data() + size_t(k) * vol : sc.den.data();
+            uint8_t* out = dst + size_t(k) * vol * bytes;
+            if (!quantise) {
+                for (size_t i = 0; i < vol; ++i) {
+                    const float f = float(src[i]);
+                    std::memcpy(out + i * sizeof(float), &f, sizeof(float));
+                }
+                continue;
+            }
+            double mn = src[0], mx = src[0];
+            for (size_t i = 1; i < vol; ++i) {
+                mn = std::min(mn, src[i]);
+                mx = std::max(mx, src[i]);
+            }
+            // c = lo + scale (q + 32767): the set's least coefficient is exact when float is.
+            const float lo = float(mn), scale = float((mx - double(lo)) / 65534.0);
+            blk.lo[k] = lo;
+            blk.scale[k] = scale;
+            for (size_t i = 0; i < vol; ++i) {
+                const double u = scale > 0.0f ? std::min(std::max(std::nearbyint((src[i] - lo) / scale), 0.0), 65534.0) : 0.0;
+                const int16_t v = int16_t(u - 32767.0);
+                std::memcpy(out + i * sizeof(int16_t), &v, sizeof(int16_t));
+                err[k] = std::max(err[k], std::abs(double(lo) + double(scale) * u - src[i]));
+            }
+        }
+        if (quantise) {
+            blk.flags |= kQuantised;
+            // The bound of the value's error: convex weights (see the header).
+            double dq = 1.0;
+            if (!unity) {
+                dq = std::numeric_limits<double>::infinity();
+                for (size_t i = 0; i < vol; ++i) dq = std::min(dq, coefficient(blk, dst, vol, channels, i));
+            }
+            for (int c = 0; c < channels; ++c) {
+                double bound = err[c];
+                if (!unity) {
+                    double rmax = 0.0;
+                    const double* nc = sc.num.data() + size_t(c) * vol;
+                    for (size_t i = 0; i < vol; ++i) rmax = std::max(rmax, std::abs(nc[i] / sc.den[i]));
+                    bound = (err[c] + rmax * err[channels]) / dq;
+                }
+                sc.quantError[c] = std::max(sc.quantError[c], bound);
+            }
+        }
+        return at;
     };
     // The blocks slab by slab along x: a slab's anchors (those whose support meets it) lie
     // within two root sizes of it, a contiguous range of the x-major keys, and are assigned to
@@ -581,6 +648,7 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     const size_t nbx = size_t(mBlockCounts[0]), nby = size_t(mBlockCounts[1]), nbz = size_t(mBlockCounts[2]);
     struct SlabLists {
         std::vector<std::vector<uint32_t>> lists;
+        std::vector<size_t> offsets;
     };
     tbb::enumerable_thread_specific<SlabLists> slabLists;
     auto supportOf = [&](size_t a, int32_t lo[3], int32_t hi[3]) {
@@ -604,8 +672,11 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
         Scratch& sc = scratch.local();
         std::vector<std::vector<uint32_t>>& lists = slabLists.local().lists;
         lists.resize(nby * nbz);
+        std::vector<size_t>& offsets = slabLists.local().offsets;
         for (size_t bx = sb; bx < se; ++bx) {
             for (auto& l : lists) l.clear();
+            offsets.assign(nby * nbz, npos);
+            std::vector<uint8_t>& store = mStore[bx];
             const int32_t X0 = int32_t(8 * bx), X1 = std::min(X0 + 8, mSize[0]);
             // Supports reach at most 2 root sizes from their anchor (two knot steps).
             const int64_t xlo = std::max<int64_t>(0, int64_t(X0) - 2 * cap + 1);
@@ -631,19 +702,40 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                         box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
                     }
                     sc.list.swap(lists[bz * nby + by]);
-                    buildBlock(bi, box, sc);
+                    offsets[bz * nby + by] = buildBlock(bi, box, sc, store);
                     sc.list.swap(lists[bz * nby + by]);
                 }
+            // The slab's bricks are all written: no more reallocation, point the blocks there.
+            store.shrink_to_fit();
+            for (size_t i = 0; i < nby * nbz; ++i)
+                if (offsets[i] != npos) mBlocks[i * nbx + bx].coeffs = store.data() + offsets[i];
         }
     });
 
-    mCoefficients = mBrickCount = mRationalCount = 0;
-    for (size_t i = 0; i < nb; ++i) {
-        mBlocks[i].coeffs = bricks[i].empty() ? nullptr : bricks[i].data();
-        mCoefficients += bricks[i].size();
-        if (!bricks[i].empty()) ++mBrickCount;
-        if (mBlocks[i].flags & kRational) ++mRationalCount;
+    mCoefficients = mBrickCount = mRationalCount = mQuantisedCount = 0;
+    for (const Block& b : mBlocks) {
+        if (!b.coeffs) continue;
+        ++mBrickCount;
+        mCoefficients += size_t(b.dims[0]) * b.dims[1] * b.dims[2] * size_t(channels + ((b.flags & kRational) ? 1 : 0));
+        if (b.flags & kRational) ++mRationalCount;
+        if (b.flags & kQuantised) ++mQuantisedCount;
     }
+    mQuantError.fill(0.0);
+    for (const Scratch& sc : scratch)
+        for (int c = 0; c < channels; ++c) mQuantError[size_t(c)] = std::max(mQuantError[size_t(c)], sc.quantError[c]);
+}
+
+double BrickField::coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i)
+{
+    const size_t j = size_t(k) * vol + i;
+    if (b.flags & kQuantised) {
+        int16_t q;
+        std::memcpy(&q, data + j * sizeof(int16_t), sizeof(q));
+        return double(b.lo[k]) + double(b.scale[k]) * (double(q) + 32767.0);
+    }
+    float f;
+    std::memcpy(&f, data + j * sizeof(float), sizeof(f));
+    return f;
 }
 
 template <int Order>
@@ -660,15 +752,33 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
         l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
     }
     const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
-    const float* base = b.coeffs + size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
+    const size_t at = size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
     const bool rational = (b.flags & kRational) != 0;
+    const int sets = mChannels + (rational ? 1 : 0);
     // The channels' numerators, then the denominator if the block stores one.
     double rr[kMaxChannels + 1][10];
-    switch (mChannels + (rational ? 1 : 0)) {
-    case 1: contract<Order, 1>(base, vol, sy, sz, w, rr); break;
-    case 2: contract<Order, 2>(base, vol, sy, sz, w, rr); break;
-    case 3: contract<Order, 3>(base, vol, sy, sz, w, rr); break;
-    default: contract<Order, 4>(base, vol, sy, sz, w, rr); break;
+    if (b.flags & kQuantised) {
+        const uint8_t* base = b.coeffs + at * sizeof(int16_t);
+        switch (sets) {
+        case 1: contract<Order, 1, int16_t>(base, vol, sy, sz, w, rr); break;
+        case 2: contract<Order, 2, int16_t>(base, vol, sy, sz, w, rr); break;
+        case 3: contract<Order, 3, int16_t>(base, vol, sy, sz, w, rr); break;
+        default: contract<Order, 4, int16_t>(base, vol, sy, sz, w, rr); break;
+        }
+        // c = lo + scale (q + 32767), and the weights sum to one (their derivatives to zero).
+        for (int k = 0; k < sets; ++k) {
+            const double sc = b.scale[k];
+            rr[k][0] = double(b.lo[k]) + sc * (32767.0 + rr[k][0]);
+            for (int d = 1; d < (Order == 0 ? 1 : Order == 1 ? 4 : 10); ++d) rr[k][d] *= sc;
+        }
+    } else {
+        const uint8_t* base = b.coeffs + at * sizeof(float);
+        switch (sets) {
+        case 1: contract<Order, 1, float>(base, vol, sy, sz, w, rr); break;
+        case 2: contract<Order, 2, float>(base, vol, sy, sz, w, rr); break;
+        case 3: contract<Order, 3, float>(base, vol, sy, sz, w, rr); break;
+        default: contract<Order, 4, float>(base, vol, sy, sz, w, rr); break;
+        }
     }
     for (int ch = 0; ch < mChannels; ++ch) storeQuotient<Order>(rr[ch], rational ? rr[mChannels] : nullptr, ch, out);
 }
@@ -733,7 +843,6 @@ bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, dou
                     g1[a] = k1 - base + 3;
                 }
                 const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
-                const float* c = b.coeffs;
                 const bool rational = (b.flags & kRational) != 0;
                 for (int32_t z = g0[2]; z <= g1[2]; ++z)
                     for (int32_t y = g0[1]; y <= g1[1]; ++y)
@@ -741,11 +850,11 @@ bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, dou
                             const size_t i = size_t(x) + sy * size_t(y) + sz * size_t(z);
                             double d = 1.0;
                             if (rational) {
-                                d = c[vol * size_t(mChannels) + i];
+                                d = coefficient(b, b.coeffs, vol, mChannels, i);
                                 if (!(d > 0.0)) continue;
                             }
                             for (int ch = 0; ch < mChannels; ++ch) {
-                                const double v = c[vol * size_t(ch) + i] / d;
+                                const double v = coefficient(b, b.coeffs, vol, ch, i) / d;
                                 mn[ch] = std::min(mn[ch], v);
                                 mx[ch] = std::max(mx[ch], v);
                             }

@@ -22,8 +22,16 @@
 /// property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
 /// non-zero in the box (all D_g >= 0), which are tighter than the control values around it.
 ///
-/// Coefficients are float: values agree with the Bezier evaluation to float rounding
-/// (relative 1e-7), as float Bezier coefficients do.
+/// Coefficients are stored in 16 bits. Per brick and coefficient set (each channel's N, and D),
+/// c = lo + scale (q + 32767), with q a signed 16-bit integer, lo the set's least coefficient
+/// and scale its range / 65534. Each coefficient moves by about half a step at most (1/131068
+/// of its set's range), and the least one (the background beside a fog volume's edge, say)
+/// not at all when it is a float. The weights are a partition of unity, so a value moves by
+/// no more than its coefficients do: e_N, or (e_N + max |N_g / D_g| e_D) / min D_g for N / D.
+/// quantisationError() reports that bound per channel. A brick whose denominator coefficients
+/// come near zero (min D_g < 1/16) stays in float. The contraction runs on the integers in
+/// float (signed, to halve its rounding) and applies lo and scale once, so evaluation costs
+/// what float bricks cost and reads half the bytes.
 #pragma once
 
 #include <tsvdb/lattice/TLattice.h>
@@ -64,10 +72,17 @@ public:
     size_t rationalBrickCount() const { return mRationalCount; }
     /// Coefficients stored in bricks.
     size_t coefficientCount() const { return mCoefficients; }
+    /// Bricks stored in 16 bits (the others in float).
+    size_t quantisedBrickCount() const { return mQuantisedCount; }
+    /// A bound of the error the 16-bit storage adds to channel @a c's values, in its units
+    /// (0 when no brick is quantised); evaluation's float rounding comes on top, as for float.
+    double quantisationError(int c) const { return c >= 0 && c < mChannels ? mQuantError[size_t(c)] : 0.0; }
     /// Bytes held (block records and bricks).
     size_t memoryBytes() const
     {
-        return mBlocks.size() * sizeof(Block) + mBricks.size() * sizeof(std::vector<float>) + mCoefficients * sizeof(float);
+        size_t bytes = mBlocks.size() * sizeof(Block);
+        for (const auto& s : mStore) bytes += s.capacity();
+        return bytes;
     }
 
     /// Evaluate at index point @a p (value for @a order 0, + gradient for 1, + Hessian for 2;
@@ -80,13 +95,21 @@ public:
 
 private:
     struct Block {
-        const float* coeffs = nullptr; ///< the brick (N per channel, then D if rational), in mBricks
+        /// The brick (N per channel, then D if rational) in mStore: int16 when kQuantised,
+        /// else float; read through memcpy.
+        const uint8_t* coeffs = nullptr;
         uint8_t shift = 0;    ///< knot spacing 1 << shift
-        uint8_t flags = 0;    ///< kConstant, kRational
+        uint8_t flags = 0;    ///< kConstant, kRational, kQuantised
         uint8_t dims[3] = {0, 0, 0}; ///< brick extent per axis: block voxels / spacing + 3
         float value[kMaxChannels] = {0, 0, 0}; ///< the value of a constant block
+        /// Per coefficient set (channels, then D) of a quantised brick: coefficient =
+        /// lo + scale * (stored value + 32767).
+        float lo[kMaxChannels + 1] = {0, 0, 0, 0}, scale[kMaxChannels + 1] = {0, 0, 0, 0};
     };
-    static constexpr uint8_t kConstant = 1, kRational = 2;
+    static constexpr uint8_t kConstant = 1, kRational = 2, kQuantised = 4;
+    /// Coefficient i of set k of block @a b (its brick at @a data, @a vol per set), as the
+    /// evaluation sees it.
+    static double coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i);
     size_t blockAt(const int32_t vox[3]) const
     {
         return (size_t(vox[2] >> 3) * size_t(mBlockCounts[1]) + size_t(vox[1] >> 3)) * size_t(mBlockCounts[0]) +
@@ -99,8 +122,9 @@ private:
     std::array<int32_t, 3> mSize{{0, 0, 0}};        ///< domain extent (voxels)
     std::array<int32_t, 3> mBlockCounts{{0, 0, 0}}; ///< blocks per axis (the last may be partial)
     std::vector<Block> mBlocks;                     ///< x fastest
-    std::vector<std::vector<float>> mBricks;        ///< per block; empty for a constant one
-    size_t mCoefficients = 0, mBrickCount = 0, mRationalCount = 0;
+    std::vector<std::vector<uint8_t>> mStore;       ///< the bricks of each slab of blocks along x
+    size_t mCoefficients = 0, mBrickCount = 0, mRationalCount = 0, mQuantisedCount = 0;
+    std::array<double, kMaxChannels> mQuantError{{0, 0, 0}};
 };
 
 } // namespace model

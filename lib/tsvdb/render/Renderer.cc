@@ -523,8 +523,9 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         im.surfSign = im.scalar->background()[0] > im.iso ? -1.0 : 1.0;
         im.boundaryThreshold = 0.0;
     }
-    // The scalar (and colour) as bricks of uniform B-spline coefficients, exact to float
-    // rounding: no Bezier extraction while rendering, and memory in proportion to the blocks.
+    // The scalar (and colour) as bricks of uniform B-spline coefficients in 16 bits, exact to
+    // a reported bound (model/BrickField.h): no Bezier extraction while rendering, and memory
+    // in proportion to the blocks.
     auto bricksOf = [threaded](const Attribute& a, model::BrickField& own) {
         if (a.bricks()) return a.bricks();
         own.build(a.lattice(), a.controlValues().data(), a.channels(), threaded);
@@ -792,11 +793,21 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->shadowGridPoints = im.shadowPoints;
         stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
-        for (const model::BrickField* f : {im.scalarField, im.colorField})
-            if (f) { // two attributes: the scalar and the colour are distinct
+        const std::pair<const model::BrickField*, const Attribute*> fields[2] = {{im.scalarField, im.scalar},
+                                                                                 {im.colorField, im.color}};
+        for (const auto& fa : fields)
+            if (fa.first) { // two attributes: the scalar and the colour are distinct
+                const model::BrickField* f = fa.first;
                 stats->fieldBlocks += f->blockCount();
                 stats->fieldBricks += f->brickCount();
                 stats->fieldBytes += f->memoryBytes();
+                stats->fieldQuantisedBricks += f->quantisedBrickCount();
+                const model::FitStats& fs = fa.second->fitStats();
+                const double range = fs.valid && fs.valueMax > fs.valueMin ? fs.valueMax - fs.valueMin : 0.0;
+                for (int c = 0; c < f->channels(); ++c)
+                    stats->fieldQuantisationError = std::max(stats->fieldQuantisationError,
+                                                             range > 0.0 ? 100.0 * f->quantisationError(c) / range
+                                                                         : f->quantisationError(c));
             }
         stats->renderSeconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     }

@@ -143,6 +143,11 @@ struct RenderStats {
     /// The rendered attributes' evaluation form (model/BrickField.h): 8^3 blocks, of those the
     /// blocks with a brick of coefficients (not constant), and the bytes they hold.
     size_t fieldBlocks = 0, fieldBricks = 0, fieldBytes = 0;
+    /// Of the bricks, those stored in 16 bits, and the bound of the error that adds to the
+    /// rendered values (largest over attributes and channels), in % of the attribute's value
+    /// range from its fit statistics (absolute where an attribute has none).
+    size_t fieldQuantisedBricks = 0;
+    double fieldQuantisationError = 0.0;
 };
 
 /// Rendered pixels of the data window (row-major, top row first).
