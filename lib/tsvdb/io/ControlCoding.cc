@@ -54,6 +54,15 @@ struct Rel {
 /// number of the plane that wrote it, so that a buffer is reused without clearing. Dense
 /// unless the plane would be far larger than the lattice (a huge root with little refinement,
 /// as only a crafted file has): then a hash map of the entries present.
+/// What the sweep reads of a lattice: its anchor keys (ascending), domain and root size.
+struct KeyLayout {
+    const std::vector<uint64_t>* keys;
+    lattice::IntBox domain;
+    int32_t rootSize;
+    explicit KeyLayout(const lattice::TLattice& lat) : keys(&lat.anchorKeys()), domain(lat.domain()), rootSize(lat.rootSize()) {}
+    KeyLayout(const std::vector<uint64_t>* k, const lattice::IntBox& d, int32_t r) : keys(k), domain(d), rootSize(r) {}
+};
+
 template <int CH> class Plane {
 public:
     struct Entry {
@@ -158,14 +167,14 @@ template <int CH> struct ChunkPredictions {
 /// through memory. A level's anchors depend only on coarser ones, so its chunks (ranges of x
 /// planes, each with its own two planes) are predicted in parallel.
 template <int CH, typename Sink>
-void sweepChannels(const lattice::TLattice& lat, Predictor predictor, const int64_t* k, Sink& sink)
+void sweepChannels(const KeyLayout& lat, Predictor predictor, const int64_t* k, Sink& sink)
 {
-    const std::vector<uint64_t>& keys = lat.anchorKeys();
+    const std::vector<uint64_t>& keys = *lat.keys;
     const size_t n = keys.size();
     constexpr size_t ch = size_t(CH);
-    const lattice::Coord extent = lat.domain().extent();
+    const lattice::Coord extent = lat.domain.extent();
     int maxLevel = 0;
-    while ((1 << (maxLevel + 1)) <= lat.rootSize()) ++maxLevel;
+    while ((1 << (maxLevel + 1)) <= lat.rootSize) ++maxLevel;
     // runStart[x]: the first anchor whose relative x is >= x
     // level[i]: the largest power 2^l (up to the root size) dividing all coordinates of
     // anchor i, or -1 for a phantom; one byte per anchor for the scans below.
@@ -402,7 +411,7 @@ struct Encoder {
 };
 
 /// sweepChannels for @a channels (1 to 3).
-template <typename Sink> void sweep(const lattice::TLattice& lat, Predictor predictor, int channels, const int64_t* k, Sink& sink)
+template <typename Sink> void sweep(const KeyLayout& lat, Predictor predictor, int channels, const int64_t* k, Sink& sink)
 {
     switch (channels) {
     case 1: sweepChannels<1>(lat, predictor, k, sink); break;
@@ -419,7 +428,7 @@ Streams makeStreams(const lattice::TLattice& lat, int channels, const std::vecto
     st.symbols.resize(contexts ? size_t(kContexts) * size_t(channels) + 1 : 2);
     // The sweep predicts from the values of the anchors visited before: all known here.
     Encoder enc{k, size_t(channels), contexts, threaded, st};
-    sweep(lat, predictor, channels, k.data(), enc);
+    sweep(KeyLayout(lat), predictor, channels, k.data(), enc);
     return st;
 }
 
@@ -629,6 +638,14 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
 std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels, const uint8_t* data, size_t size,
                                      const std::string& where, bool threaded)
 {
+    return decodeQuantised(lat.anchorKeys(), lat.domain(), lat.rootSize(), channels, data, size, where, threaded);
+}
+
+std::vector<int64_t> decodeQuantised(const std::vector<uint64_t>& keys, const lattice::IntBox& domain, int32_t rootSize,
+                                     int channels, const uint8_t* data, size_t size, const std::string& where,
+                                     bool threaded)
+{
+    const KeyLayout lat{&keys, domain, rootSize};
     Cursor in{data, data + size, where};
     if (channels < 1 || channels > 3) in.fail("bad channel count");
     const uint8_t pr = in.byte("control value coding");
@@ -637,7 +654,7 @@ std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels,
     if (flags > 1) in.fail("unknown control value coding flags");
     const bool contexts = flags & 1;
     const size_t ch = size_t(channels);
-    const size_t nvalues = lat.anchorCount() * ch;
+    const size_t nvalues = keys.size() * ch;
     std::vector<std::vector<uint8_t>> streams(contexts ? size_t(kContexts) * ch + 1 : 2);
     struct Frame {
         const uint8_t* p;

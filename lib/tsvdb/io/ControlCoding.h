@@ -77,6 +77,11 @@ std::vector<uint8_t> encodeQuantised(const lattice::TLattice& lat, int channels,
 /// @throw FormatError naming @a where on malformed data.
 std::vector<int64_t> decodeQuantised(const lattice::TLattice& lat, int channels, const uint8_t* data, size_t size,
                                      const std::string& where, bool threaded = true);
+/// The same from what the decoder reads of the lattice: its anchor keys (ascending), domain
+/// and root size (the octree may be gone).
+std::vector<int64_t> decodeQuantised(const std::vector<uint64_t>& keys, const lattice::IntBox& domain, int32_t rootSize,
+                                     int channels, const uint8_t* data, size_t size, const std::string& where,
+                                     bool threaded = true);
 
 } // namespace io
 } // namespace tsvdb

@@ -182,6 +182,7 @@ void TLattice::build(bool elementAnchors)
     if (mBuilt && (!elementAnchors || !mCellAnchorsOnly)) return; // current (a full build serves both)
     if (!mBuilt) {
         mLeaves.clear();
+        mLeaves.reserve(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8); // every split adds 8 nodes, 7 leaves
         for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
         buildAnchors(/*keysOnly=*/false);
     }
@@ -202,6 +203,7 @@ void TLattice::buildKeys()
 {
     if (mKeysBuilt) return;
     mLeaves.clear();
+    mLeaves.reserve(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8); // every split adds 8 nodes, 7 leaves
     for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
     buildAnchors(/*keysOnly=*/true);
     std::vector<int32_t>().swap(mLeaves); // cells are for a build()
@@ -516,6 +518,7 @@ std::vector<uint64_t, DefaultInitAllocator<uint64_t>> TLattice::vertexKeys() con
                 set[h] = kEmpty;
             }
             std::sort(k.begin(), k.end());
+            k.shrink_to_fit(); // the runs and their concatenation are the read's peak memory
         }
     });
     std::vector<size_t> runAt(nruns + 1, 0);

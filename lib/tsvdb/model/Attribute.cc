@@ -62,6 +62,26 @@ Attribute Attribute::evaluationOnly(std::string name, AttributeType type, lattic
                                     std::vector<double> background, std::vector<double> controlValues,
                                     Precision precision, double quantisationStep, bool threaded)
 {
+    if (!lat.hasAnchorKeys()) throw ValueError("attribute '" + name + "': the lattice has no anchor keys");
+    const lattice::LeafLocator locator(lat, threaded);
+    const lattice::Coord origin = lat.origin(), counts = lat.rootCounts();
+    const int32_t rootSize = lat.rootSize();
+    if (locator.needsLattice())
+        return evaluationOnly(std::move(name), type, locator, lat.anchorKeys(), origin, rootSize, counts,
+                              std::move(background), std::move(controlValues), precision, quantisationStep, threaded);
+    // Free the octree before the bricks are made.
+    const std::vector<uint64_t> keys = lat.releaseAnchorKeys();
+    lat = lattice::TLattice();
+    return evaluationOnly(std::move(name), type, locator, keys, origin, rootSize, counts, std::move(background),
+                          std::move(controlValues), precision, quantisationStep, threaded);
+}
+
+Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
+                                    const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
+                                    int32_t rootSize, const lattice::Coord& rootCounts,
+                                    std::vector<double> background, std::vector<double> controlValues,
+                                    Precision precision, double quantisationStep, bool threaded)
+{
     Attribute a;
     a.mName = std::move(name);
     a.mType = type;
@@ -69,8 +89,8 @@ Attribute Attribute::evaluationOnly(std::string name, AttributeType type, lattic
     a.mExtraction = Extraction::Bricks;
     a.mBackground = std::move(background);
     a.checkHeader();
-    if (!lat.hasAnchorKeys()) throw ValueError("attribute '" + a.mName + "': the lattice has no anchor keys");
-    a.roundValues(controlValues, lat.anchorCount());
+    a.mLattice = std::make_shared<const lattice::TLattice>(origin, rootSize, rootCounts);
+    a.roundValues(controlValues, anchorKeys.size());
     if (quantisationStep != 0.0) {
         // Every value on the step's grid (as quantisedValues() checks for a full attribute).
         const size_t nc = size_t(a.channels());
@@ -83,19 +103,8 @@ Attribute Attribute::evaluationOnly(std::string name, AttributeType type, lattic
                                  " is not quantised with step " + std::to_string(quantisationStep));
         }
     }
-    a.mLattice = std::make_shared<const lattice::TLattice>(lat.origin(), lat.rootSize(), lat.rootCounts());
-    const lattice::LeafLocator locator(lat, threaded);
-    const lattice::IntBox dom = lat.domain();
-    const int32_t rootSize = lat.rootSize();
-    std::vector<uint64_t> keys;
-    const std::vector<uint64_t>* kp = &lat.anchorKeys();
-    if (!locator.needsLattice()) { // free the octree before the bricks are made
-        keys = lat.releaseAnchorKeys();
-        kp = &keys;
-        lat = lattice::TLattice();
-    }
     auto bricks = std::make_shared<BrickField>();
-    bricks->build(locator, *kp, dom, rootSize, controlValues.data(), a.channels(), threaded);
+    bricks->build(locator, anchorKeys, a.mLattice->domain(), rootSize, controlValues.data(), a.channels(), threaded);
     a.mBricks = std::move(bricks);
     a.mQuantStep = quantisationStep;
     a.mEvaluationOnly = true;

@@ -61,6 +61,15 @@ public:
                                     std::vector<double> background, std::vector<double> controlValues,
                                     Precision precision = Precision::Float32, double quantisationStep = 0.0,
                                     bool threaded = true);
+    /// The same from what the bricks need of a lattice (see model::BrickField::build): a leaf
+    /// locator of it, its anchor keys, and its domain (origin, root size and root counts). The
+    /// lattice itself may be gone when the locator does not need it.
+    static Attribute evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
+                                    const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
+                                    int32_t rootSize, const lattice::Coord& rootCounts,
+                                    std::vector<double> background, std::vector<double> controlValues,
+                                    Precision precision = Precision::Float32, double quantisationStep = 0.0,
+                                    bool threaded = true);
     /// Whether this attribute was made with evaluationOnly().
     bool isEvaluationOnly() const { return mEvaluationOnly; }
 
