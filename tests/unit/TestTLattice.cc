@@ -130,6 +130,43 @@ TEST(TestTLattice, KnotsInsideUniformRegionsMatchTheWalk)
     }
 }
 
+TEST(TestTLattice, KnotsInsideFineShellsMatchTheWalk)
+{
+    // A shell refined to one-voxel leaves through roots that also hold coarser leaves (as a fit
+    // refines a fog volume's edge): validate() checks every anchor's knots, from the locator's
+    // leaf maps, against inferKnots' walk, in the shell, beside its coarser sides and at the
+    // domain's faces.
+    TLattice lat(Coord(-8, 0, 8), 8, Coord(4, 3, 3));
+    lat.refineUniform(4);
+    const Vec3d c(9.5, 11.0, 20.5);
+    for (bool again = true; again;) {
+        again = false;
+        for (size_t n = 0, nn = lat.nodes().size(); n < nn; ++n) {
+            const lattice::Node nd = lat.nodes()[n];
+            if (!nd.isLeaf() || nd.size == 1) continue;
+            // The leaf's distance range to the centre meets the shell 5..9.
+            double lo = 0, hi = 0;
+            for (int a = 0; a < 3; ++a) {
+                const double l = nd.origin[a] - c[a], u = nd.origin[a] + nd.size - c[a];
+                const double near = l > 0 ? l : u < 0 ? -u : 0, far = std::max(std::abs(l), std::abs(u));
+                lo += near * near;
+                hi += far * far;
+            }
+            if (std::sqrt(lo) < 9.0 && std::sqrt(hi) > 5.0) {
+                lat.split(int32_t(n));
+                again = true;
+            }
+        }
+    }
+    lat.balance();
+    lat.build();
+    const auto errs = lat.validate();
+    EXPECT_TRUE(errs.empty()) << errs.front();
+    // A vertex in the shell's middle: two steps of one each way, on every axis.
+    const Coord p(9 + 7, 11, 20);
+    for (int a = 0; a < 3; ++a) EXPECT_EQ(knotsOf(lat, p, a), (IntKnots{p[a] - 2, p[a] - 1, p[a], p[a] + 1, p[a] + 2}));
+}
+
 TEST(TestTLattice, RandomLatticesAreValid)
 {
     std::mt19937_64 rng(11);

@@ -614,8 +614,10 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             const float lo = float(mn), scale = float((mx - double(lo)) / 65534.0);
             blk.lo[k] = lo;
             blk.scale[k] = scale;
+            const double inv = scale > 0.0f ? 1.0 / double(scale) : 0.0;
             for (size_t i = 0; i < vol; ++i) {
-                const double u = scale > 0.0f ? std::min(std::max(std::nearbyint((src[i] - lo) / scale), 0.0), 65534.0) : 0.0;
+                // Nearest step (ties up) of a non-negative number: truncation, no libm call.
+                const double u = std::min(double(int64_t(std::max((src[i] - lo) * inv, 0.0) + 0.5)), 65534.0);
                 const int16_t v = int16_t(u - 32767.0);
                 std::memcpy(out + i * sizeof(int16_t), &v, sizeof(int16_t));
                 err[k] = std::max(err[k], std::abs(double(lo) + double(scale) * u - src[i]));
@@ -723,19 +725,6 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     mQuantError.fill(0.0);
     for (const Scratch& sc : scratch)
         for (int c = 0; c < channels; ++c) mQuantError[size_t(c)] = std::max(mQuantError[size_t(c)], sc.quantError[c]);
-}
-
-double BrickField::coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i)
-{
-    const size_t j = size_t(k) * vol + i;
-    if (b.flags & kQuantised) {
-        int16_t q;
-        std::memcpy(&q, data + j * sizeof(int16_t), sizeof(q));
-        return double(b.lo[k]) + double(b.scale[k]) * (double(q) + 32767.0);
-    }
-    float f;
-    std::memcpy(&f, data + j * sizeof(float), sizeof(f));
-    return f;
 }
 
 template <int Order>

@@ -39,6 +39,7 @@
 
 #include <array>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace tsvdb {
@@ -109,7 +110,18 @@ private:
     static constexpr uint8_t kConstant = 1, kRational = 2, kQuantised = 4;
     /// Coefficient i of set k of block @a b (its brick at @a data, @a vol per set), as the
     /// evaluation sees it.
-    static double coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i);
+    static double coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i)
+    {
+        const size_t j = size_t(k) * vol + i;
+        if (b.flags & kQuantised) {
+            int16_t q;
+            std::memcpy(&q, data + j * sizeof(int16_t), sizeof(q));
+            return double(b.lo[k]) + double(b.scale[k]) * (double(q) + 32767.0);
+        }
+        float f;
+        std::memcpy(&f, data + j * sizeof(float), sizeof(f));
+        return f;
+    }
     size_t blockAt(const int32_t vox[3]) const
     {
         return (size_t(vox[2] >> 3) * size_t(mBlockCounts[1]) + size_t(vox[1] >> 3)) * size_t(mBlockCounts[0]) +
