@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 /// @file BrickField.h
-/// @brief A T-spline attribute rewritten, exactly, as one uniform cubic B-spline per
-/// 8^3-voxel block: the evaluation form of the renderer.
+/// @brief A T-spline attribute rewritten as one uniform cubic B-spline per 8^3-voxel block
+/// (exactly, but for 16-bit coefficients within a reported bound): the renderer's evaluation form.
 ///
 /// Every blending function of an octree T-lattice is a product of three univariate cubic
 /// B-splines with integer knots. If the knots of every anchor whose support meets a block are
