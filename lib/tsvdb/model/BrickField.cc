@@ -238,6 +238,19 @@ inline void contract(const uint8_t* c, size_t stride, size_t sy, size_t sz, cons
     }
 }
 
+/// contract for a brick of @a sets coefficient sets (1 to 4).
+template <int Order, typename T>
+inline void contractSets(int sets, const uint8_t* c, size_t stride, size_t sy, size_t sz, const float (&w)[3][3][4],
+                         double (*r)[10])
+{
+    switch (sets) {
+    case 1: contract<Order, 1, T>(c, stride, sy, sz, w, r); break;
+    case 2: contract<Order, 2, T>(c, stride, sy, sz, w, r); break;
+    case 3: contract<Order, 3, T>(c, stride, sy, sz, w, r); break;
+    default: contract<Order, 4, T>(c, stride, sy, sz, w, r); break;
+    }
+}
+
 /// One spacing's sums over a block: the functions non-zero on it, indices g0 .. g0 + m - 1
 /// per axis (x fastest), numerators per channel then the denominator.
 struct Level {
@@ -747,13 +760,7 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     // The channels' numerators, then the denominator if the block stores one.
     double rr[kMaxChannels + 1][10];
     if (b.flags & kQuantised) {
-        const uint8_t* base = b.coeffs + at * sizeof(int16_t);
-        switch (sets) {
-        case 1: contract<Order, 1, int16_t>(base, vol, sy, sz, w, rr); break;
-        case 2: contract<Order, 2, int16_t>(base, vol, sy, sz, w, rr); break;
-        case 3: contract<Order, 3, int16_t>(base, vol, sy, sz, w, rr); break;
-        default: contract<Order, 4, int16_t>(base, vol, sy, sz, w, rr); break;
-        }
+        contractSets<Order, int16_t>(sets, b.coeffs + at * sizeof(int16_t), vol, sy, sz, w, rr);
         // c = lo + scale (q + 32767), and the weights sum to one (their derivatives to zero).
         for (int k = 0; k < sets; ++k) {
             const double sc = b.scale[k];
@@ -761,13 +768,7 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
             for (int d = 1; d < (Order == 0 ? 1 : Order == 1 ? 4 : 10); ++d) rr[k][d] *= sc;
         }
     } else {
-        const uint8_t* base = b.coeffs + at * sizeof(float);
-        switch (sets) {
-        case 1: contract<Order, 1, float>(base, vol, sy, sz, w, rr); break;
-        case 2: contract<Order, 2, float>(base, vol, sy, sz, w, rr); break;
-        case 3: contract<Order, 3, float>(base, vol, sy, sz, w, rr); break;
-        default: contract<Order, 4, float>(base, vol, sy, sz, w, rr); break;
-        }
+        contractSets<Order, float>(sets, b.coeffs + at * sizeof(float), vol, sy, sz, w, rr);
     }
     for (int ch = 0; ch < mChannels; ++ch) storeQuotient<Order>(rr[ch], rational ? rr[mChannels] : nullptr, ch, out);
 }
