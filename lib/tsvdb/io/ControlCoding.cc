@@ -50,10 +50,6 @@ struct Rel {
     }
 };
 
-/// The control values of one x plane of a grid (spacing 2^shift in y and z), each with the
-/// number of the plane that wrote it, so that a buffer is reused without clearing. Dense
-/// unless the plane would be far larger than the lattice (a huge root with little refinement,
-/// as only a crafted file has): then a hash map of the entries present.
 /// What the sweep reads of a lattice: its anchor keys (ascending), domain and root size.
 struct KeyLayout {
     const std::vector<uint64_t>* keys;
@@ -63,6 +59,10 @@ struct KeyLayout {
     KeyLayout(const std::vector<uint64_t>* k, const lattice::IntBox& d, int32_t r) : keys(k), domain(d), rootSize(r) {}
 };
 
+/// The control values of one x plane of a grid (spacing 2^shift in y and z), each with the
+/// number of the plane that wrote it, so that a buffer is reused without clearing. Dense
+/// unless the plane would be far larger than the lattice (a huge root with little refinement,
+/// as only a crafted file has): then a hash map of the entries present.
 template <int CH> class Plane {
 public:
     struct Entry {

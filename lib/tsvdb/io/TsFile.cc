@@ -459,6 +459,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     // values are decoded, when the locator does not need it (the read's peak memory).
     std::unique_ptr<lattice::LeafLocator> locator;
     std::vector<uint64_t> keys;
+    const std::vector<uint64_t>* anchorKeys = &lat.anchorKeys();
     const lattice::Coord origin = lat.origin(), rootCounts = lat.rootCounts();
     const int32_t rootSize = lat.rootSize();
     const lattice::IntBox domain = lat.domain();
@@ -466,10 +467,10 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
         locator.reset(new lattice::LeafLocator(lat, /*threaded=*/true));
         if (!locator->needsLattice()) {
             keys = lat.releaseAnchorKeys();
+            anchorKeys = &keys;
             lat = lattice::TLattice();
         }
     }
-    const std::vector<uint64_t>& anchorKeys = evaluationOnly && !locator->needsLattice() ? keys : lat.anchorKeys();
     const size_t nvalues = size_t(nanchor) * size_t(nc);
     std::vector<double> values;
     double step = 0.0;
@@ -480,7 +481,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
         if (n > r.remaining()) r.fail("truncated control values");
         const uint8_t* p = r.take(size_t(n), "control values");
         const std::vector<int64_t> k =
-            decodeQuantised(anchorKeys, domain, rootSize, nc, p, size_t(n), r.where() + ": attribute '" + name + "'");
+            decodeQuantised(*anchorKeys, domain, rootSize, nc, p, size_t(n), r.where() + ": attribute '" + name + "'");
         values.resize(nvalues);
         for (size_t i = 0; i < nvalues; ++i) values[i] = bg[i % size_t(nc)] + double(k[i]) * step;
     } else if (version >= 2) {
@@ -503,7 +504,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     try {
         if (evaluationOnly)
             attr.reset(new model::Attribute(model::Attribute::evaluationOnly(
-                std::move(name), atype, *locator, anchorKeys, origin, rootSize, rootCounts, std::move(bg),
+                std::move(name), atype, *locator, *anchorKeys, origin, rootSize, rootCounts, std::move(bg),
                 std::move(values), model::Precision(prec), step)));
         else
             attr.reset(new model::Attribute(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),

@@ -58,24 +58,6 @@ void Attribute::checkHasControl(const char* what) const
         throw ValueError("attribute '" + mName + "' was made for evaluation only (no control values): cannot " + what);
 }
 
-Attribute Attribute::evaluationOnly(std::string name, AttributeType type, lattice::TLattice lat,
-                                    std::vector<double> background, std::vector<double> controlValues,
-                                    Precision precision, double quantisationStep, bool threaded)
-{
-    if (!lat.hasAnchorKeys()) throw ValueError("attribute '" + name + "': the lattice has no anchor keys");
-    const lattice::LeafLocator locator(lat, threaded);
-    const lattice::Coord origin = lat.origin(), counts = lat.rootCounts();
-    const int32_t rootSize = lat.rootSize();
-    if (locator.needsLattice())
-        return evaluationOnly(std::move(name), type, locator, lat.anchorKeys(), origin, rootSize, counts,
-                              std::move(background), std::move(controlValues), precision, quantisationStep, threaded);
-    // Free the octree before the bricks are made.
-    const std::vector<uint64_t> keys = lat.releaseAnchorKeys();
-    lat = lattice::TLattice();
-    return evaluationOnly(std::move(name), type, locator, keys, origin, rootSize, counts, std::move(background),
-                          std::move(controlValues), precision, quantisationStep, threaded);
-}
-
 Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
                                     const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
                                     int32_t rootSize, const lattice::Coord& rootCounts,

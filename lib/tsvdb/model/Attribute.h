@@ -49,21 +49,16 @@ public:
               Extraction extraction = Extraction::Eager, double quantisationStep = 0.0);
 
     /// An attribute for evaluation only, made straight into bricks (Extraction::Bricks) from
-    /// @a lattice's octree and anchor keys (build() or buildKeys() it: no knots, cells or
-    /// elements are needed) and control values as the other constructor takes them (rounded to
-    /// @a precision, on the grid of @a quantisationStep when it is > 0). Neither is kept (the
-    /// octree is freed before the bricks are built when the knot lookups do not need it): the
-    /// attribute holds its bricks, so it evaluates and renders in the least memory, but it has
-    /// no control values, its lattice() is the unrefined domain, and it cannot be written,
-    /// quantised or given new values (setLattice makes it a full attribute again).
+    /// what they need of a lattice (see model::BrickField::build): a leaf locator of it, its
+    /// anchor keys and its domain (origin, root size and root counts); the lattice itself may
+    /// be gone when the locator does not need it (io::readModel with
+    /// ReadOptions::evaluationOnly frees its octree before decoding the values). Control values
+    /// as the other constructor takes them (rounded to @a precision, on the grid of
+    /// @a quantisationStep when it is > 0). The attribute holds only its bricks, so it
+    /// evaluates and renders in the least memory, but it has no control values, its lattice()
+    /// is the unrefined domain, and it cannot be written, quantised or given new values
+    /// (setLattice makes it a full attribute again).
     /// @throw ValueError as the other constructors.
-    static Attribute evaluationOnly(std::string name, AttributeType type, lattice::TLattice lattice,
-                                    std::vector<double> background, std::vector<double> controlValues,
-                                    Precision precision = Precision::Float32, double quantisationStep = 0.0,
-                                    bool threaded = true);
-    /// The same from what the bricks need of a lattice (see model::BrickField::build): a leaf
-    /// locator of it, its anchor keys, and its domain (origin, root size and root counts). The
-    /// lattice itself may be gone when the locator does not need it.
     static Attribute evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
                                     const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
                                     int32_t rootSize, const lattice::Coord& rootCounts,
