@@ -6,6 +6,9 @@
 #include <tsvdb/util/Parallel.h>
 
 #include <Eigen/Dense>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 #include <tbb/enumerable_thread_specific.h>
 
 #include <algorithm>
@@ -141,10 +144,11 @@ inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals
 {
     if (k >= 3 && k <= intervals - 4) {
         const double t = x * inv - k, r = 1.0 - t, t2 = t * t, t3 = t2 * t;
-        w[0][0] = float(r * r * r / 6.0);
-        w[0][1] = float((3.0 * t3 - 6.0 * t2 + 4.0) / 6.0);
-        w[0][2] = float((-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0);
-        w[0][3] = float(t3 / 6.0);
+        constexpr double sixth = 1.0 / 6.0; // a multiply: x / 6.0 compiles to a division
+        w[0][0] = float(r * r * r * sixth);
+        w[0][1] = float((0.5 * t3 - t2) + 4.0 * sixth);
+        w[0][2] = float((-0.5 * t3 + 0.5 * t2 + 0.5 * t) + sixth);
+        w[0][3] = float(t3 * sixth);
         if (Order >= 1) {
             w[1][0] = float(-0.5 * r * r * inv);
             w[1][1] = float((1.5 * t2 - 2.0 * t) * inv);
@@ -187,9 +191,20 @@ template <> inline V4 load4<float>(const uint8_t* p)
 }
 template <> inline V4 load4<int16_t>(const uint8_t* p)
 {
+#if defined(__SSE2__)
+    // Sign-extend by unpacking each int16 into the high half of an int32 and shifting back
+    // (SSE2 has no pmovsxwd; GCC lowers __builtin_convertvector here to one scalar conversion
+    // per element, which cost more than the whole contraction).
+    const __m128i q = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(p));
+    const __m128 f = _mm_cvtepi32_ps(_mm_srai_epi32(_mm_unpacklo_epi16(q, q), 16));
+    V4 v;
+    std::memcpy(&v, &f, sizeof(V4));
+    return v;
+#else
     S4 v;
     std::memcpy(&v, p, sizeof(S4));
     return __builtin_convertvector(v, V4); // exact: |q| < 2^24
+#endif
 }
 
 /// sum c_xyz wx_d(x) wy_e(y) wz_f(z) for d + e + f <= Order, over the 4 x 4 x 4 coefficients
@@ -740,16 +755,21 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
         for (int c = 0; c < channels; ++c) mQuantError[size_t(c)] = std::max(mQuantError[size_t(c)], sc.quantError[c]);
 }
 
+/// 2^-shift for a block's knot spacing 2^shift (shift < 16, as the anchor records hold it).
+constexpr double kInversePowers[16] = {1.0,         0.5,          0.25,          0.125,          0.0625,   0x1p-5,
+                                       0x1p-6,      0x1p-7,       0x1p-8,        0x1p-9,         0x1p-10,  0x1p-11,
+                                       0x1p-12,     0x1p-13,      0x1p-14,       0x1p-15};
+
 template <int Order>
 void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const
 {
     const int32_t s = 1 << b.shift;
-    const double inv = 1.0 / s;
+    const double inv = kInversePowers[b.shift]; // 1 / s, without a division
     float w[3][3][4];
     int32_t l[3];
     for (int a = 0; a < 3; ++a) {
         const int32_t intervals = mSize[size_t(a)] >> b.shift;
-        const int32_t k = std::min(std::max(int32_t(std::floor(x[a] * inv)), 0), intervals - 1);
+        const int32_t k = std::min(int32_t(x[a] * inv), intervals - 1); // x >= 0: truncation is the floor
         weights<Order>(x[a], k, s, mSize[size_t(a)], intervals, inv, w[a]);
         l[a] = k - ((vox[a] & ~7) >> b.shift); // brick index of coefficient k - 1
     }
