@@ -360,6 +360,98 @@ void refineInto(const Level& coarse, Level& fine, int32_t s, int channels, Scrat
     }
 }
 
+/// The knots of the real anchors of a run of ascending anchor keys, sharing the knot walks of
+/// anchors along one lattice line. Along an axis, an anchor's knots are its two neighbours
+/// each side in the sorted set of faces that the (up to four) leaf columns around its line
+/// have there (LeafLocator::vertexKnots). When the previous anchor Q on the line has its next
+/// face at this anchor P, P's knots are Q's shifted by one and a single step beyond Q's last:
+///   K_P = {K_Q[1], K_Q[2], P, K_Q[4], step(K_Q[4])}
+/// (4 leaf lookups instead of the about 32 of a walk; an anchor known on two axes walks the
+/// third alone, 16). Keys are x-major, then y, then z: the
+/// previous anchor on a z line is the previous anchor; on a y line it is held per z within
+/// an x plane, on an x line per (y, z) in a direct-mapped table. Each entry is tagged with its
+/// line and the run, so a stale or colliding entry only costs a full walk: the knots are the
+/// walk's whatever the runs, and so do not depend on the thread count.
+class LineKnots {
+public:
+    void start(const lattice::LeafLocator& locator, const lattice::IntBox& dom, uint32_t run)
+    {
+        mLocator = &locator;
+        mDom = dom;
+        mRun = run + 1;
+        mZ.run = 0;
+        const size_t ez = size_t(dom.hi[2] - dom.lo[2]) + 1, ey = size_t(dom.hi[1] - dom.lo[1]) + 1;
+        if (mY.size() != ez) mY.assign(ez, Entry());
+        size_t n = 1;
+        while (n < ey * ez && n < (size_t(1) << 18)) n <<= 1;
+        if (mX.size() != n) mX.assign(n, Entry());
+    }
+
+    void knots(const lattice::Coord& p, std::array<lattice::IntKnots, 3>& out)
+    {
+        const int32_t ry = p[1] - mDom.lo[1], rz = p[2] - mDom.lo[2];
+        Entry& ex = mX[(size_t(ry) * size_t(mDom.hi[2] - mDom.lo[2] + 1) + size_t(rz)) & (mX.size() - 1)];
+        Entry& ey = mY[size_t(rz)];
+        Entry& ez = mZ;
+        const bool hx = ex.follows(mRun, p[1], p[2], p[0]), hy = ey.follows(mRun, p[0], p[2], p[1]),
+                   hz = ez.follows(mRun, p[0], p[1], p[2]);
+        if (int(hx) + int(hy) + int(hz) >= 2) { // a walk along the one other axis, if any
+            Entry* e[3] = {&ex, &ey, &ez};
+            const bool h[3] = {hx, hy, hz};
+            for (int a = 0; a < 3; ++a) {
+                if (h[a]) {
+                    e[a]->shift(p, a, *mLocator);
+                    continue;
+                }
+                lattice::Coord q = p;
+                const int32_t down = mLocator->step(p, a, -1), up = mLocator->step(p, a, +1);
+                q[a] = down;
+                const int32_t down2 = mLocator->step(q, a, -1);
+                q[a] = up;
+                const int32_t up2 = mLocator->step(q, a, +1);
+                e[a]->set(mRun, a == 0 ? p[1] : p[0], a == 2 ? p[1] : p[2], {{down2, down, p[a], up, up2}});
+            }
+        } else {
+            std::array<lattice::IntKnots, 3> k;
+            mLocator->vertexKnots(p, k);
+            ex.set(mRun, p[1], p[2], k[0]);
+            ey.set(mRun, p[0], p[2], k[1]);
+            ez.set(mRun, p[0], p[1], k[2]);
+        }
+        out = {{ex.k, ey.k, ez.k}};
+    }
+
+private:
+    struct Entry {
+        uint32_t run = 0;
+        int32_t u = 0, v = 0; ///< the line: the anchor's other two coordinates
+        lattice::IntKnots k{{0, 0, 0, 0, 0}};
+        /// Whether this holds the anchor before position @a w on line (u, v), with its next face at w.
+        bool follows(uint32_t r, int32_t lu, int32_t lv, int32_t w) const
+        {
+            return run == r && u == lu && v == lv && k[3] == w;
+        }
+        void set(uint32_t r, int32_t lu, int32_t lv, const lattice::IntKnots& kn)
+        {
+            run = r;
+            u = lu;
+            v = lv;
+            k = kn;
+        }
+        void shift(const lattice::Coord& p, int axis, const lattice::LeafLocator& loc)
+        {
+            lattice::Coord q = p;
+            q[axis] = k[4];
+            k = {{k[1], k[2], p[axis], k[4], loc.step(q, axis, +1)}};
+        }
+    };
+    const lattice::LeafLocator* mLocator = nullptr;
+    lattice::IntBox mDom;
+    uint32_t mRun = 0;
+    Entry mZ;
+    std::vector<Entry> mY, mX;
+};
+
 } // namespace
 
 void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
@@ -417,8 +509,11 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     constexpr size_t kRange = 65536; // fixed ranges, whole groups: the same for any thread count
     const size_t nrange = (nanchor + kRange - 1) / kRange;
     std::vector<std::vector<Other>> rangeOthers(nrange);
+    tbb::enumerable_thread_specific<LineKnots> lineKnots;
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
-        for (size_t r = b; r < e; ++r)
+        LineKnots& lines = lineKnots.local();
+        for (size_t r = b; r < e; ++r) {
+            lines.start(locator, dom, uint32_t(r));
             for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a) {
                 // The anchor's position and phantom code from its key, its knots from the
                 // locator, relative to the origin.
@@ -428,7 +523,9 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                 const std::array<int8_t, 3> ph{{int8_t(int(code % 3) - 1), int8_t(int((code / 3) % 3) - 1),
                                                 int8_t(int(code / 9) - 1)}};
                 std::array<lattice::IntKnots, 3> kn;
-                locator.knots(lattice::Coord(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]), ph, kn);
+                const lattice::Coord pos(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]);
+                if (code == 13) lines.knots(pos, kn); // a real anchor (no phantom component)
+                else locator.knots(pos, ph, kn);
                 int32_t common = 0;
                 for (int ax = 0; ax < 3; ++ax)
                     for (int32_t& t : kn[size_t(ax)]) common |= (t -= mOrigin[ax]);
@@ -457,6 +554,7 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                 }
                 rangeOthers[r].push_back(ot);
             }
+        }
     });
     std::vector<size_t> otherAt(nrange + 1, 0);
     for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] = otherAt[r] + rangeOthers[r].size();
