@@ -167,6 +167,40 @@ TEST(TestTLattice, KnotsInsideFineShellsMatchTheWalk)
     for (int a = 0; a < 3; ++a) EXPECT_EQ(knotsOf(lat, p, a), (IntKnots{p[a] - 2, p[a] - 1, p[a], p[a] + 1, p[a] + 2}));
 }
 
+TEST(TestTLattice, VertexKeysFromTheLeafMapsMatchTheLeafCorners)
+{
+    // The locator's plane-by-plane vertices against the corners of every leaf (build()): random
+    // octrees of several root sizes and counts, uniformly refined ones (every root one size,
+    // the grid shortcut) and mixtures, with 1 and 2 threads.
+    std::mt19937_64 rng(23);
+    for (int trial = 0; trial < 18; ++trial) {
+        const int root = trial < 6 ? 8 : trial < 12 ? 16 : 32;
+        const Coord counts(1 + trial % 3, 1 + (trial / 3) % 2, 1 + (trial / 2) % 3);
+        TLattice lat = randomLattice(rng, Coord(-8 * (trial % 4), 16, 3 - trial), root, counts, 6 + 5 * trial,
+                                     trial % 5 == 4 ? 2 : 1);
+        if (trial % 6 == 5) { // every root split to one edge, then a few of its leaves further
+            lat = TLattice(Coord(0, -root, 0), root, counts);
+            lat.refineUniform(root / 4);
+            for (size_t n = 0, k = 0, nn = lat.nodes().size(); n < nn && k < 3; n += 97)
+                if (lat.nodes()[n].isLeaf() && lat.nodes()[n].size > 1) {
+                    lat.split(int32_t(n));
+                    ++k;
+                }
+            lat.build();
+        }
+        TLattice copy = unbuiltCopy(lat);
+        const lattice::LeafLocator locator(copy, true);
+        ASSERT_FALSE(locator.needsLattice());
+        copy.buildKeys(locator);
+        EXPECT_EQ(copy.anchorKeys(), lat.anchorKeys()) << "trial " << trial;
+        std::vector<uint64_t, lattice::DefaultInitAllocator<uint64_t>> serial, threaded;
+        locator.vertexKeys(serial, false);
+        locator.vertexKeys(threaded, true);
+        EXPECT_TRUE(serial == threaded) << "trial " << trial;
+        EXPECT_TRUE(std::is_sorted(serial.begin(), serial.end()));
+    }
+}
+
 TEST(TestTLattice, RandomLatticesAreValid)
 {
     std::mt19937_64 rng(11);

@@ -449,22 +449,26 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     // Each stored value takes at least a bit (v2: zstd frames, at most 32768-fold) or its bytes (v1).
     if (version < 2 ? nanchor > r.remaining() / (vsize * size_t(nc)) : nanchor / 32768 > r.remaining())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points exceed the section");
-    // Evaluation only: the anchors' keys suffice to decode the values and build the bricks.
-    if (evaluationOnly) lat.buildKeys();
-    else lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
+    // Evaluation only: the anchors' keys suffice to decode the values and build the bricks,
+    // and they come from the leaf locator that the bricks need anyway.
+    std::unique_ptr<lattice::LeafLocator> locator;
+    if (evaluationOnly) {
+        locator.reset(new lattice::LeafLocator(lat, /*threaded=*/true));
+        lat.buildKeys(*locator);
+    } else {
+        lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
+    }
     if (nanchor != lat.anchorCount())
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points stored, the lattice has " +
                std::to_string(lat.anchorCount()));
-    // Evaluation only: the bricks need a leaf locator and the keys; the octree goes before the
-    // values are decoded, when the locator does not need it (the read's peak memory).
-    std::unique_ptr<lattice::LeafLocator> locator;
+    // Evaluation only: the bricks need the leaf locator and the keys; the octree goes before
+    // the values are decoded, when the locator does not need it (the read's peak memory).
     std::vector<uint64_t> keys;
     const std::vector<uint64_t>* anchorKeys = &lat.anchorKeys();
     const lattice::Coord origin = lat.origin(), rootCounts = lat.rootCounts();
     const int32_t rootSize = lat.rootSize();
     const lattice::IntBox domain = lat.domain();
     if (evaluationOnly) {
-        locator.reset(new lattice::LeafLocator(lat, /*threaded=*/true));
         if (!locator->needsLattice()) {
             keys = lat.releaseAnchorKeys();
             anchorKeys = &keys;

@@ -210,6 +210,16 @@ void TLattice::buildKeys()
     mKeysBuilt = true;
 }
 
+void TLattice::buildKeys(const LeafLocator& locator)
+{
+    if (mKeysBuilt) return;
+    if (locator.needsLattice()) return buildKeys();
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertices;
+    locator.vertexKeys(vertices);
+    anchorsFromVertices(/*keysOnly=*/true, vertices);
+    mKeysBuilt = true;
+}
+
 int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const
 {
     const int32_t root = rootToward(p, dir);
@@ -538,7 +548,11 @@ std::vector<uint64_t, DefaultInitAllocator<uint64_t>> TLattice::vertexKeys() con
 
 void TLattice::buildAnchors(bool keysOnly)
 {
-    const std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys = this->vertexKeys();
+    anchorsFromVertices(keysOnly, vertexKeys());
+}
+
+void TLattice::anchorsFromVertices(bool keysOnly, const std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& vertexKeys)
+{
     const IntBox dom = domain();
     const uint64_t mask = (uint64_t(1) << kKeyBits) - 1;
     // The anchors of vertex vk: the vertex, plus phantom copies on the boundary faces, in
@@ -690,6 +704,112 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
             });
         }
     });
+}
+
+void LeafLocator::vertexKeys(std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& out, bool threaded) const
+{
+    if (!mMapped) throw ValueError("LeafLocator::vertexKeys: the locator has no leaf map (root size above " +
+                                   std::to_string(kMaxMappedRoot) + ")");
+    const int L = mLog2Root;
+    const int32_t R = int32_t(1) << L, m = R - 1;
+    const int32_t e[3] = {mDomain.hi[0] - mDomain.lo[0], mDomain.hi[1] - mDomain.lo[1], mDomain.hi[2] - mDomain.lo[2]};
+    const size_t rc[3] = {size_t(mRootCounts[0]), size_t(mRootCounts[1]), size_t(mRootCounts[2])};
+    const size_t nroot = rc[0] * rc[1] * rc[2];
+    // Per root (z fastest): 1 + log2 of the one leaf edge of it and its (up to 26) neighbours,
+    // else 0. Every voxel around a point of such a root (a point p with p >> L its coordinates,
+    // clamped at the upper faces) lies in one of them, so its vertices are its points on that
+    // grid.
+    std::vector<uint8_t> one(nroot, 0);
+    util::forRange(nroot, threaded, 256, [&](size_t b, size_t en) {
+        for (size_t i = b; i < en; ++i) {
+            const int32_t c[3] = {int32_t(i / (rc[2] * rc[1])), int32_t((i / rc[2]) % rc[1]), int32_t(i % rc[2])};
+            const int32_t at = mRootAt[i];
+            bool same = at < 0;
+            for (int dx = -1; dx <= 1 && same; ++dx)
+                for (int dy = -1; dy <= 1 && same; ++dy)
+                    for (int dz = -1; dz <= 1 && same; ++dz) {
+                        const int32_t x = c[0] + dx, y = c[1] + dy, z = c[2] + dz;
+                        if (x < 0 || y < 0 || z < 0 || x >= int32_t(rc[0]) || y >= int32_t(rc[1]) || z >= int32_t(rc[2]))
+                            continue;
+                        same = mRootAt[(size_t(x) * rc[1] + size_t(y)) * rc[2] + size_t(z)] == at;
+                    }
+            one[i] = same ? uint8_t(-at) : 0; // -at = 1 + log2 edge
+        }
+    });
+    const size_t ny = size_t(e[1]), nz = size_t(e[2]);
+    // The log2 leaf edges of voxel plane xv (y-major), root by root.
+    auto slice = [&](int32_t xv, std::vector<uint8_t>& buf) {
+        buf.resize(ny * nz);
+        const size_t rx = size_t(xv >> L);
+        for (size_t ry = 0; ry < rc[1]; ++ry)
+            for (size_t rz = 0; rz < rc[2]; ++rz) {
+                const int32_t at = mRootAt[(rx * rc[1] + ry) * rc[2] + rz];
+                uint8_t* dst = buf.data() + ry * size_t(R) * nz + rz * size_t(R);
+                if (at < 0) {
+                    for (int32_t y = 0; y < R; ++y) std::memset(dst + size_t(y) * nz, -1 - at, size_t(R));
+                    continue;
+                }
+                const uint8_t* map = mLevels.data() + (size_t(at) << (3 * L)) + (size_t(xv & m) << (2 * L));
+                for (int32_t y = 0; y < R; ++y) std::memcpy(dst + size_t(y) * nz, map + (size_t(y) << L), size_t(R));
+            }
+    };
+    // Planes x in fixed runs (the same keys for any thread count), each run's keys apart.
+    constexpr int32_t kRun = 8;
+    const size_t nruns = size_t(e[0] + 1 + kRun - 1) / kRun;
+    std::vector<std::vector<uint64_t>> runKeys(nruns);
+    constexpr int kb = TLattice::kAnchorKeyBits;
+    util::forRange(nruns, threaded, 1, [&](size_t b, size_t en) {
+        std::vector<uint8_t> lo, hi, mins(ny * nz), row(nz);
+        for (size_t r = b; r < en; ++r) {
+            std::vector<uint64_t>& keys = runKeys[r];
+            const int32_t x0 = int32_t(r) * kRun, x1 = std::min(x0 + kRun, e[0] + 1);
+            if (x0 > 0) slice(x0 - 1, hi);
+            for (int32_t x = x0; x < x1; ++x) {
+                lo.swap(hi); // voxel plane x - 1 (when x > 0)
+                if (x < e[0]) slice(x, hi);
+                // Smallest edge of the two voxel planes around point plane x, per voxel column.
+                const uint8_t* a = x > 0 ? lo.data() : hi.data();
+                const uint8_t* c = x < e[0] ? hi.data() : lo.data();
+                for (size_t i = 0; i < ny * nz; ++i) mins[i] = std::min(a[i], c[i]);
+                const size_t rx = size_t(std::min(x >> L, int32_t(rc[0]) - 1));
+                for (int32_t y = 0; y <= e[1]; ++y) {
+                    const size_t ry = size_t(std::min(y >> L, int32_t(rc[1]) - 1));
+                    const uint64_t base = (uint64_t(x) << (2 * kb)) | (uint64_t(y) << kb);
+                    bool rowReady = false;
+                    for (size_t rz = 0; rz < rc[2]; ++rz) {
+                        // The points of root column rz: z in [rz R, rz R + R), and the upper face.
+                        const int32_t z0 = int32_t(rz) * R, z1 = rz + 1 == rc[2] ? e[2] + 1 : z0 + R;
+                        if (const uint8_t f = one[(rx * rc[1] + ry) * rc[2] + rz]) {
+                            const int32_t s = int32_t(1) << (f - 1);
+                            if (((x | y) & (s - 1)) != 0) continue;
+                            for (int32_t z = z0; z < z1; z += s) keys.push_back(base | uint64_t(z));
+                            continue;
+                        }
+                        if (!rowReady) { // smallest edge of the four voxel columns around (y, z), over z voxels
+                            const uint8_t* m0 = mins.data() + size_t(y > 0 ? y - 1 : y) * nz;
+                            const uint8_t* m1 = mins.data() + size_t(y < e[1] ? y : y - 1) * nz;
+                            for (size_t i = 0; i < nz; ++i) row[i] = std::min(m0[i], m1[i]);
+                            rowReady = true;
+                        }
+                        for (int32_t z = z0; z < z1; ++z) {
+                            const uint8_t lv = std::min(row[size_t(z > 0 ? z - 1 : z)], row[size_t(z < e[2] ? z : z - 1)]);
+                            if (((x | y | z) & ((int32_t(1) << lv) - 1)) == 0) keys.push_back(base | uint64_t(z));
+                        }
+                    }
+                }
+            }
+            keys.shrink_to_fit();
+        }
+    });
+    size_t total = 0;
+    for (const auto& k : runKeys) total += k.size();
+    out.resize(total);
+    size_t at = 0;
+    for (auto& k : runKeys) {
+        std::copy(k.begin(), k.end(), out.begin() + ptrdiff_t(at));
+        at += k.size();
+        std::vector<uint64_t>().swap(k);
+    }
 }
 
 void LeafLocator::descend(const Coord& v, Coord& lo, int32_t& size) const

@@ -101,6 +101,8 @@ struct CellElements {
     uint32_t firstBreak = 0; ///< into breakpoints(): count[0]-1, count[1]-1, count[2]-1 values
 };
 
+class LeafLocator;
+
 class TLattice {
 public:
     /// @param origin     lowest corner of the domain (voxel index units)
@@ -152,6 +154,10 @@ public:
     /// For consumers that need to know which anchors exist but evaluate through another form
     /// (a BrickField, with its own knot lookups); a build() does this too.
     void buildKeys();
+    /// The same from a leaf locator of this lattice (LeafLocator::vertexKeys: the vertices in
+    /// key order from its per-voxel leaf sizes, with no per-leaf corner set and no sort), or as
+    /// buildKeys() when the locator has no map (needsLattice()).
+    void buildKeys(const LeafLocator& locator);
     /// Whether anchorKeys() is current (after build() or buildKeys()).
     bool hasAnchorKeys() const { return mKeysBuilt; }
     /// Whether the elements and their anchor lists are available (a full build).
@@ -367,6 +373,8 @@ private:
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertexKeys() const;
     /// mAnchorKeys, and unless @a keysOnly mAnchors and mSupports.
     void buildAnchors(bool keysOnly);
+    /// buildAnchors from the vertices' keys.
+    void anchorsFromVertices(bool keysOnly, const std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& vertexKeys);
     void buildElements(bool elementAnchors);
     /// Cells under @a node overlapping @a box.
     void overlapRecurse(int32_t node, const IntBox& box, std::vector<int32_t>& out) const;
@@ -461,6 +469,14 @@ public:
     void vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const;
     /// The knot vectors of anchor (@a pos, @a phantom): TLattice::inferKnots for every axis.
     void knots(const Coord& pos, const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const;
+    /// The lattice's vertices (its leaves' corners) as position keys ((x << 2B) | (y << B) | z
+    /// relative to the origin, B = TLattice::kAnchorKeyBits), ascending, as TLattice computes
+    /// them from its leaves. A point is a vertex iff the smallest of the leaves holding the (up
+    /// to eight) voxels around it has an edge dividing all its coordinates (leaves are aligned
+    /// to their edge), so the keys come plane by plane from the per-voxel leaf sizes, already
+    /// in order; regions of one leaf size give their grid without a test per point. Needs the
+    /// map (!needsLattice()). The result does not depend on @a threaded.
+    void vertexKeys(std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& out, bool threaded = true) const;
 
 private:
     /// log2 of the edge of the leaf holding voxel @a rel (relative to the origin; mapped roots).
