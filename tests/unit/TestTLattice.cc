@@ -191,13 +191,18 @@ TEST(TestTLattice, VertexKeysFromTheLeafMapsMatchTheLeafCorners)
         TLattice copy = unbuiltCopy(lat);
         const lattice::LeafLocator locator(copy, true);
         ASSERT_FALSE(locator.needsLattice());
-        copy.buildKeys(locator);
-        EXPECT_EQ(copy.anchorKeys(), lat.anchorKeys()) << "trial " << trial;
+        // The vertices: the anchors' distinct positions (phantoms share their vertex's).
+        std::vector<uint64_t> expected;
+        for (uint64_t k : lat.anchorKeys())
+            if (expected.empty() || expected.back() != k >> 5) expected.push_back(k >> 5);
         std::vector<uint64_t, lattice::DefaultInitAllocator<uint64_t>> serial, threaded;
         locator.vertexKeys(serial, false);
         locator.vertexKeys(threaded, true);
+        EXPECT_TRUE(std::equal(serial.begin(), serial.end(), expected.begin(), expected.end())) << "trial " << trial;
         EXPECT_TRUE(serial == threaded) << "trial " << trial;
-        EXPECT_TRUE(std::is_sorted(serial.begin(), serial.end()));
+        // And the anchor keys from them (or from the leaves, for a domain of few leaves).
+        copy.buildKeys(locator);
+        EXPECT_EQ(copy.anchorKeys(), lat.anchorKeys()) << "trial " << trial;
     }
 }
 

@@ -213,7 +213,12 @@ void TLattice::buildKeys()
 void TLattice::buildKeys(const LeafLocator& locator)
 {
     if (mKeysBuilt) return;
-    if (locator.needsLattice()) return buildKeys();
+    // The planes cost about the domain's points, the leaf corners (hashed, then sorted) about
+    // the leaves: a large, mostly coarse domain goes the leaves' way.
+    const IntBox d = domain();
+    const double points = double(d.hi[0] - d.lo[0] + 1) * double(d.hi[1] - d.lo[1] + 1) * double(d.hi[2] - d.lo[2] + 1);
+    const double leaves = double(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8);
+    if (locator.needsLattice() || points > 64.0 * leaves) return buildKeys();
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertices;
     locator.vertexKeys(vertices);
     anchorsFromVertices(/*keysOnly=*/true, vertices);

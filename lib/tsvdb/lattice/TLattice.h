@@ -156,7 +156,8 @@ public:
     void buildKeys();
     /// The same from a leaf locator of this lattice (LeafLocator::vertexKeys: the vertices in
     /// key order from its per-voxel leaf sizes, with no per-leaf corner set and no sort), or as
-    /// buildKeys() when the locator has no map (needsLattice()).
+    /// buildKeys() when the locator has no map (needsLattice()) or the domain has over 64
+    /// points per leaf (a large, mostly coarse domain, where the planes would cost more).
     void buildKeys(const LeafLocator& locator);
     /// Whether anchorKeys() is current (after build() or buildKeys()).
     bool hasAnchorKeys() const { return mKeysBuilt; }
