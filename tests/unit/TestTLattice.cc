@@ -259,6 +259,38 @@ TEST(TestTLattice, StructureBitsRoundTrip)
     EXPECT_THROW(copy.setStructureBits(bad), ValueError);
 }
 
+TEST(TestTLattice, StructureBitsGiveTheSerialNodeOrder)
+{
+    // setStructureBits gives the nodes of splitting in pre-order, one root after another:
+    // node indices are part of what a lattice exposes (cell order, and so file bytes, follow
+    // them), so any faster construction must keep them.
+    std::mt19937_64 rng(9);
+    for (int trial = 0; trial < 4; ++trial) {
+        TLattice lat = randomLattice(rng, Coord(-8, 0, 8), 8, Coord(5, 3, 4 + trial), 150 + 100 * trial);
+        const std::vector<bool> bits = lat.structureBits();
+        TLattice serial(lat.origin(), lat.rootSize(), lat.rootCounts());
+        size_t pos = 0;
+        for (int32_t r = 0; r < serial.rootCount(); ++r) {
+            std::vector<int32_t> stack{r};
+            while (!stack.empty()) {
+                const int32_t n = stack.back();
+                stack.pop_back();
+                if (!bits[pos++]) continue;
+                serial.split(n);
+                for (int c = 7; c >= 0; --c) stack.push_back(serial.nodes()[size_t(n)].firstChild + c);
+            }
+        }
+        TLattice parallel(lat.origin(), lat.rootSize(), lat.rootCounts());
+        parallel.setStructureBits(bits);
+        ASSERT_EQ(parallel.nodes().size(), serial.nodes().size());
+        for (size_t n = 0; n < serial.nodes().size(); ++n) {
+            const lattice::Node &a = parallel.nodes()[n], &b = serial.nodes()[n];
+            EXPECT_TRUE(a.origin == b.origin && a.size == b.size && a.parent == b.parent && a.firstChild == b.firstChild)
+                << "node " << n;
+        }
+    }
+}
+
 TEST(TestTLattice, PointQueries)
 {
     std::mt19937_64 rng(3);

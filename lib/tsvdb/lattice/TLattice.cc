@@ -675,12 +675,12 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
     int32_t at = 0;
     for (size_t i = 0; i < nroot; ++i)
         if (mRootAt[i] >= 0) mRootAt[i] = at++;
-    mUniformAround.assign(nroot, 0);
+    mOneAround.assign(nroot, 0);
     util::forRange(nroot, threaded, 256, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             const int32_t c[3] = {int32_t(i / (rc[2] * rc[1])), int32_t((i / rc[2]) % rc[1]), int32_t(i % rc[2])};
             const int32_t lg = mRootAt[i] < 0 ? -1 - mRootAt[i] : -1;
-            bool same = lg >= 0 && (2 << lg) <= R;
+            bool same = lg >= 0;
             for (int dx = -1; dx <= 1 && same; ++dx)
                 for (int dy = -1; dy <= 1 && same; ++dy)
                     for (int dz = -1; dz <= 1 && same; ++dz) {
@@ -689,7 +689,7 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
                             continue;
                         same = mRootAt[(size_t(x) * rc[1] + size_t(y)) * rc[2] + size_t(z)] == -1 - lg;
                     }
-            mUniformAround[i] = same ? uint8_t(lg + 1) : 0;
+            mOneAround[i] = same ? uint8_t(lg + 1) : 0;
         }
     });
     mLevels.resize(size_t(at) * vol);
@@ -719,28 +719,7 @@ void LeafLocator::vertexKeys(std::vector<uint64_t, DefaultInitAllocator<uint64_t
     const int32_t R = int32_t(1) << L, m = R - 1;
     const int32_t e[3] = {mDomain.hi[0] - mDomain.lo[0], mDomain.hi[1] - mDomain.lo[1], mDomain.hi[2] - mDomain.lo[2]};
     const size_t rc[3] = {size_t(mRootCounts[0]), size_t(mRootCounts[1]), size_t(mRootCounts[2])};
-    const size_t nroot = rc[0] * rc[1] * rc[2];
-    // Per root (z fastest): 1 + log2 of the one leaf edge of it and its (up to 26) neighbours,
-    // else 0. Every voxel around a point of such a root (a point p with p >> L its coordinates,
-    // clamped at the upper faces) lies in one of them, so its vertices are its points on that
-    // grid.
-    std::vector<uint8_t> one(nroot, 0);
-    util::forRange(nroot, threaded, 256, [&](size_t b, size_t en) {
-        for (size_t i = b; i < en; ++i) {
-            const int32_t c[3] = {int32_t(i / (rc[2] * rc[1])), int32_t((i / rc[2]) % rc[1]), int32_t(i % rc[2])};
-            const int32_t at = mRootAt[i];
-            bool same = at < 0;
-            for (int dx = -1; dx <= 1 && same; ++dx)
-                for (int dy = -1; dy <= 1 && same; ++dy)
-                    for (int dz = -1; dz <= 1 && same; ++dz) {
-                        const int32_t x = c[0] + dx, y = c[1] + dy, z = c[2] + dz;
-                        if (x < 0 || y < 0 || z < 0 || x >= int32_t(rc[0]) || y >= int32_t(rc[1]) || z >= int32_t(rc[2]))
-                            continue;
-                        same = mRootAt[(size_t(x) * rc[1] + size_t(y)) * rc[2] + size_t(z)] == at;
-                    }
-            one[i] = same ? uint8_t(-at) : 0; // -at = 1 + log2 edge
-        }
-    });
+    const std::vector<uint8_t>& one = mOneAround; // a root of one leaf edge around: its grid
     const size_t ny = size_t(e[1]), nz = size_t(e[2]);
     // The log2 leaf edges of voxel plane xv (y-major), root by root.
     auto slice = [&](int32_t xv, std::vector<uint8_t>& buf) {
@@ -885,7 +864,8 @@ void LeafLocator::vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) co
             rel[a] = pos[a] - mOrigin[a];
             root = root * size_t(mRootCounts[a]) + size_t(std::min(rel[a] >> mLog2Root, mRootCounts[a] - 1));
         }
-        if (const int f = mUniformAround[root]) {
+        const int f = mOneAround[root];
+        if (f && (2 << (f - 1)) <= (int32_t(1) << mLog2Root)) {
             const int32_t sp = int32_t(1) << (f - 1);
             for (int a = 0; a < 3; ++a) {
                 const int32_t lo = mDomain.lo[a], hi = mDomain.hi[a], p = pos[a];

@@ -505,9 +505,11 @@ private:
     std::vector<int32_t> mRootAt;
     std::vector<uint8_t> mLevels; ///< per voxel of a refined root (z fastest): log2 of its leaf's edge
     /// Per root (z fastest): 1 + log2 of the one leaf edge s of it and its (up to 26)
-    /// neighbours when they share one and 2 s <= the root size, else 0: every vertex of such a
-    /// root has the knots of a uniform grid of spacing s, clamped at the domain's faces.
-    std::vector<uint8_t> mUniformAround;
+    /// neighbours when they share one, else 0. The voxels around any point of such a root lie
+    /// in them, so its vertices are its points on the grid of spacing s (vertexKeys), and when
+    /// also 2 s <= the root size, they have the knots of that uniform grid, clamped at the
+    /// domain's faces (vertexKnots).
+    std::vector<uint8_t> mOneAround;
 };
 
 /// Knot vector as doubles.
