@@ -30,6 +30,12 @@ inline bool boxesMeet(const IntBox& s, const IntBox& b)
 constexpr int kKeyBits = TLattice::kAnchorKeyBits; // per axis: domains up to 2^19 - 1 voxels per axis
 constexpr int64_t kMaxExtent = (int64_t(1) << kKeyBits) - 1;
 
+/// Leaves of an octree of @a roots roots in @a nodes: every split adds 8 nodes, 7 leaves.
+size_t leafCount(const std::vector<Node>& nodes, int32_t roots)
+{
+    return nodes.size() - (nodes.size() - size_t(roots)) / 8;
+}
+
 bool isPowerOfTwo(int64_t v) { return v > 0 && (v & (v - 1)) == 0; }
 
 constexpr int phantomCode(const std::array<int8_t, 3>& ph)
@@ -182,7 +188,7 @@ void TLattice::build(bool elementAnchors)
     if (mBuilt && (!elementAnchors || !mCellAnchorsOnly)) return; // current (a full build serves both)
     if (!mBuilt) {
         mLeaves.clear();
-        mLeaves.reserve(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8); // every split adds 8 nodes, 7 leaves
+        mLeaves.reserve(leafCount(mNodes, rootCount()));
         for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
         buildAnchors(/*keysOnly=*/false);
     }
@@ -203,7 +209,7 @@ void TLattice::buildKeys()
 {
     if (mKeysBuilt) return;
     mLeaves.clear();
-    mLeaves.reserve(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8); // every split adds 8 nodes, 7 leaves
+    mLeaves.reserve(leafCount(mNodes, rootCount()));
     for (int32_t r = 0; r < rootCount(); ++r) collectLeaves(r);
     buildAnchors(/*keysOnly=*/true);
     std::vector<int32_t>().swap(mLeaves); // cells are for a build()
@@ -217,7 +223,7 @@ void TLattice::buildKeys(const LeafLocator& locator)
     // the leaves: a large, mostly coarse domain goes the leaves' way.
     const IntBox d = domain();
     const double points = double(d.hi[0] - d.lo[0] + 1) * double(d.hi[1] - d.lo[1] + 1) * double(d.hi[2] - d.lo[2] + 1);
-    const double leaves = double(mNodes.size() - (mNodes.size() - size_t(rootCount())) / 8);
+    const double leaves = double(leafCount(mNodes, rootCount()));
     if (locator.needsLattice() || points > 64.0 * leaves) return buildKeys();
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertices;
     locator.vertexKeys(vertices);

@@ -390,14 +390,14 @@ public:
     void knots(const lattice::Coord& p, std::array<lattice::IntKnots, 3>& out)
     {
         const int32_t ry = p[1] - mDom.lo[1], rz = p[2] - mDom.lo[2];
-        Entry& ex = mX[(size_t(ry) * size_t(mDom.hi[2] - mDom.lo[2] + 1) + size_t(rz)) & (mX.size() - 1)];
-        Entry& ey = mY[size_t(rz)];
-        Entry& ez = mZ;
-        const bool hx = ex.follows(mRun, p[1], p[2], p[0]), hy = ey.follows(mRun, p[0], p[2], p[1]),
-                   hz = ez.follows(mRun, p[0], p[1], p[2]);
-        if (int(hx) + int(hy) + int(hz) >= 2) { // a walk along the one other axis, if any
-            Entry* e[3] = {&ex, &ey, &ez};
-            const bool h[3] = {hx, hy, hz};
+        Entry* e[3] = {&mX[(size_t(ry) * size_t(mDom.hi[2] - mDom.lo[2] + 1) + size_t(rz)) & (mX.size() - 1)],
+                       &mY[size_t(rz)], &mZ};
+        // The line along axis a through p: its other two coordinates.
+        const int32_t u[3] = {p[1], p[0], p[0]}, v[3] = {p[2], p[2], p[1]};
+        bool h[3];
+        int known = 0;
+        for (int a = 0; a < 3; ++a) known += (h[a] = e[a]->follows(mRun, u[a], v[a], p[a])) ? 1 : 0;
+        if (known >= 2) { // a walk along the one other axis, if any
             for (int a = 0; a < 3; ++a) {
                 if (h[a]) {
                     e[a]->shift(p, a, *mLocator);
@@ -409,16 +409,14 @@ public:
                 const int32_t down2 = mLocator->step(q, a, -1);
                 q[a] = up;
                 const int32_t up2 = mLocator->step(q, a, +1);
-                e[a]->set(mRun, a == 0 ? p[1] : p[0], a == 2 ? p[1] : p[2], {{down2, down, p[a], up, up2}});
+                e[a]->set(mRun, u[a], v[a], {{down2, down, p[a], up, up2}});
             }
         } else {
             std::array<lattice::IntKnots, 3> k;
             mLocator->vertexKnots(p, k);
-            ex.set(mRun, p[1], p[2], k[0]);
-            ey.set(mRun, p[0], p[2], k[1]);
-            ez.set(mRun, p[0], p[1], k[2]);
+            for (int a = 0; a < 3; ++a) e[a]->set(mRun, u[a], v[a], k[size_t(a)]);
         }
-        out = {{ex.k, ey.k, ez.k}};
+        out = {{e[0]->k, e[1]->k, e[2]->k}};
     }
 
 private:
