@@ -415,9 +415,10 @@ int main(int argc, char** argv)
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
                          (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
                          (unsigned long long)st.newtonFailures);
-            std::fprintf(stderr, "%s: evaluation bricks: %zu of %zu blocks, %.0f MB (%zu in 16 bits, error <= %.2g%%)\n",
-                         kProg, st.fieldBricks, st.fieldBlocks, 1e-6 * double(st.fieldBytes), st.fieldQuantisedBricks,
-                         st.fieldQuantisationError);
+            std::fprintf(stderr,
+                         "%s: evaluation bricks: %zu of %zu blocks, %zu summed, %.0f MB (%zu in 16 bits, error <= %.2g%%)\n",
+                         kProg, st.fieldBricks, st.fieldBlocks, st.fieldBricksBuilt, 1e-6 * double(st.fieldBytes),
+                         st.fieldQuantisedBricks, st.fieldQuantisationError);
         }
         if (!o.statsPath.empty()) {
             std::ostringstream j;
@@ -431,6 +432,7 @@ int main(int argc, char** argv)
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints
               << ",\n  \"shadow_grid_evaluated\": " << st.shadowGridEvaluated
               << ",\n  \"field_blocks\": " << st.fieldBlocks << ",\n  \"field_bricks\": " << st.fieldBricks
+              << ",\n  \"field_bricks_summed\": " << st.fieldBricksBuilt
               << ",\n  \"field_mb\": " << 1e-6 * double(st.fieldBytes)
               << ",\n  \"field_quantised_bricks\": " << st.fieldQuantisedBricks
               << ",\n  \"field_quantisation_error_percent\": " << st.fieldQuantisationError

@@ -10,6 +10,7 @@
 #include <tsvdb/model/TSplineVolume.h>
 
 #include <gtest/gtest.h>
+#include <tbb/parallel_for.h>
 
 #include <cstring>
 #include <unistd.h>
@@ -250,6 +251,75 @@ TEST(TestBrickField, SameBitsForAnyThreadCountAndFalseOutside)
     EXPECT_TRUE(a.eval(Vec3d(16, 24, 16), 0, r));
 }
 
+TEST(TestBrickField, LazyFieldSumsTheEagerBricksOnFirstUse)
+{
+    // A lazy field sums a block's brick on its first evaluation, from several threads at once
+    // here: every value and derivative is the eager field's, bit for bit, whichever thread
+    // sums a brick; its cheap bounds sum nothing and hold the coefficient bounds; once every
+    // brick is summed, the counts are the eager field's.
+    for (int trial = 0; trial < 4; ++trial) {
+        std::mt19937_64 rng(70 + trial);
+        const int channels = trial % 2 ? 3 : 1;
+        TLattice lat = randomLattice(rng, Coord(-8, 16, 0), 8, Coord(3, 2, 3), 90);
+        std::vector<double> cv = randomControl(rng, lat.anchorCount() * size_t(channels));
+        if (trial >= 2) // float values: the field keeps them in float
+            for (double& v : cv) v = double(float(v));
+        // Constant regions: blocks whose anchors all share a value are constant, lazy or not.
+        for (size_t a = 0; a < lat.anchorCount(); ++a)
+            if (lat.anchors()[a].position[0] > 8)
+                for (int c = 0; c < channels; ++c) cv[a * size_t(channels) + size_t(c)] = 0.25;
+        BrickField eager, lazy;
+        eager.build(lat, cv.data(), channels);
+        const lattice::LeafLocator locator(lat, trial % 2 == 0);
+        lazy.buildLazy(locator, lat.anchorKeys(), lat.domain(), lat.rootSize(), cv, channels, trial % 2 == 0);
+        ASSERT_GT(eager.brickCount(), 0u);
+        EXPECT_EQ(lazy.builtBrickCount(), 0u);
+        EXPECT_GE(lazy.brickCount(), eager.brickCount());
+
+        // Cheap bounds: no brick summed, and they hold the coefficient bounds.
+        for (int i = 0; i < 200; ++i) {
+            const Vec3d lo = randomPoint(rng, lat.domain());
+            const Vec3d hi = lo + Vec3d(std::uniform_real_distribution<double>(0.1, 12.0)(rng));
+            double emn[3], emx[3], cmn[3], cmx[3];
+            ASSERT_TRUE(eager.valueBounds(lo, hi, emn, emx));
+            ASSERT_TRUE(lazy.valueBounds(lo, hi, cmn, cmx, BrickField::Bounds::Cheap));
+            for (int c = 0; c < channels; ++c) {
+                EXPECT_LE(cmn[c], emn[c]);
+                EXPECT_GE(cmx[c], emx[c]);
+            }
+        }
+        EXPECT_EQ(lazy.builtBrickCount(), 0u);
+
+        const std::vector<Vec3d> pts = testPoints(rng, lat.domain(), 3000);
+        std::vector<EvalResult> re(pts.size()), rl(pts.size());
+        for (size_t i = 0; i < pts.size(); ++i) ASSERT_TRUE(eager.eval(pts[i], 2, re[i]));
+        tbb::parallel_for(size_t(0), pts.size(), [&](size_t i) { lazy.eval(pts[i], 2, rl[i]); });
+        for (size_t i = 0; i < pts.size(); ++i)
+            ASSERT_EQ(std::memcmp(&re[i], &rl[i], sizeof(EvalResult)), 0) << "trial " << trial << " at " << pts[i];
+        EXPECT_GT(lazy.builtBrickCount(), 0u);
+
+        // Coefficient bounds sum what they meet and equal the eager field's.
+        for (int i = 0; i < 100; ++i) {
+            const Vec3d lo = randomPoint(rng, lat.domain()), hi = lo + Vec3d(3.5);
+            double emn[3], emx[3], lmn[3], lmx[3];
+            ASSERT_TRUE(eager.valueBounds(lo, hi, emn, emx));
+            ASSERT_TRUE(lazy.valueBounds(lo, hi, lmn, lmx));
+            for (int c = 0; c < channels; ++c) {
+                EXPECT_EQ(lmn[c], emn[c]);
+                EXPECT_EQ(lmx[c], emx[c]);
+            }
+        }
+        lazy.buildAllBricks(trial % 2 == 1);
+        EXPECT_EQ(lazy.brickCount(), eager.brickCount());
+        EXPECT_EQ(lazy.builtBrickCount(), eager.brickCount());
+        EXPECT_EQ(lazy.coefficientCount(), eager.coefficientCount());
+        EXPECT_EQ(lazy.rationalBrickCount(), eager.rationalBrickCount());
+        EXPECT_EQ(lazy.quantisedBrickCount(), eager.quantisedBrickCount());
+        for (int c = 0; c < channels; ++c) EXPECT_EQ(lazy.quantisationError(c), eager.quantisationError(c));
+        EXPECT_GT(lazy.memoryBytes(), eager.memoryBytes()); // it keeps its sources
+    }
+}
+
 TEST(TestBrickField, NoRationalBricksWithoutTJunctions)
 {
     // A uniform lattice is the clamped tensor-product B-spline: the basis sums to one and
@@ -336,6 +406,9 @@ TEST(TestBrickField, EvaluationOnlyReadHoldsTheSameBricksAndRefusesToWrite)
     EXPECT_TRUE(b.attribute(0).isEvaluationOnly());
     EXPECT_FALSE(a.attribute(0).isEvaluationOnly());
     EXPECT_TRUE(b.attribute(0).controlValues().empty());
+    // The evaluation-only bricks are summed on first use (lazy): all of them, then compare.
+    EXPECT_EQ(b.attribute(0).bricks()->builtBrickCount(), 0u);
+    b.attribute(0).bricks()->buildAllBricks();
     EXPECT_EQ(b.attribute(0).bricks()->coefficientCount(), a.attribute(0).bricks()->coefficientCount());
     EXPECT_EQ(b.attribute(0).bricks()->brickCount(), a.attribute(0).bricks()->brickCount());
     for (const Vec3d& p : testPoints(rng, lat.domain(), 400)) {

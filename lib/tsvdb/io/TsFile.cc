@@ -508,7 +508,8 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     try {
         if (evaluationOnly)
             attr.reset(new model::Attribute(model::Attribute::evaluationOnly(
-                std::move(name), atype, *locator, *anchorKeys, origin, rootSize, rootCounts, std::move(bg),
+                std::move(name), atype, *locator, anchorKeys == &keys ? std::move(keys) : *anchorKeys, origin,
+                rootSize, rootCounts, std::move(bg),
                 std::move(values), model::Precision(prec), step)));
         else
             attr.reset(new model::Attribute(std::move(name), atype, std::move(lat), std::move(bg), std::move(values),

@@ -59,7 +59,7 @@ void Attribute::checkHasControl(const char* what) const
 }
 
 Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
-                                    const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
+                                    std::vector<uint64_t> anchorKeys, const lattice::Coord& origin,
                                     int32_t rootSize, const lattice::Coord& rootCounts,
                                     std::vector<double> background, std::vector<double> controlValues,
                                     Precision precision, double quantisationStep, bool threaded)
@@ -86,7 +86,8 @@ Attribute Attribute::evaluationOnly(std::string name, AttributeType type, const 
         }
     }
     auto bricks = std::make_shared<BrickField>();
-    bricks->build(locator, anchorKeys, a.mLattice->domain(), rootSize, controlValues.data(), a.channels(), threaded);
+    bricks->buildLazy(locator, std::move(anchorKeys), a.mLattice->domain(), rootSize, std::move(controlValues),
+                      a.channels(), threaded);
     a.mBricks = std::move(bricks);
     a.mQuantStep = quantisationStep;
     a.mEvaluationOnly = true;

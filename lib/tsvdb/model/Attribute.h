@@ -54,13 +54,15 @@ public:
     /// be gone when the locator does not need it (io::readModel with
     /// ReadOptions::evaluationOnly frees its octree before decoding the values). Control values
     /// as the other constructor takes them (rounded to @a precision, on the grid of
-    /// @a quantisationStep when it is > 0). The attribute holds only its bricks, so it
-    /// evaluates and renders in the least memory, but it has no control values, its lattice()
+    /// @a quantisationStep when it is > 0). The attribute holds only its bricks, each summed
+    /// on its first evaluation (BrickField::buildLazy, which keeps the keys and values for
+    /// that), so it reads fast and evaluates and renders in the least memory for the part
+    /// that is evaluated; but it has no control values (controlValues()), its lattice()
     /// is the unrefined domain, and it cannot be written, quantised or given new values
     /// (setLattice makes it a full attribute again).
     /// @throw ValueError as the other constructors.
     static Attribute evaluationOnly(std::string name, AttributeType type, const lattice::LeafLocator& locator,
-                                    const std::vector<uint64_t>& anchorKeys, const lattice::Coord& origin,
+                                    std::vector<uint64_t> anchorKeys, const lattice::Coord& origin,
                                     int32_t rootSize, const lattice::Coord& rootCounts,
                                     std::vector<double> background, std::vector<double> controlValues,
                                     Precision precision = Precision::Float32, double quantisationStep = 0.0,

@@ -2,6 +2,7 @@
 #include <tsvdb/model/BrickField.h>
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/io/Varint.h>
 #include <tsvdb/math/BSpline.h>
 #include <tsvdb/util/Parallel.h>
 
@@ -12,9 +13,11 @@
 #include <tbb/enumerable_thread_specific.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <mutex>
 #include <unordered_map>
 
 namespace tsvdb {
@@ -450,7 +453,318 @@ private:
     std::vector<Entry> mY, mX;
 };
 
+/// An anchor whose knots are not uniform at its spacing: its knots as distances from its
+/// position (the middle knot), per axis p - d0, p - d1, p, p + d2, p + d3.
+struct Other {
+    uint16_t d[3][4];
+};
+/// An anchor's spec: log2 of its spacing in bits 0-3, and kUniform when its knots are uniform
+/// at that spacing (its function is then the one basis function centred on it).
+constexpr uint8_t kUniform = 16;
+constexpr int kKeyBits = lattice::TLattice::kAnchorKeyBits;
+constexpr uint64_t kKeyMask = (uint64_t(1) << kKeyBits) - 1;
+constexpr size_t npos = ~size_t(0);
+
+/// An anchor's position relative to the origin, from its key.
+inline void relativePosition(uint64_t key, int32_t rel[3])
+{
+    key >>= 5;
+    rel[0] = int32_t(key >> (2 * kKeyBits));
+    rel[1] = int32_t((key >> kKeyBits) & kKeyMask);
+    rel[2] = int32_t(key & kKeyMask);
+}
+
 } // namespace
+
+/// What a block's brick is summed from: per anchor its key, control values, spec and, for the
+/// irregular ones, its knots (in anchor order; other(a) = otherBase[a / 64] + the others
+/// before a in its group of 64, otherBits). A block reads a key and a byte per anchor, 24
+/// more per irregular one.
+struct BrickField::Sources {
+    int channels = 1;
+    const uint64_t* keys = nullptr;
+    const double* control = nullptr; ///< anchor-major (control[a * channels + c]), or
+    const float* controlF = nullptr;  ///< the same in float when every value is a float
+    std::vector<uint64_t> ownKeys;    ///< a lazy field's own (keys and control point there)
+    std::vector<double> ownControl;
+    std::vector<float> ownControlF;
+
+    double value(size_t a, int c) const
+    {
+        const size_t i = a * size_t(channels) + size_t(c);
+        return controlF ? double(controlF[i]) : control[i];
+    }
+    std::vector<uint8_t> spec;
+    std::vector<uint64_t> otherBits;
+    std::vector<uint32_t> otherBase;
+    std::vector<Other> others;
+
+    const Other& otherOf(size_t a) const
+    {
+        const uint64_t below = otherBits[a >> 6] & ((uint64_t(1) << (a & 63)) - 1);
+        return others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+    }
+    /// The knots of irregular anchor @a ot at @a rel (relative to the origin) on axis @a ax.
+    static std::array<int32_t, 5> otherKnots(const Other& ot, const int32_t rel[3], int ax)
+    {
+        const uint16_t* d = ot.d[ax];
+        return std::array<int32_t, 5>{{rel[ax] - d[0], rel[ax] - d[1], rel[ax], rel[ax] + d[2], rel[ax] + d[3]}};
+    }
+    /// The support of anchor @a a, relative to the origin: [lo, hi) per axis.
+    void supportOf(size_t a, int32_t lo[3], int32_t hi[3]) const
+    {
+        int32_t rel[3];
+        relativePosition(keys[a], rel);
+        if (spec[a] & kUniform) {
+            const int32_t h = 2 << (spec[a] & 15);
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = rel[ax] - h;
+                hi[ax] = rel[ax] + h;
+            }
+        } else {
+            const Other& ot = otherOf(a);
+            for (int ax = 0; ax < 3; ++ax) {
+                lo[ax] = rel[ax] - ot.d[ax][0];
+                hi[ax] = rel[ax] + ot.d[ax][3];
+            }
+        }
+    }
+    /// Whether the anchors of @a list (not empty) all have the same values: then the field is
+    /// that value on the block (a convex combination of them), and @a blk says so.
+    bool sameValues(const std::vector<uint32_t>& list, Block& blk) const
+    {
+        for (int c = 0; c < channels; ++c) {
+            const double v0 = value(list.front(), c);
+            for (size_t i = 1; i < list.size(); ++i)
+                if (value(list[i], c) != v0) return false;
+        }
+        blk.flags = kConstant;
+        for (int c = 0; c < channels; ++c) blk.value[c] = float(value(list.front(), c));
+        return true;
+    }
+    /// Sum block @a blk (index box @a box of field @a f) from its anchors (sc.list,
+    /// ascending); its brick is appended to @a store and its offset there returned (npos for
+    /// none: a constant block).
+    size_t sum(const BrickField& f, const lattice::IntBox& box, Scratch& sc, Block& blk, std::vector<uint8_t>& store) const;
+    size_t bytes() const
+    {
+        return ownKeys.capacity() * sizeof(uint64_t) + ownControl.capacity() * sizeof(double) +
+               ownControlF.capacity() * sizeof(float) + spec.capacity() +
+               otherBits.capacity() * sizeof(uint64_t) + otherBase.capacity() * sizeof(uint32_t) +
+               others.capacity() * sizeof(Other);
+    }
+};
+
+/// A lazy field's pending blocks: their anchor lists (ascending anchor indices as LEB128
+/// deltas, in one buffer per slab of blocks along x), the range of their anchors' values
+/// (Bounds::Cheap), and the bricks summed so far, each published once by an atomic pointer.
+struct BrickField::Lazy {
+    Sources src;
+    std::vector<std::vector<uint8_t>> lists;
+    std::vector<uint64_t> listAt;   ///< per block: offset in its slab's list buffer
+    std::vector<uint32_t> listCount; ///< per block: anchors in its list
+    std::vector<float> hull;        ///< per block: least value per channel, then greatest
+    struct Built {
+        Block block;
+        std::vector<uint8_t> data;
+    };
+    std::unique_ptr<std::atomic<const Built*>[]> built;
+    std::unique_ptr<std::unique_ptr<Built>[]> owned;
+    std::array<std::mutex, 64> locks; ///< block i is summed under locks[i % 64]
+    tbb::enumerable_thread_specific<Scratch> scratch;
+    /// Counts of the blocks summed (under statsMutex).
+    mutable std::mutex statsMutex;
+    size_t pending = 0, summed = 0, bricks = 0, coefficients = 0, rational = 0, quantised = 0, bytes = 0;
+    std::array<double, kMaxChannels> quantError{{0, 0, 0}};
+
+    size_t fixedBytes() const
+    {
+        size_t b = src.bytes() + listAt.capacity() * sizeof(uint64_t) + listCount.capacity() * sizeof(uint32_t) +
+                   hull.capacity() * sizeof(float) + listAt.size() * (sizeof(void*) * 2);
+        for (const auto& l : lists) b += l.capacity();
+        return b;
+    }
+};
+
+BrickField::BrickField() = default;
+BrickField::~BrickField() = default;
+BrickField::BrickField(BrickField&&) noexcept = default;
+BrickField& BrickField::operator=(BrickField&&) noexcept = default;
+
+size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box, Scratch& sc, Block& blk,
+                                std::vector<uint8_t>& store) const
+{
+    if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
+        blk.flags = kConstant;
+        return npos;
+    }
+    // Every anchor meeting the block has the same value: the field is that value there, as
+    // outside and deep inside a fog volume.
+    if (sameValues(sc.list, blk)) return npos;
+    const lattice::Coord& origin = f.mOrigin;
+    const int32_t* size = f.mSize.data();
+    // The block's spacing is the finest of its anchors'. Each anchor is summed at its own
+    // spacing (one coefficient for most, whatever the block's spacing), and each coarser sum
+    // is then refined to the block's spacing, axis by axis, by knot insertion: a coarse
+    // anchor costs a few operations, not the hundreds of fine coefficients its function covers.
+    int shift = 30, top = 0;
+    for (uint32_t a : sc.list) {
+        shift = std::min(shift, spec[a] & 15);
+        top = std::max(top, spec[a] & 15);
+    }
+    blk.shift = uint8_t(shift);
+    Level* fine = nullptr;
+    for (int l = shift; l <= top; ++l) {
+        Level& L = sc.levels[size_t(l)];
+        const int32_t sl = 1 << l;
+        L.vol = 1;
+        for (int a = 0; a < 3; ++a) {
+            // Functions of spacing sl non-zero on the block: intervals k0..k1, indices k0-1..k1+2.
+            const int32_t k0 = (box.lo[a] - origin[a]) / sl, k1 = (box.hi[a] - origin[a] - 1) / sl;
+            L.g0[a] = k0 - 1;
+            L.m[a] = k1 - k0 + 4;
+            L.vol *= size_t(L.m[a]);
+        }
+        L.num.assign(L.vol * size_t(channels), 0.0);
+        L.den.assign(L.vol, 0.0);
+        L.used = false;
+        if (l == shift) fine = &L;
+    }
+    for (uint32_t ai : sc.list) {
+        const int l = spec[ai] & 15;
+        Level& L = sc.levels[size_t(l)];
+        L.used = true;
+        double p[kMaxChannels];
+        for (int c = 0; c < channels; ++c) p[c] = value(ai, c);
+        int32_t rel[3];
+        relativePosition(keys[ai], rel);
+        if (spec[ai] & kUniform) { // one function, at the anchor
+            int32_t q[3];
+            bool inside = true;
+            for (int ax = 0; ax < 3; ++ax) {
+                q[ax] = (rel[ax] >> l) - L.g0[ax];
+                inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
+            }
+            if (!inside) continue;
+            const size_t i = (size_t(q[2]) * size_t(L.m[1]) + size_t(q[1])) * size_t(L.m[0]) + size_t(q[0]);
+            L.den[i] += 1.0;
+            for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
+            continue;
+        }
+        const Other& ot = otherOf(ai);
+        const Alpha* al[3];
+        int32_t a0[3];
+        for (int ax = 0; ax < 3; ++ax) al[ax] = &sc.alpha.get(otherKnots(ot, rel, ax), 1 << l, size[ax], a0[ax]);
+        int32_t lo[3], hi[3];
+        bool empty = false;
+        for (int ax = 0; ax < 3; ++ax) {
+            lo[ax] = std::max(a0[ax], L.g0[ax]);
+            hi[ax] = std::min(a0[ax] + int32_t(al[ax]->w.size()), L.g0[ax] + L.m[ax]);
+            empty = empty || lo[ax] >= hi[ax];
+        }
+        if (empty) continue;
+        for (int32_t z = lo[2]; z < hi[2]; ++z)
+            for (int32_t y = lo[1]; y < hi[1]; ++y) {
+                const double wyz = al[2]->w[size_t(z - a0[2])] * al[1]->w[size_t(y - a0[1])];
+                const size_t row = (size_t(z - L.g0[2]) * size_t(L.m[1]) + size_t(y - L.g0[1])) * size_t(L.m[0]);
+                for (int32_t x = lo[0]; x < hi[0]; ++x) {
+                    const double w = wyz * al[0]->w[size_t(x - a0[0])];
+                    const size_t i = row + size_t(x - L.g0[0]);
+                    L.den[i] += w;
+                    for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += w * p[c];
+                }
+            }
+    }
+    for (int l = top; l > shift; --l) {
+        Level& L = sc.levels[size_t(l)];
+        if (!L.used) continue;
+        Level& F = sc.levels[size_t(l - 1)];
+        refineInto(L, F, 1 << (l - 1), channels, sc, size);
+        F.used = true;
+    }
+    const int32_t* m = fine->m;
+    const size_t vol = fine->vol;
+    for (int a = 0; a < 3; ++a) blk.dims[a] = uint8_t(m[a]);
+    sc.num.swap(fine->num);
+    sc.den.swap(fine->den);
+    // Constant where every coefficient ratio N_g / D_g is the same value v (then N = v D):
+    // outside a fog volume, say, where N is zero whatever D is.
+    bool unity = true, constant = true;
+    for (size_t i = 0; i < vol && unity; ++i) unity = std::abs(sc.den[i] - 1.0) <= 1e-12;
+    for (int c = 0; c < channels && constant; ++c) {
+        const double* nc = sc.num.data() + size_t(c) * vol;
+        double v = 0.0;
+        size_t i = 0;
+        while (i < vol && !(sc.den[i] > 0.0)) ++i;
+        if (i < vol) v = nc[i] / sc.den[i];
+        for (size_t j = 0; j < vol && constant; ++j) constant = std::abs(nc[j] - v * sc.den[j]) <= 1e-12 * (1.0 + std::abs(v));
+        blk.value[c] = float(v);
+    }
+    if (constant) {
+        blk.flags = kConstant;
+        return npos;
+    }
+    blk.flags = unity ? 0 : kRational;
+    // 16 bits per coefficient, unless the denominator comes near zero (see the header).
+    const int sets = channels + (unity ? 0 : 1);
+    double dmin = 1.0;
+    if (!unity)
+        for (size_t i = 0; i < vol; ++i) dmin = std::min(dmin, sc.den[i]);
+    const bool quantise = dmin >= 1.0 / 16;
+    const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
+    const size_t at = (store.size() + 3) & ~size_t(3);
+    store.resize(at + vol * size_t(sets) * bytes);
+    uint8_t* dst = store.data() + at;
+    double err[kMaxChannels + 1] = {0, 0, 0, 0};
+    for (int k = 0; k < sets; ++k) {
+        const double* src = k < channels ? sc.num.data() + size_t(k) * vol : sc.den.data();
+        uint8_t* out = dst + size_t(k) * vol * bytes;
+        if (!quantise) {
+            for (size_t i = 0; i < vol; ++i) {
+                const float fv = float(src[i]);
+                std::memcpy(out + i * sizeof(float), &fv, sizeof(float));
+            }
+            continue;
+        }
+        double mn = src[0], mx = src[0];
+        for (size_t i = 1; i < vol; ++i) {
+            mn = std::min(mn, src[i]);
+            mx = std::max(mx, src[i]);
+        }
+        // c = lo + scale (q + 32767): the set's least coefficient is exact when float is.
+        const float lo = float(mn), scale = float((mx - double(lo)) / 65534.0);
+        blk.lo[k] = lo;
+        blk.scale[k] = scale;
+        const double inv = scale > 0.0f ? 1.0 / double(scale) : 0.0;
+        for (size_t i = 0; i < vol; ++i) {
+            // Nearest step (ties up) of a non-negative number: truncation, no libm call.
+            const double u = std::min(double(int64_t(std::max((src[i] - lo) * inv, 0.0) + 0.5)), 65534.0);
+            const int16_t v = int16_t(u - 32767.0);
+            std::memcpy(out + i * sizeof(int16_t), &v, sizeof(int16_t));
+            err[k] = std::max(err[k], std::abs(double(lo) + double(scale) * u - src[i]));
+        }
+    }
+    if (quantise) {
+        blk.flags |= kQuantised;
+        // The bound of the value's error: convex weights (see the header).
+        double dq = 1.0;
+        if (!unity) {
+            dq = std::numeric_limits<double>::infinity();
+            for (size_t i = 0; i < vol; ++i) dq = std::min(dq, coefficient(blk, dst, vol, channels, i));
+        }
+        for (int c = 0; c < channels; ++c) {
+            double bound = err[c];
+            if (!unity) {
+                double rmax = 0.0;
+                const double* nc = sc.num.data() + size_t(c) * vol;
+                for (size_t i = 0; i < vol; ++i) rmax = std::max(rmax, std::abs(nc[i] / sc.den[i]));
+                bound = (err[c] + rmax * err[channels]) / dq;
+            }
+            sc.quantError[c] = std::max(sc.quantError[c], bound);
+        }
+    }
+    return at;
+}
 
 void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
 {
@@ -464,6 +778,44 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                        bool threaded)
 {
     if (channels < 1 || channels > kMaxChannels) throw ValueError("BrickField: bad channel count");
+    Sources src;
+    src.channels = channels;
+    src.keys = keys.data();
+    src.control = control;
+    buildFrom(locator, keys, dom, rootSize, src, nullptr, threaded);
+}
+
+void BrickField::buildLazy(const lattice::LeafLocator& locator, std::vector<uint64_t> keys, const lattice::IntBox& dom,
+                           int32_t rootSize, std::vector<double> control, int channels, bool threaded)
+{
+    if (channels < 1 || channels > kMaxChannels) throw ValueError("BrickField: bad channel count");
+    if (control.size() != keys.size() * size_t(channels))
+        throw ValueError("BrickField: expected " + std::to_string(keys.size() * size_t(channels)) + " control values, got " +
+                         std::to_string(control.size()));
+    std::unique_ptr<Lazy> lz(new Lazy);
+    Sources& src = lz->src;
+    src.channels = channels;
+    src.ownKeys = std::move(keys);
+    src.keys = src.ownKeys.data();
+    // Half the bytes when every value is a float (a Float32 attribute's are).
+    bool single = true;
+    for (size_t i = 0; i < control.size() && single; ++i) single = double(float(control[i])) == control[i];
+    if (single) {
+        src.ownControlF.assign(control.begin(), control.end());
+        std::vector<double>().swap(control);
+        src.controlF = src.ownControlF.data();
+    } else {
+        src.ownControl = std::move(control);
+        src.control = src.ownControl.data();
+    }
+    buildFrom(locator, src.ownKeys, dom, rootSize, src, std::move(lz), threaded);
+}
+
+void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys,
+                           const lattice::IntBox& dom, int32_t rootSize, Sources& src, std::unique_ptr<Lazy> lz,
+                           bool threaded)
+{
+    const int channels = src.channels;
     mChannels = channels;
     mOrigin = dom.lo;
     for (int a = 0; a < 3; ++a) {
@@ -473,17 +825,9 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     const size_t nb = size_t(mBlockCounts[0]) * size_t(mBlockCounts[1]) * size_t(mBlockCounts[2]);
     mBlocks.assign(nb, Block());
     mStore.assign(size_t(mBlockCounts[0]), std::vector<uint8_t>());
+    mLazy.reset();
     const size_t nanchor = keys.size();
     const int32_t cap = rootSize;
-    constexpr int kb = lattice::TLattice::kAnchorKeyBits;
-    constexpr uint64_t kbMask = (uint64_t(1) << kb) - 1;
-    // An anchor's position relative to the origin, from its key.
-    auto relativePosition = [](uint64_t key, int32_t rel[3]) {
-        key >>= 5;
-        rel[0] = int32_t(key >> (2 * kb));
-        rel[1] = int32_t((key >> kb) & kbMask);
-        rel[2] = int32_t(key & kbMask);
-    };
     // The knots of any anchor from a few leaf lookups (the locator): no anchor list, supports
     // or per-root anchor lists of the lattice are needed, only its octree and anchor keys.
 
@@ -492,18 +836,12 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     // on its position at that spacing and its support is that position +- 2 spacings. The
     // others keep their knots, as distances from their position (the middle knot) in 24
     // bytes; their coefficients at that spacing (alpha per axis) come from the alpha cache
-    // when a block sums them. A block reads a key and a byte per anchor, 24 more per other.
-    constexpr uint8_t kUniform = 16; // spec: log2 spacing in bits 0-3, kUniform
-    struct Other {
-        uint16_t d[3][4]; ///< knots p - d0, p - d1, p, p + d2, p + d3 per axis
-    };
+    // when a block sums them.
     tbb::enumerable_thread_specific<Scratch> scratch;
-    std::vector<uint8_t> spec(nanchor);
-    // Others in anchor order; other(a) = otherBase[a / 64] + the others before a in its group
-    // of 64 (otherBits).
+    src.spec.assign(nanchor, 0);
     const size_t ngroup = (nanchor + 63) / 64;
-    std::vector<uint64_t> otherBits(ngroup, 0);
-    std::vector<uint32_t> otherBase(ngroup + 1, 0);
+    src.otherBits.assign(ngroup, 0);
+    src.otherBase.assign(ngroup + 1, 0);
     constexpr size_t kRange = 65536; // fixed ranges, whole groups: the same for any thread count
     const size_t nrange = (nanchor + kRange - 1) / kRange;
     std::vector<std::vector<Other>> rangeOthers(nrange);
@@ -539,9 +877,9 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
                     uniform = k[1] - k[0] == sp && k[2] - k[1] == sp && k[3] - k[2] == sp && k[4] - k[3] == sp &&
                               k[0] >= 0 && k[4] <= mSize[size_t(ax)];
                 }
-                spec[a] = uint8_t(shift | (uniform ? kUniform : 0));
+                src.spec[a] = uint8_t(shift | (uniform ? kUniform : 0));
                 if (uniform) continue;
-                otherBits[a >> 6] |= uint64_t(1) << (a & 63);
+                src.otherBits[a >> 6] |= uint64_t(1) << (a & 63);
                 Other ot;
                 for (int ax = 0; ax < 3; ++ax) {
                     const auto& k = kn[size_t(ax)];
@@ -558,242 +896,35 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] = otherAt[r] + rangeOthers[r].size();
     if (otherAt[nrange] > size_t(std::numeric_limits<uint32_t>::max()))
         throw ValueError("BrickField: too many anchors of irregular knots");
-    std::vector<Other> others(otherAt[nrange]);
+    src.others.resize(otherAt[nrange]);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r) {
-            std::copy(rangeOthers[r].begin(), rangeOthers[r].end(), others.begin() + ptrdiff_t(otherAt[r]));
+            std::copy(rangeOthers[r].begin(), rangeOthers[r].end(), src.others.begin() + ptrdiff_t(otherAt[r]));
             std::vector<Other>().swap(rangeOthers[r]);
             uint32_t at = uint32_t(otherAt[r]);
             for (size_t g = r * (kRange / 64); g < std::min(ngroup, (r + 1) * (kRange / 64)); ++g) {
-                otherBase[g] = at;
-                at += uint32_t(__builtin_popcountll(otherBits[g]));
+                src.otherBase[g] = at;
+                at += uint32_t(__builtin_popcountll(src.otherBits[g]));
             }
         }
     });
-    auto otherOf = [&](size_t a) -> const Other& {
-        const uint64_t below = otherBits[a >> 6] & ((uint64_t(1) << (a & 63)) - 1);
-        return others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
-    };
-    // The knots of other anchor a (relative to the origin) on axis ax.
-    auto otherKnots = [&](const Other& ot, const int32_t rel[3], int ax) {
-        const uint16_t* d = ot.d[ax];
-        return std::array<int32_t, 5>{{rel[ax] - d[0], rel[ax] - d[1], rel[ax], rel[ax] + d[2], rel[ax] + d[3]}};
-    };
 
-    // One block from its anchors (sc.list, ascending).
-    // One block from its anchors (sc.list, ascending); its brick is appended to @a store and
-    // its offset there returned (npos for none).
-    constexpr size_t npos = ~size_t(0);
-    auto buildBlock = [&](size_t bi, const lattice::IntBox& box, Scratch& sc, std::vector<uint8_t>& store) -> size_t {
-        Block& blk = mBlocks[bi];
-        if (sc.list.empty()) { // cannot happen inside a lattice's domain; the field is 0
-            blk.flags = kConstant;
-            return npos;
-        }
-        // Every anchor meeting the block has the same value: the field is that value there
-        // (a convex combination of them), as outside and deep inside a fog volume.
-        {
-            const double* p0 = control + size_t(sc.list.front()) * size_t(channels);
-            bool same = true;
-            for (size_t i = 1; i < sc.list.size() && same; ++i) {
-                const double* p = control + size_t(sc.list[i]) * size_t(channels);
-                for (int c = 0; c < channels; ++c) same = same && p[c] == p0[c];
-            }
-            if (same) {
-                blk.flags = kConstant;
-                for (int c = 0; c < channels; ++c) blk.value[c] = float(p0[c]);
-                return npos;
-            }
-        }
-        // The block's spacing is the finest of its anchors'. Each anchor is summed at its
-        // own spacing (one coefficient for most, whatever the block's spacing), and each
-        // coarser sum is then refined to the block's spacing, axis by axis, by knot
-        // insertion: a coarse anchor costs a few operations, not the hundreds of fine
-        // coefficients its function covers.
-        int shift = 30, top = 0;
-        for (uint32_t a : sc.list) {
-            shift = std::min(shift, spec[a] & 15);
-            top = std::max(top, spec[a] & 15);
-        }
-        blk.shift = uint8_t(shift);
-        Level* fine = nullptr;
-        for (int l = shift; l <= top; ++l) {
-            Level& L = sc.levels[size_t(l)];
-            const int32_t sl = 1 << l;
-            L.vol = 1;
-            for (int a = 0; a < 3; ++a) {
-                // Functions of spacing sl non-zero on the block: intervals k0..k1, indices k0-1..k1+2.
-                const int32_t k0 = (box.lo[a] - mOrigin[a]) / sl, k1 = (box.hi[a] - mOrigin[a] - 1) / sl;
-                L.g0[a] = k0 - 1;
-                L.m[a] = k1 - k0 + 4;
-                L.vol *= size_t(L.m[a]);
-            }
-            L.num.assign(L.vol * size_t(channels), 0.0);
-            L.den.assign(L.vol, 0.0);
-            L.used = false;
-            if (l == shift) fine = &L;
-        }
-        for (uint32_t ai : sc.list) {
-            const int l = spec[ai] & 15;
-            Level& L = sc.levels[size_t(l)];
-            L.used = true;
-            const double* p = control + size_t(ai) * size_t(channels);
-            // The position relative to the origin from the anchor's key.
-            int32_t rel[3];
-            relativePosition(keys[ai], rel);
-            if (spec[ai] & kUniform) { // one function, at the anchor
-                int32_t q[3];
-                bool inside = true;
-                for (int ax = 0; ax < 3; ++ax) {
-                    q[ax] = (rel[ax] >> l) - L.g0[ax];
-                    inside = inside && q[ax] >= 0 && q[ax] < L.m[ax];
-                }
-                if (!inside) continue;
-                const size_t i = (size_t(q[2]) * size_t(L.m[1]) + size_t(q[1])) * size_t(L.m[0]) + size_t(q[0]);
-                L.den[i] += 1.0;
-                for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
-                continue;
-            }
-            const Other& ot = otherOf(ai);
-            const Alpha* al[3];
-            int32_t a0[3];
-            for (int ax = 0; ax < 3; ++ax) al[ax] = &sc.alpha.get(otherKnots(ot, rel, ax), 1 << l, mSize[size_t(ax)], a0[ax]);
-            int32_t lo[3], hi[3];
-            bool empty = false;
-            for (int ax = 0; ax < 3; ++ax) {
-                lo[ax] = std::max(a0[ax], L.g0[ax]);
-                hi[ax] = std::min(a0[ax] + int32_t(al[ax]->w.size()), L.g0[ax] + L.m[ax]);
-                empty = empty || lo[ax] >= hi[ax];
-            }
-            if (empty) continue;
-            for (int32_t z = lo[2]; z < hi[2]; ++z)
-                for (int32_t y = lo[1]; y < hi[1]; ++y) {
-                    const double wyz = al[2]->w[size_t(z - a0[2])] * al[1]->w[size_t(y - a0[1])];
-                    const size_t row = (size_t(z - L.g0[2]) * size_t(L.m[1]) + size_t(y - L.g0[1])) * size_t(L.m[0]);
-                    for (int32_t x = lo[0]; x < hi[0]; ++x) {
-                        const double w = wyz * al[0]->w[size_t(x - a0[0])];
-                        const size_t i = row + size_t(x - L.g0[0]);
-                        L.den[i] += w;
-                        for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += w * p[c];
-                    }
-                }
-        }
-        for (int l = top; l > shift; --l) {
-            Level& L = sc.levels[size_t(l)];
-            if (!L.used) continue;
-            Level& F = sc.levels[size_t(l - 1)];
-            refineInto(L, F, 1 << (l - 1), channels, sc, mSize.data());
-            F.used = true;
-        }
-        const int32_t* m = fine->m;
-        const size_t vol = fine->vol;
-        for (int a = 0; a < 3; ++a) blk.dims[a] = uint8_t(m[a]);
-        sc.num.swap(fine->num);
-        sc.den.swap(fine->den);
-        // Constant where every coefficient ratio N_g / D_g is the same value v (then
-        // N = v D): outside a fog volume, say, where N is zero whatever D is.
-        bool unity = true, constant = true;
-        for (size_t i = 0; i < vol && unity; ++i) unity = std::abs(sc.den[i] - 1.0) <= 1e-12;
-        for (int c = 0; c < channels && constant; ++c) {
-            const double* nc = sc.num.data() + size_t(c) * vol;
-            double v = 0.0;
-            size_t i = 0;
-            while (i < vol && !(sc.den[i] > 0.0)) ++i;
-            if (i < vol) v = nc[i] / sc.den[i];
-            for (size_t j = 0; j < vol && constant; ++j) constant = std::abs(nc[j] - v * sc.den[j]) <= 1e-12 * (1.0 + std::abs(v));
-            blk.value[c] = float(v);
-        }
-        if (constant) {
-            blk.flags = kConstant;
-            return npos;
-        }
-        blk.flags = unity ? 0 : kRational;
-        // 16 bits per coefficient, unless the denominator comes near zero (see the header).
-        const int sets = channels + (unity ? 0 : 1);
-        double dmin = 1.0;
-        if (!unity)
-            for (size_t i = 0; i < vol; ++i) dmin = std::min(dmin, sc.den[i]);
-        const bool quantise = dmin >= 1.0 / 16;
-        const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
-        const size_t at = (store.size() + 3) & ~size_t(3);
-        store.resize(at + vol * size_t(sets) * bytes);
-        uint8_t* dst = store.data() + at;
-        double err[kMaxChannels + 1] = {0, 0, 0, 0};
-        for (int k = 0; k < sets; ++k) {
-            const double* src = k < channels ? sc.num.data() + size_t(k) * vol : sc.den.data();
-            uint8_t* out = dst + size_t(k) * vol * bytes;
-            if (!quantise) {
-                for (size_t i = 0; i < vol; ++i) {
-                    const float f = float(src[i]);
-                    std::memcpy(out + i * sizeof(float), &f, sizeof(float));
-                }
-                continue;
-            }
-            double mn = src[0], mx = src[0];
-            for (size_t i = 1; i < vol; ++i) {
-                mn = std::min(mn, src[i]);
-                mx = std::max(mx, src[i]);
-            }
-            // c = lo + scale (q + 32767): the set's least coefficient is exact when float is.
-            const float lo = float(mn), scale = float((mx - double(lo)) / 65534.0);
-            blk.lo[k] = lo;
-            blk.scale[k] = scale;
-            const double inv = scale > 0.0f ? 1.0 / double(scale) : 0.0;
-            for (size_t i = 0; i < vol; ++i) {
-                // Nearest step (ties up) of a non-negative number: truncation, no libm call.
-                const double u = std::min(double(int64_t(std::max((src[i] - lo) * inv, 0.0) + 0.5)), 65534.0);
-                const int16_t v = int16_t(u - 32767.0);
-                std::memcpy(out + i * sizeof(int16_t), &v, sizeof(int16_t));
-                err[k] = std::max(err[k], std::abs(double(lo) + double(scale) * u - src[i]));
-            }
-        }
-        if (quantise) {
-            blk.flags |= kQuantised;
-            // The bound of the value's error: convex weights (see the header).
-            double dq = 1.0;
-            if (!unity) {
-                dq = std::numeric_limits<double>::infinity();
-                for (size_t i = 0; i < vol; ++i) dq = std::min(dq, coefficient(blk, dst, vol, channels, i));
-            }
-            for (int c = 0; c < channels; ++c) {
-                double bound = err[c];
-                if (!unity) {
-                    double rmax = 0.0;
-                    const double* nc = sc.num.data() + size_t(c) * vol;
-                    for (size_t i = 0; i < vol; ++i) rmax = std::max(rmax, std::abs(nc[i] / sc.den[i]));
-                    bound = (err[c] + rmax * err[channels]) / dq;
-                }
-                sc.quantError[c] = std::max(sc.quantError[c], bound);
-            }
-        }
-        return at;
-    };
     // The blocks slab by slab along x: a slab's anchors (those whose support meets it) lie
     // within two root sizes of it, a contiguous range of the x-major keys, and are assigned to
-    // its blocks in ascending order; a block then sums its list as it is.
+    // its blocks in ascending order; a block then sums its list as it is. A lazy field keeps
+    // the lists of the blocks that are not constant instead (their anchors' values differ).
     const size_t nbx = size_t(mBlockCounts[0]), nby = size_t(mBlockCounts[1]), nbz = size_t(mBlockCounts[2]);
+    if (lz) {
+        lz->lists.assign(nbx, std::vector<uint8_t>());
+        lz->listAt.assign(nb, 0);
+        lz->listCount.assign(nb, 0);
+        lz->hull.assign(nb * 2 * size_t(channels), 0.0f);
+    }
     struct SlabLists {
         std::vector<std::vector<uint32_t>> lists;
         std::vector<size_t> offsets;
     };
     tbb::enumerable_thread_specific<SlabLists> slabLists;
-    auto supportOf = [&](size_t a, int32_t lo[3], int32_t hi[3]) {
-        int32_t rel[3];
-        relativePosition(keys[a], rel);
-        if (spec[a] & kUniform) {
-            const int32_t h = 2 << (spec[a] & 15);
-            for (int ax = 0; ax < 3; ++ax) {
-                lo[ax] = rel[ax] - h;
-                hi[ax] = rel[ax] + h;
-            }
-        } else {
-            const Other& ot = otherOf(a);
-            for (int ax = 0; ax < 3; ++ax) {
-                lo[ax] = rel[ax] - ot.d[ax][0];
-                hi[ax] = rel[ax] + ot.d[ax][3];
-            }
-        }
-    };
     util::forRange(nbx, threaded, 1, [&](size_t sb, size_t se) {
         Scratch& sc = scratch.local();
         std::vector<std::vector<uint32_t>>& lists = slabLists.local().lists;
@@ -807,11 +938,11 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             // Supports reach at most 2 root sizes from their anchor (two knot steps).
             const int64_t xlo = std::max<int64_t>(0, int64_t(X0) - 2 * cap + 1);
             const int64_t xhi = std::min<int64_t>(mSize[0], int64_t(X1) + 2 * cap - 1);
-            const auto first = std::lower_bound(keys.begin(), keys.end(), uint64_t(xlo) << (2 * kb + 5));
-            const auto last = std::lower_bound(first, keys.end(), uint64_t(xhi + 1) << (2 * kb + 5));
+            const auto first = std::lower_bound(keys.begin(), keys.end(), uint64_t(xlo) << (2 * kKeyBits + 5));
+            const auto last = std::lower_bound(first, keys.end(), uint64_t(xhi + 1) << (2 * kKeyBits + 5));
             for (size_t a = size_t(first - keys.begin()); a < size_t(last - keys.begin()); ++a) {
                 int32_t lo[3], hi[3];
-                supportOf(a, lo, hi);
+                src.supportOf(a, lo, hi);
                 if (!(lo[0] < X1 && X0 < hi[0])) continue;
                 const int32_t by0 = std::max(lo[1], 0) >> 3, by1 = std::min((hi[1] - 1) >> 3, int32_t(nby) - 1);
                 const int32_t bz0 = std::max(lo[2], 0) >> 3, bz1 = std::min((hi[2] - 1) >> 3, int32_t(nbz) - 1);
@@ -821,18 +952,48 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
             for (size_t bz = 0; bz < nbz; ++bz)
                 for (size_t by = 0; by < nby; ++by) {
                     const size_t bi = (bz * nby + by) * nbx + bx;
-                    const int32_t bc[3] = {int32_t(bx), int32_t(by), int32_t(bz)};
-                    lattice::IntBox box;
-                    for (int a = 0; a < 3; ++a) {
-                        box.lo[a] = mOrigin[a] + 8 * bc[a];
-                        box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
+                    std::vector<uint32_t>& list = lists[bz * nby + by];
+                    if (lz) {
+                        Block& blk = mBlocks[bi];
+                        if (list.empty()) {
+                            blk.flags = kConstant;
+                            continue;
+                        }
+                        if (src.sameValues(list, blk)) continue;
+                        blk.flags = kLazy;
+                        std::vector<uint8_t>& out = lz->lists[bx];
+                        lz->listAt[bi] = out.size();
+                        lz->listCount[bi] = uint32_t(list.size());
+                        uint32_t prev = 0;
+                        for (uint32_t a : list) {
+                            io::detail::appendVarint(out, a - prev);
+                            prev = a;
+                        }
+                        // The range of the anchors' values, rounded outward to float.
+                        float* h = lz->hull.data() + bi * 2 * size_t(channels);
+                        for (int c = 0; c < channels; ++c) {
+                            double mn = std::numeric_limits<double>::infinity(), mx = -mn;
+                            for (uint32_t a : list) {
+                                const double v = src.value(a, c);
+                                mn = std::min(mn, v);
+                                mx = std::max(mx, v);
+                            }
+                            float fmn = float(mn), fmx = float(mx);
+                            if (double(fmn) > mn) fmn = std::nextafter(fmn, -std::numeric_limits<float>::infinity());
+                            if (double(fmx) < mx) fmx = std::nextafter(fmx, std::numeric_limits<float>::infinity());
+                            h[c] = fmn;
+                            h[channels + c] = fmx;
+                        }
+                        continue;
                     }
-                    sc.list.swap(lists[bz * nby + by]);
-                    offsets[bz * nby + by] = buildBlock(bi, box, sc, store);
-                    sc.list.swap(lists[bz * nby + by]);
+                    lattice::IntBox box = blockBox(bi);
+                    sc.list.swap(list);
+                    offsets[bz * nby + by] = src.sum(*this, box, sc, mBlocks[bi], store);
+                    sc.list.swap(list);
                 }
             // The slab's bricks are all written: no more reallocation, point the blocks there.
             store.shrink_to_fit();
+            if (lz) lz->lists[bx].shrink_to_fit();
             for (size_t i = 0; i < nby * nbz; ++i)
                 if (offsets[i] != npos) mBlocks[i * nbx + bx].coeffs = store.data() + offsets[i];
         }
@@ -840,6 +1001,7 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
 
     mCoefficients = mBrickCount = mRationalCount = mQuantisedCount = 0;
     for (const Block& b : mBlocks) {
+        if (b.flags & kLazy) ++(lz->pending);
         if (!b.coeffs) continue;
         ++mBrickCount;
         mCoefficients += size_t(b.dims[0]) * b.dims[1] * b.dims[2] * size_t(channels + ((b.flags & kRational) ? 1 : 0));
@@ -849,6 +1011,133 @@ void BrickField::build(const lattice::LeafLocator& locator, const std::vector<ui
     mQuantError.fill(0.0);
     for (const Scratch& sc : scratch)
         for (int c = 0; c < channels; ++c) mQuantError[size_t(c)] = std::max(mQuantError[size_t(c)], sc.quantError[c]);
+    if (lz) {
+        lz->built.reset(new std::atomic<const Lazy::Built*>[nb]);
+        for (size_t i = 0; i < nb; ++i) lz->built[i].store(nullptr, std::memory_order_relaxed);
+        lz->owned.reset(new std::unique_ptr<Lazy::Built>[nb]);
+        mLazy = std::move(lz);
+    }
+}
+
+lattice::IntBox BrickField::blockBox(size_t bi) const
+{
+    const size_t nbx = size_t(mBlockCounts[0]), nby = size_t(mBlockCounts[1]);
+    const int32_t bc[3] = {int32_t(bi % nbx), int32_t((bi / nbx) % nby), int32_t(bi / (nbx * nby))};
+    lattice::IntBox box;
+    for (int a = 0; a < 3; ++a) {
+        box.lo[a] = mOrigin[a] + 8 * bc[a];
+        box.hi[a] = mOrigin[a] + std::min(8 * bc[a] + 8, mSize[size_t(a)]);
+    }
+    return box;
+}
+
+const BrickField::Block& BrickField::lazyBlock(size_t bi) const
+{
+    Lazy& lz = *mLazy;
+    const Lazy::Built* b = lz.built[bi].load(std::memory_order_acquire);
+    if (b) return b->block;
+    std::lock_guard<std::mutex> lock(lz.locks[bi % lz.locks.size()]);
+    b = lz.built[bi].load(std::memory_order_relaxed);
+    if (b) return b->block;
+    std::unique_ptr<Lazy::Built> nb(new Lazy::Built);
+    Scratch& sc = lz.scratch.local();
+    // The block's anchor list from its deltas.
+    sc.list.resize(lz.listCount[bi]);
+    const uint8_t* p = lz.lists[bi % size_t(mBlockCounts[0])].data() + lz.listAt[bi];
+    uint32_t a = 0;
+    for (uint32_t& v : sc.list) {
+        uint64_t d = 0;
+        for (int shift = 0;; shift += 7) {
+            const uint8_t byte = *p++;
+            d |= uint64_t(byte & 0x7f) << shift;
+            if (!(byte & 0x80)) break;
+        }
+        v = (a += uint32_t(d));
+    }
+    const size_t at = lz.src.sum(*this, blockBox(bi), sc, nb->block, nb->data);
+    nb->data.shrink_to_fit();
+    if (at != npos) nb->block.coeffs = nb->data.data() + at;
+    {
+        std::lock_guard<std::mutex> stats(lz.statsMutex);
+        ++lz.summed;
+        lz.bytes += sizeof(Lazy::Built) + nb->data.capacity();
+        const Block& k = nb->block;
+        if (k.coeffs) {
+            ++lz.bricks;
+            lz.coefficients += size_t(k.dims[0]) * k.dims[1] * k.dims[2] * size_t(mChannels + ((k.flags & kRational) ? 1 : 0));
+            if (k.flags & kRational) ++lz.rational;
+            if (k.flags & kQuantised) ++lz.quantised;
+        }
+        for (int c = 0; c < mChannels; ++c) lz.quantError[size_t(c)] = std::max(lz.quantError[size_t(c)], sc.quantError[c]);
+    }
+    b = nb.get();
+    lz.owned[bi] = std::move(nb);
+    lz.built[bi].store(b, std::memory_order_release);
+    return b->block;
+}
+
+void BrickField::buildAllBricks(bool threaded) const
+{
+    if (!mLazy) return;
+    util::forRange(mBlocks.size(), threaded, 64, [&](size_t b, size_t e) {
+        for (size_t i = b; i < e; ++i)
+            if (mBlocks[i].flags & kLazy) lazyBlock(i);
+    });
+}
+
+size_t BrickField::brickCount() const
+{
+    if (!mLazy) return mBrickCount;
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return mBrickCount + (mLazy->pending - mLazy->summed) + mLazy->bricks;
+}
+
+size_t BrickField::builtBrickCount() const
+{
+    if (!mLazy) return mBrickCount;
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return mBrickCount + mLazy->bricks;
+}
+
+size_t BrickField::rationalBrickCount() const
+{
+    if (!mLazy) return mRationalCount;
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return mRationalCount + mLazy->rational;
+}
+
+size_t BrickField::coefficientCount() const
+{
+    if (!mLazy) return mCoefficients;
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return mCoefficients + mLazy->coefficients;
+}
+
+size_t BrickField::quantisedBrickCount() const
+{
+    if (!mLazy) return mQuantisedCount;
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return mQuantisedCount + mLazy->quantised;
+}
+
+double BrickField::quantisationError(int c) const
+{
+    if (c < 0 || c >= mChannels) return 0.0;
+    if (!mLazy) return mQuantError[size_t(c)];
+    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+    return std::max(mQuantError[size_t(c)], mLazy->quantError[size_t(c)]);
+}
+
+size_t BrickField::memoryBytes() const
+{
+    size_t bytes = mBlocks.size() * sizeof(Block);
+    for (const auto& s : mStore) bytes += s.capacity();
+    if (mLazy) {
+        bytes += mLazy->fixedBytes();
+        std::lock_guard<std::mutex> lock(mLazy->statsMutex);
+        bytes += mLazy->bytes;
+    }
+    return bytes;
 }
 
 /// 2^-shift for a block's knot spacing 2^shift (shift < 16, as the anchor records hold it).
@@ -898,7 +1187,8 @@ bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
         if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
         vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
     }
-    const Block& b = mBlocks[blockAt(vox)];
+    const size_t bi = blockAt(vox);
+    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
     if (b.flags & kConstant) {
         out = EvalResult();
         for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
@@ -910,7 +1200,7 @@ bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
     return true;
 }
 
-bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const
+bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax, Bounds mode) const
 {
     double x0[3], x1[3];
     int32_t b0[3], b1[3];
@@ -928,7 +1218,16 @@ bool BrickField::valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, dou
         for (int32_t by = b0[1]; by <= b1[1]; ++by)
             for (int32_t bx = b0[0]; bx <= b1[0]; ++bx) {
                 const int32_t vox[3] = {bx * 8, by * 8, bz * 8};
-                const Block& b = mBlocks[blockAt(vox)];
+                const size_t bi = blockAt(vox);
+                if ((mBlocks[bi].flags & kLazy) && mode == Bounds::Cheap) {
+                    const float* h = mLazy->hull.data() + bi * 2 * size_t(mChannels);
+                    for (int c = 0; c < mChannels; ++c) {
+                        mn[c] = std::min(mn[c], double(h[c]));
+                        mx[c] = std::max(mx[c], double(h[mChannels + c]));
+                    }
+                    continue;
+                }
+                const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
                 if (b.flags & kConstant) {
                     for (int c = 0; c < mChannels; ++c) {
                         mn[c] = std::min(mn[c], double(b.value[c]));

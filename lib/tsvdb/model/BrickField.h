@@ -22,6 +22,13 @@
 /// property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
 /// non-zero in the box (all D_g >= 0), which are tighter than the control values around it.
 ///
+/// A lazy field (build(..., lazy = true), what an evaluation-only read makes) sums a block's
+/// brick on its first evaluation: a render sums only the blocks its rays and shadows reach.
+/// The build finds each block's anchors, stores the list of those of a block that is not
+/// constant (delta-coded), and keeps what summing needs (anchor keys, control values, knot
+/// spacings and irregular knots). A brick is the same bits whichever thread sums it, and
+/// when; evaluations are thread-safe (a brick is summed once, under a lock of its block).
+///
 /// Coefficients are stored in 16 bits. Per brick and coefficient set (each channel's N, and D),
 /// c = lo + scale (q + 32767), with q a signed 16-bit integer, lo the set's least coefficient
 /// and scale its range / 65534. Each coefficient moves by about half a step at most (1/131068
@@ -40,6 +47,7 @@
 #include <array>
 #include <cstdint>
 #include <cstring>
+#include <memory>
 #include <vector>
 
 namespace tsvdb {
@@ -47,12 +55,13 @@ namespace model {
 
 class BrickField {
 public:
-    BrickField() = default;
+    BrickField();
+    ~BrickField();
     /// Blocks point into their bricks: movable, not copyable (share it through a pointer).
     BrickField(const BrickField&) = delete;
     BrickField& operator=(const BrickField&) = delete;
-    BrickField(BrickField&&) = default;
-    BrickField& operator=(BrickField&&) = default;
+    BrickField(BrickField&&) noexcept;
+    BrickField& operator=(BrickField&&) noexcept;
 
     /// Rewrite the attribute with @a lattice (built, with or without element anchors) and
     /// control values laid out anchor-major (control[a * channels + c]). The result does not
@@ -65,34 +74,50 @@ public:
     /// itself may be gone when the locator does not need it (LeafLocator::needsLattice()).
     void build(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys, const lattice::IntBox& domain,
                int32_t rootSize, const double* control, int channels, bool threaded = true);
+    /// The same as a lazy field (see the file comment), which sums each brick on its first
+    /// use and keeps the keys and control values for that (in float when they all are).
+    void buildLazy(const lattice::LeafLocator& locator, std::vector<uint64_t> keys, const lattice::IntBox& domain,
+                   int32_t rootSize, std::vector<double> control, int channels, bool threaded = true);
+    /// Sum every brick a lazy field has not summed yet (nothing for an eager one), after which
+    /// the counts below are those of the eager build.
+    void buildAllBricks(bool threaded = true) const;
 
     int channels() const { return mChannels; }
     size_t blockCount() const { return mBlocks.size(); }
-    /// Blocks with a brick (not constant), and of those with a denominator.
-    size_t brickCount() const { return mBrickCount; }
-    size_t rationalBrickCount() const { return mRationalCount; }
-    /// Coefficients stored in bricks.
-    size_t coefficientCount() const { return mCoefficients; }
-    /// Bricks stored in 16 bits (the others in float).
-    size_t quantisedBrickCount() const { return mQuantisedCount; }
+    /// Blocks with a brick (not constant); a lazy field counts the blocks it has not summed
+    /// yet (a few may turn out constant when summed).
+    size_t brickCount() const;
+    /// Bricks summed so far (brickCount() for an eager field).
+    size_t builtBrickCount() const;
+    /// Of the bricks summed, those with a denominator.
+    size_t rationalBrickCount() const;
+    /// Coefficients stored in the bricks summed.
+    size_t coefficientCount() const;
+    /// Bricks summed and stored in 16 bits (the others in float).
+    size_t quantisedBrickCount() const;
     /// A bound of the error the 16-bit storage adds to channel @a c's values, in its units
-    /// (0 when no brick is quantised); evaluation's float rounding comes on top, as for float.
-    double quantisationError(int c) const { return c >= 0 && c < mChannels ? mQuantError[size_t(c)] : 0.0; }
-    /// Bytes held (block records and bricks).
-    size_t memoryBytes() const
-    {
-        size_t bytes = mBlocks.size() * sizeof(Block);
-        for (const auto& s : mStore) bytes += s.capacity();
-        return bytes;
-    }
+    /// (0 when no brick summed is quantised); evaluation's float rounding comes on top, as
+    /// for float.
+    double quantisationError(int c) const;
+    /// Bytes held (block records, bricks, and a lazy field's anchor lists and sources).
+    size_t memoryBytes() const;
 
     /// Evaluate at index point @a p (value for @a order 0, + gradient for 1, + Hessian for 2;
     /// index-space derivatives, Hessian order xx, yy, zz, xy, xz, yz).
     /// @return false (and @a out untouched) outside the domain (a closed box).
     bool eval(const Vec3d& p, int order, EvalResult& out) const;
+    /// How valueBounds treats a block of a lazy field whose brick is not summed.
+    enum class Bounds {
+        Coefficients, ///< sum the brick and bound by its coefficients (tightest)
+        /// the range of the control values of the block's anchors, summed or not (the
+        /// coefficient ratios are convex combinations of them): looser, sums nothing, and the
+        /// same whatever has been summed
+        Cheap
+    };
     /// Bounds per channel over the index box [lo, hi] clipped to the domain (see the file
     /// comment). @return false (outputs untouched) when the box misses the domain.
-    bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax) const;
+    bool valueBounds(const Vec3d& lo, const Vec3d& hi, double* vmin, double* vmax,
+                     Bounds mode = Bounds::Coefficients) const;
 
 private:
     struct Block {
@@ -107,7 +132,8 @@ private:
         /// lo + scale * (stored value + 32767).
         float lo[kMaxChannels + 1] = {0, 0, 0, 0}, scale[kMaxChannels + 1] = {0, 0, 0, 0};
     };
-    static constexpr uint8_t kConstant = 1, kRational = 2, kQuantised = 4;
+    /// kLazy: a brick not summed at build (a lazy field's, see lazyBlock()).
+    static constexpr uint8_t kConstant = 1, kRational = 2, kQuantised = 4, kLazy = 8;
     /// Coefficient i of set k of block @a b (its brick at @a data, @a vol per set), as the
     /// evaluation sees it.
     static double coefficient(const Block& b, const uint8_t* data, size_t vol, int k, size_t i)
@@ -128,6 +154,16 @@ private:
                size_t(vox[0] >> 3);
     }
     template <int Order> void evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const;
+    /// The index box of block @a bi.
+    lattice::IntBox blockBox(size_t bi) const;
+    /// Block @a bi of a lazy field with its brick summed (on the first call).
+    const Block& lazyBlock(size_t bi) const;
+    /// The sums of one block (defined in BrickField.cc): per anchor data and the summation.
+    struct Sources;
+    /// A lazy field's anchor lists, sources and summed bricks.
+    struct Lazy;
+    void buildFrom(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys, const lattice::IntBox& domain,
+                   int32_t rootSize, Sources& src, std::unique_ptr<Lazy> lazy, bool threaded);
 
     int mChannels = 0;
     lattice::Coord mOrigin;
@@ -137,6 +173,7 @@ private:
     std::vector<std::vector<uint8_t>> mStore;       ///< the bricks of each slab of blocks along x
     size_t mCoefficients = 0, mBrickCount = 0, mRationalCount = 0, mQuantisedCount = 0;
     std::array<double, kMaxChannels> mQuantError{{0, 0, 0}};
+    std::unique_ptr<Lazy> mLazy;
 };
 
 } // namespace model

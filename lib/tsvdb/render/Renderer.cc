@@ -559,6 +559,11 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     const int32_t sub = std::min<int32_t>(bs, std::max(1, settings.skipBoxSize));
     const int32_t per = bs / sub, perBlock = per * per * per;
     std::vector<uint8_t> visible(blocks.size() * size_t(perBlock), 0);
+    // Whole blocks are bounded by the range of their anchors' values, which sums no lazy
+    // brick (on a block the coefficient bound is rarely tighter: the same boxes on the fog
+    // and procedural benchmark scenes); smaller boxes need the coefficients.
+    const model::BrickField::Bounds boundsMode =
+        sub == bs ? model::BrickField::Bounds::Cheap : model::BrickField::Bounds::Coefficients;
     util::forRange(blocks.size(), threaded, 16, [&](size_t b, size_t e) {
         for (size_t i = b; i < e; ++i) {
             const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
@@ -567,7 +572,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                                vb.min()[2] - 0.5 + sub * (q / (per * per)));
                 const Vec3d hi = lo + Vec3d(sub);
                 double vmin = 0, vmax = 0;
-                if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax)) continue;
+                if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax, boundsMode)) continue;
                 const double omax = mChoice.shading == Shading::Transfer  ? settings.transfer.maxOpacity(vmin, vmax)
                                      : mChoice.shading == Shading::Surface ? (im.surfSign > 0 ? vmax - im.iso : im.iso - vmin)
                                                                            : vmax;
@@ -800,6 +805,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
                 const model::BrickField* f = fa.first;
                 stats->fieldBlocks += f->blockCount();
                 stats->fieldBricks += f->brickCount();
+                stats->fieldBricksBuilt += f->builtBrickCount();
                 stats->fieldBytes += f->memoryBytes();
                 stats->fieldQuantisedBricks += f->quantisedBrickCount();
                 const model::FitStats& fs = fa.second->fitStats();

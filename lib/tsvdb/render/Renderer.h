@@ -143,6 +143,9 @@ struct RenderStats {
     /// The rendered attributes' evaluation form (model/BrickField.h): 8^3 blocks, of those the
     /// blocks with a brick of coefficients (not constant), and the bytes they hold.
     size_t fieldBlocks = 0, fieldBricks = 0, fieldBytes = 0;
+    /// Of the bricks, those summed (a model read for evaluation only sums a brick on its
+    /// first evaluation: those of the blocks the render reached).
+    size_t fieldBricksBuilt = 0;
     /// Of the bricks, those stored in 16 bits, and the bound of the error that adds to the
     /// rendered values (largest over attributes and channels), in % of the attribute's value
     /// range from its fit statistics (absolute where an attribute has none).
