@@ -861,26 +861,7 @@ template <int A> int32_t LeafLocator::stepAlong(const Coord& p, int sgn) const
 
 void LeafLocator::vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const
 {
-    if (mMapped) {
-        // Inside a neighbourhood of roots with one leaf edge s (most vertices of a refined
-        // region), two steps of s each way, clamped at the domain's faces: no lookups.
-        int32_t rel[3];
-        size_t root = 0;
-        for (int a = 0; a < 3; ++a) {
-            rel[a] = pos[a] - mOrigin[a];
-            root = root * size_t(mRootCounts[a]) + size_t(std::min(rel[a] >> mLog2Root, mRootCounts[a] - 1));
-        }
-        const int f = mOneAround[root];
-        if (f && (2 << (f - 1)) <= (int32_t(1) << mLog2Root)) {
-            const int32_t sp = int32_t(1) << (f - 1);
-            for (int a = 0; a < 3; ++a) {
-                const int32_t lo = mDomain.lo[a], hi = mDomain.hi[a], p = pos[a];
-                out[size_t(a)] = {std::max(p - 2 * sp, lo), std::max(p - sp, lo), p, std::min(p + sp, hi),
-                                  std::min(p + 2 * sp, hi)};
-            }
-            return;
-        }
-    }
+    if (uniformKnots(pos, out)) return;
     // The eight voxels around the vertex give its first knot on each side of every axis (the
     // four leaves along the line on that side); the second step starts where the first ended.
     int32_t lo[8][3], size[8];
@@ -1574,23 +1555,55 @@ void TLattice::setStructureBits(const std::vector<bool>& bits)
     }
     mBuilt = false;
     mKeysBuilt = false;
-    size_t pos = 0;
-    std::vector<int32_t> stack;
-    for (int32_t r = 0; r < rootCount(); ++r) {
-        stack.push_back(r);
-        while (!stack.empty()) {
-            const int32_t n = stack.back();
-            stack.pop_back();
+    // A root's subtree is a run of the pre-order bits, and its descendants a run of node
+    // indices (each split appends its eight children; a root's come before the next root's):
+    // find both runs, then build the roots in parallel, each as the serial order would.
+    const size_t nroot = size_t(rootCount());
+    std::vector<size_t> bitAt(nroot + 1), nodeAt(nroot + 1);
+    size_t pos = 0, next = nroot;
+    for (size_t r = 0; r < nroot; ++r) {
+        bitAt[r] = pos;
+        nodeAt[r] = next;
+        for (size_t need = 1; need > 0; --need) {
             if (pos >= bits.size()) throw ValueError("lattice structure bits end early");
             if (bits[pos++]) {
-                if (mNodes[size_t(n)].size < 2)
-                    throw ValueError("lattice structure splits a one-voxel cell");
-                split(n);
-                const int32_t first = mNodes[size_t(n)].firstChild;
-                for (int c = 7; c >= 0; --c) stack.push_back(first + c);
+                need += 8;
+                next += 8;
             }
         }
     }
+    mNodes.resize(next); // every node written below
+    std::atomic<bool> oneVoxel{false};
+    util::forRange(nroot, true, 64, [&](size_t b, size_t e) {
+        std::vector<int32_t> stack;
+        for (size_t r = b; r < e && !oneVoxel.load(std::memory_order_relaxed); ++r) {
+            size_t p = bitAt[r];
+            int32_t out = int32_t(nodeAt[r]);
+            stack.assign(1, int32_t(r));
+            while (!stack.empty()) {
+                const int32_t n = stack.back();
+                stack.pop_back();
+                if (!bits[p++]) continue;
+                Node& nd = mNodes[size_t(n)];
+                if (nd.size < 2) {
+                    oneVoxel = true;
+                    break;
+                }
+                const int32_t half = nd.size / 2;
+                for (int c = 0; c < 8; ++c) {
+                    Node& ch = mNodes[size_t(out + c)];
+                    ch = Node();
+                    ch.origin = nd.origin + Coord((c & 1) ? half : 0, (c & 2) ? half : 0, (c & 4) ? half : 0);
+                    ch.size = half;
+                    ch.parent = n;
+                }
+                nd.firstChild = out;
+                for (int c = 7; c >= 0; --c) stack.push_back(out + c);
+                out += 8;
+            }
+        }
+    });
+    if (oneVoxel) throw ValueError("lattice structure splits a one-voxel cell");
     if (pos != bits.size()) throw ValueError("lattice structure has trailing bits");
 }
 

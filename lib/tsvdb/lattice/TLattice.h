@@ -468,6 +468,26 @@ public:
     /// The knot vectors of the real anchor at lattice vertex @a pos, per axis: what
     /// TLattice::inferKnots gives. A phantom copy's knots follow from them (see buildAnchors).
     void vertexKnots(const Coord& pos, std::array<IntKnots, 3>& out) const;
+    /// vertexKnots without a lookup where they are those of a uniform grid: inside a
+    /// neighbourhood of roots with one leaf edge s (most vertices of a refined region), two
+    /// steps of s each way, clamped at the domain's faces. @return false (and @a out
+    /// untouched) elsewhere, or without the map.
+    bool uniformKnots(const Coord& pos, std::array<IntKnots, 3>& out) const
+    {
+        if (!mMapped) return false;
+        size_t root = 0;
+        for (int a = 0; a < 3; ++a)
+            root = root * size_t(mRootCounts[a]) + size_t(std::min((pos[a] - mOrigin[a]) >> mLog2Root, mRootCounts[a] - 1));
+        const int f = mOneAround[root];
+        if (!f || (2 << (f - 1)) > (int32_t(1) << mLog2Root)) return false;
+        const int32_t sp = int32_t(1) << (f - 1);
+        for (int a = 0; a < 3; ++a) {
+            const int32_t lo = mDomain.lo[a], hi = mDomain.hi[a], p = pos[a];
+            out[size_t(a)] = {std::max(p - 2 * sp, lo), std::max(p - sp, lo), p, std::min(p + sp, hi),
+                              std::min(p + 2 * sp, hi)};
+        }
+        return true;
+    }
     /// The knot vectors of anchor (@a pos, @a phantom): TLattice::inferKnots for every axis.
     void knots(const Coord& pos, const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const;
     /// The lattice's vertices (its leaves' corners) as position keys ((x << 2B) | (y << B) | z

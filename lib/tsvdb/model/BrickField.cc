@@ -397,6 +397,13 @@ public:
                        &mY[size_t(rz)], &mZ};
         // The line along axis a through p: its other two coordinates.
         const int32_t u[3] = {p[1], p[0], p[0]}, v[3] = {p[2], p[2], p[1]};
+        // A uniform neighbourhood gives the knots without a lookup (they are the lines' too).
+        std::array<lattice::IntKnots, 3> k;
+        if (mLocator->uniformKnots(p, k)) {
+            for (int a = 0; a < 3; ++a) e[a]->set(mRun, u[a], v[a], k[size_t(a)]);
+            out = k;
+            return;
+        }
         bool h[3];
         int known = 0;
         for (int a = 0; a < 3; ++a) known += (h[a] = e[a]->follows(mRun, u[a], v[a], p[a])) ? 1 : 0;
@@ -415,7 +422,6 @@ public:
                 e[a]->set(mRun, u[a], v[a], {{down2, down, p[a], up, up2}});
             }
         } else {
-            std::array<lattice::IntKnots, 3> k;
             mLocator->vertexKnots(p, k);
             for (int a = 0; a < 3; ++a) e[a]->set(mRun, u[a], v[a], k[size_t(a)]);
         }
