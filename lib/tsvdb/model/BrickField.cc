@@ -471,6 +471,13 @@ constexpr int kKeyBits = lattice::TLattice::kAnchorKeyBits;
 constexpr uint64_t kKeyMask = (uint64_t(1) << kKeyBits) - 1;
 constexpr size_t npos = ~size_t(0);
 
+/// Bytes of a rational brick's per-cell unity mask (one bit per cell, after its coefficient
+/// sets), for a brick of @a m coefficients per axis.
+inline size_t unityMaskBytes(const int32_t m[3])
+{
+    return (size_t(m[0] - 3) * size_t(m[1] - 3) * size_t(m[2] - 3) + 7) / 8;
+}
+
 /// An anchor's position relative to the origin, from its key.
 inline void relativePosition(uint64_t key, int32_t rel[3])
 {
@@ -719,8 +726,27 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
     const bool quantise = dmin >= 1.0 / 16;
     const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
     const size_t at = (store.size() + 3) & ~size_t(3);
-    store.resize(at + vol * size_t(sets) * bytes);
+    store.resize(at + vol * size_t(sets) * bytes + (unity ? 0 : unityMaskBytes(m)));
     uint8_t* dst = store.data() + at;
+    if (!unity) {
+        // Per cell, whether the 64 denominator coefficients of its functions are all one:
+        // there the field is the numerator alone (exactly, where the sums are), and
+        // evaluation skips the denominator and the division.
+        uint8_t* mask = dst + vol * size_t(sets) * bytes;
+        std::memset(mask, 0, unityMaskBytes(m));
+        const size_t sy = size_t(m[0]), sz = sy * size_t(m[1]);
+        size_t cell = 0;
+        for (int32_t cz = 0; cz < m[2] - 3; ++cz)
+            for (int32_t cy = 0; cy < m[1] - 3; ++cy)
+                for (int32_t cx = 0; cx < m[0] - 3; ++cx, ++cell) {
+                    bool one = true;
+                    for (int32_t z = cz; z < cz + 4 && one; ++z)
+                        for (int32_t y = cy; y < cy + 4 && one; ++y)
+                            for (int32_t x = cx; x < cx + 4 && one; ++x)
+                                one = std::abs(sc.den[size_t(x) + sy * size_t(y) + sz * size_t(z)] - 1.0) <= 1e-12;
+                    if (one) mask[cell >> 3] |= uint8_t(1u << (cell & 7));
+                }
+    }
     double err[kMaxChannels + 1] = {0, 0, 0, 0};
     for (int k = 0; k < sets; ++k) {
         const double* src = k < channels ? sc.num.data() + size_t(k) * vol : sc.den.data();
@@ -1166,7 +1192,13 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     }
     const size_t sy = b.dims[0], sz = size_t(b.dims[0]) * b.dims[1], vol = sz * b.dims[2];
     const size_t at = size_t(l[0]) + sy * size_t(l[1]) + sz * size_t(l[2]);
-    const bool rational = (b.flags & kRational) != 0;
+    bool rational = (b.flags & kRational) != 0;
+    if (rational) { // a cell whose denominator is one (its bit after the coefficient sets)
+        const size_t bytes = (b.flags & kQuantised) ? sizeof(int16_t) : sizeof(float);
+        const uint8_t* mask = b.coeffs + vol * size_t(mChannels + 1) * bytes;
+        const size_t cell = size_t(l[0]) + size_t(b.dims[0] - 3) * (size_t(l[1]) + size_t(b.dims[1] - 3) * size_t(l[2]));
+        rational = !((mask[cell >> 3] >> (cell & 7)) & 1);
+    }
     const int sets = mChannels + (rational ? 1 : 0);
     // The channels' numerators, then the denominator if the block stores one.
     double rr[kMaxChannels + 1][10];

@@ -17,9 +17,10 @@
 /// cells (64 coefficients per element and channel).
 ///
 /// A block whose denominator coefficients are all one (the basis sums to one there, as
-/// everywhere away from T-junctions) stores no denominator and skips the division; a block
-/// whose values are constant stores no brick. Bounds over a box follow from the convex-hull
-/// property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
+/// everywhere away from T-junctions) stores no denominator and skips the division; in a
+/// block that stores one, so does a cell whose 64 denominator coefficients are all one (a
+/// bit per cell after the coefficients). A block whose values are constant stores no brick.
+/// Bounds over a box follow from the convex-hull property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
 /// non-zero in the box (all D_g >= 0), which are tighter than the control values around it.
 ///
 /// A lazy field (build(..., lazy = true), what an evaluation-only read makes) sums a block's
