@@ -140,6 +140,40 @@ private:
     std::unordered_map<std::array<int32_t, 7>, Alpha, KeyHash> mFace;
 };
 
+/// The clamped basis near a face as polynomials: for interval k = 0, 1, 2 of the knots
+/// 0, 0, 0, 0, 1, 2, ... (spacing one), the four functions non-zero there as
+/// c[k][q][0] + c[k][q][1] t + c[k][q][2] t^2 + c[k][q][3] t^3 in t = x - k. The same at
+/// any spacing (t is relative to it), and mirrored at the upper face. Interpolated from the
+/// Cox-de Boor values at four points of the interval (the pieces are cubic).
+struct FacePolynomials {
+    double c[3][4][4];
+    FacePolynomials()
+    {
+        const int32_t n = 16;
+        for (int k = 0; k < 3; ++k)
+            for (int q = 0; q < 4; ++q) {
+                const int32_t j = k + q;
+                const math::KnotVector fk{double(levelKnot(n, 1, j)), double(levelKnot(n, 1, j + 1)),
+                                          double(levelKnot(n, 1, j + 2)), double(levelKnot(n, 1, j + 3)),
+                                          double(levelKnot(n, 1, j + 4))};
+                Eigen::Matrix4d V;
+                Eigen::Vector4d b;
+                for (int i = 0; i < 4; ++i) {
+                    const double t = 0.25 * i;
+                    for (int e = 0; e < 4; ++e) V(i, e) = std::pow(t, e);
+                    b[i] = math::evalCubicBasis(fk, double(k) + t).value;
+                }
+                const Eigen::Vector4d cf = V.fullPivLu().solve(b);
+                for (int e = 0; e < 4; ++e) c[k][q][e] = cf[e];
+            }
+    }
+};
+const FacePolynomials& facePolynomials()
+{
+    static const FacePolynomials table;
+    return table;
+}
+
 /// Cubic B-spline weights of the four functions of spacing s non-zero on interval k at @a x
 /// (relative coordinate), and their derivatives up to @a Order in index units, as float.
 template <int Order>
@@ -167,7 +201,20 @@ inline void weights(double x, int32_t k, int32_t s, int32_t n, int32_t intervals
         }
         return;
     }
-    for (int q = 0; q < 4; ++q) { // near a face the knots are clamped
+    if (intervals >= 6) { // near one face: its polynomials (mirrored at the upper face)
+        const FacePolynomials& fp = facePolynomials();
+        const bool upper = k > 2;
+        const double t = x * inv - k, u = upper ? 1.0 - t : t, sign = upper ? -1.0 : 1.0;
+        const int kk = upper ? intervals - 1 - k : k;
+        for (int q = 0; q < 4; ++q) {
+            const double* c = fp.c[kk][upper ? 3 - q : q];
+            w[0][q] = float(((c[3] * u + c[2]) * u + c[1]) * u + c[0]);
+            if (Order >= 1) w[1][q] = float(sign * ((3.0 * c[3] * u + 2.0 * c[2]) * u + c[1]) * inv);
+            if (Order >= 2) w[2][q] = float((6.0 * c[3] * u + 2.0 * c[2]) * inv * inv);
+        }
+        return;
+    }
+    for (int q = 0; q < 4; ++q) { // near both faces the knots are clamped
         const int32_t j = k + q;
         const math::KnotVector fk{double(levelKnot(n, s, j)), double(levelKnot(n, s, j + 1)), double(levelKnot(n, s, j + 2)),
                                   double(levelKnot(n, s, j + 3)), double(levelKnot(n, s, j + 4))};
