@@ -1171,33 +1171,21 @@ size_t BrickField::brickCount() const
     return mBrickCount + (mLazy->pending - mLazy->summed) + mLazy->bricks;
 }
 
-size_t BrickField::builtBrickCount() const
+namespace {
+/// An eager field's count, plus what a lazy field counts of the bricks it has summed (read
+/// under its lock).
+template <class L> size_t plusSummed(size_t eager, const std::unique_ptr<L>& lazy, size_t L::*count)
 {
-    if (!mLazy) return mBrickCount;
-    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
-    return mBrickCount + mLazy->bricks;
+    if (!lazy) return eager;
+    std::lock_guard<std::mutex> lock(lazy->statsMutex);
+    return eager + (*lazy).*count;
 }
+} // namespace
 
-size_t BrickField::rationalBrickCount() const
-{
-    if (!mLazy) return mRationalCount;
-    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
-    return mRationalCount + mLazy->rational;
-}
-
-size_t BrickField::coefficientCount() const
-{
-    if (!mLazy) return mCoefficients;
-    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
-    return mCoefficients + mLazy->coefficients;
-}
-
-size_t BrickField::quantisedBrickCount() const
-{
-    if (!mLazy) return mQuantisedCount;
-    std::lock_guard<std::mutex> lock(mLazy->statsMutex);
-    return mQuantisedCount + mLazy->quantised;
-}
+size_t BrickField::builtBrickCount() const { return plusSummed(mBrickCount, mLazy, &Lazy::bricks); }
+size_t BrickField::rationalBrickCount() const { return plusSummed(mRationalCount, mLazy, &Lazy::rational); }
+size_t BrickField::coefficientCount() const { return plusSummed(mCoefficients, mLazy, &Lazy::coefficients); }
+size_t BrickField::quantisedBrickCount() const { return plusSummed(mQuantisedCount, mLazy, &Lazy::quantised); }
 
 double BrickField::quantisationError(int c) const
 {
