@@ -20,11 +20,12 @@
 /// everywhere away from T-junctions) stores no denominator and skips the division; in a
 /// block that stores one, so does a cell whose 64 denominator coefficients are all one (a
 /// bit per cell after the coefficients). A block whose values are constant stores no brick.
-/// Bounds over a box follow from the convex-hull property: M is a convex combination of the coefficient ratios N_g / D_g of the functions
-/// non-zero in the box (all D_g >= 0), which are tighter than the control values around it.
+/// Bounds over a box follow from the convex-hull property: M is a convex combination of the
+/// coefficient ratios N_g / D_g of the functions non-zero in the box (all D_g >= 0), which
+/// are tighter than the control values around it.
 ///
-/// A lazy field (build(..., lazy = true), what an evaluation-only read makes) sums a block's
-/// brick on its first evaluation: a render sums only the blocks its rays and shadows reach.
+/// A lazy field (buildLazy(), what an evaluation-only read makes) sums a block's brick on
+/// its first evaluation: a render sums only the blocks its rays and shadows reach.
 /// The build finds each block's anchors, stores the list of those of a block that is not
 /// constant (delta-coded), and keeps what summing needs (anchor keys, control values, knot
 /// spacings and irregular knots). A brick is the same bits whichever thread sums it, and
