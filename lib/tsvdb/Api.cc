@@ -8,8 +8,10 @@
 #include <tbb/task_group.h>
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <exception>
 #include <memory>
 #include <optional>
 
@@ -94,12 +96,20 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
         options.log("", std::to_string(grids.size()) + " grids, up to " + std::to_string(sampleVoxels) +
                             " samples in all: fitted " + (together ? "at the same time" : "one at a time"));
     std::vector<std::optional<model::Attribute>> fitted(grids.size());
+    // Fits at the same time: one that fails stops the others through their cancel callback.
+    // No exception leaves a task: a task group that sees one cancels its context, and with
+    // it the parallel loops inside the fits still running, which would then go on with
+    // half-computed data.
+    std::vector<std::exception_ptr> errors(grids.size());
+    std::atomic<bool> failed{false};
     auto fitOne = [&](size_t i) {
         const openvdb::GridBase& g = *grids[i];
         const std::string name = nameOf(g, i);
         fit::FitOptions fo = options; // the attribute's options (the grid-level callbacks below)
         fo.progress = nullptr;
         fo.log = nullptr;
+        if (together)
+            fo.cancel = [&failed, &options] { return failed.load() || (options.cancel && options.cancel()); };
         if (options.progress)
             fo.progress = [&options, name](int it, const model::IterationStats& s) { options.progress(name, it, s); };
         if (options.log) fo.log = [&options, name](const std::string& line) { options.log(name, line); };
@@ -107,8 +117,31 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     };
     if (together) {
         tbb::task_group tg;
-        for (size_t i = 0; i < grids.size(); ++i) tg.run([&fitOne, i] { fitOne(i); });
-        tg.wait(); // rethrows a fit's exception
+        for (size_t i = 0; i < grids.size(); ++i)
+            tg.run([&fitOne, &errors, &failed, i] {
+                try {
+                    fitOne(i);
+                } catch (...) {
+                    errors[i] = std::current_exception();
+                    failed = true;
+                }
+            });
+        tg.wait();
+        // The first grid's own error, not the cancellation it caused in the others (all of
+        // them Cancelled: the caller's cancel).
+        std::exception_ptr first;
+        for (const std::exception_ptr& e : errors) {
+            if (!e) continue;
+            if (!first) first = e;
+            try {
+                std::rethrow_exception(e);
+            } catch (const Cancelled&) {
+                continue;
+            } catch (...) {
+                std::rethrow_exception(e);
+            }
+        }
+        if (first) std::rethrow_exception(first);
     } else {
         for (size_t i = 0; i < grids.size(); ++i) fitOne(i);
     }
