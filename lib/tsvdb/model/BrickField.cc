@@ -1122,15 +1122,12 @@ const BrickField::Block& BrickField::lazyBlock(size_t bi) const
     Scratch& sc = lz.scratch.local();
     // The block's anchor list from its deltas.
     sc.list.resize(lz.listCount[bi]);
-    const uint8_t* p = lz.lists[bi % size_t(mBlockCounts[0])].data() + lz.listAt[bi];
+    const std::vector<uint8_t>& bytes = lz.lists[bi % size_t(mBlockCounts[0])];
+    const uint8_t* p = bytes.data() + lz.listAt[bi];
     uint32_t a = 0;
     for (uint32_t& v : sc.list) {
         uint64_t d = 0;
-        for (int shift = 0;; shift += 7) {
-            const uint8_t byte = *p++;
-            d |= uint64_t(byte & 0x7f) << shift;
-            if (!(byte & 0x80)) break;
-        }
+        io::detail::readVarint(p, bytes.data() + bytes.size(), d); // written by the build: well formed
         v = (a += uint32_t(d));
     }
     const size_t at = lz.src.sum(*this, blockBox(bi), sc, nb->block, nb->data);
