@@ -14,6 +14,7 @@ add_executable(tsvdb_unit
   unit/TestKernels.cc
   unit/TestRender.cc
   unit/TestVdbBake.cc
+  unit/TestVdbIo.cc
   unit/TestRegionGrowing.cc
   unit/TestParse.cc
   unit/TestApi.cc
