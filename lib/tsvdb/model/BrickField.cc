@@ -511,6 +511,63 @@ private:
 struct Other {
     uint16_t d[3][4];
 };
+
+/// An irregular anchor's knots in 8 bytes: its 12 knot steps (per axis k1 - k0, k2 - k1,
+/// k3 - k2, k4 - k3) in 5 bits each, 0 for a step of 0 (knots repeated at a domain face) and
+/// c for a step of 2^(c - 1). Octree knot steps are such: a knot is where a leaf edge (a power
+/// of two, leaves aligned to it) divides the coordinate, so the step to the next is the
+/// smallest leaf edge around the line there, and the clamping at a face only shortens a
+/// step to 0. Anchors whose steps are not all of that form (none are expected) keep their
+/// 24 bytes in a side table: bit 63 set, the low bits its index there.
+namespace packed {
+constexpr uint64_t kWide = uint64_t(1) << 63;
+
+/// The code of step @a s: 0, or 1 + log2 s for a power of two below 2^31; -1 otherwise.
+inline int stepCode(int32_t s)
+{
+    if (s == 0) return 0;
+    if (s < 0 || (s & (s - 1)) != 0) return -1;
+    return 1 + __builtin_ctz(uint32_t(s));
+}
+
+/// @a ot packed, or false when a step has no code.
+inline bool pack(const Other& ot, uint64_t& word)
+{
+    word = 0;
+    int field = 0;
+    for (int ax = 0; ax < 3; ++ax) {
+        const uint16_t* d = ot.d[ax];
+        const int32_t steps[4] = {int32_t(d[0]) - int32_t(d[1]), int32_t(d[1]), int32_t(d[2]),
+                                  int32_t(d[3]) - int32_t(d[2])};
+        for (int32_t st : steps) {
+            const int c = stepCode(st);
+            if (c < 0) return false;
+            word |= uint64_t(c) << (5 * field++);
+        }
+    }
+    return true;
+}
+
+inline int32_t step(uint64_t word, int field)
+{
+    const uint32_t c = uint32_t(word >> (5 * field)) & 31u;
+    return c == 0 ? 0 : int32_t(1) << (c - 1);
+}
+
+inline Other unpack(uint64_t word)
+{
+    Other ot;
+    for (int ax = 0; ax < 3; ++ax) {
+        const int32_t s0 = step(word, 4 * ax), s1 = step(word, 4 * ax + 1), s2 = step(word, 4 * ax + 2),
+                      s3 = step(word, 4 * ax + 3);
+        ot.d[ax][0] = uint16_t(s0 + s1);
+        ot.d[ax][1] = uint16_t(s1);
+        ot.d[ax][2] = uint16_t(s2);
+        ot.d[ax][3] = uint16_t(s2 + s3);
+    }
+    return ot;
+}
+} // namespace packed
 /// An anchor's spec: log2 of its spacing in bits 0-3, and kUniform when its knots are uniform
 /// at that spacing (its function is then the one basis function centred on it).
 constexpr uint8_t kUniform = 16;
@@ -538,7 +595,7 @@ inline void relativePosition(uint64_t key, int32_t rel[3])
 
 /// What a block's brick is summed from: per anchor its key, control values, spec and, for the
 /// irregular ones, its knots (in anchor order; other(a) = otherBase[a / 64] + the others
-/// before a in its group of 64, otherBits). A block reads a key and a byte per anchor, 24
+/// before a in its group of 64, otherBits). A block reads a key and a byte per anchor, 8
 /// more per irregular one.
 struct BrickField::Sources {
     int channels = 1;
@@ -557,12 +614,14 @@ struct BrickField::Sources {
     std::vector<uint8_t> spec;
     std::vector<uint64_t> otherBits;
     std::vector<uint32_t> otherBase;
-    std::vector<Other> others;
+    std::vector<uint64_t> others; ///< packed::pack words
+    std::vector<Other> wide;      ///< the irregular knots that do not pack (packed::kWide)
 
-    const Other& otherOf(size_t a) const
+    Other otherOf(size_t a) const
     {
         const uint64_t below = otherBits[a >> 6] & ((uint64_t(1) << (a & 63)) - 1);
-        return others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+        const uint64_t w = others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+        return (w & packed::kWide) ? wide[size_t(w & ~packed::kWide)] : packed::unpack(w);
     }
     /// The knots of irregular anchor @a ot at @a rel (relative to the origin) on axis @a ax.
     static std::array<int32_t, 5> otherKnots(const Other& ot, const int32_t rel[3], int ax)
@@ -582,7 +641,7 @@ struct BrickField::Sources {
                 hi[ax] = rel[ax] + h;
             }
         } else {
-            const Other& ot = otherOf(a);
+            const Other ot = otherOf(a);
             for (int ax = 0; ax < 3; ++ax) {
                 lo[ax] = rel[ax] - ot.d[ax][0];
                 hi[ax] = rel[ax] + ot.d[ax][3];
@@ -611,7 +670,7 @@ struct BrickField::Sources {
         return ownKeys.capacity() * sizeof(uint64_t) + ownControl.capacity() * sizeof(double) +
                ownControlF.capacity() * sizeof(float) + spec.capacity() +
                otherBits.capacity() * sizeof(uint64_t) + otherBase.capacity() * sizeof(uint32_t) +
-               others.capacity() * sizeof(Other);
+               others.capacity() * sizeof(uint64_t) + wide.capacity() * sizeof(Other);
     }
 };
 
@@ -711,7 +770,7 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
             for (int c = 0; c < channels; ++c) L.num[size_t(c) * L.vol + i] += p[c];
             continue;
         }
-        const Other& ot = otherOf(ai);
+        const Other ot = otherOf(ai);
         const Alpha* al[3];
         int32_t a0[3];
         for (int ax = 0; ax < 3; ++ax) al[ax] = &sc.alpha.get(otherKnots(ot, rel, ax), 1 << l, size[ax], a0[ax]);
@@ -913,9 +972,9 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
     // Per anchor, once: its spacing, and whether its knots are uniform at that spacing away
     // from the faces (most anchors), when its function is the single basis function centred
     // on its position at that spacing and its support is that position +- 2 spacings. The
-    // others keep their knots, as distances from their position (the middle knot) in 24
-    // bytes; their coefficients at that spacing (alpha per axis) come from the alpha cache
-    // when a block sums them.
+    // others keep their knots, as their 12 knot steps packed in 8 bytes (packed::pack);
+    // their coefficients at that spacing (alpha per axis) come from the alpha cache when a
+    // block sums them.
     tbb::enumerable_thread_specific<Scratch> scratch;
     src.spec.assign(nanchor, 0);
     const size_t ngroup = (nanchor + 63) / 64;
@@ -923,7 +982,11 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
     src.otherBase.assign(ngroup + 1, 0);
     constexpr size_t kRange = 65536; // fixed ranges, whole groups: the same for any thread count
     const size_t nrange = (nanchor + kRange - 1) / kRange;
-    std::vector<std::vector<Other>> rangeOthers(nrange);
+    struct RangeOthers {
+        std::vector<uint64_t> words; ///< packed, or kWide | index in wide
+        std::vector<Other> wide;
+    };
+    std::vector<RangeOthers> rangeOthers(nrange);
     tbb::enumerable_thread_specific<LineKnots> lineKnots;
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         LineKnots& lines = lineKnots.local();
@@ -967,19 +1030,33 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
                         throw ValueError("BrickField: an anchor's knots do not bracket its position");
                     for (int q = 0; q < 4; ++q) ot.d[ax][q] = uint16_t(d[q]);
                 }
-                rangeOthers[r].push_back(ot);
+                uint64_t word;
+                if (!packed::pack(ot, word)) {
+                    word = packed::kWide | uint64_t(rangeOthers[r].wide.size());
+                    rangeOthers[r].wide.push_back(ot);
+                }
+                rangeOthers[r].words.push_back(word);
             }
         }
     });
-    std::vector<size_t> otherAt(nrange + 1, 0);
-    for (size_t r = 0; r < nrange; ++r) otherAt[r + 1] = otherAt[r] + rangeOthers[r].size();
+    std::vector<size_t> otherAt(nrange + 1, 0), wideAt(nrange + 1, 0);
+    for (size_t r = 0; r < nrange; ++r) {
+        otherAt[r + 1] = otherAt[r] + rangeOthers[r].words.size();
+        wideAt[r + 1] = wideAt[r] + rangeOthers[r].wide.size();
+    }
     if (otherAt[nrange] > size_t(std::numeric_limits<uint32_t>::max()))
         throw ValueError("BrickField: too many anchors of irregular knots");
     src.others.resize(otherAt[nrange]);
+    src.wide.resize(wideAt[nrange]);
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         for (size_t r = b; r < e; ++r) {
-            std::copy(rangeOthers[r].begin(), rangeOthers[r].end(), src.others.begin() + ptrdiff_t(otherAt[r]));
-            std::vector<Other>().swap(rangeOthers[r]);
+            RangeOthers& ro = rangeOthers[r];
+            uint64_t* out = src.others.data() + otherAt[r];
+            for (size_t i = 0; i < ro.words.size(); ++i)
+                out[i] = (ro.words[i] & packed::kWide) ? ro.words[i] + wideAt[r] : ro.words[i];
+            std::copy(ro.wide.begin(), ro.wide.end(), src.wide.begin() + ptrdiff_t(wideAt[r]));
+            std::vector<uint64_t>().swap(ro.words);
+            std::vector<Other>().swap(ro.wide);
             uint32_t at = uint32_t(otherAt[r]);
             for (size_t g = r * (kRange / 64); g < std::min(ngroup, (r + 1) * (kRange / 64)); ++g) {
                 src.otherBase[g] = at;
