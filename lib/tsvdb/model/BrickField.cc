@@ -617,10 +617,14 @@ struct BrickField::Sources {
     std::vector<uint64_t> others; ///< packed::pack words
     std::vector<Other> wide;      ///< the irregular knots that do not pack (packed::kWide)
 
-    Other otherOf(size_t a) const
+    uint64_t otherWord(size_t a) const
     {
         const uint64_t below = otherBits[a >> 6] & ((uint64_t(1) << (a & 63)) - 1);
-        const uint64_t w = others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+        return others[otherBase[a >> 6] + uint32_t(__builtin_popcountll(below))];
+    }
+    Other otherOf(size_t a) const
+    {
+        const uint64_t w = otherWord(a);
         return (w & packed::kWide) ? wide[size_t(w & ~packed::kWide)] : packed::unpack(w);
     }
     /// The knots of irregular anchor @a ot at @a rel (relative to the origin) on axis @a ax.
@@ -641,10 +645,18 @@ struct BrickField::Sources {
                 hi[ax] = rel[ax] + h;
             }
         } else {
-            const Other ot = otherOf(a);
-            for (int ax = 0; ax < 3; ++ax) {
-                lo[ax] = rel[ax] - ot.d[ax][0];
-                hi[ax] = rel[ax] + ot.d[ax][3];
+            const uint64_t w = otherWord(a);
+            if (w & packed::kWide) {
+                const Other& ot = wide[size_t(w & ~packed::kWide)];
+                for (int ax = 0; ax < 3; ++ax) {
+                    lo[ax] = rel[ax] - ot.d[ax][0];
+                    hi[ax] = rel[ax] + ot.d[ax][3];
+                }
+            } else { // the outer knots only: the first two steps below, the last two above
+                for (int ax = 0; ax < 3; ++ax) {
+                    lo[ax] = rel[ax] - packed::step(w, 4 * ax) - packed::step(w, 4 * ax + 1);
+                    hi[ax] = rel[ax] + packed::step(w, 4 * ax + 2) + packed::step(w, 4 * ax + 3);
+                }
             }
         }
     }
