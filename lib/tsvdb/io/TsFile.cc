@@ -454,7 +454,7 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
     std::unique_ptr<lattice::LeafLocator> locator;
     if (evaluationOnly) {
         locator.reset(new lattice::LeafLocator(lat, /*threaded=*/true));
-        lat.buildKeys(*locator);
+        lat.buildKeys(*locator, /*releaseOctree=*/true); // the read's peak memory otherwise
     } else {
         lat.build(/*elementAnchors=*/extraction == model::Extraction::Eager);
     }

@@ -216,7 +216,7 @@ void TLattice::buildKeys()
     mKeysBuilt = true;
 }
 
-void TLattice::buildKeys(const LeafLocator& locator)
+void TLattice::buildKeys(const LeafLocator& locator, bool releaseOctree)
 {
     if (mKeysBuilt) return;
     // The planes cost about the domain's points, the leaf corners (hashed, then sorted) about
@@ -225,6 +225,7 @@ void TLattice::buildKeys(const LeafLocator& locator)
     const double points = double(d.hi[0] - d.lo[0] + 1) * double(d.hi[1] - d.lo[1] + 1) * double(d.hi[2] - d.lo[2] + 1);
     const double leaves = double(leafCount(mNodes, rootCount()));
     if (locator.needsLattice() || points > 64.0 * leaves) return buildKeys();
+    if (releaseOctree) std::vector<Node>().swap(mNodes);
     std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertices;
     locator.vertexKeys(vertices);
     anchorsFromVertices(/*keysOnly=*/true, vertices);

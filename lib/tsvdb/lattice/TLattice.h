@@ -158,7 +158,11 @@ public:
     /// key order from its per-voxel leaf sizes, with no per-leaf corner set and no sort), or as
     /// buildKeys() when the locator has no map (needsLattice()) or the domain has over 64
     /// points per leaf (a large, mostly coarse domain, where the planes would cost more).
-    void buildKeys(const LeafLocator& locator);
+    /// With @a releaseOctree, when the keys come from the locator's map, the octree is freed
+    /// before they are built (the map is all they need, and the octree is the largest part
+    /// of the lattice): the lattice is then left holding only its keys, for a caller that
+    /// takes them (releaseAnchorKeys()) and drops it, such as the evaluation-only read.
+    void buildKeys(const LeafLocator& locator, bool releaseOctree = false);
     /// Whether anchorKeys() is current (after build() or buildKeys()).
     bool hasAnchorKeys() const { return mKeysBuilt; }
     /// Whether the elements and their anchor lists are available (a full build).
