@@ -10,6 +10,7 @@
 #include <tsvdb/render/TransferFunction.h>
 
 #include <gtest/gtest.h>
+#include <openvdb/tools/RayTracer.h>
 #include <tbb/parallel_for.h>
 
 #include <cmath>
@@ -445,6 +446,54 @@ TEST(TestRender, TransferFunctionParsesAndInterpolates)
     EXPECT_DOUBLE_EQ(ramp(3)[3], 0.5);
     for (const char* bad : {"", "0:1,1,1", "1:0,0,0,0;0:1,1,1,1", "0:0,0,0,2", "x:0,0,0,0", "ramp:3:1"})
         EXPECT_THROW(render::TransferFunction::parse(bad), ValueError) << bad;
+}
+
+TEST(TestRender, CameraRaysAreOpenVdbsBitForBit)
+{
+    // The reference: OpenVDB's own cameras (what vdb_render uses), on a Film of the raster.
+    std::mt19937 rng(7);
+    std::uniform_real_distribution<double> u(-1.0, 1.0);
+    int cases = 0;
+    for (int t = 0; t < 24; ++t) {
+        render::CameraSettings cs;
+        cs.perspective = t % 3 != 2;
+        cs.width = 1 + int(rng() % 97);
+        cs.height = 1 + int(rng() % 61);
+        cs.focal = 20.0 + 60.0 * (0.5 + 0.5 * u(rng));
+        cs.aperture = 41.2136 * (1.0 + 0.3 * u(rng));
+        cs.frame = 2.0 + u(rng);
+        cs.znear = 1e-3 * (2.0 + u(rng));
+        cs.zfar = t % 2 ? 1e4 : double(std::numeric_limits<float>::max());
+        cs.rotate = Vec3d(180 * u(rng), 180 * u(rng), 180 * u(rng));
+        cs.translate = Vec3d(10 * u(rng), 10 * u(rng), 10 * u(rng));
+        cs.lookat = t % 4 == 1;
+        cs.target = Vec3d(u(rng), u(rng), u(rng));
+        cs.up = Vec3d(0.1 * u(rng), 1.0, 0.1 * u(rng));
+        openvdb::tools::Film film(size_t(cs.width), size_t(cs.height));
+        std::unique_ptr<openvdb::tools::BaseCamera> ref;
+        if (cs.perspective)
+            ref.reset(new openvdb::tools::PerspectiveCamera(film, cs.rotate, cs.translate, cs.focal, cs.aperture,
+                                                            cs.znear, cs.zfar));
+        else
+            ref.reset(new openvdb::tools::OrthographicCamera(film, cs.rotate, cs.translate, cs.frame, cs.znear,
+                                                             cs.zfar));
+        if (cs.lookat) ref->lookAt(cs.target, cs.up);
+        const render::Camera cam(cs);
+        for (int k = 0; k < 40; ++k) {
+            const int i = int(rng() % unsigned(cs.width)), j = int(rng() % unsigned(cs.height));
+            const double di = k == 0 ? 0.5 : 0.5 + 0.5 * u(rng), dj = k == 0 ? 0.5 : 0.5 + 0.5 * u(rng);
+            const openvdb::math::Ray<double> r = ref->getRay(size_t(i), size_t(j), di, dj);
+            const render::WorldRay w = cam.ray(i, j, di, dj);
+            for (int a = 0; a < 3; ++a) {
+                ASSERT_EQ(w.eye[a], r.eye()[a]) << "case " << t << " pixel " << i << "," << j;
+                ASSERT_EQ(w.dir[a], r.dir()[a]) << "case " << t << " pixel " << i << "," << j;
+            }
+            ASSERT_EQ(w.t0, r.t0());
+            ASSERT_EQ(w.t1, r.t1());
+            ++cases;
+        }
+    }
+    EXPECT_EQ(cases, 24 * 40);
 }
 
 TEST(TestRender, CameraMatchesVdbRenderConventions)

@@ -1,8 +1,12 @@
 // SPDX-License-Identifier: Apache-2.0
 /// @file Camera.h
-/// @brief The camera of tsrender: OpenVDB's vdb_render cameras (tools::PerspectiveCamera and
-/// tools::OrthographicCamera), with the same parameters, defaults and meanings, so a pipeline
-/// can switch renderers by changing the program name.
+/// @brief The camera of tsrender: the cameras of vdb_render (OpenVDB's
+/// tools::PerspectiveCamera and tools::OrthographicCamera), with the same parameters,
+/// defaults, meanings and rays, so a pipeline can switch renderers by changing the program
+/// name. The rays are computed here with OpenVDB's own maps and in the same order of
+/// operations, so they are bit for bit OpenVDB's (TestRender checks it), without the
+/// pixel buffer OpenVDB's cameras take their raster size from (16 bytes per pixel, never
+/// written here: 33 MB at 1920x1080).
 #pragma once
 
 #include <openvdb/version.h>
@@ -12,16 +16,6 @@
 #include <limits>
 #include <memory>
 #include <string>
-
-namespace openvdb {
-OPENVDB_USE_VERSION_NAMESPACE
-namespace OPENVDB_VERSION_NAME {
-namespace tools {
-class BaseCamera;
-class Film;
-} // namespace tools
-} // namespace OPENVDB_VERSION_NAME
-} // namespace openvdb
 
 namespace tsvdb {
 namespace render {
@@ -72,9 +66,9 @@ public:
     WorldRay centreRay() const;
 
 private:
+    struct Impl;
     CameraSettings mSettings;
-    std::unique_ptr<openvdb::tools::Film> mFilm; // only for the raster size OpenVDB's camera reads
-    std::unique_ptr<openvdb::tools::BaseCamera> mCamera;
+    std::unique_ptr<Impl> mImpl;
 };
 
 } // namespace render
