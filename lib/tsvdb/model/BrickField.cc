@@ -605,6 +605,43 @@ struct BrickField::Sources {
     std::vector<uint64_t> ownKeys;    ///< a lazy field's own (keys and control point there)
     std::vector<double> ownControl;
     std::vector<float> ownControlF;
+    /// A lazy field's positions once it is built, in half the bytes of the keys (which only
+    /// its build needs whole): per anchor y << 16 | z, and per x the first anchor there
+    /// (xStart[x] .. xStart[x + 1]; the keys are x-major). keys is then null.
+    std::vector<uint32_t> yz;
+    std::vector<uint32_t> xStart;
+
+    /// Replace the keys by yz and xStart (when y and z fit 16 bits).
+    void compactKeys(const int32_t size[3])
+    {
+        if (size[1] > 65535 || size[2] > 65535) return;
+        const size_t n = ownKeys.size();
+        yz.resize(n);
+        xStart.assign(size_t(size[0]) + 2, uint32_t(n));
+        int32_t rel[3];
+        for (size_t a = n; a-- > 0;) {
+            relativePosition(ownKeys[a], rel);
+            yz[a] = uint32_t(rel[1]) << 16 | uint32_t(rel[2]);
+            xStart[size_t(rel[0])] = uint32_t(a);
+        }
+        for (size_t x = xStart.size() - 1; x-- > 0;) xStart[x] = std::min(xStart[x], xStart[x + 1]);
+        std::vector<uint64_t>().swap(ownKeys);
+        keys = nullptr;
+    }
+    /// Positions of ascending anchors: x advances with them (yz and xStart), or the key's.
+    struct Cursor {
+        int32_t x = -1;
+    };
+    void position(uint32_t a, Cursor& cur, int32_t rel[3]) const
+    {
+        if (keys) return relativePosition(keys[a], rel);
+        if (cur.x < 0 || a < xStart[size_t(cur.x)])
+            cur.x = int32_t(std::upper_bound(xStart.begin(), xStart.end(), a) - xStart.begin()) - 1;
+        while (a >= xStart[size_t(cur.x) + 1]) ++cur.x;
+        rel[0] = cur.x;
+        rel[1] = int32_t(yz[a] >> 16);
+        rel[2] = int32_t(yz[a] & 0xFFFF);
+    }
 
     double value(size_t a, int c) const
     {
@@ -679,7 +716,8 @@ struct BrickField::Sources {
     size_t sum(const BrickField& f, const lattice::IntBox& box, Scratch& sc, Block& blk, std::vector<uint8_t>& store) const;
     size_t bytes() const
     {
-        return ownKeys.capacity() * sizeof(uint64_t) + ownControl.capacity() * sizeof(double) +
+        return ownKeys.capacity() * sizeof(uint64_t) + (yz.capacity() + xStart.capacity()) * sizeof(uint32_t) +
+               ownControl.capacity() * sizeof(double) +
                ownControlF.capacity() * sizeof(float) + spec.capacity() +
                otherBits.capacity() * sizeof(uint64_t) + otherBase.capacity() * sizeof(uint32_t) +
                others.capacity() * sizeof(uint64_t) + wide.capacity() * sizeof(Other);
@@ -761,6 +799,7 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
         L.used = false;
         if (l == shift) fine = &L;
     }
+    Cursor cursor;
     for (uint32_t ai : sc.list) {
         const int l = spec[ai] & 15;
         Level& L = sc.levels[size_t(l)];
@@ -768,7 +807,7 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
         double p[kMaxChannels];
         for (int c = 0; c < channels; ++c) p[c] = value(ai, c);
         int32_t rel[3];
-        relativePosition(keys[ai], rel);
+        position(ai, cursor, rel);
         if (spec[ai] & kUniform) { // one function, at the anchor
             int32_t q[3];
             bool inside = true;
@@ -959,6 +998,7 @@ void BrickField::buildLazy(const lattice::LeafLocator& locator, std::vector<uint
         src.control = src.ownControl.data();
     }
     buildFrom(locator, src.ownKeys, dom, rootSize, src, std::move(lz), threaded);
+    mLazy->src.compactKeys(mSize.data());
 }
 
 void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys,
