@@ -110,7 +110,8 @@ ShadowGrid::ShadowGrid(const Box& bounds, const ShadowSettings& st, const Densit
         cs.decay[j] = std::exp(-mLambda[j] * mH);
         cs.coef[j] = mA[j] * std::exp(-mLambda[j] * st.offset);
     }
-    mTau.assign(npts, 0.0f);
+    mPoints = npts;
+    mTau.reset(new float[npts]); // uninitialised: every level is written before it is read
     const size_t ncol = size_t(mDim[0]) * size_t(mDim[1]);
     cs.from.reset(new std::atomic<int32_t>[ncol]);
     for (size_t c = 0; c < ncol; ++c) cs.from[c].store(mDim[2], std::memory_order_relaxed);
@@ -180,7 +181,7 @@ void ShadowGrid::extendColumn(size_t col, int kt) const
             for (size_t j = 0; j < K; ++j) sum += cs.coef[j] * J[size_t(kk - kt) * K + j];
             t += wt * sum;
         }
-        mTau[(size_t(k) * size_t(mDim[1]) + size_t(jv)) * size_t(mDim[0]) + size_t(i)] = float(std::max(0.0, t));
+        mTau[index(col, k)] = float(std::max(0.0, t));
     }
     for (int k = kt; k <= std::min(nw - 1, kt + W - 1); ++k)
         for (size_t j = 0; j < K; ++j) stored[size_t(k - kt) * K + j] = J[size_t(k - kt) * K + j];

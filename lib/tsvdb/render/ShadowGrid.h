@@ -72,11 +72,14 @@ public:
     const std::vector<double>& rates() const { return mLambda; }
     /// Max |sum - w| on the fitted range (for -v and the tests).
     double kernelError() const { return mKernelError; }
-    size_t pointCount() const { return mTau.size(); }
-    size_t memoryBytes() const { return mTau.size() * sizeof(float); }
+    size_t pointCount() const { return mPoints; }
+    size_t memoryBytes() const { return mPoints * sizeof(float); }
 
 private:
-    float at(int i, int j, int k) const { return mTau[(size_t(k) * mDim[1] + size_t(j)) * mDim[0] + size_t(i)]; }
+    /// tau is stored column by column (a column's levels contiguous) and not zero-filled: a
+    /// lazy grid's pages are touched, and take memory, only where columns are computed.
+    size_t index(size_t col, int k) const { return col * size_t(mDim[2]) + size_t(k); }
+    float at(int i, int j, int k) const { return mTau[index(size_t(j) * size_t(mDim[0]) + size_t(i), k)]; }
     /// Compute column @a col (i + dim0 * j) down to level @a k (levels count up toward the
     /// light), continuing from where it stopped; callers hold the column's lock in lazy mode.
     void extendColumn(size_t col, int k) const;
@@ -87,7 +90,8 @@ private:
     double mLo[3];  ///< grid origin in light-space coordinates
     double mH;
     int mDim[3];
-    mutable std::vector<float> mTau;
+    size_t mPoints = 0;
+    std::unique_ptr<float[]> mTau; ///< written by the (const) lazy lookups, each level once
     std::vector<double> mA, mLambda;
     double mKernelError = 0.0;
     struct Columns; ///< recursion state per column (its lowest level, J and d there), locks
