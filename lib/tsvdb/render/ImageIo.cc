@@ -66,17 +66,24 @@ void writeExr(const std::string& path, const Image& img, const ExrOptions& opts)
             for (const char* n : {"N.x", "N.y", "N.z"}) header.channels().insert(n, Imf::Channel(Imf::FLOAT));
     }
     const size_t W = size_t(img.width()), H = size_t(img.height());
+    std::vector<half> hbuf;
+    if (opts.half) {
+        hbuf.resize(img.rgba.size());
+        for (size_t i = 0; i < img.rgba.size(); ++i) hbuf[i] = half(img.rgba[i]);
+    }
     // Slices are addressed with the data window's origin: base = ptr - (x0 + y0 * W) * stride.
-    // The colour slices are the image's floats also for half channels: OpenEXR converts them
-    // (half(float), as a copy would) line block by line block in its threads, with no half
-    // copy of the image.
     const ptrdiff_t origin = ptrdiff_t(w.x0) + ptrdiff_t(w.y0) * ptrdiff_t(W);
     Imf::FrameBuffer fb;
     const char* names[4] = {"R", "G", "B", "A"};
     for (int c = 0; c < 4; ++c) {
-        char* base = reinterpret_cast<char*>(const_cast<float*>(img.rgba.data()) + c) -
-                     origin * ptrdiff_t(4 * sizeof(float));
-        fb.insert(names[c], Imf::Slice(Imf::FLOAT, base, 4 * sizeof(float), 4 * sizeof(float) * W));
+        if (opts.half) {
+            char* base = reinterpret_cast<char*>(hbuf.data() + c) - origin * ptrdiff_t(4 * sizeof(half));
+            fb.insert(names[c], Imf::Slice(Imf::HALF, base, 4 * sizeof(half), 4 * sizeof(half) * W));
+        } else {
+            char* base = reinterpret_cast<char*>(const_cast<float*>(img.rgba.data()) + c) -
+                         origin * ptrdiff_t(4 * sizeof(float));
+            fb.insert(names[c], Imf::Slice(Imf::FLOAT, base, 4 * sizeof(float), 4 * sizeof(float) * W));
+        }
     }
     auto plane = [&](const char* name, const std::vector<float>& v) {
         char* base = reinterpret_cast<char*>(const_cast<float*>(v.data())) - origin * ptrdiff_t(sizeof(float));
