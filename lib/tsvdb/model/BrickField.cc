@@ -612,18 +612,22 @@ struct BrickField::Sources {
     std::vector<uint32_t> xStart;
 
     /// Replace the keys by yz and xStart (when y and z fit 16 bits).
-    void compactKeys(const int32_t size[3])
+    void compactKeys(const int32_t size[3], bool threaded)
     {
         if (size[1] > 65535 || size[2] > 65535) return;
         const size_t n = ownKeys.size();
         yz.resize(n);
         xStart.assign(size_t(size[0]) + 2, uint32_t(n));
-        int32_t rel[3];
-        for (size_t a = n; a-- > 0;) {
-            relativePosition(ownKeys[a], rel);
-            yz[a] = uint32_t(rel[1]) << 16 | uint32_t(rel[2]);
-            xStart[size_t(rel[0])] = uint32_t(a);
-        }
+        util::forRange(n, threaded, 1 << 16, [&](size_t b, size_t e) {
+            int32_t rel[3];
+            for (size_t a = b; a < e; ++a) {
+                relativePosition(ownKeys[a], rel);
+                yz[a] = uint32_t(rel[1]) << 16 | uint32_t(rel[2]);
+                // the first anchor of its x: one writer per x
+                if (a == 0 || (ownKeys[a - 1] >> (2 * kKeyBits + 5)) != (ownKeys[a] >> (2 * kKeyBits + 5)))
+                    xStart[size_t(rel[0])] = uint32_t(a);
+            }
+        });
         for (size_t x = xStart.size() - 1; x-- > 0;) xStart[x] = std::min(xStart[x], xStart[x + 1]);
         std::vector<uint64_t>().swap(ownKeys);
         keys = nullptr;
@@ -998,7 +1002,7 @@ void BrickField::buildLazy(const lattice::LeafLocator& locator, std::vector<uint
         src.control = src.ownControl.data();
     }
     buildFrom(locator, src.ownKeys, dom, rootSize, src, std::move(lz), threaded);
-    mLazy->src.compactKeys(mSize.data());
+    mLazy->src.compactKeys(mSize.data(), threaded);
 }
 
 void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vector<uint64_t>& keys,
