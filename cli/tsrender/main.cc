@@ -75,7 +75,7 @@ struct Options {
     double threshold = 1e-3, opacityScale = 1.0, shadowGrid = 2.0, d1 = -1, d2 = -1;
     double isovalue = std::numeric_limits<double>::quiet_NaN();
     int skipBox = 8;
-    bool noSkip = false, noJitter = false, half = false, progress = false;
+    bool noSkip = false, noCellBounds = false, noJitter = false, half = false, progress = false;
 };
 
 /// Turn vdb_render-style single-dash long options (-res) into CLI11's --res, and glue a
@@ -180,6 +180,8 @@ int main(int argc, char** argv)
     opt("--palette", o.palette, "label colours 'R,G,B;R,G,B;...' (label k takes colour k, cycled)");
     app.add_flag("--half", o.half, "write RGBA as half floats");
     app.add_flag("--no-skip", o.noSkip, "march the whole domain box (no empty-space skipping)");
+    app.add_flag("--no-cell-bounds", o.noCellBounds,
+                 "evaluate every sample, also those whose cell's bound keeps them below the threshold (same image, slower)");
     app.add_flag("--no-jitter", o.noJitter, "no per-pixel jitter of the sample offsets");
     app.add_flag("--progress", o.progress, "report progress on stderr (default when stderr is a terminal)");
     app.set_version_flag("--version", std::string("tsrender ") + TSVDB_VERSION_STRING + " (library " +
@@ -283,6 +285,7 @@ int main(int argc, char** argv)
         rs.d1 = o.d1;
         rs.d2 = o.d2;
         rs.skip = !o.noSkip;
+        rs.cellBounds = !o.noCellBounds;
         rs.skipBoxSize = o.skipBox;
         rs.jitter = !o.noJitter;
         {
@@ -385,7 +388,7 @@ int main(int argc, char** argv)
               << ", --threshold " << rs.threshold << ", --sampling "
               << (rs.sampling == render::Sampling::Adaptive ? "adaptive" : "uniform");
             if (rs.sampling == render::Sampling::Adaptive) s << " (d1 " << renderer.d1() << ", d2 " << renderer.d2() << ")";
-            s << ", --shadow-grid " << rs.shadowGrid << ", skip " << (rs.skip ? "on" : "off") << ", jitter "
+            s << ", --shadow-grid " << rs.shadowGrid << ", skip " << (rs.skip ? "on" : "off") << ", cell bounds " << (rs.skip && rs.cellBounds ? "on" : "off") << ", jitter "
               << (rs.jitter ? "on" : "off") << ", -cpus " << o.cpus << "\n";
             std::cerr << s.str();
         }
@@ -407,13 +410,13 @@ int main(int argc, char** argv)
             std::fprintf(stderr,
                          "%s: read %.3f s, setup %.3f s (%llu active blocks, %llu skipping boxes, %zu shadow grid points, %zu evaluated), "
                          "render %.3f s, write %.3f s, total %.3f s\n"
-                         "%s: %llu rays, %.2f samples/ray, %llu evaluations (%.2f M/s), %llu Newton solves "
-                         "(%llu iterations, %llu gave up)\n",
+                         "%s: %llu rays, %.2f samples/ray, %llu evaluations (%.2f M/s; %llu samples bounded below the threshold "
+                         "by their cell, not evaluated), %llu Newton solves (%llu iterations, %llu gave up)\n",
                          kProg, readSeconds, st.setupSeconds, (unsigned long long)st.blocks,
                          (unsigned long long)st.visibleBlocks, st.shadowGridPoints, st.shadowGridEvaluated, st.renderSeconds, writeSeconds, total, kProg,
                          (unsigned long long)st.rays, perRay, (unsigned long long)st.evaluations,
                          st.renderSeconds > 0 ? 1e-6 * double(st.evaluations) / st.renderSeconds : 0.0,
-                         (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
+                         (unsigned long long)st.boundSkips, (unsigned long long)st.newtonSolves, (unsigned long long)st.newtonIterations,
                          (unsigned long long)st.newtonFailures);
             std::fprintf(stderr,
                          "%s: evaluation bricks: %zu of %zu blocks, %zu summed, %.0f MB (%zu in 16 bits, error <= %.2g%%)\n",
@@ -426,7 +429,8 @@ int main(int argc, char** argv)
               << util::jsonEscape(o.output) << "\",\n  \"shading\": \"" << render::shadingName(renderer.choice().shading)
               << "\",\n  \"width\": " << cs.width << ",\n  \"height\": " << cs.height << ",\n  \"rays\": " << st.rays
               << ",\n  \"samples\": " << st.samples << ",\n  \"samples_per_ray\": " << perRay
-              << ",\n  \"evaluations\": " << st.evaluations << ",\n  \"newton_solves\": " << st.newtonSolves
+              << ",\n  \"evaluations\": " << st.evaluations << ",\n  \"bound_skips\": " << st.boundSkips
+              << ",\n  \"newton_solves\": " << st.newtonSolves
               << ",\n  \"newton_iterations\": " << st.newtonIterations << ",\n  \"newton_failures\": "
               << st.newtonFailures << ",\n  \"blocks\": " << st.blocks << ",\n  \"skip_boxes\": "
               << st.visibleBlocks << ",\n  \"shadow_grid_points\": " << st.shadowGridPoints

@@ -477,11 +477,12 @@ class Bench:
         ref = self.path("ts_ref.exr")
         self.run([self.tool("tsrender"), model, ref] + cam + ["--step", "0.1"])
         variants = [("uniform, step 1 (default)", []), ("adaptive sampling", ["--sampling", "adaptive"]),
-                    ("no empty-space skipping", ["--no-skip"]), ("one thread", ["--cpus", "1"])]
+                    ("no cell bounds", ["--no-cell-bounds"]), ("no empty-space skipping", ["--no-skip"]),
+                    ("one thread", ["--cpus", "1"])]
         md.append(f"tsrender variants on the same scene at {res} (medians of {self.runs} runs; PSNR against "
                   "tsrender at step 0.1):\n")
-        md.append("| variant | wall | render phase | samples/ray | evaluations | PSNR vs step 0.1 |")
-        md.append("| --- | --- | --- | --- | --- | --- |")
+        md.append("| variant | wall | render phase | samples/ray | evaluations | samples bounded, not evaluated | PSNR vs step 0.1 |")
+        md.append("| --- | --- | --- | --- | --- | --- | --- |")
         render_phase = {}
         for name, opts in variants:
             tag = re.sub(r"[^a-z0-9]", "_", name)
@@ -490,7 +491,7 @@ class Bench:
             rp = statistics.median(x["render_seconds"] for x in st_)
             render_phase[name] = rp
             md.append(f"| {name} | {statistics.median(x[0] for x in runs_):.2f} s | {rp:.2f} s | "
-                      f"{st_[0]['samples_per_ray']:.1f} | {st_[0]['evaluations']:,} | "
+                      f"{st_[0]['samples_per_ray']:.1f} | {st_[0]['evaluations']:,} | {st_[0].get('bound_skips', 0):,} | "
                       f"{self.exrdiff(ref, self.path(f'var_{tag}.exr')):.1f} dB |")
         md.append("")
         md.append(f"Render phase, 1 to 2 threads: {render_phase['one thread'] / render_phase['uniform, step 1 (default)']:.2f}x.\n")

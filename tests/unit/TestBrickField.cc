@@ -208,6 +208,80 @@ TEST(TestBrickField, BoundsHoldTheFieldAndAreTight)
     EXPECT_FALSE(f.valueBounds(Vec3d(100), Vec3d(101), &mn, &mx));
 }
 
+TEST(TestBrickField, CellUpperBoundsHoldEveryValueOfTheCell)
+{
+    // Random T-lattices (rational bricks at T-junctions), 1 and 3 channels, eager and lazy,
+    // half the anchors at the background 0 (the outside of a fog volume): the bound of a
+    // point's cell is above the value at every point of its voxel (a voxel lies in one cell
+    // of any spacing), and within a byte step of the brick's values; evalBelow evaluates
+    // exactly as eval, or bounds exactly as upperBound, and only below its threshold.
+    size_t bounded = 0, evaluated = 0, zeroCells = 0;
+    for (int trial = 0; trial < 4; ++trial) {
+        std::mt19937_64 rng(90 + trial);
+        const int channels = trial % 2 ? 3 : 1;
+        TLattice lat = randomLattice(rng, Coord(-8, 0, 16), 8, Coord(3, 2, 2), 60);
+        std::vector<double> cv = randomControl(rng, lat.anchorCount() * size_t(channels));
+        for (size_t a = 0; a < lat.anchorCount(); ++a)
+            if (lat.anchors()[a].position[1] < 8)
+                for (int c = 0; c < channels; ++c) cv[a * size_t(channels) + size_t(c)] = 0.0;
+        double cmax = 0.0, cmin = 0.0;
+        for (double v : cv) {
+            cmax = std::max(cmax, v);
+            cmin = std::min(cmin, v);
+        }
+        BrickField eager, lazy;
+        eager.build(lat, cv.data(), channels);
+        const lattice::LeafLocator locator(lat, true);
+        lazy.buildLazy(locator, lat.anchorKeys(), lat.domain(), lat.rootSize(), cv, channels, true);
+        ASSERT_GT(eager.rationalBrickCount(), 0u);
+        for (const BrickField* f : {&eager, &lazy})
+            for (const Vec3d& p : testPoints(rng, lat.domain(), 1500)) {
+                for (int c = 0; c < channels; ++c) {
+                    double ub = 0.0;
+                    if (!f->upperBound(p, c, ub)) continue; // a float brick with a denominator
+                    EXPECT_LE(ub, cmax + (cmax - cmin) / 255.0 + 1e-4) << p;
+                    if (ub < 2.0 * (cmax - cmin) / 255.0) ++zeroCells; // two byte steps above 0
+                    Vec3d v0;
+                    for (int a = 0; a < 3; ++a)
+                        v0[a] = std::min(std::floor(p[a]), double(lat.domain().hi[a] - 1));
+                    for (int k = 0; k < 9; ++k) {
+                        Vec3d q = k == 0 ? p : v0 + Vec3d(std::uniform_real_distribution<double>(0.0, 1.0)(rng),
+                                                          std::uniform_real_distribution<double>(0.0, 1.0)(rng),
+                                                          std::uniform_real_distribution<double>(0.0, 1.0)(rng));
+                        EvalResult r;
+                        ASSERT_TRUE(f->eval(q, 0, r));
+                        EXPECT_LE(r.value[c], ub) << "trial " << trial << ", channel " << c << " at " << q
+                                                  << " in the cell of " << p;
+                    }
+                }
+                EvalResult r, rb;
+                ASSERT_TRUE(f->eval(p, 0, r));
+                const double below = std::uniform_real_distribution<double>(-0.5, 1.0)(rng);
+                bool isBounded = false;
+                ASSERT_TRUE(f->evalBelow(p, below, rb, isBounded));
+                if (isBounded) {
+                    ++bounded;
+                    double ub = 0.0;
+                    ASSERT_TRUE(f->upperBound(p, 0, ub));
+                    EXPECT_EQ(rb.value[0], ub);
+                    EXPECT_LT(ub, below);
+                    EXPECT_LT(r.value[0], below);
+                } else {
+                    ++evaluated;
+                    EXPECT_EQ(std::memcmp(&r, &rb, sizeof(EvalResult)), 0) << p;
+                }
+            }
+        EvalResult r;
+        bool b = false;
+        EXPECT_FALSE(eager.evalBelow(Vec3d(-100.0), 0.0, r, b));
+        double ub = 0.0;
+        EXPECT_FALSE(eager.upperBound(Vec3d(-100.0), 0, ub));
+    }
+    EXPECT_GT(bounded, 500u);
+    EXPECT_GT(evaluated, 500u);
+    EXPECT_GT(zeroCells, 100u) << "cells of background anchors are bounded near 0";
+}
+
 TEST(TestBrickField, ConstantFieldsStoreNoBricks)
 {
     std::mt19937_64 rng(2);

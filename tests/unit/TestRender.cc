@@ -203,6 +203,40 @@ TEST(TestRender, SkippingChangesNothingAndSavesEvaluations)
     EXPECT_LE(s3.evaluations, s1.evaluations);
 }
 
+TEST(TestRender, CellBoundsChangeNoBitAndSaveEvaluations)
+{
+    // A fog ball with a sharp edge (0 outside, a steep ramp to 0.9) on 2-voxel cells: the
+    // samples in front of it are bounded below the threshold by their cells, not evaluated;
+    // the image (RGBA and depth) is the same bits, in scatter, emission and surface shading.
+    const Vec3d c(32, 30, 34);
+    TSplineVolume m = makeModel(64, 2, [&](const lattice::Anchor& an) {
+        const Vec3d g(an.knots[0][2], an.knots[1][2], an.knots[2][2]);
+        const double d = 14.0 - (g - c).length();
+        return std::min(std::max(0.3 * d, 0.0), 0.9);
+    });
+    const render::Camera cam(lookAtCamera(40, 32, Vec3d(40, 70, 120), c));
+    for (render::Shading sh : {render::Shading::Scatter, render::Shading::Emission, render::Shading::Surface}) {
+        render::RenderSettings rs;
+        rs.shading = sh;
+        render::RenderStats s1, s2;
+        const render::Image a = render::Renderer(m, rs, false).render(cam, &s1, false);
+        rs.cellBounds = false;
+        const render::Image b = render::Renderer(m, rs, false).render(cam, &s2, false);
+        ASSERT_EQ(a.rgba.size(), b.rgba.size());
+        EXPECT_EQ(std::memcmp(a.rgba.data(), b.rgba.data(), a.rgba.size() * sizeof(float)), 0)
+            << render::shadingName(sh);
+        EXPECT_EQ(std::memcmp(a.depth.data(), b.depth.data(), a.depth.size() * sizeof(float)), 0)
+            << render::shadingName(sh);
+        double alpha = 0;
+        for (size_t i = 3; i < a.rgba.size(); i += 4) alpha = std::max(alpha, double(a.rgba[i]));
+        EXPECT_GT(alpha, 0.5) << render::shadingName(sh);
+        EXPECT_EQ(s2.boundSkips, 0u);
+        EXPECT_GT(s1.boundSkips, s1.samples / 20) << render::shadingName(sh);
+        EXPECT_EQ(s1.samples, s2.samples);
+        EXPECT_LT(s1.evaluations + s1.boundSkips / 2, s2.evaluations) << render::shadingName(sh);
+    }
+}
+
 TEST(TestRender, NewtonDepthMatchesAnalyticSphere)
 {
     // O(x) = 0.5 - 0.5 |x - c|^2 / 15^2: the iso-surface O = s is a sphere of radius

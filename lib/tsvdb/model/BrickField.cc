@@ -582,6 +582,17 @@ inline size_t unityMaskBytes(const int32_t m[3])
     return (size_t(m[0] - 3) * size_t(m[1] - 3) * size_t(m[2] - 3) + 7) / 8;
 }
 
+/// Per-cell upper bounds of a brick (after its coefficient sets and unity mask, 4-aligned):
+/// per channel a float base and a float unit, then per channel one byte per cell, the
+/// cell's bound being base + unit x byte. A base that is NaN says the brick has none.
+inline size_t cellCount(const int32_t m[3]) { return size_t(m[0] - 3) * size_t(m[1] - 3) * size_t(m[2] - 3); }
+inline size_t boundsOffset(const int32_t m[3], int sets, size_t bytes, bool rational)
+{
+    const size_t vol = size_t(m[0]) * size_t(m[1]) * size_t(m[2]);
+    return (vol * size_t(sets) * bytes + (rational ? unityMaskBytes(m) : 0) + 3) & ~size_t(3);
+}
+inline size_t boundsBytes(const int32_t m[3], int channels) { return size_t(channels) * (8 + cellCount(m)); }
+
 /// An anchor's position relative to the origin, from its key.
 inline void relativePosition(uint64_t key, int32_t rel[3])
 {
@@ -718,6 +729,10 @@ struct BrickField::Sources {
     /// ascending); its brick is appended to @a store and its offset there returned (npos for
     /// none: a constant block).
     size_t sum(const BrickField& f, const lattice::IntBox& box, Scratch& sc, Block& blk, std::vector<uint8_t>& store) const;
+    /// The per-cell upper bounds of brick @a data (block @a blk, @a m coefficients per axis)
+    /// at @a out (see boundsOffset).
+    void writeCellBounds(const Block& blk, const uint8_t* data, const int32_t m[3], int nch, uint8_t* out,
+                         Scratch& sc) const;
     size_t bytes() const
     {
         return ownKeys.capacity() * sizeof(uint64_t) + (yz.capacity() + xStart.capacity()) * sizeof(uint32_t) +
@@ -887,7 +902,8 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
     const bool quantise = dmin >= 1.0 / 16;
     const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
     const size_t at = (store.size() + 3) & ~size_t(3);
-    store.resize(at + vol * size_t(sets) * bytes + (unity ? 0 : unityMaskBytes(m)));
+    const size_t boundsAt = boundsOffset(m, sets, bytes, !unity);
+    store.resize(at + boundsAt + boundsBytes(m, channels));
     uint8_t* dst = store.data() + at;
     if (!unity) {
         // Per cell, whether the 64 denominator coefficients of its functions are all one:
@@ -956,7 +972,86 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
             sc.quantError[c] = std::max(sc.quantError[c], bound);
         }
     }
+    writeCellBounds(blk, dst, m, channels, dst + boundsAt, sc);
+    blk.boundsAt = (blk.flags & kRational) && !quantise ? 0 : uint32_t(boundsAt);
     return at;
+}
+
+void BrickField::Sources::writeCellBounds(const Block& blk, const uint8_t* data, const int32_t m[3], int nch,
+                                          uint8_t* out, Scratch& sc) const
+{
+    // Each cell's value is a convex combination of the coefficient ratios N_g / D_g of its
+    // 4 x 4 x 4 functions (the file comment), as stored: their maximum, a sliding maximum of
+    // width four along each axis in turn, bounds it. The margin covers the float rounding of
+    // the contraction (about 1e-6 of the coefficients' magnitude; 16 times that through a
+    // quantised denominator, which is at least 1/16).
+    const bool rational = (blk.flags & kRational) != 0, quantised = (blk.flags & kQuantised) != 0;
+    const size_t vol = size_t(m[0]) * size_t(m[1]) * size_t(m[2]), cells = cellCount(m);
+    const size_t sy = size_t(m[0]), sz = sy * size_t(m[1]);
+    const int32_t c0 = m[0] - 3, c1 = m[1] - 3, c2 = m[2] - 3;
+    uint8_t* q = out + size_t(nch) * 8;
+    std::vector<double>& r = sc.t0;
+    std::vector<double>& t = sc.t1;
+    for (int c = 0; c < nch; ++c) {
+        float base = std::numeric_limits<float>::quiet_NaN(), unit = 0.0f;
+        uint8_t* qc = q + size_t(c) * cells;
+        if (rational && !quantised) { // a denominator near zero: no bound worth its margin
+            std::memcpy(out + size_t(c) * 8, &base, 4);
+            std::memcpy(out + size_t(c) * 8 + 4, &unit, 4);
+            std::memset(qc, 255, cells);
+            continue;
+        }
+        r.resize(vol);
+        double big = 0.0;
+        for (size_t i = 0; i < vol; ++i) {
+            const double n = coefficient(blk, data, vol, c, i);
+            const double d = rational ? coefficient(blk, data, vol, nch, i) : 1.0;
+            r[i] = d > 0.0 ? n / d : -std::numeric_limits<double>::infinity(); // D_g = 0: N_g = 0, no weight
+            if (d > 0.0) big = std::max(big, std::abs(r[i]));
+        }
+        // Sliding maxima: x into t (c0 x m1 x m2), y into r (c0 x c1 x m2), z into t (cells).
+        t.resize(vol);
+        for (int32_t z = 0; z < m[2]; ++z)
+            for (int32_t y = 0; y < m[1]; ++y) {
+                const double* row = r.data() + size_t(y) * sy + size_t(z) * sz;
+                double* o = t.data() + (size_t(z) * size_t(m[1]) + size_t(y)) * size_t(c0);
+                for (int32_t x = 0; x < c0; ++x)
+                    o[x] = std::max(std::max(row[x], row[x + 1]), std::max(row[x + 2], row[x + 3]));
+            }
+        for (int32_t z = 0; z < m[2]; ++z)
+            for (int32_t y = 0; y < c1; ++y)
+                for (int32_t x = 0; x < c0; ++x) {
+                    const double* col = t.data() + (size_t(z) * size_t(m[1]) + size_t(y)) * size_t(c0) + size_t(x);
+                    r[(size_t(z) * size_t(c1) + size_t(y)) * size_t(c0) + size_t(x)] =
+                        std::max(std::max(col[0], col[size_t(c0)]), std::max(col[2 * size_t(c0)], col[3 * size_t(c0)]));
+                }
+        const size_t layer = size_t(c0) * size_t(c1);
+        double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+        for (int32_t z = 0; z < c2; ++z)
+            for (size_t i = 0; i < layer; ++i) {
+                const double* col = r.data() + size_t(z) * layer + i;
+                const double v = std::max(std::max(col[0], col[layer]), std::max(col[2 * layer], col[3 * layer]));
+                t[size_t(z) * layer + i] = v;
+                lo = std::min(lo, v);
+                hi = std::max(hi, v);
+            }
+        const double margin = (rational ? 2e-5 : 2e-6) * (big + (hi - lo)) + 1e-30;
+        hi += margin;
+        // base rounded down to float, unit up, so that base + 255 unit >= hi.
+        base = float(lo);
+        if (double(base) > lo) base = std::nextafter(base, -std::numeric_limits<float>::infinity());
+        unit = float((hi - double(base)) / 255.0);
+        while (double(base) + 255.0 * double(unit) < hi) unit = std::nextafter(unit, std::numeric_limits<float>::infinity());
+        for (size_t i = 0; i < cells; ++i) {
+            const double need = t[i] + margin;
+            int b = unit > 0.0f ? int(std::ceil((need - double(base)) / double(unit))) : 0;
+            b = std::min(std::max(b, 0), 255);
+            while (b < 255 && double(base) + double(unit) * b < need) ++b;
+            qc[i] = uint8_t(b);
+        }
+        std::memcpy(out + size_t(c) * 8, &base, 4);
+        std::memcpy(out + size_t(c) * 8 + 4, &unit, 4);
+    }
 }
 
 void BrickField::build(const lattice::TLattice& lat, const double* control, int channels, bool threaded)
@@ -1400,6 +1495,83 @@ bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
     if (order <= 0) evalT<0>(x, b, vox, out);
     else if (order == 1) evalT<1>(x, b, vox, out);
     else evalT<2>(x, b, vox, out);
+    return true;
+}
+
+namespace {
+/// Where index point @a x (relative to the origin, in the domain) lies in brick @a b: the
+/// brick index of its cell's first function per axis, as evalT computes it.
+inline void cellOf(const double x[3], const int32_t vox[3], int shift, const std::array<int32_t, 3>& size, int32_t l[3])
+{
+    for (int a = 0; a < 3; ++a) {
+        const int32_t intervals = size[size_t(a)] >> shift;
+        const int32_t k = std::min(int32_t(x[a] * kInversePowers[shift]), intervals - 1);
+        l[a] = k - ((vox[a] & ~7) >> shift);
+    }
+}
+} // namespace
+
+__attribute__((always_inline)) inline double BrickField::cellBound(const Block& b, const double x[3], const int32_t vox[3], int c) const
+{
+    // Inlined into both callers: a sample that is evaluated pays for this too.
+    int32_t l[3];
+    cellOf(x, vox, b.shift, mSize, l);
+    const size_t c0 = size_t(b.dims[0] - 3), c1 = size_t(b.dims[1] - 3);
+    const uint8_t* bounds = b.coeffs + b.boundsAt;
+    float base, unit;
+    std::memcpy(&base, bounds + size_t(c) * 8, 4);
+    std::memcpy(&unit, bounds + size_t(c) * 8 + 4, 4);
+    const size_t cells = c0 * c1 * size_t(b.dims[2] - 3);
+    const size_t cell = size_t(l[0]) + c0 * (size_t(l[1]) + c1 * size_t(l[2]));
+    return double(base) + double(unit) * bounds[size_t(mChannels) * 8 + size_t(c) * cells + cell];
+}
+
+bool BrickField::upperBound(const Vec3d& p, int c, double& ub) const
+{
+    double x[3];
+    int32_t vox[3];
+    for (int a = 0; a < 3; ++a) {
+        x[a] = p[a] - mOrigin[a];
+        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
+        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
+    }
+    const size_t bi = blockAt(vox);
+    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
+    if (b.flags & kConstant) {
+        ub = b.value[c];
+        return true;
+    }
+    if (!b.boundsAt) return false;
+    ub = cellBound(b, x, vox, c);
+    return true;
+}
+
+bool BrickField::evalBelow(const Vec3d& p, double below, EvalResult& out, bool& bounded) const
+{
+    double x[3];
+    int32_t vox[3];
+    for (int a = 0; a < 3; ++a) {
+        x[a] = p[a] - mOrigin[a];
+        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
+        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
+    }
+    const size_t bi = blockAt(vox);
+    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
+    bounded = false;
+    if (b.flags & kConstant) {
+        out = EvalResult();
+        for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
+        return true;
+    }
+    if (b.boundsAt) {
+        const double ub = cellBound(b, x, vox, 0);
+        if (ub < below) {
+            bounded = true;
+            out.value[0] = ub;
+            return true;
+        }
+    }
+    evalT<0>(x, b, vox, out);
     return true;
 }
 

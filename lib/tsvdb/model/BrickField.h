@@ -24,6 +24,13 @@
 /// coefficient ratios N_g / D_g of the functions non-zero in the box (all D_g >= 0), which
 /// are tighter than the control values around it.
 ///
+/// After its coefficients a brick keeps, per cell of its spacing and channel, a byte: an upper
+/// bound of the value over the cell (the largest ratio N_g / D_g of the cell's 4 x 4 x 4
+/// functions as stored, plus a margin for the float rounding of evaluation, rounded up to
+/// 1/255 of the brick's range of those bounds). A renderer asks for it before evaluating
+/// (evalBelow()): a sample that cannot reach its threshold (in front of a fog volume's edge)
+/// costs a byte instead of a contraction. It costs about a fifth of a 16-bit brick's bytes.
+///
 /// A lazy field (buildLazy(), what an evaluation-only read makes) sums a block's brick on
 /// its first evaluation: a render sums only the blocks its rays and shadows reach.
 /// The build finds each block's anchors, stores the list of those of a block that is not
@@ -108,6 +115,18 @@ public:
     /// index-space derivatives, Hessian order xx, yy, zz, xy, xz, yz).
     /// @return false (and @a out untouched) outside the domain (a closed box).
     bool eval(const Vec3d& p, int order, EvalResult& out) const;
+    /// An upper bound @a ub of channel @a c's value over the cell of the block's spacing that
+    /// holds index point @a p (within 1/255 of the range of its brick's bounds above the
+    /// largest coefficient ratio of its functions, and above anything eval() returns there):
+    /// a byte per cell and channel, stored after the brick. Sums a lazy block's brick.
+    /// @return false (@a ub untouched) outside the domain, or where the brick keeps no bounds
+    /// (a float brick with a denominator).
+    bool upperBound(const Vec3d& p, int c, double& ub) const;
+    /// eval() of the value (order 0), unless the cell's upper bound of channel 0 is below
+    /// @a below: then @a bounded is set and out.value[0] is that bound (a sample that cannot
+    /// reach a threshold costs a byte read instead of an evaluation).
+    /// @return false (@a out untouched) outside the domain.
+    bool evalBelow(const Vec3d& p, double below, EvalResult& out, bool& bounded) const;
     /// How valueBounds treats a block of a lazy field whose brick is not summed.
     enum class Bounds {
         Coefficients, ///< sum the brick and bound by its coefficients (tightest)
@@ -129,6 +148,8 @@ private:
         uint8_t shift = 0;    ///< knot spacing 1 << shift
         uint8_t flags = 0;    ///< kConstant, kRational, kQuantised
         uint8_t dims[3] = {0, 0, 0}; ///< brick extent per axis: block voxels / spacing + 3
+        /// Offset of the brick's per-cell upper bounds from coeffs (0: it has none).
+        uint32_t boundsAt = 0;
         float value[kMaxChannels] = {0, 0, 0}; ///< the value of a constant block
         /// Per coefficient set (channels, then D) of a quantised brick: coefficient =
         /// lo + scale * (stored value + 32767).
@@ -156,6 +177,8 @@ private:
                size_t(vox[0] >> 3);
     }
     template <int Order> void evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const;
+    /// Channel @a c's upper bound over the cell of brick @a b (with bounds) holding x.
+    double cellBound(const Block& b, const double x[3], const int32_t vox[3], int c) const;
     /// The index box of block @a bi.
     lattice::IntBox blockBox(size_t bi) const;
     /// Block @a bi of a lazy field with its brick summed (on the first call).

@@ -104,6 +104,8 @@ struct Node {
     double t = 0.0;
     double o = 0.0;      ///< boundary field
     bool medium = false; ///< o >= threshold
+    /// false: not evaluated, o is only a bound (below the threshold; see node()).
+    bool known = true;
     double kappa[3] = {0, 0, 0};
     double emit[3] = {0, 0, 0};
 };
@@ -111,6 +113,7 @@ struct Node {
 /// Per-task statistics.
 struct Counters {
     uint64_t samples = 0, evaluations = 0, newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
+    uint64_t boundSkips = 0; ///< samples not evaluated: their cell's bound is below the threshold
     /// Evaluation output reused sample after sample (a fresh EvalResult zero-fills its 30
     /// doubles each time; not measurable on its own against this machine's noise).
     EvalResult result;
@@ -163,6 +166,10 @@ struct Renderer::Impl {
     openvdb::FloatTree::Ptr errorTree; // block coordinate -> mean error (adaptive sampling)
     int log2Block = 3;
     double boundaryThreshold = 0.0;
+    /// Samples bounded below the threshold by their cell are not evaluated (node()): with
+    /// skipping (samples inside active blocks), where the boundary field grows with the value.
+    bool boundSkip = false;
+    double valueThreshold = 0.0; ///< the scalar value where the boundary field reaches its threshold
     /// Surface: the boundary field is surfSign (v - iso), non-negative inside.
     double iso = 0.0, surfSign = 1.0;
     Vec3d ext{1.0}, albedo{1.0};
@@ -274,13 +281,30 @@ struct Renderer::Impl {
         }
     }
 
-    Node node(const Vec3d& org, const Vec3d& dir, double t, Counters& c) const
+    Node node(const Vec3d& org, const Vec3d& dir, double t, Counters& c, bool bounded = true) const
     {
         Node n;
         n.t = t;
         const Vec3d p = org + dir * t;
         EvalResult& r = c.result;
-        scalarAt(p, 0, r, c);
+        if (bounded && boundSkip) {
+            // A sample whose cell bounds the scalar below the threshold is outside the medium,
+            // whatever its value: it is not evaluated unless a crossing needs its value.
+            bool below = false;
+            if (!scalarField->evalBelow(p, valueThreshold, r, below)) {
+                r = EvalResult();
+                r.value[0] = scalar->background()[0];
+            }
+            if (below) {
+                ++c.boundSkips;
+                n.o = boundary(r.value[0]);
+                n.known = false;
+                return n;
+            }
+            ++c.evaluations;
+        } else {
+            scalarAt(p, 0, r, c);
+        }
         n.o = boundary(r.value[0]);
         n.medium = n.o >= boundaryThreshold;
         if (n.medium) shade(p, r.value[0], n, c);
@@ -290,8 +314,12 @@ struct Renderer::Impl {
     /// The crossing of the boundary field through the threshold between nodes a and b (one
     /// in the medium, one not): Newton on o(t) - s with d o/dt = grad o . dir, kept inside
     /// the shrinking bracket by bisection steps.
-    Node crossing(const Vec3d& org, const Vec3d& dir, const Node& a, const Node& b, double tol, Counters& c) const
+    Node crossing(const Vec3d& org, const Vec3d& dir, const Node& a0, const Node& b0, double tol, Counters& c) const
     {
+        // The end outside the medium may have been bounded, not evaluated: its value starts
+        // the secant step.
+        const Node a = a0.known ? a0 : node(org, dir, a0.t, c, false);
+        const Node b = b0.known ? b0 : node(org, dir, b0.t, c, false);
         ++c.newtonSolves;
         const double s0 = boundaryThreshold;
         double lo = a.t, hi = b.t;
@@ -523,6 +551,10 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         im.surfSign = im.scalar->background()[0] > im.iso ? -1.0 : 1.0;
         im.boundaryThreshold = 0.0;
     }
+    im.boundSkip = settings.skip && settings.cellBounds && mChoice.shading != Shading::Transfer &&
+                   !(mChoice.shading == Shading::Surface && im.surfSign < 0.0);
+    // boundary(v) = v, or v - iso for a surface: below the threshold exactly where v is below this.
+    im.valueThreshold = im.boundaryThreshold + (mChoice.shading == Shading::Surface ? im.iso : 0.0);
     // The scalar (and colour) as bricks of uniform B-spline coefficients in 16 bits, exact to
     // a reported bound (model/BrickField.h): no Bezier extraction while rendering, and memory
     // in proportion to the blocks.
@@ -736,7 +768,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
     constexpr int kTile = 16;
     const int tilesX = (img.width() + kTile - 1) / kTile, tilesY = (img.height() + kTile - 1) / kTile;
     const size_t ntiles = size_t(tilesX) * size_t(tilesY);
-    std::atomic<uint64_t> aSamples{0}, aEvals{0}, aSolves{0}, aIters{0}, aFails{0};
+    std::atomic<uint64_t> aSamples{0}, aEvals{0}, aSolves{0}, aIters{0}, aFails{0}, aBoundSkips{0};
     std::atomic<size_t> tilesDone{0};
     std::atomic<bool> cancelled{false};
     std::mutex progressMutex;
@@ -782,6 +814,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         aSolves += c.newtonSolves;
         aIters += c.newtonIterations;
         aFails += c.newtonFailures;
+        aBoundSkips += c.boundSkips;
     };
     util::forRange(ntiles, threaded, 1, renderTiles);
     if (cancelled) throw Cancelled("render cancelled");
@@ -793,6 +826,7 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->newtonSolves = aSolves;
         stats->newtonIterations = aIters;
         stats->newtonFailures = aFails;
+        stats->boundSkips = aBoundSkips;
         stats->blocks = im.blocks;
         stats->visibleBlocks = im.visibleBlocks;
         stats->shadowGridPoints = im.shadowPoints;

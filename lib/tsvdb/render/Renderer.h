@@ -89,6 +89,11 @@ struct RenderSettings {
     bool jitter = true;
     bool skip = true;         ///< empty-space skipping (false: march the whole domain box)
     int skipBoxSize = 8;      ///< edge of the skipping boxes in voxels (1, 2, 4 or 8 = a block)
+    /// With skipping: a sample whose cell's upper bound of the scalar (BrickField::upperBound)
+    /// keeps it below the threshold is not evaluated, unless a boundary crossing needs its
+    /// value (the image is the same bits either way). Not for transfer functions, whose
+    /// opacity need not grow with the value.
+    bool cellBounds = true;
     double newtonTolerance = 1e-4; ///< voxels (Newton converges quadratically: the last step is far smaller)
     /// Newton tolerance for the crossings after a ray's first (exits and re-entries): they
     /// only end compositing segments, where an error dt changes alpha by about kappa dt, while
@@ -136,6 +141,7 @@ openvdb::BBoxd activeBlocksIndexBox(const model::TSplineVolume& model);
 struct RenderStats {
     uint64_t rays = 0, samples = 0, evaluations = 0;
     uint64_t newtonSolves = 0, newtonIterations = 0, newtonFailures = 0;
+    uint64_t boundSkips = 0; ///< samples bounded below the threshold, not evaluated (cellBounds)
     uint64_t blocks = 0, visibleBlocks = 0; ///< active blocks; skipping boxes in the BVH
     double setupSeconds = 0.0, renderSeconds = 0.0;
     size_t shadowGridPoints = 0;
