@@ -291,6 +291,91 @@ TEST(TestTLattice, StructureBitsGiveTheSerialNodeOrder)
     }
 }
 
+TEST(TestTLattice, LeafLocatorFromStructureBitsMatchesTheOctreesLocator)
+{
+    // The evaluation-only read builds the locator from the structure bits, with no octree:
+    // the same leaves, knots and vertex keys as the locator of the built lattice, and the
+    // same refusals (and messages) as setStructureBits.
+    std::mt19937_64 rng(41);
+    const struct {
+        Coord origin;
+        int root;
+        Coord counts;
+        int splits;
+    } cases[] = {{Coord(-8, 0, 8), 8, Coord(5, 3, 4), 200}, {Coord(0), 16, Coord(2, 1, 2), 60},
+                 {Coord(4, -4, 0), 4, Coord(3, 3, 3), 80}, {Coord(0), 32, Coord(1, 2, 1), 90}};
+    for (const auto& cs : cases) {
+        TLattice lat = randomLattice(rng, cs.origin, cs.root, cs.counts, cs.splits);
+        lat.build();
+        const std::vector<bool> bits = lat.structureBits();
+        const lattice::LeafLocator fromTree(lat);
+        TLattice shell(lat.origin(), lat.rootSize(), lat.rootCounts());
+        const lattice::LeafLocator fromBits(shell, bits);
+        EXPECT_FALSE(fromBits.needsLattice());
+        const lattice::IntBox dom = lat.domain();
+        for (int32_t x = dom.lo[0]; x < dom.hi[0]; ++x)
+            for (int32_t y = dom.lo[1]; y < dom.hi[1]; ++y)
+                for (int32_t z = dom.lo[2]; z < dom.hi[2]; ++z) {
+                    Coord la, lb;
+                    int32_t sa = 0, sb = 0;
+                    fromTree.leaf(Coord(x, y, z), la, sa);
+                    fromBits.leaf(Coord(x, y, z), lb, sb);
+                    ASSERT_TRUE(la == lb && sa == sb) << Coord(x, y, z);
+                }
+        for (size_t a = 0; a < lat.anchorCount(); ++a) {
+            const lattice::Anchor& an = lat.anchors()[a];
+            std::array<lattice::IntKnots, 3> ka, kb;
+            fromTree.knots(an.position, an.phantom, ka);
+            fromBits.knots(an.position, an.phantom, kb);
+            EXPECT_TRUE(ka == kb) << "anchor " << a;
+        }
+        std::vector<uint64_t, lattice::DefaultInitAllocator<uint64_t>> va, vb;
+        fromTree.vertexKeys(va);
+        fromBits.vertexKeys(vb);
+        EXPECT_TRUE(va == vb);
+        TLattice keysOnly(lat.origin(), lat.rootSize(), lat.rootCounts());
+        keysOnly.buildKeysWithoutOctree(fromBits);
+        EXPECT_EQ(keysOnly.anchorKeys(), lat.anchorKeys());
+
+        // Bad bits: refused as setStructureBits refuses them, word for word.
+        auto message = [&](auto&& f) {
+            try {
+                f();
+            } catch (const ValueError& e) {
+                return std::string(e.what());
+            }
+            return std::string("accepted");
+        };
+        std::vector<std::vector<bool>> bad;
+        bad.push_back(bits);
+        bad.back().push_back(false); // a bit too many
+        bad.push_back(bits);
+        bad.back().resize(bits.size() - 1); // a bit too few
+        bad.push_back(bits);
+        bad.back().resize(bits.size() - 8); // a whole split's children missing
+        bad.push_back(bits);
+        bad.back().insert(bad.back().begin(), 8, false); // eight bits too many, all leaves
+        for (size_t i = 0; i < bad.size(); ++i) {
+            TLattice t(lat.origin(), lat.rootSize(), lat.rootCounts());
+            const std::string expected = message([&] { t.setStructureBits(bad[i]); });
+            const std::string got = message([&] { lattice::LeafLocator l(shell, bad[i]); });
+            EXPECT_NE(expected, "accepted") << "bad bits " << i;
+            EXPECT_EQ(got, expected) << "bad bits " << i;
+        }
+    }
+    // A split of a one-voxel cell: a 1-voxel root split once.
+    TLattice one(Coord(0), 1, Coord(1, 1, 1));
+    std::vector<bool> split(9, false);
+    split[0] = true;
+    std::string msg;
+    try {
+        lattice::LeafLocator l(one, split);
+    } catch (const ValueError& e) {
+        msg = e.what();
+    }
+    EXPECT_EQ(msg, "lattice structure splits a one-voxel cell");
+}
+
 TEST(TestTLattice, PointQueries)
 {
     std::mt19937_64 rng(3);

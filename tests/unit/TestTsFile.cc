@@ -221,14 +221,20 @@ TEST(TestTsFile, EveryTruncationIsAFormatError)
     for (bool quantised : {false, true}) {
     const auto bytes = io::serializeModel(sampleModel(3, 1, quantised));
     ASSERT_LT(bytes.size(), 20000u);
-    for (size_t n = 0; n < bytes.size(); ++n) {
-        try {
-            io::deserializeModel(bytes.data(), n, "cut.ts");
-            ADD_FAILURE() << "truncation at " << n << " was accepted";
-        } catch (const FormatError& e) {
-            EXPECT_EQ(std::string(e.what()).rfind("cut.ts", 0), 0u) << e.what();
+    // The evaluation-only read (bricks, no octree: the leaf locator from the structure bits)
+    // checks what the full read checks.
+    io::ReadOptions lean;
+    lean.extraction = model::Extraction::Bricks;
+    lean.evaluationOnly = true;
+    for (size_t n = 0; n < bytes.size(); ++n)
+        for (const io::ReadOptions& ro : {io::ReadOptions(), lean}) {
+            try {
+                io::deserializeModel(bytes.data(), n, "cut.ts", ro);
+                ADD_FAILURE() << "truncation at " << n << " was accepted";
+            } catch (const FormatError& e) {
+                EXPECT_EQ(std::string(e.what()).rfind("cut.ts", 0), 0u) << e.what();
+            }
         }
-    }
     }
 }
 
@@ -244,8 +250,14 @@ TEST(TestTsFile, RandomCorruptionNeverCrashes)
         for (int f = 0; f < flips; ++f) b[rng() % b.size()] = uint8_t(rng());
         // Half the trials fix the checksums so that the semantic checks are exercised too.
         if (trial % 2) patchCrcs(b);
+        // Half the trials read for evaluation only (the leaf locator from the bits).
+        io::ReadOptions ro;
+        if (trial % 4 >= 2) {
+            ro.extraction = model::Extraction::Bricks;
+            ro.evaluationOnly = true;
+        }
         try {
-            model::TSplineVolume m = io::deserializeModel(b.data(), b.size(), "bad.ts");
+            model::TSplineVolume m = io::deserializeModel(b.data(), b.size(), "bad.ts", ro);
             ++accepted; // a valid model: it must be usable
             model::EvalResult r;
             if (m.attributeCount()) m.evalIndex(0, Vec3d(0, 4, 12), 1, r, false);

@@ -438,8 +438,20 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
         bits.resize(static_cast<size_t>(nbits));
         for (size_t i = 0; i < bits.size(); ++i) bits[i] = (packed[i >> 3] >> (i & 7)) & 1;
     }
+    // Evaluation only, roots small enough for the locator's map, and not a large mostly
+    // coarse domain (TLattice::buildKeys' rule): the locator straight from the bits, with no
+    // octree (the map and the keys are all the bricks need).
+    std::unique_ptr<lattice::LeafLocator> locator;
+    bool noOctree = false;
+    if (evaluationOnly && lat.rootSize() <= lattice::LeafLocator::kMaxMappedRoot) {
+        const lattice::IntBox d = lat.domain();
+        const double points = double(d.hi[0] - d.lo[0] + 1) * double(d.hi[1] - d.lo[1] + 1) * double(d.hi[2] - d.lo[2] + 1);
+        const size_t ones = size_t(std::count(bits.begin(), bits.end(), true));
+        noOctree = points <= 64.0 * double(size_t(lat.rootCount()) + 7 * ones);
+    }
     try {
-        lat.setStructureBits(bits);
+        if (noOctree) locator.reset(new lattice::LeafLocator(lat, bits, /*threaded=*/true));
+        else lat.setStructureBits(bits);
     } catch (const ValueError& e) {
         r.fail("attribute '" + name + "': " + e.what());
     }
@@ -451,8 +463,9 @@ model::Attribute readAttribute(Reader& r, const model::TSplineVolume& m, uint32_
         r.fail("attribute '" + name + "': " + std::to_string(nanchor) + " control points exceed the section");
     // Evaluation only: the anchors' keys suffice to decode the values and build the bricks,
     // and they come from the leaf locator that the bricks need anyway.
-    std::unique_ptr<lattice::LeafLocator> locator;
-    if (evaluationOnly) {
+    if (noOctree) {
+        lat.buildKeysWithoutOctree(*locator);
+    } else if (evaluationOnly) {
         locator.reset(new lattice::LeafLocator(lat, /*threaded=*/true));
         lat.buildKeys(*locator, /*releaseOctree=*/true); // the read's peak memory otherwise
     } else {

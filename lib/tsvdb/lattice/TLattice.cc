@@ -232,6 +232,17 @@ void TLattice::buildKeys(const LeafLocator& locator, bool releaseOctree)
     mKeysBuilt = true;
 }
 
+void TLattice::buildKeysWithoutOctree(const LeafLocator& locator)
+{
+    if (locator.needsLattice()) throw ValueError("TLattice::buildKeysWithoutOctree: the locator has no map");
+    std::vector<Node>().swap(mNodes);
+    mBuilt = false;
+    std::vector<uint64_t, DefaultInitAllocator<uint64_t>> vertices;
+    locator.vertexKeys(vertices);
+    anchorsFromVertices(/*keysOnly=*/true, vertices);
+    mKeysBuilt = true;
+}
+
 int32_t TLattice::leafNodeAt(const Coord& p, const std::array<int, 3>& dir) const
 {
     const int32_t root = rootToward(p, dir);
@@ -639,40 +650,22 @@ void TLattice::anchorsFromVertices(bool keysOnly, const std::vector<uint64_t, De
     });
 }
 
-LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
-    : mLattice(&lat), mOrigin(lat.origin()), mRootCounts(lat.rootCounts()), mDomain(lat.domain())
+template <class ForEachLeaf>
+void LeafLocator::buildMaps(int32_t R, const ForEachLeaf& forEachLeaf, bool threaded)
 {
-    const int32_t R = lat.rootSize();
-    while ((int32_t(1) << mLog2Root) < R) ++mLog2Root;
-    mMapped = R <= kMaxMappedRoot;
-    if (!mMapped) return;
-    const std::vector<Node>& nodes = lat.nodes();
-    const size_t nroot = size_t(lat.rootCount()), vol = size_t(R) * size_t(R) * size_t(R);
-    mRootAt.assign(nroot, -1);
     const size_t rc[3] = {size_t(mRootCounts[0]), size_t(mRootCounts[1]), size_t(mRootCounts[2])};
+    const size_t nroot = rc[0] * rc[1] * rc[2], vol = size_t(R) * size_t(R) * size_t(R);
+    mRootAt.assign(nroot, -1);
     auto latticeRoot = [&](size_t i) { // our root i (z fastest) as the lattice's index (x fastest)
         const size_t z = i % rc[2], y = (i / rc[2]) % rc[1], x = i / (rc[2] * rc[1]);
         return (z * rc[1] + y) * rc[0] + x;
-    };
-    // fn(leaf, log2 of its edge) for every leaf under root node r.
-    auto forEachLeaf = [&](size_t r, std::vector<int32_t>& stack, const auto& fn) {
-        stack.assign(1, int32_t(r));
-        while (!stack.empty()) {
-            const Node& nd = nodes[size_t(stack.back())];
-            stack.pop_back();
-            if (!nd.isLeaf()) {
-                for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
-                continue;
-            }
-            fn(nd, 31 - __builtin_clz(uint32_t(nd.size)));
-        }
     };
     // Per root, the sizes of its leaves: one (no map) or several.
     util::forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
         std::vector<int32_t> stack;
         for (size_t i = b; i < e; ++i) {
             int32_t lo = 31, hi = 0;
-            forEachLeaf(latticeRoot(i), stack, [&](const Node&, int32_t lg) {
+            forEachLeaf(latticeRoot(i), stack, [&](const Coord&, int32_t, int32_t lg) {
                 lo = std::min(lo, lg);
                 hi = std::max(hi, lg);
             });
@@ -705,17 +698,96 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
         for (size_t i = b; i < e; ++i) {
             if (mRootAt[i] < 0) continue;
             uint8_t* map = mLevels.data() + size_t(mRootAt[i]) * vol;
-            const size_t r = latticeRoot(i);
-            const Coord ro = nodes[r].origin;
-            forEachLeaf(r, stack, [&](const Node& nd, int32_t lg) {
-                const Coord o = nd.origin - ro;
-                for (int32_t x = o[0]; x < o[0] + nd.size; ++x)
-                    for (int32_t y = o[1]; y < o[1] + nd.size; ++y)
+            forEachLeaf(latticeRoot(i), stack, [&](const Coord& o, int32_t size, int32_t lg) {
+                for (int32_t x = o[0]; x < o[0] + size; ++x)
+                    for (int32_t y = o[1]; y < o[1] + size; ++y)
                         std::memset(map + (size_t(x) * size_t(R) + size_t(y)) * size_t(R) + size_t(o[2]), lg,
-                                    size_t(nd.size));
+                                    size_t(size));
             });
         }
     });
+}
+
+LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
+    : mLattice(&lat), mOrigin(lat.origin()), mRootCounts(lat.rootCounts()), mDomain(lat.domain())
+{
+    const int32_t R = lat.rootSize();
+    while ((int32_t(1) << mLog2Root) < R) ++mLog2Root;
+    mMapped = R <= kMaxMappedRoot;
+    if (!mMapped) return;
+    const std::vector<Node>& nodes = lat.nodes();
+    // fn(leaf origin relative to the root's, edge, log2 of it) for every leaf under root node r.
+    auto forEachLeaf = [&](size_t r, std::vector<int32_t>& stack, const auto& fn) {
+        const Coord ro = nodes[r].origin;
+        stack.assign(1, int32_t(r));
+        while (!stack.empty()) {
+            const Node& nd = nodes[size_t(stack.back())];
+            stack.pop_back();
+            if (!nd.isLeaf()) {
+                for (int c = 0; c < 8; ++c) stack.push_back(nd.firstChild + c);
+                continue;
+            }
+            fn(nd.origin - ro, nd.size, 31 - __builtin_clz(uint32_t(nd.size)));
+        }
+    };
+    buildMaps(R, forEachLeaf, threaded);
+}
+
+LeafLocator::LeafLocator(const TLattice& shell, const std::vector<bool>& bits, bool threaded)
+    : mLattice(nullptr), mOrigin(shell.origin()), mRootCounts(shell.rootCounts()), mDomain(shell.domain())
+{
+    const int32_t R = shell.rootSize();
+    while ((int32_t(1) << mLog2Root) < R) ++mLog2Root;
+    mMapped = R <= kMaxMappedRoot;
+    if (!mMapped) throw ValueError("LeafLocator: roots of " + std::to_string(R) + " voxels need the octree");
+    // The checks of TLattice::setStructureBits, and each root's run of the pre-order bits (a
+    // split bit is followed by its eight children's subtrees): a walk of edges alone.
+    const size_t nroot = size_t(shell.rootCount());
+    const size_t ones = size_t(std::count(bits.begin(), bits.end(), true));
+    if (bits.size() != nroot + 8 * ones)
+        throw ValueError("lattice structure has " + std::to_string(bits.size()) + " bits for " +
+                         std::to_string(nroot + 8 * ones) + " nodes");
+    std::vector<size_t> bitAt(nroot + 1);
+    {
+        std::vector<int32_t> stack;
+        size_t pos = 0;
+        for (size_t r = 0; r < nroot; ++r) {
+            bitAt[r] = pos;
+            stack.assign(1, R);
+            while (!stack.empty()) {
+                const int32_t size = stack.back();
+                stack.pop_back();
+                if (pos >= bits.size()) throw ValueError("lattice structure bits end early");
+                if (!bits[pos++]) continue;
+                if (size < 2) throw ValueError("lattice structure splits a one-voxel cell");
+                stack.insert(stack.end(), 8, size / 2);
+            }
+        }
+        if (pos != bits.size()) throw ValueError("lattice structure has trailing bits");
+        bitAt[nroot] = pos;
+    }
+    // Leaves in the order of the octree's: a split's children by their index c (x the low bit).
+    struct Pending {
+        Coord o;
+        int32_t size;
+    };
+    auto forEachLeaf = [&](size_t r, std::vector<int32_t>&, const auto& fn) {
+        std::vector<Pending> todo;
+        size_t pos = bitAt[r];
+        todo.assign(1, Pending{Coord(0), R});
+        while (!todo.empty()) {
+            const Pending nd = todo.back();
+            todo.pop_back();
+            if (!bits[pos++]) {
+                fn(nd.o, nd.size, 31 - __builtin_clz(uint32_t(nd.size)));
+                continue;
+            }
+            const int32_t half = nd.size / 2;
+            for (int c = 7; c >= 0; --c)
+                todo.push_back(Pending{nd.o + Coord((c & 1) ? half : 0, (c & 2) ? half : 0, (c & 4) ? half : 0), half});
+        }
+    };
+    buildMaps(R, forEachLeaf, threaded);
 }
 
 void LeafLocator::vertexKeys(std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& out, bool threaded) const

@@ -163,6 +163,10 @@ public:
     /// of the lattice): the lattice is then left holding only its keys, for a caller that
     /// takes them (releaseAnchorKeys()) and drops it, such as the evaluation-only read.
     void buildKeys(const LeafLocator& locator, bool releaseOctree = false);
+    /// The anchor keys of the structure @a locator was built from (LeafLocator's constructor
+    /// from structure bits), for a lattice without its octree: the vertex keys of the
+    /// locator's map. The lattice keeps no octree (only its keys are valid).
+    void buildKeysWithoutOctree(const LeafLocator& locator);
     /// Whether anchorKeys() is current (after build() or buildKeys()).
     bool hasAnchorKeys() const { return mKeysBuilt; }
     /// Whether the elements and their anchor lists are available (a full build).
@@ -453,6 +457,12 @@ class LeafLocator {
 public:
     static constexpr int32_t kMaxMappedRoot = 32;
     explicit LeafLocator(const TLattice& lattice, bool threaded = true);
+    /// The same straight from the pre-order structure bits of TLattice::setStructureBits for
+    /// a lattice (of no structure yet) like @a shell, without building its octree (what an
+    /// evaluation-only read needs: the map, then TLattice::buildKeys(const LeafLocator&)).
+    /// Roots of at most kMaxMappedRoot voxels only. The locator does not need @a shell.
+    /// @throw ValueError on the inconsistencies setStructureBits refuses, with its messages.
+    LeafLocator(const TLattice& shell, const std::vector<bool>& bits, bool threaded = true);
     /// Whether the lattice must outlive the locator (roots above kMaxMappedRoot); otherwise
     /// the locator holds all it needs.
     bool needsLattice() const { return !mMapped; }
@@ -518,6 +528,9 @@ private:
         return mLevels[(size_t(at) << (3 * L)) + ((size_t(rel[0] & m) << L | size_t(rel[1] & m)) << L | size_t(rel[2] & m))];
     }
     void descend(const Coord& v, Coord& lo, int32_t& size) const;
+    /// The maps from forEachLeaf(lattice root r, stack, fn), which calls fn(leaf origin
+    /// relative to the root's, leaf edge, log2 of it) for every leaf of root r.
+    template <class ForEachLeaf> void buildMaps(int32_t rootSize, const ForEachLeaf& forEachLeaf, bool threaded);
     template <int A> int32_t stepAlong(const Coord& p, int sgn) const;
     const TLattice* mLattice;
     Coord mOrigin, mRootCounts;
