@@ -1476,17 +1476,24 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     for (int ch = 0; ch < mChannels; ++ch) storeQuotient<Order>(rr[ch], rational ? rr[mChannels] : nullptr, ch, out);
 }
 
+inline const BrickField::Block* BrickField::blockOf(const Vec3d& p, double x[3], int32_t vox[3]) const
+{
+    for (int a = 0; a < 3; ++a) {
+        x[a] = p[a] - mOrigin[a];
+        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return nullptr;
+        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
+    }
+    const size_t bi = blockAt(vox);
+    return (mBlocks[bi].flags & kLazy) ? &lazyBlock(bi) : &mBlocks[bi];
+}
+
 bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
 {
     double x[3];
     int32_t vox[3];
-    for (int a = 0; a < 3; ++a) {
-        x[a] = p[a] - mOrigin[a];
-        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
-        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
-    }
-    const size_t bi = blockAt(vox);
-    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
+    const Block* bp = blockOf(p, x, vox);
+    if (!bp) return false;
+    const Block& b = *bp;
     if (b.flags & kConstant) {
         out = EvalResult();
         for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
@@ -1513,7 +1520,6 @@ inline void cellOf(const double x[3], const int32_t vox[3], int shift, const std
 
 __attribute__((always_inline)) inline double BrickField::cellBound(const Block& b, const double x[3], const int32_t vox[3], int c) const
 {
-    // Inlined into both callers: a sample that is evaluated pays for this too.
     int32_t l[3];
     cellOf(x, vox, b.shift, mSize, l);
     const size_t c0 = size_t(b.dims[0] - 3), c1 = size_t(b.dims[1] - 3);
@@ -1530,13 +1536,9 @@ bool BrickField::upperBound(const Vec3d& p, int c, double& ub) const
 {
     double x[3];
     int32_t vox[3];
-    for (int a = 0; a < 3; ++a) {
-        x[a] = p[a] - mOrigin[a];
-        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
-        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
-    }
-    const size_t bi = blockAt(vox);
-    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
+    const Block* bp = blockOf(p, x, vox);
+    if (!bp) return false;
+    const Block& b = *bp;
     if (b.flags & kConstant) {
         ub = b.value[c];
         return true;
@@ -1550,13 +1552,9 @@ bool BrickField::evalBelow(const Vec3d& p, double below, EvalResult& out, bool& 
 {
     double x[3];
     int32_t vox[3];
-    for (int a = 0; a < 3; ++a) {
-        x[a] = p[a] - mOrigin[a];
-        if (!(x[a] >= 0.0 && x[a] <= double(mSize[size_t(a)]))) return false;
-        vox[a] = std::min(int32_t(x[a]), mSize[size_t(a)] - 1);
-    }
-    const size_t bi = blockAt(vox);
-    const Block& b = (mBlocks[bi].flags & kLazy) ? lazyBlock(bi) : mBlocks[bi];
+    const Block* bp = blockOf(p, x, vox);
+    if (!bp) return false;
+    const Block& b = *bp;
     bounded = false;
     if (b.flags & kConstant) {
         out = EvalResult();

@@ -179,6 +179,9 @@ private:
     template <int Order> void evalT(const double x[3], const Block& b, const int32_t vox[3], EvalResult& out) const;
     /// Channel @a c's upper bound over the cell of brick @a b (with bounds) holding x.
     double cellBound(const Block& b, const double x[3], const int32_t vox[3], int c) const;
+    /// The block holding index point @a p, with @a x (p relative to the origin) and @a vox
+    /// (its voxel); a lazy block's brick summed. Null outside the domain (a closed box).
+    const Block* blockOf(const Vec3d& p, double x[3], int32_t vox[3]) const;
     /// The index box of block @a bi.
     lattice::IntBox blockBox(size_t bi) const;
     /// Block @a bi of a lazy field with its brick summed (on the first call).
