@@ -1476,6 +1476,16 @@ void BrickField::evalT(const double x[3], const Block& b, const int32_t vox[3], 
     for (int ch = 0; ch < mChannels; ++ch) storeQuotient<Order>(rr[ch], rational ? rr[mChannels] : nullptr, ch, out);
 }
 
+namespace {
+/// The result of evaluating a constant block: its values, no derivatives. @return true.
+inline bool constantResult(const float* value, int channels, EvalResult& out)
+{
+    out = EvalResult();
+    for (int c = 0; c < channels; ++c) out.value[c] = value[c];
+    return true;
+}
+} // namespace
+
 inline const BrickField::Block* BrickField::blockOf(const Vec3d& p, double x[3], int32_t vox[3]) const
 {
     for (int a = 0; a < 3; ++a) {
@@ -1494,11 +1504,7 @@ bool BrickField::eval(const Vec3d& p, int order, EvalResult& out) const
     const Block* bp = blockOf(p, x, vox);
     if (!bp) return false;
     const Block& b = *bp;
-    if (b.flags & kConstant) {
-        out = EvalResult();
-        for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
-        return true;
-    }
+    if (b.flags & kConstant) return constantResult(b.value, mChannels, out);
     if (order <= 0) evalT<0>(x, b, vox, out);
     else if (order == 1) evalT<1>(x, b, vox, out);
     else evalT<2>(x, b, vox, out);
@@ -1556,11 +1562,7 @@ bool BrickField::evalBelow(const Vec3d& p, double below, EvalResult& out, bool& 
     if (!bp) return false;
     const Block& b = *bp;
     bounded = false;
-    if (b.flags & kConstant) {
-        out = EvalResult();
-        for (int c = 0; c < mChannels; ++c) out.value[c] = b.value[c];
-        return true;
-    }
+    if (b.flags & kConstant) return constantResult(b.value, mChannels, out);
     if (b.boundsAt) {
         const double ub = cellBound(b, x, vox, 0);
         if (ub < below) {
