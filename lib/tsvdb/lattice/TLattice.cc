@@ -662,10 +662,9 @@ void LeafLocator::buildMaps(int32_t R, const ForEachLeaf& forEachLeaf, bool thre
     };
     // Per root, the sizes of its leaves: one (no map) or several.
     util::forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
-        std::vector<int32_t> stack;
         for (size_t i = b; i < e; ++i) {
             int32_t lo = 31, hi = 0;
-            forEachLeaf(latticeRoot(i), stack, [&](const Coord&, int32_t, int32_t lg) {
+            forEachLeaf(latticeRoot(i), [&](const Coord&, int32_t, int32_t lg) {
                 lo = std::min(lo, lg);
                 hi = std::max(hi, lg);
             });
@@ -694,11 +693,10 @@ void LeafLocator::buildMaps(int32_t R, const ForEachLeaf& forEachLeaf, bool thre
     });
     mLevels.resize(size_t(at) * vol);
     util::forRange(nroot, threaded, 16, [&](size_t b, size_t e) {
-        std::vector<int32_t> stack;
         for (size_t i = b; i < e; ++i) {
             if (mRootAt[i] < 0) continue;
             uint8_t* map = mLevels.data() + size_t(mRootAt[i]) * vol;
-            forEachLeaf(latticeRoot(i), stack, [&](const Coord& o, int32_t size, int32_t lg) {
+            forEachLeaf(latticeRoot(i), [&](const Coord& o, int32_t size, int32_t lg) {
                 for (int32_t x = o[0]; x < o[0] + size; ++x)
                     for (int32_t y = o[1]; y < o[1] + size; ++y)
                         std::memset(map + (size_t(x) * size_t(R) + size_t(y)) * size_t(R) + size_t(o[2]), lg,
@@ -717,9 +715,9 @@ LeafLocator::LeafLocator(const TLattice& lat, bool threaded)
     if (!mMapped) return;
     const std::vector<Node>& nodes = lat.nodes();
     // fn(leaf origin relative to the root's, edge, log2 of it) for every leaf under root node r.
-    auto forEachLeaf = [&](size_t r, std::vector<int32_t>& stack, const auto& fn) {
+    auto forEachLeaf = [&](size_t r, const auto& fn) {
         const Coord ro = nodes[r].origin;
-        stack.assign(1, int32_t(r));
+        std::vector<int32_t> stack(1, int32_t(r));
         while (!stack.empty()) {
             const Node& nd = nodes[size_t(stack.back())];
             stack.pop_back();
@@ -771,10 +769,9 @@ LeafLocator::LeafLocator(const TLattice& shell, const std::vector<bool>& bits, b
         Coord o;
         int32_t size;
     };
-    auto forEachLeaf = [&](size_t r, std::vector<int32_t>&, const auto& fn) {
-        std::vector<Pending> todo;
+    auto forEachLeaf = [&](size_t r, const auto& fn) {
+        std::vector<Pending> todo(1, Pending{Coord(0), R});
         size_t pos = bitAt[r];
-        todo.assign(1, Pending{Coord(0), R});
         while (!todo.empty()) {
             const Pending nd = todo.back();
             todo.pop_back();

@@ -528,7 +528,7 @@ private:
         return mLevels[(size_t(at) << (3 * L)) + ((size_t(rel[0] & m) << L | size_t(rel[1] & m)) << L | size_t(rel[2] & m))];
     }
     void descend(const Coord& v, Coord& lo, int32_t& size) const;
-    /// The maps from forEachLeaf(lattice root r, stack, fn), which calls fn(leaf origin
+    /// The maps from forEachLeaf(lattice root r, fn), which calls fn(leaf origin
     /// relative to the root's, leaf edge, log2 of it) for every leaf of root r.
     template <class ForEachLeaf> void buildMaps(int32_t rootSize, const ForEachLeaf& forEachLeaf, bool threaded);
     template <int A> int32_t stepAlong(const Coord& p, int sgn) const;

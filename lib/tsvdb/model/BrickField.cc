@@ -584,7 +584,8 @@ inline size_t unityMaskBytes(const int32_t m[3])
 
 /// Per-cell upper bounds of a brick (after its coefficient sets and unity mask, 4-aligned):
 /// per channel a float base and a float unit, then per channel one byte per cell, the
-/// cell's bound being base + unit x byte. A base that is NaN says the brick has none.
+/// cell's bound being base + unit x byte. A float brick with a denominator (one near zero)
+/// has none: no bound there is worth its margin.
 inline size_t cellCount(const int32_t m[3]) { return size_t(m[0] - 3) * size_t(m[1] - 3) * size_t(m[2] - 3); }
 inline size_t boundsOffset(const int32_t m[3], int sets, size_t bytes, bool rational)
 {
@@ -902,8 +903,9 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
     const bool quantise = dmin >= 1.0 / 16;
     const size_t bytes = quantise ? sizeof(int16_t) : sizeof(float);
     const size_t at = (store.size() + 3) & ~size_t(3);
+    const bool bounded = unity || quantise;
     const size_t boundsAt = boundsOffset(m, sets, bytes, !unity);
-    store.resize(at + boundsAt + boundsBytes(m, channels));
+    store.resize(at + boundsAt + (bounded ? boundsBytes(m, channels) : 0));
     uint8_t* dst = store.data() + at;
     if (!unity) {
         // Per cell, whether the 64 denominator coefficients of its functions are all one:
@@ -972,8 +974,8 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
             sc.quantError[c] = std::max(sc.quantError[c], bound);
         }
     }
-    writeCellBounds(blk, dst, m, channels, dst + boundsAt, sc);
-    blk.boundsAt = (blk.flags & kRational) && !quantise ? 0 : uint32_t(boundsAt);
+    if (bounded) writeCellBounds(blk, dst, m, channels, dst + boundsAt, sc);
+    blk.boundsAt = bounded ? uint32_t(boundsAt) : 0;
     return at;
 }
 
@@ -984,8 +986,8 @@ void BrickField::Sources::writeCellBounds(const Block& blk, const uint8_t* data,
     // 4 x 4 x 4 functions (the file comment), as stored: their maximum, a sliding maximum of
     // width four along each axis in turn, bounds it. The margin covers the float rounding of
     // the contraction (about 1e-6 of the coefficients' magnitude; 16 times that through a
-    // quantised denominator, which is at least 1/16).
-    const bool rational = (blk.flags & kRational) != 0, quantised = (blk.flags & kQuantised) != 0;
+    // quantised denominator, which is at least 1/16: only quantised rational bricks get here).
+    const bool rational = (blk.flags & kRational) != 0;
     const size_t vol = size_t(m[0]) * size_t(m[1]) * size_t(m[2]), cells = cellCount(m);
     const size_t sy = size_t(m[0]), sz = sy * size_t(m[1]);
     const int32_t c0 = m[0] - 3, c1 = m[1] - 3, c2 = m[2] - 3;
@@ -993,14 +995,7 @@ void BrickField::Sources::writeCellBounds(const Block& blk, const uint8_t* data,
     std::vector<double>& r = sc.t0;
     std::vector<double>& t = sc.t1;
     for (int c = 0; c < nch; ++c) {
-        float base = std::numeric_limits<float>::quiet_NaN(), unit = 0.0f;
         uint8_t* qc = q + size_t(c) * cells;
-        if (rational && !quantised) { // a denominator near zero: no bound worth its margin
-            std::memcpy(out + size_t(c) * 8, &base, 4);
-            std::memcpy(out + size_t(c) * 8 + 4, &unit, 4);
-            std::memset(qc, 255, cells);
-            continue;
-        }
         r.resize(vol);
         double big = 0.0;
         for (size_t i = 0; i < vol; ++i) {
@@ -1038,9 +1033,9 @@ void BrickField::Sources::writeCellBounds(const Block& blk, const uint8_t* data,
         const double margin = (rational ? 2e-5 : 2e-6) * (big + (hi - lo)) + 1e-30;
         hi += margin;
         // base rounded down to float, unit up, so that base + 255 unit >= hi.
-        base = float(lo);
+        float base = float(lo);
         if (double(base) > lo) base = std::nextafter(base, -std::numeric_limits<float>::infinity());
-        unit = float((hi - double(base)) / 255.0);
+        float unit = float((hi - double(base)) / 255.0);
         while (double(base) + 255.0 * double(unit) < hi) unit = std::nextafter(unit, std::numeric_limits<float>::infinity());
         for (size_t i = 0; i < cells; ++i) {
             const double need = t[i] + margin;
