@@ -7,8 +7,12 @@
 #include <gtest/gtest.h>
 #include <tbb/parallel_for.h>
 
+#include <tsvdb/math/BSpline.h>
+
+#include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <numeric>
 
 using namespace tsvdb;
 using namespace tsvdb::test;
@@ -595,6 +599,77 @@ TEST(TestTSplineVolume, StreamerGivesEvalBitsAndKeepsNothing)
                     for (int c = 0; c < ch; ++c) ASSERT_EQ(ev[i * size_t(ch) + size_t(c)], r.value[c]);
                 }
             }
+    }
+}
+
+TEST(TestTSplineVolume, DirectStreamerMatchesCoxDeBoorBlendingFunctions)
+{
+    // The direct mode evaluates cells of few points from their anchors instead of extracting
+    // them. Against an independent reference: every anchor's tensor-product Cox-de Boor
+    // B-spline (math::evalCubicBasis), summed over all anchors and divided by their sum (the
+    // normalised T-spline basis), at the grid points of a T-lattice with rational and cut
+    // cells (one point per 1-voxel cell, up to 27 per 2-voxel cell: both paths run), its
+    // domain's upper faces and random points; and against eval() of a double field.
+    std::mt19937_64 rng(51);
+    TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
+    lat.build(/*elementAnchors=*/false);
+    const lattice::IntBox dom = lat.domain();
+    std::vector<Vec3d> pts;
+    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
+        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
+            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) pts.emplace_back(x, y, z);
+    for (int i = 0; i < 1500; ++i) pts.push_back(randomPoint(rng, dom));
+    std::shuffle(pts.begin(), pts.end(), rng);
+    std::uniform_real_distribution<double> uni(-1, 1);
+    for (int ch : {1, 3}) {
+        std::vector<double> cv(lat.anchorCount() * size_t(ch));
+        for (double& v : cv) v = uni(rng);
+        const AttributeType type = ch == 3 ? AttributeType::Vec3 : AttributeType::Float;
+        const Attribute attr("d", type, lat, std::vector<double>(size_t(ch), 0.0), cv, Precision::Float64, true,
+                             model::Extraction::Lazy);
+        std::vector<double> vals(pts.size() * size_t(ch), 7.0);
+        std::vector<uint8_t> inside(pts.size());
+        model::BezierField::Streamer st(attr.field(), /*direct=*/true);
+        // Cell by cell, as the fit's measurement calls it, so that small cells go direct.
+        std::vector<size_t> order(pts.size());
+        std::iota(order.begin(), order.end(), size_t(0));
+        std::sort(order.begin(), order.end(), [&](size_t a, size_t b) {
+            return lat.cellAt(pts[a]) < lat.cellAt(pts[b]);
+        });
+        std::vector<Vec3d> sorted;
+        for (size_t i : order) sorted.push_back(pts[i]);
+        size_t direct = 0;
+        for (size_t b = 0, e; b < sorted.size(); b = e) {
+            for (e = b + 1; e < sorted.size() && lat.cellAt(sorted[e]) == lat.cellAt(sorted[b]); ++e) {}
+            if (e - b <= model::BezierField::Streamer::kDirectPoints) direct += e - b;
+            st.values(sorted.data() + b, e - b, vals.data() + b * size_t(ch), inside.data() + b);
+        }
+        EXPECT_GT(direct, pts.size() / 10) << "the direct path was exercised";
+        EXPECT_EQ(attr.field().extractedElementCount(), 0u);
+        for (size_t i = 0; i < sorted.size(); ++i) {
+            ASSERT_TRUE(inside[i]);
+            const Vec3d& p = sorted[i];
+            double num[3] = {0, 0, 0}, den = 0.0;
+            for (size_t a = 0; a < lat.anchorCount(); ++a) {
+                const auto& an = lat.anchors()[a];
+                double b = 1.0;
+                for (int ax = 0; ax < 3 && b != 0.0; ++ax) {
+                    math::KnotVector t;
+                    for (int k = 0; k < 5; ++k) t[size_t(k)] = double(an.knots[ax][size_t(k)]);
+                    b *= math::evalCubicBasis(t, p[ax]).value;
+                }
+                den += b;
+                for (int c = 0; c < ch; ++c) num[c] += b * cv[a * size_t(ch) + size_t(c)];
+            }
+            EvalResult r;
+            ASSERT_TRUE(attr.field().eval(p, 0, r));
+            for (int c = 0; c < ch; ++c) {
+                const double v = vals[i * size_t(ch) + size_t(c)];
+                ASSERT_NEAR(v, num[c] / den, 1e-12) << "point " << p << " channel " << c;
+                ASSERT_NEAR(v, r.value[c], 1e-12) << "point " << p << " channel " << c;
+            }
+        }
+        EXPECT_GT(attr.field().rationalElementCount(), 0u) << "rational elements were evaluated";
     }
 }
 

@@ -77,11 +77,12 @@ std::optional<ErrorStats> measure(const model::Attribute& attr, const SampleSour
     std::vector<uint64_t>& cellCount = out.cellCount;
     // Root by root (a root's cells are consecutive and share its cell lists), each cell's
     // samples through a Streamer: the model's elements are extracted, evaluated and
-    // forgotten (kept, they would take gigabytes at millions of control points).
+    // forgotten (kept, they would take gigabytes at millions of control points); a cell of a
+    // few samples (1-voxel cells hold one) is evaluated from its anchors without extraction.
     std::atomic<bool> above{false};
     forRange(size_t(lat.rootCount()), threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
-        model::BezierField::Streamer stream(attr.field());
+        model::BezierField::Streamer stream(attr.field(), true);
         CellSamples cs;
         for (size_t root = b; root < e && !above.load(std::memory_order_relaxed); ++root)
             for (size_t c = lat.rootCells(root).first; c < lat.rootCells(root).second; ++c) {
@@ -154,7 +155,7 @@ bool errorWithin(const model::Attribute& attr, const SampleSource& src, double r
     // The first cells alone (usually those with the largest errors), then the rest in ranges.
     auto visit = [&](size_t b, size_t e) {
         auto cur = src.cursor();
-        model::BezierField::Streamer stream(attr.field());
+        model::BezierField::Streamer stream(attr.field(), true);
         CellSamples cs;
         for (size_t i = b; i < e && !above.load(std::memory_order_relaxed); ++i) {
             const uint32_t c = cells[i];
@@ -187,7 +188,7 @@ std::vector<float> blockErrors(const model::Attribute& attr, const SampleSource&
     const double inv = range > 0.0 ? 1.0 / range : 0.0;
     forRange(sorted.size(), threaded, 256, [&](size_t b, size_t e) { // a Streamer per range
         auto cur = src.cursor();
-        model::BezierField::Streamer stream(attr.field()); // extracts nothing into the model
+        model::BezierField::Streamer stream(attr.field(), true); // extracts nothing into the model
         std::vector<openvdb::Vec3d> pts;
         std::vector<double> q, val;
         std::vector<uint8_t> inside;
@@ -256,7 +257,7 @@ std::vector<float> blockErrorsFromCells(const model::Attribute& attr, const Samp
     std::vector<std::vector<std::pair<int64_t, double>>> found(chunks); // (block, error) per sample
     forRange(chunks, threaded, 1, [&](size_t b, size_t e) {
         auto cur = src.cursor();
-        model::BezierField::Streamer stream(attr.field());
+        model::BezierField::Streamer stream(attr.field(), true);
         CellSamples cs;
         for (size_t k = b; k < e; ++k)
             for (size_t s = k * kCells; s < std::min(spanning.size(), (k + 1) * kCells); ++s) {

@@ -727,7 +727,14 @@ struct BezierField::Streamer::Impl {
     std::vector<std::pair<int32_t, uint32_t>> order;
     std::vector<EvalResult> direct;
 
-    explicit Impl(const BezierField& f) : field(f)
+    bool directMode = false;
+    std::vector<std::array<uint16_t, 3>> directPiece; // per anchor of the direct cell: piece per axis
+    const uint32_t* directFirst = nullptr;
+    const uint32_t* directLast = nullptr;
+    lattice::IntBox directBox;
+    std::vector<double> directVal[3];                  // per distinct piece: value at the point
+
+    explicit Impl(const BezierField& f, bool d) : field(f), directMode(d)
     {
         if (!f.mLazy) return;
         lat = f.mLazy->lattice.get();
@@ -777,6 +784,63 @@ struct BezierField::Streamer::Impl {
         state[local] = rat ? 2 : 1;
         return rat;
     }
+    /// Prepare the direct evaluation of the current cell, which is one element: its anchors
+    /// and their distinct 1-D pieces over the cell.
+    void prepareDirect()
+    {
+        directBox = lat->cellBox(size_t(cell));
+        if (lat->hasElementAnchors()) {
+            const size_t e = lat->cellElements(size_t(cell)).firstElement;
+            directFirst = lat->elementAnchorsBegin(e);
+            directLast = lat->elementAnchorsEnd(e);
+        } else {
+            std::tie(directFirst, directLast) = lat->cellElementAnchors(size_t(cell), directBox, true, lists, anchorScratch);
+        }
+        ExtractScratch& x = *sc;
+        const KnotIds& ids = field.mLazy->ids;
+        for (int ax = 0; ax < 3; ++ax) x.piece[ax].clear();
+        const uint64_t stamp = ++x.calls << 16;
+        directPiece.resize(size_t(directLast - directFirst));
+        size_t k = 0;
+        for (const uint32_t* it = directFirst; it != directLast; ++it, ++k) {
+            const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
+            for (int ax = 0; ax < 3; ++ax) {
+                uint64_t& slot = x.slot[ax][idp[ax]];
+                if ((slot & ~uint64_t(0xffff)) != stamp) {
+                    slot = stamp | uint64_t(x.piece[ax].size());
+                    x.piece[ax].push_back(x.pieces.piece(ids.knots[ax][idp[ax]], directBox.lo[ax], directBox.hi[ax]));
+                }
+                directPiece[k][size_t(ax)] = uint16_t(slot & 0xffff);
+            }
+        }
+    }
+    /// The value at @a p of the cell prepared by prepareDirect: sum_a c_a B_a(p) / sum_a B_a(p).
+    void evalDirect(const Vec3d& p, double* out)
+    {
+        const ExtractScratch& x = *sc;
+        for (int ax = 0; ax < 3; ++ax) {
+            const double w = double(directBox.hi[ax] - directBox.lo[ax]);
+            double bb[4];
+            math::bernstein3((p[ax] - directBox.lo[ax]) / w, bb, nullptr, nullptr);
+            std::vector<double>& v = directVal[ax];
+            v.resize(x.piece[ax].size());
+            for (size_t u = 0; u < v.size(); ++u) {
+                const std::array<double, 4>& c = x.piece[ax][u];
+                v[u] = c[0] * bb[0] + c[1] * bb[1] + c[2] * bb[2] + c[3] * bb[3];
+            }
+        }
+        const int ch = field.mChannels;
+        const double* control = field.mLazy->control.data();
+        double num[3] = {0.0, 0.0, 0.0}, den = 0.0;
+        size_t k = 0;
+        for (const uint32_t* it = directFirst; it != directLast; ++it, ++k) {
+            const std::array<uint16_t, 3>& u = directPiece[k];
+            const double b = directVal[0][u[0]] * directVal[1][u[1]] * directVal[2][u[2]];
+            den += b;
+            for (int c = 0; c < ch; ++c) num[c] += b * control[size_t(*it) * size_t(ch) + size_t(c)];
+        }
+        for (int c = 0; c < ch; ++c) out[c] = num[c] / den;
+    }
     template <typename T> void evalInCell(const Vec3d& p, double* out)
     {
         int idx[3];
@@ -804,7 +868,7 @@ struct BezierField::Streamer::Impl {
     }
 };
 
-BezierField::Streamer::Streamer(const BezierField& field) : mImpl(std::make_unique<Impl>(field)) {}
+BezierField::Streamer::Streamer(const BezierField& field, bool direct) : mImpl(std::make_unique<Impl>(field, direct)) {}
 BezierField::Streamer::~Streamer() = default;
 
 void BezierField::Streamer::values(const Vec3d* p, size_t n, double* values, uint8_t* inside)
@@ -822,11 +886,21 @@ void BezierField::Streamer::values(const Vec3d* p, size_t n, double* values, uin
     m.order.resize(n);
     for (size_t i = 0; i < n; ++i) m.order[i] = {m.lat->cellAt(p[i]), uint32_t(i)};
     std::sort(m.order.begin(), m.order.end());
-    for (const auto& [c, i] : m.order) {
+    bool directCell = false;
+    for (size_t k = 0; k < n; ++k) {
+        const auto [c, i] = m.order[k];
         inside[i] = c >= 0;
         if (c < 0) continue;
-        if (c != m.cell) m.setCell(c);
-        if (m.field.mDouble) m.evalInCell<double>(p[i], values + size_t(i) * size_t(ch));
+        if (c != m.cell) {
+            m.setCell(c);
+            // The cell's points are a run of the sorted order.
+            size_t run = 1;
+            while (k + run < n && m.order[k + run].first == c) ++run;
+            directCell = m.directMode && m.state.size() == 1 && run <= kDirectPoints;
+            if (directCell) m.prepareDirect();
+        }
+        if (directCell) m.evalDirect(p[i], values + size_t(i) * size_t(ch));
+        else if (m.field.mDouble) m.evalInCell<double>(p[i], values + size_t(i) * size_t(ch));
         else m.evalInCell<float>(p[i], values + size_t(i) * size_t(ch));
     }
 }

@@ -135,11 +135,18 @@ public:
     /// element once or a few times (a fit's error at every sample, its warm start at every
     /// anchor): a lazy field keeps every element it extracts, which for millions of control
     /// points is gigabytes, while a Streamer extracts the cells its points fall in into its own
-    /// scratch, one cell at a time, and forgets them. Values are eval()'s bit for bit. One per
+    /// scratch, one cell at a time, and forgets them. Values are eval()'s bit for bit (see the
+    /// constructor for the direct mode). One per
     /// thread; the field must outlive it. On an eager field it simply evaluates.
     class Streamer {
     public:
-        explicit Streamer(const BezierField& field);
+        /// With @a direct, the points of a cell that is one element and holds at most
+        /// kDirectPoints of them are evaluated from the element's anchors directly (the sum
+        /// of control value times basis product, over the sum of the basis products), without
+        /// extracting the element: for 1-voxel cells, which hold one sample each, that is a
+        /// few times cheaper. Values then agree with eval() to rounding, not bit for bit.
+        explicit Streamer(const BezierField& field, bool direct = false);
+        static constexpr size_t kDirectPoints = 8;
         ~Streamer();
         Streamer(const Streamer&) = delete;
         Streamer& operator=(const Streamer&) = delete;
