@@ -4,6 +4,7 @@
 #include <Eigen/IterativeLinearSolvers>
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <random>
 #include <vector>
 
@@ -104,4 +105,49 @@ TEST(TestIncompleteCholesky, ExactOnABandedMatrix)
     const Eigen::MatrixXd Si = s.cwiseInverse().asDiagonal();
     const Eigen::MatrixXd full = Ad.selfadjointView<Eigen::Lower>();
     EXPECT_LT((Si * Ld * Ld.transpose() * Si - full).cwiseAbs().maxCoeff(), 1e-12);
+}
+
+TEST(TestIncompleteCholesky, WithoutFillItIsTheDenseICZero)
+{
+    // Fill::None against a dense IC(0) written out here: on the scaled matrix S A S (S from the
+    // factorisation, so the reference sees the same input), right-looking elimination whose
+    // updates are applied only inside the lower pattern of A. Diagonally dominant (no shift)
+    // and weaker diagonals (pivots shrink); the factor keeps A's pattern exactly.
+    for (const auto& [nx, keep, diag, seed] : {std::tuple<int, double, double, unsigned>{7, 0.5, 40.0, 1},
+                                               std::tuple<int, double, double, unsigned>{7, 0.3, 6.0, 2},
+                                               std::tuple<int, double, double, unsigned>{6, 0.4, 3.0, 5}}) {
+        const SparseLower A = randomLower(nx, keep, diag, seed);
+        SparseLower L = A;
+        Eigen::VectorXd scale;
+        ASSERT_TRUE(tsvdb::fit::incompleteCholesky(int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(),
+                                                   scale, 1e-3, {}, tsvdb::fit::Fill::None));
+        const int n = int(A.rows());
+        Eigen::MatrixXd M = Eigen::MatrixXd::Zero(n, n);
+        Eigen::MatrixXi in = Eigen::MatrixXi::Zero(n, n);
+        for (int j = 0; j < n; ++j)
+            for (SparseLower::InnerIterator it(A, j); it; ++it) {
+                M(it.row(), j) = scale[it.row()] * it.value() * scale[j];
+                in(it.row(), j) = 1;
+            }
+        for (int k = 0; k < n; ++k) {
+            ASSERT_GT(M(k, k), 0.0) << "the reference breaks down: the case needs a shift";
+            M(k, k) = std::sqrt(M(k, k));
+            for (int i = k + 1; i < n; ++i)
+                if (in(i, k)) M(i, k) /= M(k, k);
+            for (int j = k + 1; j < n; ++j) {
+                if (!in(j, k)) continue;
+                for (int i = j; i < n; ++i)
+                    if (in(i, j) && in(i, k)) M(i, j) -= M(i, k) * M(j, k);
+            }
+        }
+        ASSERT_EQ(L.nonZeros(), A.nonZeros());
+        size_t count = 0;
+        for (int j = 0; j < n; ++j)
+            for (SparseLower::InnerIterator it(L, j); it; ++it) {
+                ASSERT_EQ(in(it.row(), j), 1) << "fill-in at (" << it.row() << ", " << j << ")";
+                ASSERT_NEAR(it.value(), M(it.row(), j), 1e-12 * std::max(1.0, std::abs(M(it.row(), j))));
+                ++count;
+            }
+        EXPECT_EQ(count, size_t(A.nonZeros()));
+    }
 }

@@ -20,8 +20,9 @@ bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialSh
 }
 
 bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
-                        double initialShift, const std::function<void(int32_t)>& reload)
+                        double initialShift, const std::function<void(int32_t)>& reload, Fill fill)
 {
+    const bool noFill = fill == Fill::None;
     using VectorSx = Eigen::Matrix<double, Eigen::Dynamic, 1>;
     using VectorIx = Eigen::Matrix<int32_t, Eigen::Dynamic, 1>;
     const Eigen::Index n = nCols;
@@ -128,6 +129,7 @@ bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, d
                 for (Eigen::Index i = jk; i < colPtr[k + 1]; ++i) {
                     const int32_t l = rowIdx[i];
                     if (colPattern[size_t(l)] < 0) {
+                        if (noFill) continue; // (l, j) is outside the pattern: dropped
                         colVals(colNnz) = vals[i] * vjk;
                         colIrow(colNnz) = l;
                         colPattern[size_t(l)] = int32_t(colNnz);
@@ -167,7 +169,8 @@ bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, d
                 colVals(k) /= rdiag;
                 vals[colPtr[i]] -= colVals(k) * colVals(k);
             }
-            // Keep the p largest entries, p = the column's entry count below the diagonal.
+            // Keep the p largest entries, p = the column's entry count below the diagonal
+            // (without fill-in, all of them: the split only reorders).
             const Eigen::Index p = colPtr[j + 1] - colPtr[j] - 1;
             Eigen::Ref<VectorSx> cvals = colVals.head(colNnz);
             Eigen::Ref<VectorIx> cirow = colIrow.head(colNnz);

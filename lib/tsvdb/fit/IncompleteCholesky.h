@@ -30,13 +30,20 @@ using SparseLower = Eigen::SparseMatrix<double, Eigen::ColMajor, int32_t>;
 /// bit (tested).
 bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift = 1e-3);
 
+/// Fill-in rule of the factorisation: Eigen's (each column keeps its entry count, the largest
+/// of its pattern and its fill-in), or none (IC(0): the factor has the input's pattern, and
+/// updates that would fill a position outside it are dropped).
+enum class Fill { Eigen, None };
+
 /// The same on compressed columns held by the caller (@a nCols columns, starts @a colPtr,
 /// rows @a rowIdx, values @a vals). With @a reload, a restart calls reload(m) to refill the
 /// rows and values of columns 0..m-1 with the input again (a breakdown changes no other
 /// column but its diagonal, kept here): no copy of the input (12 bytes per entry), and a
 /// restart after an early breakdown costs little.
+/// With Fill::None, the factor of the scaled (and shifted) matrix is IC(0)'s (tested against
+/// a dense IC(0)), with the same scaling and restarts.
 bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
-                        double initialShift, const std::function<void(int32_t)>& reload);
+                        double initialShift, const std::function<void(int32_t)>& reload, Fill fill = Fill::Eigen);
 
 } // namespace fit
 } // namespace tsvdb
