@@ -113,6 +113,17 @@ TSplineVolume makeModel(const TLattice& lat, int channels, std::mt19937_64& rng,
     return m;
 }
 
+/// Every integer point of @a dom (its upper faces included) and @a random points inside it.
+std::vector<Vec3d> gridAndRandomPoints(const lattice::IntBox& dom, int random, std::mt19937_64& rng)
+{
+    std::vector<Vec3d> pts;
+    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
+        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
+            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) pts.emplace_back(x, y, z);
+    for (int i = 0; i < random; ++i) pts.push_back(randomPoint(rng, dom));
+    return pts;
+}
+
 } // namespace
 
 TEST(TestTSplineVolume, MatchesTensorProductBSplineWithoutTJunctions)
@@ -543,12 +554,8 @@ TEST(TestTSplineVolume, StreamerGivesEvalBitsAndKeepsNothing)
     lat.build();
     TLattice cellsOnly = unbuiltCopy(lat);
     cellsOnly.build(/*elementAnchors=*/false);
-    std::vector<Vec3d> pts;
     const lattice::IntBox dom = lat.domain();
-    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
-        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
-            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) pts.emplace_back(x, y, z);
-    for (int i = 0; i < 3000; ++i) pts.push_back(randomPoint(rng, dom));
+    std::vector<Vec3d> pts = gridAndRandomPoints(dom, 3000, rng);
     pts.emplace_back(-0.5, 1, 1);
     pts.emplace_back(1, 1, dom.hi[2] + 0.25);
     std::shuffle(pts.begin(), pts.end(), rng);
@@ -614,11 +621,7 @@ TEST(TestTSplineVolume, DirectStreamerMatchesCoxDeBoorBlendingFunctions)
     TLattice lat = randomLattice(rng, Coord(0), 8, Coord(2, 2, 1), 40);
     lat.build(/*elementAnchors=*/false);
     const lattice::IntBox dom = lat.domain();
-    std::vector<Vec3d> pts;
-    for (int z = dom.lo[2]; z <= dom.hi[2]; ++z)
-        for (int y = dom.lo[1]; y <= dom.hi[1]; ++y)
-            for (int x = dom.lo[0]; x <= dom.hi[0]; ++x) pts.emplace_back(x, y, z);
-    for (int i = 0; i < 1500; ++i) pts.push_back(randomPoint(rng, dom));
+    std::vector<Vec3d> pts = gridAndRandomPoints(dom, 1500, rng);
     std::shuffle(pts.begin(), pts.end(), rng);
     std::uniform_real_distribution<double> uni(-1, 1);
     for (int ch : {1, 3}) {
