@@ -133,6 +133,20 @@ struct ExtractScratch {
     }
 };
 
+/// The index in sc.piece[ax] of knot vector @a id's Bernstein piece over [lo, hi] of axis
+/// @a ax, computed and appended on its first request with this @a stamp (@a added says so).
+inline uint16_t pieceIndex(ExtractScratch& sc, const KnotIds& ids, int ax, uint32_t id, int32_t lo, int32_t hi,
+                           uint64_t stamp, bool& added)
+{
+    uint64_t& slot = sc.slot[ax][id];
+    added = (slot & ~uint64_t(0xffff)) != stamp;
+    if (added) {
+        slot = stamp | uint64_t(sc.piece[ax].size());
+        sc.piece[ax].push_back(sc.pieces.piece(ids.knots[ax][id], lo, hi));
+    }
+    return uint16_t(slot & 0xffff);
+}
+
 void extractElement(const lattice::IntBox& eb, const uint32_t* first, const uint32_t* last,
                     const double* control, int channels, const KnotIds& ids, ExtractScratch& sc, double* w,
                     double* n)
@@ -150,13 +164,9 @@ void extractElement(const lattice::IntBox& eb, const uint32_t* first, const uint
         uint16_t u3[3];
         const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
         for (int ax = 0; ax < 3; ++ax) {
-            uint64_t& slot = sc.slot[ax][idp[ax]];
-            if ((slot & ~uint64_t(0xffff)) != stamp) {
-                slot = stamp | uint64_t(sc.piece[ax].size());
-                sc.piece[ax].push_back(sc.pieces.piece(ids.knots[ax][idp[ax]], eb.lo[ax], eb.hi[ax]));
-                if (ax == 2) sc.acc.resize(sc.acc.size() + slab, 0.0);
-            }
-            u3[ax] = uint16_t(slot & 0xffff);
+            bool added;
+            u3[ax] = pieceIndex(sc, ids, ax, idp[ax], eb.lo[ax], eb.hi[ax], stamp, added);
+            if (added && ax == 2) sc.acc.resize(sc.acc.size() + slab, 0.0);
         }
         const std::array<double, 4>& bx = sc.piece[0][u3[0]];
         const std::array<double, 4>& by = sc.piece[1][u3[1]];
@@ -805,12 +815,9 @@ struct BezierField::Streamer::Impl {
         for (const uint32_t* it = directFirst; it != directLast; ++it, ++k) {
             const uint32_t* idp = ids.id.data() + size_t(*it) * 3;
             for (int ax = 0; ax < 3; ++ax) {
-                uint64_t& slot = x.slot[ax][idp[ax]];
-                if ((slot & ~uint64_t(0xffff)) != stamp) {
-                    slot = stamp | uint64_t(x.piece[ax].size());
-                    x.piece[ax].push_back(x.pieces.piece(ids.knots[ax][idp[ax]], directBox.lo[ax], directBox.hi[ax]));
-                }
-                directPiece[k][size_t(ax)] = uint16_t(slot & 0xffff);
+                bool added;
+                directPiece[k][size_t(ax)] =
+                    pieceIndex(x, ids, ax, idp[ax], directBox.lo[ax], directBox.hi[ax], stamp, added);
             }
         }
     }
