@@ -1,191 +1,181 @@
 // SPDX-License-Identifier: Apache-2.0
 #include <tsvdb/fit/IncompleteCholesky.h>
 
-#include <Eigen/IterativeLinearSolvers> // Eigen::internal::QuickSplit
+#include <tsvdb/Exception.h>
+#include <tsvdb/util/Parallel.h>
+
+#include <tbb/enumerable_thread_specific.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <limits>
-#include <functional>
+#include <string>
 #include <vector>
 
 namespace tsvdb {
 namespace fit {
 
-bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift)
-{
-    L.makeCompressed();
-    return incompleteCholesky(int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(), scale,
-                              initialShift, {});
-}
+namespace {
 
-bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, int32_t* rowIdx, double* vals, Eigen::VectorXd& scale,
-                        double initialShift, const std::function<void(int32_t)>& reload, Fill fill)
-{
-    const bool noFill = fill == Fill::None;
-    using VectorSx = Eigen::Matrix<double, Eigen::Dynamic, 1>;
-    using VectorIx = Eigen::Matrix<int32_t, Eigen::Dynamic, 1>;
-    const Eigen::Index n = nCols;
-    const Eigen::Index nnz = colPtr[n];
-    std::vector<int32_t> firstElt(size_t(std::max<Eigen::Index>(n, 1)));
-    // The columns that update column j, in the order Eigen's lists hold them (first in, first
-    // out): singly linked lists in one pool whose nodes are reused once column j is done, so
-    // the lists never hold more than the pending updates and leave no scattered allocations.
-    std::vector<int32_t> listHead(size_t(n), -1), listTail(size_t(n), -1);
-    std::vector<int32_t> nodeCol, nodeNext;
-    int32_t freeNode = -1;
-    auto listAppend = [&](int32_t list, int32_t col) {
-        int32_t node = freeNode;
-        if (node >= 0) {
-            freeNode = nodeNext[size_t(node)];
-        } else {
-            node = int32_t(nodeCol.size());
-            nodeCol.push_back(0);
-            nodeNext.push_back(0);
-        }
-        nodeCol[size_t(node)] = col;
-        nodeNext[size_t(node)] = -1;
-        if (listTail[size_t(list)] >= 0) nodeNext[size_t(listTail[size_t(list)])] = node;
-        else listHead[size_t(list)] = node;
-        listTail[size_t(list)] = node;
-    };
-    VectorSx colVals(n);
-    VectorIx colIrow(n);
-    std::vector<int32_t> colPattern(size_t(n), -1);
+/// The pattern's rows and levels, from the column structure alone.
+struct Structure {
+    std::vector<int32_t> rowStart; ///< row j's entries (j, k), k < j: rowPos[rowStart[j] .. rowStart[j + 1])
+    std::vector<int32_t> rowPos;   ///< their positions in the column arrays, k ascending
+    std::vector<int32_t> order;    ///< the columns level by level, ascending within a level
+    std::vector<size_t> levelStart;
 
-    // The scaling factors (the fourth root of the column sums of squares of A).
-    scale.setZero(n);
-    for (Eigen::Index j = 0; j < n; ++j)
-        for (Eigen::Index k = colPtr[j]; k < colPtr[j + 1]; ++k) {
-            scale(j) += vals[k] * vals[k];
-            if (rowIdx[k] != j) scale(rowIdx[k]) += vals[k] * vals[k];
+    Structure(int32_t n, const int32_t* colPtr, const int32_t* rowIdx)
+    {
+        for (int32_t j = 0; j < n; ++j) {
+            const int32_t c0 = colPtr[j], c1 = colPtr[j + 1];
+            if (c1 <= c0 || rowIdx[c0] != j)
+                throw ValueError("incompleteCholesky: column " + std::to_string(j) + " does not start with its diagonal");
+            for (int32_t q = c0 + 1; q < c1; ++q)
+                if (rowIdx[q] <= rowIdx[q - 1] || rowIdx[q] >= n)
+                    throw ValueError("incompleteCholesky: the rows of column " + std::to_string(j) +
+                                     " do not ascend within the matrix");
         }
-    scale = scale.cwiseSqrt().cwiseSqrt();
-    for (Eigen::Index j = 0; j < n; ++j)
-        scale(j) = scale(j) > std::numeric_limits<double>::min() ? 1.0 / scale(j) : 1.0;
-    double mindiag = std::numeric_limits<double>::max();
-    auto applyScale = [&](Eigen::Index columns) {
-        for (Eigen::Index j = 0; j < columns; ++j) {
-            for (Eigen::Index k = colPtr[j]; k < colPtr[j + 1]; ++k) vals[k] *= scale(j) * scale(rowIdx[k]);
-            mindiag = std::min(vals[colPtr[j]], mindiag);
+        // Rows by a counting transpose: column k's entries go to their rows in ascending k.
+        rowStart.assign(size_t(n) + 1, 0);
+        for (int32_t k = 0; k < n; ++k)
+            for (int32_t q = colPtr[k] + 1; q < colPtr[k + 1]; ++q) ++rowStart[size_t(rowIdx[q]) + 1];
+        for (int32_t j = 0; j < n; ++j) rowStart[size_t(j) + 1] += rowStart[size_t(j)];
+        rowPos.resize(size_t(rowStart[size_t(n)]));
+        {
+            std::vector<int32_t> next(rowStart.begin(), rowStart.end() - 1);
+            for (int32_t k = 0; k < n; ++k)
+                for (int32_t q = colPtr[k] + 1; q < colPtr[k + 1]; ++q) rowPos[size_t(next[size_t(rowIdx[q])]++)] = q;
         }
-    };
-    applyScale(n);
-    // A restart starts again from the scaled input. A breakdown in column j has changed the
-    // columns before j and the diagonals of the others only: with @a reload, the caller refills
-    // columns 0..j (scaled again here, the same operations) and the other diagonals come from
-    // a copy; else everything comes from a copy kept here.
-    std::vector<double> saveVals, saveDiag;
-    std::vector<int32_t> saveRows;
-    if (reload) {
-        saveDiag.resize(size_t(n));
-        for (Eigen::Index j = 0; j < n; ++j) saveDiag[size_t(j)] = vals[colPtr[j]];
-    } else {
-        saveVals.assign(vals, vals + nnz);
-        saveRows.assign(rowIdx, rowIdx + nnz);
+        // Level of column j: one more than the deepest column it depends on (its row's k). In
+        // ascending k, column k's level is final when its entries pass it on.
+        std::vector<int32_t> level(size_t(n), 0);
+        int32_t depth = 0;
+        for (int32_t k = 0; k < n; ++k) {
+            depth = std::max(depth, level[size_t(k)] + 1);
+            for (int32_t q = colPtr[k] + 1; q < colPtr[k + 1]; ++q)
+                level[size_t(rowIdx[q])] = std::max(level[size_t(rowIdx[q])], level[size_t(k)] + 1);
+        }
+        levelStart.assign(size_t(depth) + 1, 0);
+        for (int32_t j = 0; j < n; ++j) ++levelStart[size_t(level[size_t(j)]) + 1];
+        for (int32_t l = 0; l < depth; ++l) levelStart[size_t(l) + 1] += levelStart[size_t(l)];
+        order.resize(size_t(n));
+        std::vector<size_t> next(levelStart.begin(), levelStart.end() - 1);
+        for (int32_t j = 0; j < n; ++j) order[next[size_t(level[size_t(j)])]++] = j;
     }
+};
+
+} // namespace
+
+bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, const int32_t* rowIdx, double* vals,
+                        Eigen::VectorXd& scale, double initialShift, const std::function<void()>& reload,
+                        bool threaded, IncompleteCholeskyInfo* info)
+{
+    const int32_t n = nCols;
+    const size_t nnz = size_t(colPtr[n]);
+    const Structure st(n, colPtr, rowIdx);
+    if (info) *info = IncompleteCholeskyInfo{0.0, 0, st.levelStart.size() - 1};
+    constexpr size_t kGrain = 64;
+
+    // The scaling factors: the fourth root of A's column sums of squares (its column below the
+    // diagonal and its row), summed in a fixed order per column.
+    scale.resize(n);
+    util::forRange(size_t(n), threaded, 1024, [&](size_t b, size_t e) {
+        for (size_t j = b; j < e; ++j) {
+            double s = 0.0;
+            for (int32_t q = colPtr[j]; q < colPtr[j + 1]; ++q) s += vals[q] * vals[q];
+            for (int32_t r = st.rowStart[j]; r < st.rowStart[j + 1]; ++r) {
+                const double v = vals[st.rowPos[size_t(r)]];
+                s += v * v;
+            }
+            s = std::sqrt(std::sqrt(s));
+            scale[Eigen::Index(j)] = s > std::numeric_limits<double>::min() ? 1.0 / s : 1.0;
+        }
+    });
+    auto applyScale = [&] {
+        util::forRange(size_t(n), threaded, 1024, [&](size_t b, size_t e) {
+            for (size_t j = b; j < e; ++j)
+                for (int32_t q = colPtr[j]; q < colPtr[j + 1]; ++q) vals[q] *= scale[Eigen::Index(j)] * scale[rowIdx[q]];
+        });
+    };
+    applyScale();
+    double mindiag = std::numeric_limits<double>::max();
+    for (int32_t j = 0; j < n; ++j) mindiag = std::min(mindiag, vals[colPtr[j]]);
+    std::vector<double> saved;
+    if (!reload) saved.assign(vals, vals + nnz);
     double shift = 0.0;
     if (mindiag <= 0.0) shift = initialShift - mindiag;
 
-    // Move the smallest row index of column col's entries from jk on to jk, and list col for
-    // the column of that row.
-    auto updateList = [&](Eigen::Index col, Eigen::Index jk) {
-        if (jk < colPtr[col + 1]) {
-            Eigen::Index minpos = jk;
-            for (Eigen::Index i = jk + 1; i < colPtr[col + 1]; ++i)
-                if (rowIdx[i] < rowIdx[minpos]) minpos = i;
-            if (rowIdx[minpos] != rowIdx[jk]) {
-                std::swap(rowIdx[jk], rowIdx[minpos]);
-                std::swap(vals[jk], vals[minpos]);
+    // Column j from the finished columns of its row; false on breakdown. @a map: -1 for every
+    // row on entry and on return.
+    auto column = [&](int32_t j, int32_t* map) {
+        const int32_t c0 = colPtr[j], c1 = colPtr[j + 1];
+        for (int32_t q = c0 + 1; q < c1; ++q) map[rowIdx[q]] = q;
+        double d = vals[c0];
+        for (int32_t r = st.rowStart[size_t(j)]; r < st.rowStart[size_t(j) + 1]; ++r) {
+            const int32_t p = st.rowPos[size_t(r)]; // (j, k) in column k
+            const double ljk = vals[p];
+            d -= ljk * ljk;
+            // Column k's rows below j: they ascend, and the next column starts with its
+            // diagonal, row k + 1 <= j, which ends the loop.
+            for (int32_t q = p + 1; rowIdx[q] > j; ++q) {
+                const int32_t m = map[rowIdx[q]];
+                if (m >= 0) vals[m] -= vals[q] * ljk;
             }
-            firstElt[size_t(col)] = int32_t(jk);
-            listAppend(rowIdx[jk], int32_t(col));
         }
+        for (int32_t q = c0 + 1; q < c1; ++q) map[rowIdx[q]] = -1;
+        if (!(d > 0.0)) return false;
+        const double rd = std::sqrt(d);
+        vals[c0] = rd;
+        for (int32_t q = c0 + 1; q < c1; ++q) vals[q] /= rd;
+        return true;
     };
 
-    for (int iter = 0;;) {
-        for (Eigen::Index j = 0; j < n; ++j) vals[colPtr[j]] += shift;
-        bool broke = false;
-        for (Eigen::Index j = 0; j < n; ++j) {
-            // Left-looking: load column j, then the updates of the columns listed for it.
-            double diag = vals[colPtr[j]];
-            Eigen::Index colNnz = 0;
-            for (Eigen::Index i = colPtr[j] + 1; i < colPtr[j + 1]; ++i) {
-                const int32_t l = rowIdx[i];
-                colVals(colNnz) = vals[i];
-                colIrow(colNnz) = l;
-                colPattern[size_t(l)] = int32_t(colNnz);
-                ++colNnz;
+    tbb::enumerable_thread_specific<std::vector<int32_t>> maps([n] { return std::vector<int32_t>(size_t(n), -1); });
+    for (int attempt = 1;; ++attempt) {
+        if (info) info->attempts = attempt;
+        for (int32_t j = 0; j < n; ++j) vals[colPtr[j]] += shift;
+        bool ok = true;
+        if (!threaded) {
+            int32_t* map = maps.local().data();
+            for (int32_t j = 0; j < n && ok; ++j) ok = column(j, map);
+        } else {
+            std::atomic<bool> broke{false};
+            for (size_t l = 0; l + 1 < st.levelStart.size() && !broke.load(); ++l) {
+                const size_t b = st.levelStart[l], e = st.levelStart[l + 1];
+                auto run = [&](size_t lo, size_t hi) {
+                    int32_t* map = maps.local().data();
+                    for (size_t i = lo; i < hi; ++i)
+                        if (!column(st.order[i], map)) broke.store(true, std::memory_order_relaxed);
+                };
+                if (e - b < 2 * kGrain) run(b, e);
+                else
+                    tbb::parallel_for(tbb::blocked_range<size_t>(b, e, kGrain),
+                                      [&](const tbb::blocked_range<size_t>& r) { run(r.begin(), r.end()); });
             }
-            for (int32_t node = listHead[size_t(j)]; node >= 0;) { // updateList appends to later lists only
-                const int32_t k = nodeCol[size_t(node)];
-                const int32_t next = nodeNext[size_t(node)];
-                nodeNext[size_t(node)] = freeNode; // the node is free again
-                freeNode = node;
-                node = next;
-                Eigen::Index jk = firstElt[size_t(k)];
-                const double vjk = vals[jk];
-                jk += 1;
-                for (Eigen::Index i = jk; i < colPtr[k + 1]; ++i) {
-                    const int32_t l = rowIdx[i];
-                    if (colPattern[size_t(l)] < 0) {
-                        if (noFill) continue; // (l, j) is outside the pattern: dropped
-                        colVals(colNnz) = vals[i] * vjk;
-                        colIrow(colNnz) = l;
-                        colPattern[size_t(l)] = int32_t(colNnz);
-                        ++colNnz;
-                    } else {
-                        colVals(colPattern[size_t(l)]) -= vals[i] * vjk;
-                    }
-                }
-                updateList(k, jk);
-            }
-            listHead[size_t(j)] = listTail[size_t(j)] = -1;
-
-            if (diag <= 0.0) { // breakdown: restart from A with a larger shift
-                if (++iter >= 10) return false;
-                shift = std::max(initialShift, 2.0 * shift);
-                if (reload) {
-                    reload(int32_t(j + 1));
-                    applyScale(j + 1);
-                    for (Eigen::Index c = j + 1; c < n; ++c) vals[colPtr[c]] = saveDiag[size_t(c)];
-                } else {
-                    std::copy(saveVals.begin(), saveVals.end(), vals);
-                    std::copy(saveRows.begin(), saveRows.end(), rowIdx);
-                }
-                std::fill(colPattern.begin(), colPattern.end(), -1);
-                std::fill(listHead.begin(), listHead.end(), -1);
-                std::fill(listTail.begin(), listTail.end(), -1);
-                nodeCol.clear();
-                nodeNext.clear();
-                freeNode = -1;
-                broke = true;
-                break;
-            }
-            const double rdiag = std::sqrt(diag);
-            vals[colPtr[j]] = rdiag;
-            for (Eigen::Index k = 0; k < colNnz; ++k) {
-                const Eigen::Index i = colIrow[k];
-                colVals(k) /= rdiag;
-                vals[colPtr[i]] -= colVals(k) * colVals(k);
-            }
-            // Keep the p largest entries, p = the column's entry count below the diagonal
-            // (without fill-in, all of them: the split only reorders).
-            const Eigen::Index p = colPtr[j + 1] - colPtr[j] - 1;
-            Eigen::Ref<VectorSx> cvals = colVals.head(colNnz);
-            Eigen::Ref<VectorIx> cirow = colIrow.head(colNnz);
-            Eigen::internal::QuickSplit(cvals, cirow, p);
-            Eigen::Index cpt = 0;
-            for (Eigen::Index i = colPtr[j] + 1; i < colPtr[j + 1]; ++i) {
-                vals[i] = colVals(cpt);
-                rowIdx[i] = colIrow(cpt);
-                colPattern[size_t(colIrow(cpt))] = -1;
-                ++cpt;
-            }
-            updateList(j, colPtr[j] + 1);
+            ok = !broke.load();
         }
-        if (!broke) return true;
+        if (ok) {
+            if (info) info->shift = shift;
+            return true;
+        }
+        if (attempt >= 10) return false;
+        shift = std::max(initialShift, 2.0 * shift);
+        if (reload) {
+            reload();
+            applyScale();
+        } else {
+            std::copy(saved.begin(), saved.end(), vals);
+        }
     }
+}
+
+bool incompleteCholesky(SparseLower& L, Eigen::VectorXd& scale, double initialShift, bool threaded,
+                        IncompleteCholeskyInfo* info)
+{
+    L.makeCompressed();
+    return incompleteCholesky(int32_t(L.cols()), L.outerIndexPtr(), L.innerIndexPtr(), L.valuePtr(), scale,
+                              initialShift, {}, threaded, info);
 }
 
 } // namespace fit

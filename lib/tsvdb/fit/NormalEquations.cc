@@ -616,7 +616,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tFactor = Clock::now();
     std::optional<RowOperator> op;
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
-    ic.factorise(A);
+    ic.factorise(A, opts.threaded);
     throwIfCancelled(opts);
     returnFreedMemory(); // the factorisation's update lists and column scratch
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
@@ -633,11 +633,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         Eigen::MatrixXd AX;
         std::vector<double> scratch;
         multiplySymmetric(*op, X, AX, scratch, opts.threaded);
-        char line[384];
+        char line[512];
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, separable terms %.2f s (tables %.2f s), "
                       "elements %.2f s (%zu, %zu exceptional), "
-                      "preconditioner %.2f s (%ld entries), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
+                      "preconditioner %.2f s (%ld entries, shift %.3g, %d attempts, %zu levels), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
                       "relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),
@@ -645,7 +645,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
                       std::chrono::duration<double>(tTerms - tAssemble).count(),
                       std::chrono::duration<double>(tFactor - tSeparable).count(), elementsCounted.load(),
                       exceptionalCounted.load(),
-                      std::chrono::duration<double>(tSolve - tFactor).count(), long(ic.outer()[ic.size()]), iters,
+                      std::chrono::duration<double>(tSolve - tFactor).count(), long(ic.outer()[ic.size()]), ic.info().shift,
+                      ic.info().attempts, ic.info().levels, iters,
                       std::chrono::duration<double>(Clock::now() - tSolve).count(), mixed ? "float" : "double",
                       op->blocks.size() - 1,
                       (B - AX).norm() / std::max(B.norm(), 1e-300));

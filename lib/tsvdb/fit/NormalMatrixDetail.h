@@ -9,6 +9,7 @@
 
 #include <tsvdb/fit/IncompleteCholesky.h>
 #include <tsvdb/fit/Kernels.h>
+#include <tsvdb/util/Parallel.h>
 
 #include <Eigen/Dense>
 #include <Eigen/Sparse>
@@ -81,27 +82,30 @@ private:
 constexpr double kMixedPrecisionStep = 1e-5;
 
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
-/// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the (serial) factorisation
-/// cost while CG still runs on the unpruned matrix. The factor has no fill-in (IC(0) on the
-/// pruned pattern): it needs a smaller diagonal shift than Eigen's fill-selecting rule on the
-/// fit's systems, so CG's stopping estimate (the correction M^-1 r) is nearer the true error.
-/// That leaves less solver noise in the control values for the quantiser to code: the
-/// procedural sample's model is about a quarter smaller, at the same max error.
+/// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the factorisation's cost
+/// while CG still runs on the unpruned matrix. The factor has no fill-in (IC(0) on the pruned
+/// pattern, computed in parallel by levels): it needs a smaller diagonal shift than Eigen's
+/// fill-selecting rule on the fit's systems, so CG's stopping estimate (the correction M^-1 r)
+/// is nearer the true error. That leaves less solver noise in the control values for the
+/// quantiser to code: the procedural sample's model is about a quarter smaller, at the same
+/// max error.
 class PrunedIncompleteCholesky {
 public:
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
     /// Factorise the pruned lower triangle of @a A (its kept entries copied column by column,
-    /// a counting transpose, in double) in place (incompleteCholesky: Eigen's algorithm without
-    /// its copies; a restart copies the pruned entries from @a A again). Should it break down
-    /// even with shifts, Jacobi instead: L = I, S = diag(A)^-1/2. With mixed precision
-    /// (A.single), the factor's values are then kept as float, converted in place, for the
-    /// triangular sweeps, which are serial and bound by reading the factor.
-    void factorise(const LowerMatrix& A)
+    /// a counting transpose, in double) in place (incompleteCholesky; a restart copies the
+    /// pruned entries from @a A again). Should it break down even with shifts, Jacobi instead:
+    /// L = I, S = diag(A)^-1/2. With mixed precision (A.single), the factor's values are then
+    /// kept as float, converted in place, for the triangular sweeps, which are serial and bound
+    /// by reading the factor.
+    void factorise(const LowerMatrix& A, bool threaded)
     {
-        if (A.single) factoriseT(A, A.floatValues());
-        else factoriseT(A, A.values());
+        if (A.single) factoriseT(A, A.floatValues(), threaded);
+        else factoriseT(A, A.values(), threaded);
     }
+    /// The last factorisation's shift, attempts and levels.
+    const IncompleteCholeskyInfo& info() const { return mInfo; }
     /// The factor L (lower, column-major, diagonal first in each column) and the scaling S of
     /// M = S^-1 L L^T S^-1; the ordering is natural (no permutation).
     /// The factor as compressed columns: size, column starts, row indices and values (double,
@@ -114,7 +118,7 @@ public:
     const Eigen::VectorXd& scaling() const { return mScale; }
 
 private:
-    template <typename V> void factoriseT(const LowerMatrix& A, const V* val)
+    template <typename V> void factoriseT(const LowerMatrix& A, const V* val, bool threaded)
     {
         const int32_t n = A.rows();
         const int32_t* outer = A.outer.data();
@@ -141,21 +145,33 @@ private:
         if (!mValues) throw std::bad_alloc();
         double* lv = static_cast<double*>(mValues.get());
         mSingle = false;
-        // Columns 0..m-1 of the pruned copy: each row's entries in columns below m (a prefix).
-        std::vector<int32_t> next;
-        auto fill = [&](int32_t m) {
-            next.assign(start, start + m);
+        // The pruned copy: each row's kept entries appended to their columns.
+        auto fill = [&] {
+            std::vector<int32_t> next(start, start + n);
             for (int32_t r = 0; r < n; ++r)
-                for (int32_t k = outer[r]; k < outer[r + 1] && inner[k] < m; ++k)
+                for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
                     if (keep(r, k)) {
                         const int32_t o = next[size_t(inner[k])]++;
                         mInner[size_t(o)] = r;
                         lv[o] = double(val[k]);
                     }
-            std::vector<int32_t>().swap(next);
         };
-        fill(n);
-        if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, fill, Fill::None)) {
+        fill();
+        // A restart refills the values. Filling again reads all of A, serially; so when A is
+        // float, the first restart keeps a float copy of the pruned values (exact) for the others.
+        std::vector<float> saved;
+        auto reload = [&] {
+            if (!saved.empty()) {
+                util::forRange(nnz, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
+                    for (size_t k = b; k < e; ++k) lv[k] = double(saved[k]);
+                });
+                return;
+            }
+            fill();
+            if (A.single) saved.assign(lv, lv + nnz);
+        };
+        if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, reload, threaded, &mInfo)) {
+            std::vector<float>().swap(saved);
             if (A.single) {
                 // In place: float k takes bytes [4k, 4k + 4), which only held doubles before k,
                 // already read. The block then shrinks to half (a large block: remapped, not copied).
@@ -193,6 +209,7 @@ private:
     bool mSingle = false;
     Eigen::VectorXd mScale, mRootDiagonal;
     double mTau = 0.0;
+    IncompleteCholeskyInfo mInfo;
 };
 
 /// The normal matrix as CG reads it: its lower triangle, row-major, values in double or
