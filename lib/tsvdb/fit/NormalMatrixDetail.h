@@ -131,13 +131,37 @@ private:
             const int32_t c = inner[k];
             return c == r || std::abs(val[k]) >= t * d[r] * d[c];
         };
+        // Which of A's entries are kept: one bit each, in parallel over fixed chunks of whole
+        // words (so no word is shared). The passes below visit only the kept entries.
+        const size_t nA = size_t(outer[n]);
+        const size_t words = (nA + 63) / 64;
+        std::vector<uint64_t> kept(words, 0);
+        constexpr size_t kChunkWords = 2048;
+        util::forRange((words + kChunkWords - 1) / kChunkWords, threaded, 1, [&](size_t cb, size_t ce) {
+            for (size_t ch = cb; ch < ce; ++ch) {
+                const int32_t k0 = int32_t(ch * kChunkWords * 64);
+                const int32_t k1 = int32_t(std::min(nA, (ch + 1) * kChunkWords * 64));
+                for (int32_t r = int32_t(std::upper_bound(outer, outer + n + 1, k0) - outer) - 1; r < n && outer[r] < k1;
+                     ++r)
+                    for (int32_t k = std::max(outer[r], k0); k < std::min(outer[r + 1], k1); ++k)
+                        if (keep(r, k)) kept[size_t(k) >> 6] |= uint64_t(1) << (k & 63);
+            }
+        });
+        auto forKeptIn = [&](int32_t kb, int32_t ke, auto&& f) { // f(entry) for the kept entries in [kb, ke)
+            if (kb >= ke) return;
+            const size_t w0 = size_t(kb) >> 6, w1 = size_t(ke - 1) >> 6;
+            for (size_t w = w0; w <= w1; ++w) {
+                uint64_t bits = kept[w];
+                if (w == w0) bits &= ~uint64_t(0) << (kb & 63);
+                if (w == w1 && (ke & 63)) bits &= ~(~uint64_t(0) << (ke & 63));
+                for (; bits; bits &= bits - 1) f(int32_t((w << 6) | size_t(__builtin_ctzll(bits))));
+            }
+        };
         // Column c of L holds the kept (r, c), r >= c: counted, then filled going down the
         // rows, so each column's rows ascend and its diagonal comes first.
         mOuter.assign(size_t(n) + 1, 0);
         int32_t* start = mOuter.data();
-        for (int32_t r = 0; r < n; ++r)
-            for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
-                if (keep(r, k)) ++start[inner[k] + 1];
+        forKeptIn(0, int32_t(nA), [&](int32_t k) { ++start[inner[k] + 1]; });
         for (int32_t c = 0; c < n; ++c) start[c + 1] += start[c];
         const size_t nnz = size_t(start[n]);
         mInner.assign(nnz, 0);
@@ -145,30 +169,51 @@ private:
         if (!mValues) throw std::bad_alloc();
         double* lv = static_cast<double*>(mValues.get());
         mSingle = false;
-        // The pruned copy: each row's kept entries appended to their columns.
+        // The pruned copy, in parallel over fixed ranges of columns: a range's columns take the
+        // kept entries of the rows that reach into it, going down the rows (rows are sorted, so
+        // a row's entries in the range are one run), until the rows (minFirst[r]: the smallest
+        // first column of rows r..) start beyond it. Each range writes only its own part of
+        // the factor, in the same order whatever the threads.
+        std::vector<int32_t> minFirst(size_t(n) + 1, n);
+        for (int32_t r = n; r-- > 0;) minFirst[size_t(r)] = std::min(minFirst[size_t(r) + 1], inner[outer[r]]);
         auto fill = [&] {
-            std::vector<int32_t> next(start, start + n);
-            for (int32_t r = 0; r < n; ++r)
-                for (int32_t k = outer[r]; k < outer[r + 1]; ++k)
-                    if (keep(r, k)) {
-                        const int32_t o = next[size_t(inner[k])]++;
-                        mInner[size_t(o)] = r;
-                        lv[o] = double(val[k]);
+            constexpr int32_t kRanges = 32;
+            util::forRange(size_t(kRanges), threaded, 1, [&](size_t qb, size_t qe) {
+                for (size_t q = qb; q < qe; ++q) {
+                    const int32_t c0 = int32_t(int64_t(n) * int64_t(q) / kRanges);
+                    const int32_t c1 = int32_t(int64_t(n) * int64_t(q + 1) / kRanges);
+                    std::vector<int32_t> next(start + c0, start + c1);
+                    for (int32_t r = c0; r < n && minFirst[size_t(r)] < c1; ++r) {
+                        const int32_t* b = inner + outer[r];
+                        const int32_t* e = inner + outer[r + 1];
+                        const int32_t kb = int32_t(std::lower_bound(b, e, c0) - inner);
+                        const int32_t ke = int32_t(std::lower_bound(inner + kb, e, c1) - inner);
+                        forKeptIn(kb, ke, [&](int32_t k) {
+                            const int32_t o = next[size_t(inner[k] - c0)]++;
+                            mInner[size_t(o)] = r;
+                            lv[o] = double(val[k]);
+                        });
                     }
+                }
+            });
         };
         fill();
-        // A restart refills the values. Filling again reads all of A, serially; so when A is
-        // float, the first restart keeps a float copy of the pruned values (exact) for the others.
+        // A restart refills the values (the fit's systems restart a few times): when A is
+        // float, from a float copy of the pruned values (exact, and parallel), else by filling
+        // again.
         std::vector<float> saved;
+        if (A.single) {
+            std::vector<uint64_t>().swap(kept);
+            saved.resize(nnz);
+            util::forRange(nnz, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
+                for (size_t k = b; k < e; ++k) saved[k] = float(lv[k]);
+            });
+        }
         auto reload = [&] {
-            if (!saved.empty()) {
-                util::forRange(nnz, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
-                    for (size_t k = b; k < e; ++k) lv[k] = double(saved[k]);
-                });
-                return;
-            }
-            fill();
-            if (A.single) saved.assign(lv, lv + nnz);
+            if (saved.empty()) return fill();
+            util::forRange(nnz, threaded, size_t(1) << 16, [&](size_t b, size_t e) {
+                for (size_t k = b; k < e; ++k) lv[k] = double(saved[k]);
+            });
         };
         if (incompleteCholesky(n, mOuter.data(), mInner.data(), lv, mScale, 1e-3, reload, threaded, &mInfo)) {
             std::vector<float>().swap(saved);
