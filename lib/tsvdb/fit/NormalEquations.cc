@@ -618,7 +618,7 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     op.emplace(A.single ? RowOperator::ofFloat(A) : RowOperator(A));
     ic.factorise(A, opts.threaded);
     throwIfCancelled(opts);
-    returnFreedMemory(); // the factorisation's update lists and column scratch
+    returnFreedMemory(); // the factorisation's row structure and the copy of the pruned values
     Eigen::MatrixXd X = Eigen::MatrixXd::Zero(int64_t(n), ch);
     if (hasGuess)
         for (size_t i = 0; i < n; ++i) {
@@ -637,7 +637,8 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
         std::snprintf(line, sizeof(line),
                       "%s: %zu unknowns, %ld non-zeros; pattern %.2f s, separable terms %.2f s (tables %.2f s), "
                       "elements %.2f s (%zu, %zu exceptional), "
-                      "preconditioner %.2f s (%ld entries, shift %.3g, %d attempts, %zu levels), %d CG iterations %.2f s (%s matrix, %zu product blocks), "
+                      "preconditioner %.2f s (%ld entries, shift %.3g, %d attempts, %zu levels), "
+                      "%d CG iterations %.2f s (%s matrix, %zu product blocks), "
                       "relative residual %.2g",
                       free ? "local solve" : "solve", n, long(A.nonZeros()),
                       std::chrono::duration<double>(tAssemble - tPattern).count(),

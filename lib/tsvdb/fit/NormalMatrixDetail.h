@@ -94,8 +94,9 @@ public:
     PrunedIncompleteCholesky() = default;
     void setDropTolerance(double tau) { mTau = tau; }
     /// Factorise the pruned lower triangle of @a A (its kept entries copied column by column,
-    /// a counting transpose, in double) in place (incompleteCholesky; a restart copies the
-    /// pruned entries from @a A again). Should it break down even with shifts, Jacobi instead:
+    /// a counting transpose, in double) in place (incompleteCholesky, in parallel when
+    /// @a threaded; a restart refills the pruned values from their float copy, or from @a A
+    /// when it is double). Should it break down even with shifts, Jacobi instead:
     /// L = I, S = diag(A)^-1/2. With mixed precision (A.single), the factor's values are then
     /// kept as float, converted in place, for the triangular sweeps, which are serial and bound
     /// by reading the factor.
