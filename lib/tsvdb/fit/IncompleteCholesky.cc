@@ -77,8 +77,8 @@ bool incompleteCholesky(int32_t nCols, const int32_t* colPtr, const int32_t* row
     if (info) *info = IncompleteCholeskyInfo{0.0, 0, st.levelStart.size() - 1};
     constexpr size_t kGrain = 64;
 
-    // The scaling factors: the fourth root of A's column sums of squares (its column below the
-    // diagonal and its row), summed in a fixed order per column.
+    // The scaling factors: the inverse fourth root of A's column sums of squares (its column
+    // from the diagonal down, and its row), summed in a fixed order per column.
     scale.resize(n);
     util::forRange(size_t(n), threaded, 1024, [&](size_t b, size_t e) {
         for (size_t j = b; j < e; ++j) {
