@@ -18,6 +18,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <memory>
 #include <new>
 #include <vector>
@@ -80,6 +81,16 @@ private:
 /// as a fraction of the value range, is at least this: float's relative rounding of the matrix
 /// entries (6e-8) then stays orders of magnitude below the accuracy asked of the solve.
 constexpr double kMixedPrecisionStep = 1e-5;
+
+/// For a lower triangle by rows (@a n rows, starts @a outer, sorted columns @a inner; no row
+/// empty): m[x] = the smallest first column of rows x.., m[n] = INT32_MAX. Rows from x on
+/// couple only to columns >= m[x].
+inline std::vector<int32_t> smallestFirstColumnFrom(size_t n, const int32_t* outer, const int32_t* inner)
+{
+    std::vector<int32_t> m(n + 1, std::numeric_limits<int32_t>::max());
+    for (size_t r = n; r-- > 0;) m[r] = std::min(m[r + 1], inner[outer[r]]);
+    return m;
+}
 
 /// Incomplete Cholesky of a pruned copy of the matrix: couplings weaker than
 /// tau * sqrt(a_ii a_jj) are dropped before factorising, which cuts the factorisation's cost
@@ -175,8 +186,7 @@ private:
         // a row's entries in the range are one run), until the rows (minFirst[r]: the smallest
         // first column of rows r..) start beyond it. Each range writes only its own part of
         // the factor, in the same order whatever the threads.
-        std::vector<int32_t> minFirst(size_t(n) + 1, n);
-        for (int32_t r = n; r-- > 0;) minFirst[size_t(r)] = std::min(minFirst[size_t(r) + 1], inner[outer[r]]);
+        const std::vector<int32_t> minFirst = smallestFirstColumnFrom(size_t(n), outer, inner);
         auto fill = [&] {
             constexpr int32_t kRanges = 32;
             util::forRange(size_t(kRanges), threaded, 1, [&](size_t qb, size_t qe) {
@@ -278,8 +288,7 @@ struct RowOperator {
         // g[x] = the smallest first column of rows >= x; block s + 1 starts at the first row
         // x >= b_s + kMinRows from which on every row's columns are >= b_s.
         constexpr size_t kMinRows = 1024;
-        std::vector<int32_t> g(n + 1, std::numeric_limits<int32_t>::max());
-        for (size_t r = n; r-- > 0;) g[r] = std::min(g[r + 1], inner[outer[r]]); // rows are never empty
+        const std::vector<int32_t> g = smallestFirstColumnFrom(n, outer, inner);
         blocks.push_back(0);
         while (blocks.back() < n) {
             size_t x = std::min(n, blocks.back() + kMinRows);
