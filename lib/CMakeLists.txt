@@ -8,6 +8,7 @@ add_library(tsvdb
   tsvdb/util/Memory.cc
   tsvdb/math/BSpline.cc
   tsvdb/lattice/TLattice.cc
+  tsvdb/lattice/FaceMasks.cc
   tsvdb/model/ActiveBlocks.cc
   tsvdb/model/Attribute.cc
   tsvdb/model/BezierField.cc

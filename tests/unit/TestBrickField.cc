@@ -70,11 +70,14 @@ struct Config {
 TEST(TestBrickField, MatchesBruteForceOnRandomTLattices)
 {
     // Unbalanced random octrees (knot vectors mixing spacings 1..8), roots of 4 (blocks across
-    // roots, a partial last block), 8 and 16 (spacings wider than a block), negative origins.
+    // roots, a partial last block), 8 and 16 (spacings wider than a block), negative origins;
+    // and roots of 64, beyond the leaf locator's maps, whose knots come from walks through
+    // the octree instead of the face masks.
     const Config configs[] = {{Coord(0), 8, Coord(2, 2, 1), 30},
                               {Coord(-8, 16, -24), 4, Coord(3, 2, 5), 40},
                               {Coord(8, -16, 0), 16, Coord(1, 2, 1), 45},
-                              {Coord(0), 8, Coord(1, 1, 1), 0}};
+                              {Coord(0), 8, Coord(1, 1, 1), 0},
+                              {Coord(0, -64, 8), 64, Coord(1, 2, 1), 50}};
     std::mt19937_64 rng(23);
     size_t rational = 0, quantised = 0;
     for (const Config& cf : configs)

@@ -2,6 +2,7 @@
 #include "TestUtil.h"
 
 #include <tsvdb/Exception.h>
+#include <tsvdb/lattice/FaceMasks.h>
 
 #include <gtest/gtest.h>
 
@@ -204,6 +205,43 @@ TEST(TestTLattice, VertexKeysFromTheLeafMapsMatchTheLeafCorners)
         copy.buildKeys(locator);
         EXPECT_EQ(copy.anchorKeys(), lat.anchorKeys()) << "trial " << trial;
     }
+}
+
+TEST(TestTLattice, FaceMasksGiveEveryAnchorsKnots)
+{
+    // The knots from the lines' face masks against the lattice's walk (inferKnots) for every
+    // anchor, phantoms included: random octrees of every mapped root size (a root's pattern
+    // of one leaf size, refined roots bit by bit, supports across roots and at the domain's
+    // faces, lines across several mask words), and the same masks with 1 and 2 threads.
+    std::mt19937_64 rng(29);
+    for (int trial = 0; trial < 12; ++trial) {
+        const int root = 1 << (1 + trial % 5); // 2 .. 32
+        const Coord counts(1 + trial % 3, 2 + (trial / 3) % 3, 1 + (trial / 2) % 4);
+        const TLattice lat = randomLattice(rng, Coord(-root * (trial % 3), 5 * trial, -7), root, counts,
+                                           3 + 12 * trial, trial % 4 == 3 ? 2 : 1);
+        const lattice::LeafLocator locator(lat, true);
+        ASSERT_FALSE(locator.needsLattice());
+        const lattice::FaceMasks serial(locator, false), threaded(locator, true);
+        const Coord o = lat.origin();
+        for (size_t a = 0; a < lat.anchorCount(); ++a) {
+            const lattice::Anchor& an = lat.anchors()[a];
+            const int32_t rel[3] = {an.position[0] - o[0], an.position[1] - o[1], an.position[2] - o[2]};
+            std::array<IntKnots, 3> ks, kt;
+            serial.knots(rel, an.phantom, ks);
+            threaded.knots(rel, an.phantom, kt);
+            for (int ax = 0; ax < 3; ++ax) {
+                IntKnots want = lat.inferKnots(an.position, an.phantom, ax);
+                for (int32_t& t : want) t -= o[ax];
+                ASSERT_EQ(ks[size_t(ax)], want) << "trial " << trial << ", anchor at " << an.position << ", axis " << ax;
+                ASSERT_EQ(kt[size_t(ax)], want) << "trial " << trial;
+            }
+        }
+    }
+    // A locator without the maps (roots over LeafLocator::kMaxMappedRoot) is refused.
+    const TLattice big(Coord(0), 64, Coord(1));
+    const lattice::LeafLocator unmapped(big);
+    ASSERT_TRUE(unmapped.needsLattice());
+    EXPECT_THROW(lattice::FaceMasks m(unmapped), ValueError);
 }
 
 TEST(TestTLattice, RandomLatticesAreValid)

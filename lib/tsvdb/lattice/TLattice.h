@@ -102,6 +102,7 @@ struct CellElements {
 };
 
 class LeafLocator;
+class FaceMasks;
 
 class TLattice {
 public:
@@ -514,6 +515,7 @@ public:
     void vertexKeys(std::vector<uint64_t, DefaultInitAllocator<uint64_t>>& out, bool threaded = true) const;
 
 private:
+    friend class FaceMasks; // reads the per-root leaf sizes
     /// log2 of the edge of the leaf holding voxel @a rel (relative to the origin; mapped roots).
     /// Scalars, not Coord arithmetic: the callers fill @a rel one axis at a time, and a vector
     /// load of such an array stalls on store forwarding.

@@ -3,6 +3,7 @@
 
 #include <tsvdb/Exception.h>
 #include <tsvdb/io/Varint.h>
+#include <tsvdb/lattice/FaceMasks.h>
 #include <tsvdb/math/BSpline.h>
 #include <tsvdb/util/Parallel.h>
 
@@ -1133,26 +1134,38 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
         std::vector<Other> wide;
     };
     std::vector<RangeOthers> rangeOthers(nrange);
+    // The knots come from the face masks of the leaves' lines (a few word operations per
+    // anchor) unless those would outweigh the model (a large, mostly coarse domain): then
+    // from walks through the leaves, shared along lattice lines (LineKnots).
+    std::unique_ptr<lattice::FaceMasks> masks;
+    if (!locator.needsLattice() && lattice::FaceMasks::bytesFor(dom) <= std::max(size_t(64) << 20, 8 * nanchor))
+        masks.reset(new lattice::FaceMasks(locator, threaded));
     tbb::enumerable_thread_specific<LineKnots> lineKnots;
     util::forRange(nrange, threaded, 1, [&](size_t b, size_t e) {
         LineKnots& lines = lineKnots.local();
         for (size_t r = b; r < e; ++r) {
-            lines.start(locator, dom, uint32_t(r));
+            if (!masks) lines.start(locator, dom, uint32_t(r));
             for (size_t a = r * kRange; a < std::min(nanchor, (r + 1) * kRange); ++a) {
-                // The anchor's position and phantom code from its key, its knots from the
-                // locator, relative to the origin.
+                // The anchor's position and phantom code from its key, its knots relative to
+                // the origin.
                 int32_t rel[3];
                 relativePosition(keys[a], rel);
                 const uint32_t code = uint32_t(keys[a] & 31);
                 const std::array<int8_t, 3> ph{{int8_t(int(code % 3) - 1), int8_t(int((code / 3) % 3) - 1),
                                                 int8_t(int(code / 9) - 1)}};
                 std::array<lattice::IntKnots, 3> kn;
-                const lattice::Coord pos(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]);
-                if (code == 13) lines.knots(pos, kn); // a real anchor (no phantom component)
-                else locator.knots(pos, ph, kn);
                 int32_t common = 0;
-                for (int ax = 0; ax < 3; ++ax)
-                    for (int32_t& t : kn[size_t(ax)]) common |= (t -= mOrigin[ax]);
+                if (masks) {
+                    masks->knots(rel, ph, kn);
+                    for (int ax = 0; ax < 3; ++ax)
+                        for (int32_t t : kn[size_t(ax)]) common |= t;
+                } else {
+                    const lattice::Coord pos(mOrigin[0] + rel[0], mOrigin[1] + rel[1], mOrigin[2] + rel[2]);
+                    if (code == 13) lines.knots(pos, kn); // a real anchor (no phantom component)
+                    else locator.knots(pos, ph, kn);
+                    for (int ax = 0; ax < 3; ++ax)
+                        for (int32_t& t : kn[size_t(ax)]) common |= (t -= mOrigin[ax]);
+                }
                 // The largest power of two (at most the root size) dividing every knot: the
                 // spacing of the coarsest uniform basis holding the function.
                 int32_t sp = cap;
