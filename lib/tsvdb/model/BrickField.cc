@@ -788,20 +788,36 @@ size_t BrickField::Sources::sum(const BrickField& f, const lattice::IntBox& box,
         blk.flags = kConstant;
         return npos;
     }
+    // The block's spacing is the finest of its anchors'. Each anchor is summed at its own
+    // spacing (one coefficient for most, whatever the block's spacing), and each coarser sum
+    // is then refined to the block's spacing, axis by axis, by knot insertion: a coarse
+    // anchor costs a few operations, not the hundreds of fine coefficients its function covers.
+    // A block's anchors are scattered over the per-anchor arrays (keys are x-major: they come
+    // from a dozen x planes), so this first pass prefetches what the later ones read, well
+    // ahead: their cache misses overlap instead of following one another.
+    constexpr size_t kAhead = 48;
+    const size_t na = sc.list.size();
+    const uint32_t* li = sc.list.data();
+    auto prefetch = [&](uint32_t a) {
+        __builtin_prefetch(spec.data() + a);
+        if (controlF) __builtin_prefetch(controlF + size_t(a) * size_t(channels));
+        else __builtin_prefetch(control + size_t(a) * size_t(channels));
+        if (!yz.empty()) __builtin_prefetch(yz.data() + a);
+        else if (keys) __builtin_prefetch(keys + a);
+    };
+    for (size_t i = 0; i < std::min(na, kAhead); ++i) prefetch(li[i]);
+    int shift = 30, top = 0;
+    for (size_t i = 0; i < na; ++i) {
+        if (i + kAhead < na) prefetch(li[i + kAhead]);
+        const int l = spec[li[i]] & 15;
+        shift = std::min(shift, l);
+        top = std::max(top, l);
+    }
     // Every anchor meeting the block has the same value: the field is that value there, as
     // outside and deep inside a fog volume.
     if (sameValues(sc.list, blk)) return npos;
     const lattice::Coord& origin = f.mOrigin;
     const int32_t* size = f.mSize.data();
-    // The block's spacing is the finest of its anchors'. Each anchor is summed at its own
-    // spacing (one coefficient for most, whatever the block's spacing), and each coarser sum
-    // is then refined to the block's spacing, axis by axis, by knot insertion: a coarse
-    // anchor costs a few operations, not the hundreds of fine coefficients its function covers.
-    int shift = 30, top = 0;
-    for (uint32_t a : sc.list) {
-        shift = std::min(shift, spec[a] & 15);
-        top = std::max(top, spec[a] & 15);
-    }
     blk.shift = uint8_t(shift);
     Level* fine = nullptr;
     for (int l = shift; l <= top; ++l) {
