@@ -1254,6 +1254,7 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
     struct SlabLists {
         std::vector<std::vector<uint32_t>> lists;
         std::vector<size_t> offsets;
+        std::vector<double> lo, hi; ///< a lazy field's: per block and channel, its anchors' value range
     };
     tbb::enumerable_thread_specific<SlabLists> slabLists;
     util::forRange(nbx, threaded, 1, [&](size_t sb, size_t se) {
@@ -1261,9 +1262,18 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
         std::vector<std::vector<uint32_t>>& lists = slabLists.local().lists;
         lists.resize(nby * nbz);
         std::vector<size_t>& offsets = slabLists.local().offsets;
+        std::vector<double>& vlo = slabLists.local().lo;
+        std::vector<double>& vhi = slabLists.local().hi;
+        const size_t nch = size_t(channels);
         for (size_t bx = sb; bx < se; ++bx) {
             for (auto& l : lists) l.clear();
             offsets.assign(nby * nbz, npos);
+            // A lazy field's blocks learn their anchors' value ranges as the anchors are
+            // assigned, in key order (the values read in sequence, not per block at random).
+            if (lz) {
+                vlo.assign(nby * nbz * nch, std::numeric_limits<double>::infinity());
+                vhi.assign(nby * nbz * nch, -std::numeric_limits<double>::infinity());
+            }
             std::vector<uint8_t>& store = mStore[bx];
             const int32_t X0 = int32_t(8 * bx), X1 = std::min(X0 + 8, mSize[0]);
             // Supports reach at most 2 root sizes from their anchor (two knot steps).
@@ -1277,6 +1287,20 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
                 if (!(lo[0] < X1 && X0 < hi[0])) continue;
                 const int32_t by0 = std::max(lo[1], 0) >> 3, by1 = std::min((hi[1] - 1) >> 3, int32_t(nby) - 1);
                 const int32_t bz0 = std::max(lo[2], 0) >> 3, bz1 = std::min((hi[2] - 1) >> 3, int32_t(nbz) - 1);
+                if (lz) {
+                    double v[kMaxChannels];
+                    for (size_t c = 0; c < nch; ++c) v[c] = src.value(a, int(c));
+                    for (int32_t bz = bz0; bz <= bz1; ++bz)
+                        for (int32_t by = by0; by <= by1; ++by) {
+                            const size_t k = size_t(bz) * nby + size_t(by);
+                            lists[k].push_back(uint32_t(a));
+                            for (size_t c = 0; c < nch; ++c) {
+                                vlo[k * nch + c] = std::min(vlo[k * nch + c], v[c]);
+                                vhi[k * nch + c] = std::max(vhi[k * nch + c], v[c]);
+                            }
+                        }
+                    continue;
+                }
                 for (int32_t bz = bz0; bz <= bz1; ++bz)
                     for (int32_t by = by0; by <= by1; ++by) lists[size_t(bz) * nby + size_t(by)].push_back(uint32_t(a));
             }
@@ -1290,7 +1314,16 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
                             blk.flags = kConstant;
                             continue;
                         }
-                        if (src.sameValues(list, blk)) continue;
+                        // Every anchor of the same value: the field is that value (Sources::sameValues).
+                        const double* lo = vlo.data() + (bz * nby + by) * nch;
+                        const double* hi = vhi.data() + (bz * nby + by) * nch;
+                        bool same = true;
+                        for (size_t c = 0; c < nch; ++c) same = same && lo[c] == hi[c];
+                        if (same) {
+                            blk.flags = kConstant;
+                            for (size_t c = 0; c < nch; ++c) blk.value[c] = float(lo[c]);
+                            continue;
+                        }
                         blk.flags = kLazy;
                         std::vector<uint8_t>& out = lz->lists[bx];
                         lz->listAt[bi] = out.size();
@@ -1303,12 +1336,7 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
                         // The range of the anchors' values, rounded outward to float.
                         float* h = lz->hull.data() + bi * 2 * size_t(channels);
                         for (int c = 0; c < channels; ++c) {
-                            double mn = std::numeric_limits<double>::infinity(), mx = -mn;
-                            for (uint32_t a : list) {
-                                const double v = src.value(a, c);
-                                mn = std::min(mn, v);
-                                mx = std::max(mx, v);
-                            }
+                            const double mn = lo[c], mx = hi[c];
                             float fmn = float(mn), fmx = float(mx);
                             if (double(fmn) > mn) fmn = std::nextafter(fmn, -std::numeric_limits<float>::infinity());
                             if (double(fmx) < mx) fmx = std::nextafter(fmx, std::numeric_limits<float>::infinity());
