@@ -111,48 +111,5 @@ FaceMasks::FaceMasks(const LeafLocator& loc, bool threaded)
     }
 }
 
-IntKnots FaceMasks::axisKnots(int a, const int32_t rel[3]) const
-{
-    int p, q;
-    others(a, p, q);
-    const int32_t n = mSize[size_t(a)], x = rel[a];
-    const size_t words = mWords[size_t(a)];
-    const uint64_t* m = mLines[size_t(a)].data() + (size_t(rel[p]) * (size_t(mSize[size_t(q)]) + 1) + size_t(rel[q])) * words;
-    // The nearest face above y (y < n: bit n is set) and below y (y > 0: bit 0 is set).
-    auto above = [m](int32_t y) {
-        const int32_t i = y + 1;
-        size_t w = size_t(i) >> 6;
-        uint64_t b = m[w] & (~uint64_t(0) << (i & 63));
-        while (!b) b = m[++w];
-        return int32_t(w * 64) + __builtin_ctzll(b);
-    };
-    auto below = [m](int32_t y) {
-        const int32_t i = y - 1;
-        size_t w = size_t(i) >> 6;
-        const int r = i & 63;
-        uint64_t b = m[w] & (r == 63 ? ~uint64_t(0) : (uint64_t(1) << (r + 1)) - 1);
-        while (!b) b = m[--w];
-        return int32_t(w * 64) + 63 - __builtin_clzll(b);
-    };
-    IntKnots kn;
-    kn[2] = x;
-    kn[3] = x == n ? n : above(x);
-    kn[4] = kn[3] == n ? n : above(kn[3]);
-    kn[1] = x == 0 ? 0 : below(x);
-    kn[0] = kn[1] == 0 ? 0 : below(kn[1]);
-    return kn;
-}
-
-void FaceMasks::knots(const int32_t rel[3], const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const
-{
-    for (int a = 0; a < 3; ++a) {
-        const IntKnots k = axisKnots(a, rel);
-        const int32_t n = mSize[size_t(a)];
-        if (phantom[size_t(a)] < 0) out[size_t(a)] = {0, 0, 0, 0, k[3]};
-        else if (phantom[size_t(a)] > 0) out[size_t(a)] = {k[1], n, n, n, n};
-        else out[size_t(a)] = k;
-    }
-}
-
 } // namespace lattice
 } // namespace tsvdb

@@ -42,11 +42,45 @@ public:
     /// The knot vectors along every axis of the anchor at lattice vertex @a rel with phantom
     /// @a phantom (its position and knots relative to the domain origin): what
     /// LeafLocator::knots gives there, less the origin.
-    void knots(const int32_t rel[3], const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const;
+    void knots(const int32_t rel[3], const std::array<int8_t, 3>& phantom, std::array<IntKnots, 3>& out) const
+    {
+        axisKnots<0>(rel, phantom[0], out[0]);
+        axisKnots<1>(rel, phantom[1], out[1]);
+        axisKnots<2>(rel, phantom[2], out[2]);
+    }
 
 private:
-    /// Knots along axis @a a of the vertex @a rel (relative).
-    IntKnots axisKnots(int a, const int32_t rel[3]) const;
+    /// Knots along axis A of the vertex @a rel (relative), with phantom component @a ph.
+    template <int A> void axisKnots(const int32_t rel[3], int8_t ph, IntKnots& out) const
+    {
+        constexpr int P = A == 0 ? 1 : 0, Q = A == 2 ? 1 : 2; // the other axes, ascending
+        const int32_t n = mSize[A], x = rel[A];
+        const uint64_t* m = mLines[A].data() + (size_t(rel[P]) * (size_t(mSize[Q]) + 1) + size_t(rel[Q])) * mWords[A];
+        // The nearest face above y (y < n: bit n is set) and below y (y > 0: bit 0 is set).
+        auto above = [m](int32_t y) {
+            const int32_t i = y + 1;
+            size_t w = size_t(i) >> 6;
+            uint64_t b = m[w] & (~uint64_t(0) << (i & 63));
+            while (!b) b = m[++w];
+            return int32_t(w * 64) + __builtin_ctzll(b);
+        };
+        auto below = [m](int32_t y) {
+            const int32_t i = y - 1;
+            size_t w = size_t(i) >> 6;
+            const int r = i & 63;
+            uint64_t b = m[w] & (r == 63 ? ~uint64_t(0) : (uint64_t(2) << r) - 1);
+            while (!b) b = m[--w];
+            return int32_t(w * 64) + 63 - __builtin_clzll(b);
+        };
+        const int32_t k3 = x == n ? n : above(x), k1 = x == 0 ? 0 : below(x);
+        if (ph < 0) { // a phantom copy at the lower face (LeafLocator::knots)
+            out = {{0, 0, 0, 0, k3}};
+        } else if (ph > 0) {
+            out = {{k1, n, n, n, n}};
+        } else {
+            out = {{k1 == 0 ? 0 : below(k1), k1, x, k3, k3 == n ? n : above(k3)}};
+        }
+    }
     std::array<int32_t, 3> mSize{{0, 0, 0}}; ///< domain extent
     /// Per axis a: the masks of its lattice lines, (i, j) = the other two coordinates in
     /// ascending axis order, j fastest (as anchor keys: consecutive anchors read nearby
