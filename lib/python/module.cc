@@ -261,6 +261,10 @@ PYBIND11_MODULE(_core, mod)
         .def("info_json",
              [](const PyModel& pm) { return io::modelInfoJson(*pm.model, pm.file ? &*pm.file : nullptr); })
         .def("write", [](const PyModel& pm, const std::string& path) {
+            for (size_t i = 0; i < pm.model->attributeCount(); ++i)
+                if (pm.model->attribute(i).isEvaluationOnly())
+                    throw ValueError("the model was read with evaluation_only=True and holds no control values: "
+                                     "read it again without evaluation_only to write it");
             py::gil_scoped_release release;
             write(*pm.model, path);
         });
@@ -301,7 +305,7 @@ PYBIND11_MODULE(_core, mod)
         return runFit(grids, s);
     });
 
-    mod.def("read", [](const std::string& path, bool lazy) {
+    mod.def("read", [](const std::string& path, bool lazy, bool evaluationOnly) {
         py::gil_scoped_release release;
         PyModel pm;
         const std::vector<uint8_t> bytes = io::readFileBytes(path);
@@ -311,7 +315,8 @@ PYBIND11_MODULE(_core, mod)
         fi.bytes = bytes.size();
         io::ReadOptions ro;
         ro.layout = &fi.layout;
-        ro.extraction = lazy ? model::Extraction::Lazy : model::Extraction::Eager;
+        ro.extraction = evaluationOnly ? model::Extraction::Bricks : lazy ? model::Extraction::Lazy : model::Extraction::Eager;
+        ro.evaluationOnly = evaluationOnly;
         pm.model = std::make_shared<TSplineVolume>(io::deserializeModel(bytes.data(), bytes.size(), path, ro));
         pm.file = std::move(fi);
         return pm;

@@ -161,7 +161,9 @@ private:
     bool evalIndex(const Vec3d& ijk, int order, model::EvalResult& r) const
     {
         const model::Attribute& a = attribute();
-        if ((mMasked && !inActiveBlock(ijk)) || !a.field().eval(ijk, order, r, mCursor)) {
+        const model::BrickField* bricks = a.bricks(); // Extraction::Bricks: they evaluate it
+        if ((mMasked && !inActiveBlock(ijk)) ||
+            !(bricks ? bricks->eval(ijk, order, r) : a.field().eval(ijk, order, r, mCursor))) {
             r = model::EvalResult();
             for (int c = 0; c < a.channels(); ++c) r.value[c] = a.background()[size_t(c)];
             return false;

@@ -96,6 +96,27 @@ def test_write_read_round_trip(model, tmp_path):
     assert sum(s["bytes"] for s in info["sections"]) == info["file_bytes"] - 12  # magic + version
 
 
+def test_evaluation_only_read_samples_the_bricks(model, tmp_path):
+    # The quickest read: bricks, no lattice. Values within the bricks' 16-bit rounding of the
+    # full read's, gradients too, single points equal to batches; the lattice's counts are
+    # null in info() and write refuses with a message naming the option.
+    path = tmp_path / "m.ts"
+    tsvdb.write(model, path)
+    full, ev = tsvdb.read(path), tsvdb.read(path, evaluation_only=True)
+    p = world_of(np.random.default_rng(5).uniform(-2, 42, size=(4000, 3)))
+    v, vf = ev.sample(p), full.sample(p)
+    assert 0 < np.abs(v - vf).max() < 1e-4
+    for i in range(0, 4000, 400):
+        assert ev.sample(p[i])[0] == v[i]
+    assert np.abs(ev.gradient(p) - full.gradient(p)).max() < 1e-2
+    a = ev.info()["attributes"][0]
+    assert a["evaluation_only"] and a["control_points"] is None and a["cells"] is None
+    assert full.info()["attributes"][0]["evaluation_only"] is False
+    with pytest.raises(ValueError, match="evaluation_only"):
+        ev.write(tmp_path / "again.ts")
+    assert not (tmp_path / "again.ts").exists()
+
+
 def test_thread_count_does_not_change_results(sphere):
     p = world_of(np.random.default_rng(4).uniform(0, 40, size=(20000, 3)))
     m1 = tsvdb.fit(sphere, voxel_size=VOXEL, origin=ORIGIN, threads=1)

@@ -211,6 +211,47 @@ TEST(TestApi, SamplerBatchesAndGradientsMatchPointsAndFiniteDifferences)
     EXPECT_THROW(ModelSampler<float>(m, "colour"), LookupError);
 }
 
+TEST(TestApi, SamplerOfAnEvaluationOnlyReadEvaluatesItsBricks)
+{
+    // A model read for evaluation only (as tsrender and tsvdb.read(evaluation_only=True) read
+    // it) holds bricks and no Bezier field: one-point and batched sampling both evaluate the
+    // bricks (the model's own evalIndex, bit for bit), within the bricks' 16-bit rounding of
+    // the full model's values.
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const TSplineVolume full = fitGrid(*g, quickOptions());
+    const std::vector<uint8_t> bytes = io::serializeModel(full);
+    io::ReadOptions ro;
+    ro.extraction = model::Extraction::Bricks;
+    ro.evaluationOnly = true;
+    const TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), "memory", ro);
+    ASSERT_TRUE(m.attribute(0).isEvaluationOnly());
+    ModelSampler<double> s(m, "density"), sf(full, "density");
+    std::mt19937_64 rng(9);
+    std::uniform_real_distribution<double> u(-6.0, 6.0);
+    std::vector<Vec3d> p(3000);
+    for (auto& q : p) q = Vec3d(1.0 + u(rng), -2.0 + u(rng), 0.5 + u(rng));
+    std::vector<double> batch(p.size());
+    std::vector<ModelSampler<double>::GradientType> gb(p.size());
+    s.wsSample(p.data(), p.size(), batch.data());
+    s.wsGradient(p.data(), p.size(), gb.data());
+    double worst = 0.0;
+    size_t inside = 0;
+    for (size_t i = 0; i < p.size(); ++i) {
+        const double v = s.wsSample(p[i]);
+        EXPECT_EQ(v, batch[i]) << p[i];
+        EXPECT_EQ(s.wsGradient(p[i]), gb[i]) << p[i];
+        model::EvalResult r;
+        if (m.evalIndex(0, m.worldToIndex(p[i]), 0, r)) {
+            ++inside;
+            EXPECT_EQ(v, r.value[0]) << p[i];
+        }
+        worst = std::max(worst, std::abs(v - sf.wsSample(p[i])));
+    }
+    EXPECT_GT(inside, 1000u);
+    EXPECT_GT(worst, 0.0) << "16-bit bricks are not the float field";
+    EXPECT_LT(worst, 1e-4); // values in [0, 1]: about 1/131068 per coefficient, plus float rounding
+}
+
 TEST(TestApi, BakeIntoAnotherTransformEqualsSampling)
 {
     const openvdb::FloatGrid::Ptr g = fogSphere();

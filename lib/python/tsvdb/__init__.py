@@ -150,15 +150,22 @@ def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background
     return Model(_core.fit_array(a, vs, [float(v) for v in origin], str(name), bg, float(active_tolerance), s))
 
 
-def read(path, lazy=False):
+def read(path, lazy=False, evaluation_only=False):
     """Read a .ts model (written by vdb2ts, tsvdb.write or Model.write).
 
     lazy: expand each cell into its Bezier elements on the first evaluation inside it, instead
     of every cell at load. Loading is then quicker and takes less memory, which suits a model
     that is only partly sampled (a render, a few probes); sampling is slower, because every
     lookup checks whether its cell has been expanded yet.
+
+    evaluation_only: keep only what evaluation needs, as tsrender does: each attribute becomes
+    one uniform B-spline per 8^3-voxel block (its brick, summed on the first evaluation in the
+    block), and the lattice is dropped. Loading is the quickest and takes the least memory;
+    sample, gradient and render work, with values within the rounding of the bricks' 16-bit
+    coefficients (about 1e-5 of the attribute's range) of a full read's. write does not (read
+    the file again without it), and info() gives null for the lattice's counts.
     """
-    return Model(_core.read(_os.fspath(path), bool(lazy)))
+    return Model(_core.read(_os.fspath(path), bool(lazy), bool(evaluation_only)))
 
 
 def write(model, path):

@@ -67,7 +67,12 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
     using util::jsonEscape;
     const std::vector<AttributeSummary> attrs = summarize(m, file);
     size_t totalCp = 0;
-    for (const auto& s : attrs) totalCp += s.controlPoints;
+    bool lattices = true; // an attribute read for evaluation only keeps no lattice to count
+    for (size_t i = 0; i < attrs.size(); ++i) {
+        totalCp += attrs[i].controlPoints;
+        lattices = lattices && !m.attribute(i).isEvaluationOnly();
+    }
+    auto count = [](bool known, size_t n) { return known ? std::to_string(n) : std::string("null"); };
     const auto dom = m.domain();
     const openvdb::BBoxd world = worldDomain(m);
     const auto vs = m.transform()->voxelSize();
@@ -93,23 +98,26 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
     o << "],\n  \"voxel_size\": [" << num(vs[0]) << ", " << num(vs[1]) << ", " << num(vs[2])
       << "],\n  \"active_blocks\": " << m.activeBlocks().count() << ",\n  \"block_size\": "
       << m.activeBlocks().blockSize() << ",\n  \"active_voxels\": " << m.activeVoxelCount()
-      << ",\n  \"bits_per_active_voxel\": " << bits(file ? file->bytes : 0) << ",\n  \"control_points\": " << totalCp
+      << ",\n  \"bits_per_active_voxel\": " << bits(file ? file->bytes : 0) << ",\n  \"control_points\": " << count(lattices, totalCp)
       << ",\n  \"attributes\": [";
     for (size_t i = 0; i < attrs.size(); ++i) {
         const auto& s = attrs[i];
         const auto& st = m.attribute(i).fitStats();
+        const bool lat = !m.attribute(i).isEvaluationOnly();
         o << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(s.name) << "\", \"type\": \"" << s.type
-          << "\", \"control_points\": " << s.controlPoints << ", \"cells\": " << s.cells << ", \"elements\": "
-          << s.elements << ", \"rational_elements\": " << s.rationalElements << ", \"depth\": " << s.depth
-          << ", \"min_cell\": " << s.minCell << ", \"coding\": \"" << s.coding
+          << "\", \"evaluation_only\": " << (lat ? "false" : "true")
+          << ", \"control_points\": " << count(lat, s.controlPoints) << ", \"cells\": " << count(lat, s.cells)
+          << ", \"elements\": " << count(lat, s.elements) << ", \"rational_elements\": " << count(lat, s.rationalElements)
+          << ", \"depth\": " << count(lat, size_t(s.depth)) << ", \"min_cell\": " << count(lat, size_t(s.minCell))
+          << ", \"coding\": \"" << s.coding
           << "\", \"quantisation_step\": " << num(s.quantisationStep) << ", \"quantisation_step_pct\": "
           << num(st.valid && st.valueMax > st.valueMin ? 100 * s.quantisationStep / (st.valueMax - st.valueMin) : 0.0)
           << ", \"bytes\": " << (file ? std::to_string(s.bytes) : std::string("null"))
           << ", \"structure_bytes\": " << (file ? std::to_string(s.structureBytes) : std::string("null"))
           << ", \"value_bytes\": " << (file ? std::to_string(s.valueBytes) : std::string("null"))
           << ", \"bits_per_active_voxel\": " << bits(s.bytes) << ", \"bits_per_control_point\": "
-          << (file ? num(s.controlPoints ? 8.0 * double(s.valueBytes) / double(s.controlPoints) : 0.0)
-                   : std::string("null"))
+          << (file && lat ? num(s.controlPoints ? 8.0 * double(s.valueBytes) / double(s.controlPoints) : 0.0)
+                          : std::string("null"))
           << ", \"background\": [";
         for (size_t c = 0; c < m.attribute(i).background().size(); ++c)
             o << (c ? ", " : "") << num(m.attribute(i).background()[c]);
