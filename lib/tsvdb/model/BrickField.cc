@@ -1214,6 +1214,7 @@ void BrickField::buildFrom(const lattice::LeafLocator& locator, const std::vecto
             }
         }
     });
+    masks.reset(); // every knot is known: the masks go before the lists are built
     std::vector<size_t> otherAt(nrange + 1, 0), wideAt(nrange + 1, 0);
     for (size_t r = 0; r < nrange; ++r) {
         otherAt[r + 1] = otherAt[r] + rangeOthers[r].words.size();
