@@ -9,12 +9,6 @@ namespace lattice {
 
 namespace {
 inline size_t wordsFor(int32_t n) { return (size_t(n) + 64) / 64; } // bits 0 .. n
-/// The other two axes of axis a, ascending.
-inline void others(int a, int& p, int& q)
-{
-    p = a == 0 ? 1 : 0;
-    q = a == 2 ? 1 : 2;
-}
 } // namespace
 
 size_t FaceMasks::bytesFor(const IntBox& domain)
@@ -22,8 +16,7 @@ size_t FaceMasks::bytesFor(const IntBox& domain)
     const Coord e = domain.extent();
     size_t bytes = 0;
     for (int a = 0; a < 3; ++a) {
-        int p, q;
-        others(a, p, q);
+        const int p = lowOther(a), q = highOther(a);
         bytes += (size_t(e[p]) + 1) * (size_t(e[q]) + 1) * wordsFor(e[a]) * sizeof(uint64_t);
     }
     return bytes;
@@ -38,8 +31,7 @@ FaceMasks::FaceMasks(const LeafLocator& loc, bool threaded)
     for (int a = 0; a < 3; ++a) mSize[size_t(a)] = int32_t(rc[a]) * R;
     const size_t vol = size_t(1) << (3 * L);
     for (int a = 0; a < 3; ++a) {
-        int p, q;
-        others(a, p, q);
+        const int p = lowOther(a), q = highOther(a);
         const int32_t n = mSize[size_t(a)], np = mSize[size_t(p)], nq = mSize[size_t(q)];
         const size_t words = wordsFor(n);
         mWords[size_t(a)] = words;

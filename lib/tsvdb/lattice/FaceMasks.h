@@ -50,10 +50,13 @@ public:
     }
 
 private:
+    /// The other two axes of axis @a a, ascending: the coordinates of its lines.
+    static constexpr int lowOther(int a) { return a == 0 ? 1 : 0; }
+    static constexpr int highOther(int a) { return a == 2 ? 1 : 2; }
     /// Knots along axis A of the vertex @a rel (relative), with phantom component @a ph.
     template <int A> void axisKnots(const int32_t rel[3], int8_t ph, IntKnots& out) const
     {
-        constexpr int P = A == 0 ? 1 : 0, Q = A == 2 ? 1 : 2; // the other axes, ascending
+        constexpr int P = lowOther(A), Q = highOther(A);
         const int32_t n = mSize[A], x = rel[A];
         const uint64_t* m = mLines[A].data() + (size_t(rel[P]) * (size_t(mSize[Q]) + 1) + size_t(rel[Q])) * mWords[A];
         // The nearest face above y (y < n: bit n is set) and below y (y > 0: bit 0 is set).
