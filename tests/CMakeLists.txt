@@ -10,6 +10,7 @@ add_executable(tsvdb_unit
   unit/TestControlCoding.cc
   unit/TestFitter.cc
   unit/TestSeparableTerms.cc
+  unit/TestFitDetail.cc
   unit/TestIncompleteCholesky.cc
   unit/TestKernels.cc
   unit/TestRender.cc

@@ -69,11 +69,22 @@ template <typename F> void forEachCoupled(const TLattice& lat, size_t a, bool lo
     });
 }
 
-/// forEachCoupled for many anchors, faster: the supports of every root's anchors are copied
-/// once into arrays beside the roots' anchor lists, relative to the root's corner (16 bits,
-/// clamped), so that the overlap tests run branch-free over a root's list and vectorise, and
-/// only the couplings found are visited. Same anchors, in the same order. Shared by threads
-/// (read only); forEach needs a per-thread scratch.
+/// forEachCoupled for many anchors, faster, as the same set of anchors (in another order).
+///
+/// Small anchors (a support of at most 4 voxels on every axis: a cubic function at 1-voxel
+/// spacing, the bulk of a refined lattice) are indexed by the low corner of their support in
+/// a grid of 8^3-corner blocks, held only where such corners are. A small anchor b can overlap
+/// the support of a only when its low corner lies in (sa.lo - 4, sa.hi) on every axis, so a
+/// small anchor a finds its small partners among at most 7^3 grid cells, instead of testing
+/// every anchor of the roots its support meets (about 1,300 per 8^3 root of 1-voxel cells,
+/// on each of the up to 8 roots); between two unit anchors (supports of exactly 4) those
+/// cells hold only partners, so where a block holds unit anchors alone no test is made. Its
+/// large partners, and every partner of a large anchor,
+/// come from the roots' anchor lists (the large anchors' own lists for a small a), with
+/// their supports copied once into arrays relative to the root's corner (16 bits, clamped),
+/// so that those overlap tests run branch-free and vectorise; a partner is taken in the root
+/// holding the overlap's low corner only, so once. Shared by threads (read only); forEach
+/// needs a per-thread scratch.
 class CoupledAnchors {
 public:
     CoupledAnchors(const TLattice& lat, bool threaded) : mLat(&lat)
@@ -100,55 +111,270 @@ public:
                 }
             }
         });
+        buildSmallIndex(threaded);
     }
-    template <typename F> void forEach(size_t a, bool lowerOnly, std::vector<uint8_t>& flags, F&& f) const
+
+    /// Whether the small anchors are indexed by their supports' corners (most anchors are small).
+    bool indexed() const { return mGrid; }
+
+    /// Whether forEach(a) gives a's coupled anchors almost in ascending order (a small anchor
+    /// of an indexed lattice: by the corners of their supports, with a few exceptions near
+    /// the domain's faces and T-junctions), else in runs (one per root).
+    bool nearlySorted(size_t a) const { return mGrid && mSmall[a]; }
+
+    /// Per-thread scratch of forEach.
+    struct Scratch {
+        std::vector<uint8_t> flags;
+        std::vector<uint32_t> large;
+    };
+
+    template <typename F> void forEach(size_t a, bool lowerOnly, Scratch& scratch, F&& f) const
     {
         if (!mArrays) return forEachCoupled(*mLat, a, lowerOnly, f);
         const lattice::IntBox sa = mLat->support(a);
-        const int32_t rs = mLat->rootSize();
+        if (mGrid && mSmall[a]) {
+            // The large partners first (few), sorted, then merged into the walk over the grid,
+            // whose small anchors come nearly in ascending order (by their supports' corners).
+            std::vector<uint32_t>& large = scratch.large;
+            large.clear();
+            mLat->forEachRootMeeting(sa, [&](size_t root) {
+                const uint32_t* ids = mLargeIds.data() + mLargeAt[root];
+                const uint32_t* end = mLargeIds.data() + mLargeAt[root + 1];
+                const size_t m = size_t((lowerOnly ? std::upper_bound(ids, end, uint32_t(a)) : end) - ids);
+                scanList(sa, root, ids, m, mLargeAt[root], mLargeLo, mLargeHi, scratch.flags,
+                         [&](uint32_t b) { large.push_back(b); });
+            });
+            std::sort(large.begin(), large.end());
+            size_t next = 0;
+            forEachSmallNear(sa, a, lowerOnly, [&](uint32_t b) {
+                while (next < large.size() && large[next] < b) f(large[next++]);
+                f(b);
+            });
+            while (next < large.size()) f(large[next++]);
+            return;
+        }
         const uint32_t* base = mLat->rootAnchorsBegin(0);
         mLat->forEachRootMeeting(sa, [&](size_t root) {
             const uint32_t* ids = mLat->rootAnchorsBegin(root);
             const uint32_t* end = mLat->rootAnchorsEnd(root);
             const size_t m = size_t((lowerOnly ? std::upper_bound(ids, end, uint32_t(a)) : end) - ids);
-            const size_t o = size_t(ids - base);
-            const lattice::Coord rlo = mLat->rootBox(root).lo;
-            flags.resize((m + 7) & ~size_t(7));
-            uint8_t* flag = flags.data();
-            // Relative to the root's corner; the overlap's low corner must lie in [0, rs).
-            const int32_t a0 = std::clamp(sa.lo[0] - rlo[0], -1, rs), b0 = std::clamp(sa.hi[0] - rlo[0], -1, rs + 1);
-            const int32_t a1 = std::clamp(sa.lo[1] - rlo[1], -1, rs), b1 = std::clamp(sa.hi[1] - rlo[1], -1, rs + 1);
-            const int32_t a2 = std::clamp(sa.lo[2] - rlo[2], -1, rs), b2 = std::clamp(sa.hi[2] - rlo[2], -1, rs + 1);
-            const int16_t *lx = mLo[0].data() + o, *ly = mLo[1].data() + o, *lz = mLo[2].data() + o;
-            const int16_t *hx = mHi[0].data() + o, *hy = mHi[1].data() + o, *hz = mHi[2].data() + o;
-            for (size_t i = 0; i < m; ++i) {
-                const int32_t ox = std::max(a0, int32_t(lx[i])), oy = std::max(a1, int32_t(ly[i])),
-                              oz = std::max(a2, int32_t(lz[i]));
-                const bool t = (ox < std::min(b0, int32_t(hx[i]))) & (oy < std::min(b1, int32_t(hy[i]))) &
-                               (oz < std::min(b2, int32_t(hz[i]))) & (ox >= 0) & (ox < rs) & (oy >= 0) & (oy < rs) &
-                               (oz >= 0) & (oz < rs);
-                flag[i] = uint8_t(t);
-            }
-            for (size_t i = m; i < flags.size(); ++i) flag[i] = 0;
-            for (size_t w = 0; w < flags.size(); w += 8) {
-                uint64_t bits;
-                std::memcpy(&bits, flag + w, 8);
-                while (bits) {
-                    const int byte = __builtin_ctzll(bits) >> 3;
-                    f(ids[w + size_t(byte)]);
-                    bits &= ~(uint64_t(0xff) << (8 * byte));
-                }
-            }
+            scanList(sa, root, ids, m, size_t(ids - base), mLo, mHi, scratch.flags, f);
         });
     }
 
 private:
+    /// The largest support edge (voxels) of an anchor held in the grid.
+    static constexpr int32_t kSmallEdge = 4;
+    /// mSmall of a unit anchor: a support of exactly kSmallEdge on every axis (a cubic at
+    /// 1-voxel spacing); two such anchors overlap exactly when their corners are less than
+    /// kSmallEdge apart on every axis. Other small anchors are 1, large ones 0.
+    static constexpr uint8_t kUnit = 2;
+
+    /// f(b) for the anchors b of @a ids (@a m of them; their supports at @a o of @a lo, @a hi)
+    /// whose support overlaps @a sa with the overlap's low corner in @a root.
+    template <typename F>
+    void scanList(const lattice::IntBox& sa, size_t root, const uint32_t* ids, size_t m, size_t o,
+                  const std::vector<int16_t> (&lo)[3], const std::vector<int16_t> (&hi)[3], std::vector<uint8_t>& flags,
+                  F&& f) const
+    {
+        const int32_t rs = mLat->rootSize();
+        const lattice::Coord rlo = mLat->rootBox(root).lo;
+        flags.resize((m + 7) & ~size_t(7));
+        uint8_t* flag = flags.data();
+        // Relative to the root's corner; the overlap's low corner must lie in [0, rs).
+        const int32_t a0 = std::clamp(sa.lo[0] - rlo[0], -1, rs), b0 = std::clamp(sa.hi[0] - rlo[0], -1, rs + 1);
+        const int32_t a1 = std::clamp(sa.lo[1] - rlo[1], -1, rs), b1 = std::clamp(sa.hi[1] - rlo[1], -1, rs + 1);
+        const int32_t a2 = std::clamp(sa.lo[2] - rlo[2], -1, rs), b2 = std::clamp(sa.hi[2] - rlo[2], -1, rs + 1);
+        const int16_t *lx = lo[0].data() + o, *ly = lo[1].data() + o, *lz = lo[2].data() + o;
+        const int16_t *hx = hi[0].data() + o, *hy = hi[1].data() + o, *hz = hi[2].data() + o;
+        for (size_t i = 0; i < m; ++i) {
+            const int32_t ox = std::max(a0, int32_t(lx[i])), oy = std::max(a1, int32_t(ly[i])),
+                          oz = std::max(a2, int32_t(lz[i]));
+            const bool t = (ox < std::min(b0, int32_t(hx[i]))) & (oy < std::min(b1, int32_t(hy[i]))) &
+                           (oz < std::min(b2, int32_t(hz[i]))) & (ox >= 0) & (ox < rs) & (oy >= 0) & (oy < rs) &
+                           (oz >= 0) & (oz < rs);
+            flag[i] = uint8_t(t);
+        }
+        for (size_t i = m; i < flags.size(); ++i) flag[i] = 0;
+        for (size_t w = 0; w < flags.size(); w += 8) {
+            uint64_t bits;
+            std::memcpy(&bits, flag + w, 8);
+            while (bits) {
+                const int byte = __builtin_ctzll(bits) >> 3;
+                f(ids[w + size_t(byte)]);
+                bits &= ~(uint64_t(0xff) << (8 * byte));
+            }
+        }
+    }
+
+    /// f(b) for the small anchors b (b <= a with @a lowerOnly) whose support overlaps @a sa:
+    /// their low corners lie in (sa.lo - kSmallEdge, sa.hi) on every axis.
+    template <typename F> void forEachSmallNear(const lattice::IntBox& sa, size_t a, bool lowerOnly, F&& f) const
+    {
+        int32_t lo[3], hi[3]; // grid coordinates, inclusive
+        const bool unit = mSmall[a] == kUnit;
+        for (int ax = 0; ax < 3; ++ax) {
+            lo[ax] = std::max(sa.lo[ax] - kSmallEdge + 1 - mDomain.lo[ax], 0);
+            hi[ax] = std::min(sa.hi[ax] - 1 - mDomain.lo[ax], mExtent[ax] - 1);
+        }
+        for (int32_t x = lo[0]; x <= hi[0]; ++x)
+            for (int32_t y = lo[1]; y <= hi[1]; ++y)
+                for (int32_t z = lo[2]; z <= hi[2];) {
+                    const size_t blk = (size_t(x >> 3) * mBlocks[1] + size_t(y >> 3)) * mBlocks[2] + size_t(z >> 3);
+                    const int32_t zEnd = std::min(hi[2], (z | 7));
+                    const int32_t at = mBlockAt[blk];
+                    if (at >= 0) {
+                        const uint32_t* cell = mCellStart.data() + size_t(at) * 513 + size_t(((x & 7) << 6) | ((y & 7) << 3));
+                        const uint32_t k0 = cell[z & 7], k1 = cell[(zEnd & 7) + 1];
+                        if (unit && mBlockUnit[size_t(at)]) {
+                            // Unit anchors only, at most one per corner: every one overlaps a
+                            // (corners less than 4 apart on each axis), ascending along z.
+                            for (uint32_t k = k0; k < k1; ++k) {
+                                const uint32_t b = mCellIds[k];
+                                if (lowerOnly && b > a) break;
+                                f(b);
+                            }
+                            z = zEnd + 1;
+                            continue;
+                        }
+                        for (uint32_t k = k0; k < k1; ++k) {
+                            const uint32_t b = mCellIds[k];
+                            if (lowerOnly && b > a) continue;
+                            const lattice::IntBox& sb = mLat->support(b);
+                            if (std::max(sa.lo[0], sb.lo[0]) < std::min(sa.hi[0], sb.hi[0]) &&
+                                std::max(sa.lo[1], sb.lo[1]) < std::min(sa.hi[1], sb.hi[1]) &&
+                                std::max(sa.lo[2], sb.lo[2]) < std::min(sa.hi[2], sb.hi[2]))
+                                f(b);
+                        }
+                    }
+                    z = zEnd + 1;
+                }
+    }
+
+    /// The grid of the small anchors' support corners and the large anchors' root lists.
+    /// Serial passes over the anchors in order: the same index for any thread count.
+    void buildSmallIndex(bool threaded)
+    {
+        const TLattice& lat = *mLat;
+        const size_t n = lat.anchorCount();
+        mDomain = lat.domain();
+        for (int ax = 0; ax < 3; ++ax) {
+            mExtent[ax] = mDomain.hi[ax] - mDomain.lo[ax];
+            mBlocks[ax] = size_t(mExtent[ax] + 7) / 8;
+        }
+        mSmall.assign(n, 0);
+        size_t smallCount = 0;
+        forRange(n, threaded, 1 << 16, [&](size_t b, size_t e) {
+            for (size_t i = b; i < e; ++i) {
+                const lattice::IntBox& sb = lat.support(i);
+                bool small = true, unit = true;
+                for (int ax = 0; ax < 3; ++ax) {
+                    small = small && sb.hi[ax] - sb.lo[ax] <= kSmallEdge && sb.lo[ax] >= mDomain.lo[ax] &&
+                            sb.hi[ax] <= mDomain.hi[ax];
+                    unit = unit && sb.hi[ax] - sb.lo[ax] == kSmallEdge;
+                }
+                mSmall[i] = small ? (unit ? kUnit : uint8_t(1)) : uint8_t(0);
+            }
+        });
+        for (uint8_t v : mSmall) smallCount += v != 0;
+        // Worth it only where most anchors are small (a refined lattice).
+        if (smallCount < n / 4) return;
+        const size_t nblk = mBlocks[0] * mBlocks[1] * mBlocks[2];
+        mBlockAt.assign(nblk, -1);
+        auto cellOf = [&](const lattice::IntBox& sb, size_t& blk, size_t& local) {
+            const int32_t x = sb.lo[0] - mDomain.lo[0], y = sb.lo[1] - mDomain.lo[1], z = sb.lo[2] - mDomain.lo[2];
+            blk = (size_t(x >> 3) * mBlocks[1] + size_t(y >> 3)) * mBlocks[2] + size_t(z >> 3);
+            local = size_t(((x & 7) << 6) | ((y & 7) << 3) | (z & 7));
+        };
+        size_t blk, local;
+        for (size_t i = 0; i < n; ++i)
+            if (mSmall[i]) {
+                cellOf(lat.support(i), blk, local);
+                mBlockAt[blk] = 0;
+            }
+        int32_t used = 0;
+        for (int32_t& v : mBlockAt)
+            if (v == 0) v = used++;
+        mBlockUnit.assign(size_t(used), 1); // whether each small anchor of the block is a unit one
+        for (size_t i = 0; i < n; ++i)
+            if (mSmall[i] && mSmall[i] != kUnit) {
+                cellOf(lat.support(i), blk, local);
+                mBlockUnit[size_t(mBlockAt[blk])] = 0;
+            }
+        // Per block 512 cell starts and the end; counts first, then prefix sums, then the ids.
+        mCellStart.assign(size_t(used) * 513, 0);
+        for (size_t i = 0; i < n; ++i)
+            if (mSmall[i]) {
+                cellOf(lat.support(i), blk, local);
+                ++mCellStart[size_t(mBlockAt[blk]) * 513 + local + 1];
+            }
+        uint32_t run = 0;
+        for (size_t b = 0; b < size_t(used); ++b) {
+            uint32_t* c = mCellStart.data() + b * 513;
+            c[0] = run;
+            for (size_t k = 1; k <= 512; ++k) c[k] = (run += c[k]);
+        }
+        mCellIds.resize(smallCount);
+        std::vector<uint32_t> fill(size_t(used) * 512);
+        for (size_t b = 0; b < size_t(used); ++b)
+            std::copy(mCellStart.begin() + ptrdiff_t(b * 513), mCellStart.begin() + ptrdiff_t(b * 513 + 512),
+                      fill.begin() + ptrdiff_t(b * 512));
+        for (size_t i = 0; i < n; ++i) // ascending within each cell
+            if (mSmall[i]) {
+                cellOf(lat.support(i), blk, local);
+                mCellIds[fill[size_t(mBlockAt[blk]) * 512 + local]++] = uint32_t(i);
+            }
+        // The large anchors of each root's list, with their supports beside them.
+        const size_t nroot = size_t(lat.rootCount());
+        const uint32_t* base = lat.rootAnchorsBegin(0);
+        mLargeAt.assign(nroot + 1, 0);
+        for (size_t r = 0; r < nroot; ++r) {
+            size_t c = 0;
+            for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) c += !mSmall[*it];
+            mLargeAt[r + 1] = mLargeAt[r] + c;
+        }
+        mLargeIds.resize(mLargeAt[nroot]);
+        for (int ax = 0; ax < 3; ++ax) {
+            mLargeLo[ax].resize(mLargeAt[nroot]);
+            mLargeHi[ax].resize(mLargeAt[nroot]);
+        }
+        forRange(nroot, threaded, 64, [&](size_t b, size_t e) {
+            for (size_t r = b; r < e; ++r) {
+                size_t out = mLargeAt[r];
+                for (const uint32_t* it = lat.rootAnchorsBegin(r); it != lat.rootAnchorsEnd(r); ++it) {
+                    if (mSmall[*it]) continue;
+                    const size_t i = size_t(it - base);
+                    mLargeIds[out] = *it;
+                    for (int ax = 0; ax < 3; ++ax) {
+                        mLargeLo[ax][out] = mLo[ax][i];
+                        mLargeHi[ax][out] = mHi[ax][i];
+                    }
+                    ++out;
+                }
+            }
+        });
+        mGrid = true;
+    }
+
     // Clamping keeps every test's outcome: the coordinates compared with [0, rs) and with
     // each other lie in [-1, rs + 1] after clamping the row's side too.
     static int16_t clamp16(int32_t v) { return int16_t(std::clamp(v, -1, 32767)); }
     const TLattice* mLat;
     bool mArrays = false;
     std::vector<int16_t> mLo[3], mHi[3];
+    // The small anchors' grid (mGrid): per block of 8^3 corners its index in mCellStart (-1:
+    // none), per such block 513 starts into mCellIds (x, then y, then z fastest).
+    bool mGrid = false;
+    lattice::IntBox mDomain;
+    int32_t mExtent[3] = {0, 0, 0};
+    size_t mBlocks[3] = {0, 0, 0};
+    std::vector<uint8_t> mSmall, mBlockUnit;
+    std::vector<int32_t> mBlockAt;
+    std::vector<uint32_t> mCellStart, mCellIds;
+    // Per root, its large anchors (ascending) and their supports relative to its corner.
+    std::vector<size_t> mLargeAt;
+    std::vector<uint32_t> mLargeIds;
+    std::vector<int16_t> mLargeLo[3], mLargeHi[3];
 };
 
 /// Grow @a rings rings of coupled anchors (forEachCoupled) around @a frontier: take(b) decides

@@ -229,6 +229,29 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     out.Gp = &out.G;
 }
 
+/// Sort [b, e) ascending, for input that is almost sorted (CoupledAnchors::nearlySorted): an
+/// insertion sort, linear in the size plus the inversions, handing over to std::sort once it
+/// has moved more than a few entries per entry.
+inline void sortNearlySorted(int32_t* b, int32_t* e)
+{
+    size_t moves = 0;
+    const size_t limit = 4 * size_t(e - b);
+    for (int32_t* i = b + 1; i < e; ++i) {
+        const int32_t v = *i;
+        int32_t* j = i;
+        while (j > b && j[-1] > v) {
+            *j = j[-1];
+            --j;
+            ++moves;
+        }
+        *j = v;
+        if (moves > limit) {
+            std::sort(b, e);
+            return;
+        }
+    }
+}
+
 /// Sparsity pattern of the lower triangle (diagonal included, the last entry of each row) of
 /// the normal matrix: anchors a, b are coupled when an element holds both. Only the lower
 /// triangle is ever stored: the matrix is symmetric, and products read it once
@@ -247,9 +270,9 @@ void buildPattern(const TLattice& lat, const CoupledAnchors& coupled, bool threa
     // second walk over the candidates); the peak, pieces plus the whole, is that of the
     // finished matrix, whose values are allocated after the pieces are gone.
     // With @a free, each row's couplings with fixed anchors are kept too, in the same pass.
-    tbb::enumerable_thread_specific<std::vector<uint8_t>> flags;
+    tbb::enumerable_thread_specific<CoupledAnchors::Scratch> scratch;
     auto forEachColumn = [&](size_t i, auto&& f, auto&& g) {
-        coupled.forEach(free ? (*free)[i] : i, !free, flags.local(), [&](uint32_t b) {
+        coupled.forEach(free ? (*free)[i] : i, !free, scratch.local(), [&](uint32_t b) {
             // Free positions keep the anchor order: the lower triangle's columns are b <= a.
             const int32_t c = free ? loc[b] : int32_t(b);
             if (c < 0) g(b);
@@ -273,7 +296,8 @@ void buildPattern(const TLattice& lat, const CoupledAnchors& coupled, bool threa
                 forEachColumn(
                     i, [&buf](int32_t c) { buf.push_back(c); }, [&](uint32_t a) { heldPieces[q].push_back(a); });
                 if (free) held[i + 1] = uint32_t(heldPieces[q].size() - h0);
-                std::sort(buf.begin() + ptrdiff_t(r0), buf.end());
+                if (coupled.nearlySorted(free ? (*free)[i] : i)) sortNearlySorted(buf.data() + r0, buf.data() + buf.size());
+                else std::sort(buf.begin() + ptrdiff_t(r0), buf.end());
                 if (buf.size() == r0 || size_t(buf.back()) != i) // every anchor's support holds an element
                     throw ValueError("internal error: normal matrix row " + std::to_string(i) + " without its diagonal");
                 A.outer[i + 1] = int32_t(std::min<size_t>(buf.size() - r0, INT32_MAX)); // the row's length for now
@@ -311,10 +335,12 @@ void buildPattern(const TLattice& lat, const CoupledAnchors& coupled, bool threa
                           "");
     }
     A.inner.resize(size_t(nnz));
-    for (size_t q = 0; q < nChunks; ++q) {
-        std::copy(pieces[q].begin(), pieces[q].end(), A.inner.begin() + A.outer[q * kRows]);
-        std::vector<int32_t>().swap(pieces[q]);
-    }
+    forRange(nChunks, threaded, 1, [&](size_t b, size_t e) {
+        for (size_t q = b; q < e; ++q) {
+            std::copy(pieces[q].begin(), pieces[q].end(), A.inner.begin() + A.outer[q * kRows]);
+            std::vector<int32_t>().swap(pieces[q]);
+        }
+    });
     returnFreedMemory(); // the pieces (a few MB each) mostly came from the heap, not from mmap
     // Assembled in double (after the rows are freed), also for a float matrix: an element's
     // correction may cancel most of an entry's separable value (a sample position without a
@@ -430,9 +456,11 @@ std::vector<double> solveSystem(const TLattice& lat, const SampleSource& src, do
     const auto tPattern = Clock::now();
     const bool mixed = opts.mixedPrecision && opts.solverTolerance * opts.tolerance >= kMixedPrecisionStep;
     LowerMatrix A;
-    const CoupledAnchors coupled(lat, opts.threaded);
     std::vector<uint32_t> held, heldAnchors; // local solve: each row's couplings with held anchors
-    buildPattern(lat, coupled, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes, held, heldAnchors);
+    {
+        const CoupledAnchors coupled(lat, opts.threaded); // the pattern's alone: gone before the assembly
+        buildPattern(lat, coupled, opts.threaded, A, free, loc, mixed, ch, opts.maxMemoryBytes, held, heldAnchors);
+    }
     throwIfCancelled(opts);
     const auto tAssemble = Clock::now();
     Eigen::MatrixXd B = Eigen::MatrixXd::Zero(int64_t(n), ch);

@@ -9,6 +9,7 @@
 
 #include <tsvdb/fit/IncompleteCholesky.h>
 #include <tsvdb/fit/Kernels.h>
+#include <tsvdb/lattice/TLattice.h>
 #include <tsvdb/util/Parallel.h>
 
 #include <Eigen/Dense>
@@ -33,7 +34,8 @@ namespace detail {
 struct LowerMatrix {
     int32_t n = 0;
     std::vector<int32_t> outer; ///< n + 1 row starts
-    std::vector<int32_t> inner; ///< columns, ascending per row
+    /// Columns, ascending per row (not value-initialised: the pattern writes every entry).
+    std::vector<int32_t, lattice::DefaultInitAllocator<int32_t>> inner;
     bool single = false;        ///< the values are float (else double)
     int32_t rows() const { return n; }
     int64_t nonZeros() const { return int64_t(inner.size()); }
