@@ -86,10 +86,19 @@ TEST(TestFitDetail, CoupledAnchorsAreThoseWhoseSupportsOverlap)
         {Coord(1, -2, 0), 2, Coord(5, 4, 3), 0, true}, {Coord(0), 16, Coord(1, 2, 1), 30, true},
         {Coord(7, 0, -3), 4, Coord(3, 3, 2), 25, false}, // coarse: the root lists alone
     };
-    int indexed = 0;
+    int indexed = 0, offCentre = 0;
     for (const Config& cf : configs) {
         const TLattice lat = cf.fine ? mostlyFine(rng, cf.origin, cf.rootSize, cf.counts, cf.splits)
                                      : randomLattice(rng, cf.origin, cf.rootSize, cf.counts, cf.splits);
+        for (size_t a = 0; a < lat.anchorCount(); ++a) {
+            const lattice::IntBox& sb = lat.support(a);
+            bool four = true, centred = true;
+            for (int ax = 0; ax < 3; ++ax) {
+                four = four && sb.hi[ax] - sb.lo[ax] == 4;
+                centred = centred && sb.lo[ax] == lat.anchors()[a].position[ax] - 2;
+            }
+            offCentre += four && !centred;
+        }
         for (bool threaded : {false, true}) {
             const CoupledAnchors coupled(lat, threaded);
             indexed += coupled.indexed();
@@ -112,4 +121,7 @@ TEST(TestFitDetail, CoupledAnchorsAreThoseWhoseSupportsOverlap)
         }
     }
     EXPECT_GE(indexed, 8);
+    // Supports of edge 4 that are not centred on their anchor (near the faces and T-junctions)
+    // are small but not unit anchors (CoupledAnchors' test-free path must not take them).
+    EXPECT_GT(offCentre, 0);
 }

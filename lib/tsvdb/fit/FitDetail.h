@@ -165,9 +165,11 @@ public:
 private:
     /// The largest support edge (voxels) of an anchor held in the grid.
     static constexpr int32_t kSmallEdge = 4;
-    /// mSmall of a unit anchor: a support of exactly kSmallEdge on every axis (a cubic at
-    /// 1-voxel spacing); two such anchors overlap exactly when their corners are less than
-    /// kSmallEdge apart on every axis. Other small anchors are 1, large ones 0.
+    /// mSmall of a unit anchor: a real anchor whose support is its position +- 2 on every axis
+    /// (a cubic at 1-voxel spacing). Two such anchors overlap exactly when their corners are
+    /// less than kSmallEdge apart on every axis, a corner holds at most one of them, and along
+    /// a line of corners they ascend in anchor order (their positions share x and y). Other
+    /// small anchors are 1, large ones 0.
     static constexpr uint8_t kUnit = 2;
 
     /// f(b) for the anchors b of @a ids (@a m of them; their supports at @a o of @a lo, @a hi)
@@ -227,8 +229,7 @@ private:
                         const uint32_t* cell = mCellStart.data() + size_t(at) * 513 + size_t(((x & 7) << 6) | ((y & 7) << 3));
                         const uint32_t k0 = cell[z & 7], k1 = cell[(zEnd & 7) + 1];
                         if (unit && mBlockUnit[size_t(at)]) {
-                            // Unit anchors only, at most one per corner: every one overlaps a
-                            // (corners less than 4 apart on each axis), ascending along z.
+                            // Unit anchors only (kUnit): every one overlaps a, ascending along z.
                             for (uint32_t k = k0; k < k1; ++k) {
                                 const uint32_t b = mCellIds[k];
                                 if (lowerOnly && b > a) break;
@@ -264,14 +265,16 @@ private:
         }
         mSmall.assign(n, 0);
         size_t smallCount = 0;
+        const std::vector<lattice::Anchor>& anchors = lat.anchors();
+        const bool positions = anchors.size() == n;
         forRange(n, threaded, 1 << 16, [&](size_t b, size_t e) {
             for (size_t i = b; i < e; ++i) {
                 const lattice::IntBox& sb = lat.support(i);
-                bool small = true, unit = true;
+                bool small = true, unit = positions && !anchors[i].isPhantom();
                 for (int ax = 0; ax < 3; ++ax) {
                     small = small && sb.hi[ax] - sb.lo[ax] <= kSmallEdge && sb.lo[ax] >= mDomain.lo[ax] &&
                             sb.hi[ax] <= mDomain.hi[ax];
-                    unit = unit && sb.hi[ax] - sb.lo[ax] == kSmallEdge;
+                    unit = unit && sb.hi[ax] - sb.lo[ax] == kSmallEdge && sb.lo[ax] == anchors[i].position[ax] - 2;
                 }
                 mSmall[i] = small ? (unit ? kUnit : uint8_t(1)) : uint8_t(0);
             }
