@@ -85,6 +85,11 @@ int main(int argc, char** argv)
             o << "\n";
             o << "  active blocks    " << m.activeBlocks().count() << " of " << m.activeBlocks().blockSize() << "^3 voxels\n";
             o << "  active voxels    " << m.activeVoxelCount() << " (source)\n";
+            if (m.activeBlocks().hasVoxelMask())
+                o << "  voxel mask       " << m.activeBlocks().partialBlockCount() << " partial blocks, "
+                  << m.activeBlocks().activeVoxelCount() << " voxels (the background elsewhere)\n";
+            else
+                o << "  voxel mask       none (every voxel of an active block)\n";
             o << "  bits/active vox  " << std::fixed << std::setprecision(3) << bpav << std::defaultfloat << "\n";
             o << "  control points   " << totalCp << " in " << attrs.size() << " attribute(s)\n";
             for (size_t i = 0; i < attrs.size(); ++i) {

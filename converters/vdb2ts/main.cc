@@ -50,6 +50,7 @@ struct Options {
     int threads = 0;
     int64_t solveBlock = int64_t(fit::FitOptions().solveBlockSize);
     bool verbose = false, progress = false, skipNonFinite = false;
+    std::string voxelMask = "auto"; ///< --voxel-mask: auto, on, off
     std::string concurrent = "auto"; ///< --concurrent-attributes: auto, on, off
     std::string maxMemory;           ///< --max-memory as given (empty: what is available)
 
@@ -72,7 +73,8 @@ struct Options {
         o << kProg << ": settings: tolerance " << fit.tolerance << ", smoothing " << fit.smoothing
           << ", max-iterations " << fit.maxIterations << ", initial-cell " << fit.initialCell << ", min-cell "
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
-          << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", solver tolerance " << fit.solverTolerance
+          << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", voxel mask " << voxelMask
+          << ", solver tolerance " << fit.solverTolerance
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", band widening "
           << (fit.localRefinement && fit.widenFinestBands ? "yes" : "no") << ", unsampled control points "
           << (fit.holdUnsampledAnchors ? "held" : "solved") << ", local rings "
@@ -192,6 +194,12 @@ int main(int argc, char** argv)
                    "(default: the memory available at start plus what vdb2ts holds then)");
     app.add_option("--threads", o.threads, "worker threads (0 = all cores)")->capture_default_str();
     app.add_flag("--skip-nonfinite", o.skipNonFinite, "treat NaN/Inf voxels as missing instead of rejecting the file");
+    app.add_option("--voxel-mask", o.voxelMask,
+                   "keep the active voxels as a mask, the model being the background elsewhere as the source is, "
+                   "and fit them only (on); or fit the inactive voxels of active leaves as samples at the "
+                   "background (off); auto: on where the active region ends in a step (a crop, a hard mask)")
+        ->check(CLI::IsMember({"auto", "on", "off"}))
+        ->capture_default_str();
     app.add_flag("--progress", o.progress, "report each iteration on stderr (default when stderr is a terminal)");
     app.add_flag("-v,--verbose", o.verbose, "print the effective settings and timings");
     app.set_version_flag("--version", std::string("vdb2ts ") + TSVDB_VERSION_STRING + " (library " +
@@ -236,6 +244,9 @@ int main(int argc, char** argv)
         FitOptions fo;
         static_cast<fit::FitOptions&>(fo) = o.fit;
         fo.skipNonFinite = o.skipNonFinite;
+        fo.voxelMask = o.voxelMask == "on"    ? FitOptions::VoxelMask::On
+                       : o.voxelMask == "off" ? FitOptions::VoxelMask::Off
+                                              : FitOptions::VoxelMask::Auto;
         fo.concurrency = o.concurrent == "on"    ? FitOptions::Concurrency::Together
                          : o.concurrent == "off" ? FitOptions::Concurrency::OneAtATime
                                                  : FitOptions::Concurrency::Auto;
@@ -263,7 +274,8 @@ int main(int argc, char** argv)
                 std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(grids[i]), finite;
                 if (o.skipNonFinite) finite = fit::skipNonFinite(*src);
                 const fit::SampleSource& s = finite ? *finite : *src;
-                errorGrids(m.attribute(i), s, fit::sampleStats(s).range(), m.transform(), errGrids);
+                errorGrids(m.attribute(i), s, fit::sampleStats(s, fit::gridBackground(*grids[i])).range(),
+                           m.transform(), errGrids);
             }
         const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
 

@@ -21,6 +21,10 @@ using openvdb::Vec3d;
 
 namespace {
 
+/// FitOptions::VoxelMask::Auto keeps the voxel mask when a grid's mask edge is a step in at
+/// least this share of the partial blocks (fit::maskEdgeStepShare).
+constexpr double kVoxelMaskStepShare = 0.9;
+
 std::string nameOf(const openvdb::GridBase& g, size_t i)
 {
     return g.getName().empty() ? "grid" + std::to_string(i) : g.getName();
@@ -50,11 +54,32 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
             if (nameOf(*grids[j], j) == name) throw ValueError("two grids are named '" + name + "'");
     }
 
-    std::vector<std::unique_ptr<fit::SampleSource>> sources;
-    openvdb::CoordBBox bbox;
     openvdb::MaskGrid topology(false);
     for (const auto& g : grids) {
-        std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(g);
+        if (auto f = openvdb::GridBase::constGrid<openvdb::FloatGrid>(g)) topology.tree().topologyUnion(f->tree());
+        else if (auto d = openvdb::GridBase::constGrid<openvdb::DoubleGrid>(g)) topology.tree().topologyUnion(d->tree());
+        else if (auto v = openvdb::GridBase::constGrid<openvdb::Vec3SGrid>(g)) topology.tree().topologyUnion(v->tree());
+    }
+    model::ActiveBlocks blocks;
+    if (options.voxelMask != FitOptions::VoxelMask::Off) blocks.setFromVoxels(topology.tree());
+    else blocks.setFromTopology(topology.tree());
+    if (blocks.hasVoxelMask() && options.voxelMask == FitOptions::VoxelMask::Auto) {
+        double share = 0.0;
+        for (const auto& g : grids) share = std::max(share, fit::maskEdgeStepShare(*g, *blocks.voxelMask()));
+        if (options.log)
+            options.log("", "voxel mask: " + std::to_string(blocks.partialBlockCount()) + " partial blocks, " +
+                                std::to_string(int(std::lround(100 * share))) + "% of them with a step at the edge: " +
+                                (share >= kVoxelMaskStepShare ? "kept" : "not kept"));
+        if (share < kVoxelMaskStepShare) blocks.setVoxelMask(nullptr);
+    }
+    // The sources read the voxel mask through this pointer: the tree stays where it is when
+    // the blocks move into the model below.
+    const openvdb::MaskTree* const voxelMask = blocks.voxelMask();
+
+    std::vector<std::unique_ptr<fit::SampleSource>> sources;
+    openvdb::CoordBBox bbox;
+    for (const auto& g : grids) {
+        std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(g, voxelMask);
         if (options.skipNonFinite) {
             // The view refers to the source it filters: keep both.
             std::unique_ptr<fit::SampleSource> view = fit::skipNonFinite(*src);
@@ -64,6 +89,7 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
                 std::unique_ptr<Cursor> cursor() const override { return view->cursor(); }
                 openvdb::CoordBBox bbox() const override { return view->bbox(); }
                 std::vector<openvdb::CoordBBox> regions() const override { return view->regions(); }
+                bool hasVoxelMask() const override { return view->hasVoxelMask(); }
             };
             auto o = std::make_unique<Owning>();
             o->base = std::move(src);
@@ -72,15 +98,12 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
         }
         bbox.expand(src->bbox());
         sources.push_back(std::move(src));
-        if (auto f = openvdb::GridBase::constGrid<openvdb::FloatGrid>(g)) topology.tree().topologyUnion(f->tree());
-        else if (auto d = openvdb::GridBase::constGrid<openvdb::DoubleGrid>(g)) topology.tree().topologyUnion(d->tree());
-        else if (auto v = openvdb::GridBase::constGrid<openvdb::Vec3SGrid>(g)) topology.tree().topologyUnion(v->tree());
     }
     lattice::Coord origin, counts;
     model::domainFor(bbox, options.initialCell, origin, counts);
     TSplineVolume m(origin, options.initialCell, counts);
     m.setTransform(grids.front()->transform());
-    m.activeBlocks().setFromTopology(topology.tree());
+    m.activeBlocks() = std::move(blocks);
     m.setActiveVoxelCount(topology.activeVoxelCount());
 
     // At once or one at a time: each fit is deterministic for any thread count, so the model

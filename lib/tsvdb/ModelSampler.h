@@ -19,7 +19,8 @@
 /// });
 /// @endcode
 /// Values are those of model::TSplineVolume::evalIndex / evalWorld, bit for bit: the
-/// background outside the domain and, when masked (the default), outside the active blocks.
+/// background outside the domain and, when masked (the default), outside the active blocks
+/// (and the active voxels of a model with a voxel mask).
 /// ValueT is float or double for a scalar attribute, openvdb::Vec3s or Vec3d for a colour
 /// (vector) attribute. Gradients (scalar attributes only) are in the coordinates of the query:
 /// index units for isGradient, world units for wsGradient.
@@ -57,7 +58,8 @@ public:
     {}
     ModelSampler(const model::TSplineVolume& model, size_t attributeIndex, bool masked = true)
         : mModel(&model), mAttr(attributeIndex), mMasked(masked && !model.activeBlocks().empty()),
-          mBlocks(model.activeBlocks().tree())
+          mVoxelLevel(model.activeBlocks().hasVoxelMask()),
+          mBlocks(mVoxelLevel ? *model.activeBlocks().voxelMask() : model.activeBlocks().tree())
     {
         const model::Attribute& a = model.attribute(attributeIndex);
         const int want = kIsVector ? 3 : 1;
@@ -67,7 +69,8 @@ public:
                              " ModelSampler");
     }
     /// A copy shares the model and starts with its own, empty scratch.
-    ModelSampler(const ModelSampler& o) : mModel(o.mModel), mAttr(o.mAttr), mMasked(o.mMasked), mBlocks(o.mBlocks.tree())
+    ModelSampler(const ModelSampler& o)
+        : mModel(o.mModel), mAttr(o.mAttr), mMasked(o.mMasked), mVoxelLevel(o.mVoxelLevel), mBlocks(o.mBlocks.tree())
     {}
     ModelSampler& operator=(const ModelSampler& o)
     {
@@ -75,6 +78,7 @@ public:
             mModel = o.mModel;
             mAttr = o.mAttr;
             mMasked = o.mMasked;
+            mVoxelLevel = o.mVoxelLevel;
             mBlocks = BlockAccessor(o.mBlocks.tree());
             mCursor = model::BezierField::Cursor();
         }
@@ -155,7 +159,8 @@ private:
 
     bool inActiveBlock(const Vec3d& ijk) const
     {
-        return mBlocks.isValueOn(mModel->activeBlocks().blockOf(openvdb::Coord::round(ijk)));
+        const openvdb::Coord v = openvdb::Coord::round(ijk);
+        return mBlocks.isValueOn(mVoxelLevel ? v : mModel->activeBlocks().blockOf(v));
     }
     /// TSplineVolume::evalIndex through this sampler's cursor and accessor.
     bool evalIndex(const Vec3d& ijk, int order, model::EvalResult& r) const
@@ -202,6 +207,7 @@ private:
     const model::TSplineVolume* mModel;
     size_t mAttr;
     bool mMasked;
+    bool mVoxelLevel; ///< mBlocks reads the voxel mask (ActiveBlocks::voxelMask), not the blocks
     /// Not registered with the tree (copies cost no locking); the model is not modified while
     /// it is sampled.
     using BlockAccessor = openvdb::tree::ValueAccessor<const openvdb::MaskTree, /*IsSafe=*/false>;

@@ -59,6 +59,16 @@ struct FitOptions : fit::FitOptions {
     Concurrency concurrency = Concurrency::Auto;
     /// Voxels with a NaN or Inf value are not samples (by default they are an error).
     bool skipNonFinite = false;
+    /// Whether the model keeps the grids' active voxels as its voxel mask (ActiveBlocks): it
+    /// is then the background at every voxel no grid has active, as the source is, and the
+    /// fit fits the active voxels only, free of the step to the background at the edge of
+    /// the active region (a crop, a hard mask), which otherwise takes 1-voxel cells all
+    /// along it. Off: every voxel of an active leaf is a sample, the inactive ones at the
+    /// background. Auto: on where a grid's edge is a step in nearly all partial blocks
+    /// (fit::maskEdgeStepShare), off where the data fall to the background there anyway
+    /// (a fog volume's rim), where the mask would only add its own bytes.
+    enum class VoxelMask { Auto, On, Off };
+    VoxelMask voxelMask = VoxelMask::Auto;
     /// Called after each refinement round of each grid, with the grid's name (replaces
     /// fit::FitOptions::progress). Grids fitted at the same time call it from their threads.
     std::function<void(const std::string& grid, int iteration, const model::IterationStats&)> progress;

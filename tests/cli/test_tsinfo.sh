@@ -17,7 +17,7 @@ cmp -s sphere.vdb sphere.orig || fail "vdb2ts modified its input"
 ls -a | grep -q '\.tmp\.' && fail "temporary file left behind"
 
 out=$("$tsinfo" model.ts)
-for key in "format version   2" "coding         quantised" "bits per control point" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
+for key in "format version   3" "voxel mask" "coding         quantised" "bits per control point" "domain (index)" "domain (world)" "active blocks" "bits/active vox" \
            "attribute 'ls2fog_sphere' (float)" "control points" "meta command" "tolerance 5% reached"; do
   grep -qF "$key" <<<"$out" || fail "tsinfo output lacks '$key'"
 done
@@ -25,7 +25,7 @@ done
 /usr/bin/python3 - info.json <<'PY'
 import json, sys, os
 d = json.load(open(sys.argv[1]))
-assert d["format_version"] == 2
+assert d["format_version"] == 3 and d["partial_blocks"] == 0  # a fog rim: no voxel mask
 assert d["file_bytes"] == os.path.getsize("model.ts")
 assert sum(s["bytes"] for s in d["sections"]) + 12 == d["file_bytes"]
 a = d["attributes"][0]

@@ -92,7 +92,7 @@ def test_write_read_round_trip(model, tmp_path):
     assert np.array_equal(back.sample(p), model.sample(p))
     info = back.info()
     assert info["file_bytes"] == os.path.getsize(path)
-    assert info["format_version"] == 2
+    assert info["format_version"] == 3
     assert sum(s["bytes"] for s in info["sections"]) == info["file_bytes"] - 12  # magic + version
 
 

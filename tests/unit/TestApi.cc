@@ -411,3 +411,120 @@ TEST(TestApi, SurfaceShadingNormalsMatchTheClosedFormSphere)
     std::printf("surface: %zu hits; normals: model %.4f deg, sphere mean %.3f / max %.3f deg; radius bias %.4f, max %.4f\n",
                 hits, worstModel, sumSphere / double(hits), worstSphere, sumRadius / double(hits), worstRadius);
 }
+
+TEST(TestApi, ACroppedVolumeKeepsItsVoxelMask)
+{
+    // A smooth volume cut by a box that is not leaf-aligned: every face of the box is a step
+    // to the background inside partial leaves. The model keeps the active voxels as its voxel
+    // mask, so it is the background at every inactive voxel (as the source is) and does not
+    // refine along the faces: fewer control points than fitting those voxels as background
+    // samples, the same tolerance at every voxel.
+    openvdb::initialize();
+    auto g = openvdb::FloatGrid::create(0.0f);
+    g->setName("density");
+    const openvdb::CoordBBox box(openvdb::Coord(3, 2, 5), openvdb::Coord(26, 28, 21));
+    auto acc = g->getAccessor();
+    for (auto c = box.begin(); c; ++c)
+        acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    const FitOptions o = quickOptions();
+    const TSplineVolume m = fitGrid(*g, o);
+    const model::ActiveBlocks& ab = m.activeBlocks();
+    ASSERT_TRUE(ab.hasVoxelMask());
+    EXPECT_GT(ab.partialBlockCount(), 0u);
+    EXPECT_EQ(ab.activeVoxelCount(), uint64_t(box.volume()));
+
+    // Every voxel of every active leaf (the box's bounding leaves): the mask is the source's
+    // topology, the model is the background outside it and within the tolerance inside it
+    // (as a fraction of the range with the background included).
+    const double range = 0.8; // [0, 0.8]: the background and the data's maximum
+    ModelSampler<double> s(m, "density");
+    double worst = 0.0;
+    size_t inactive = 0;
+    for (auto leaf = g->tree().cbeginLeaf(); leaf; ++leaf)
+        for (openvdb::Index i = 0; i < 512; ++i) {
+            const openvdb::Coord ijk = leaf->offsetToGlobalCoord(i);
+            EXPECT_EQ(ab.isVoxelActive(ijk), leaf->isValueOn(i));
+            const double v = s.isSample(ijk.asVec3d());
+            if (leaf->isValueOn(i)) {
+                worst = std::max(worst, std::abs(v - double(leaf->getValue(i))) / range);
+            } else {
+                ++inactive;
+                EXPECT_EQ(v, 0.0);
+                EXPECT_FALSE(s.isActive(ijk.asVec3d()));
+            }
+        }
+    EXPECT_GT(inactive, 1000u);
+    EXPECT_LE(worst, o.tolerance);
+    EXPECT_NEAR(worst, m.attribute(0).fitStats().maxError, 1e-6);
+    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, uint64_t(box.volume()));
+
+    // Fitting the inactive voxels as background samples takes many more control points.
+    FitOptions off = o;
+    off.voxelMask = FitOptions::VoxelMask::Off;
+    const TSplineVolume full = fitGrid(*g, off);
+    EXPECT_FALSE(full.activeBlocks().hasVoxelMask());
+    EXPECT_LT(m.attribute(0).lattice().anchorCount() * 3, full.attribute(0).lattice().anchorCount() * 2);
+
+    // A bake at the source's voxels activates exactly the source's voxels.
+    const openvdb::FloatGrid::Ptr back =
+        bake<openvdb::FloatGrid>(m, "density", g->transform(), openvdb::CoordBBox(openvdb::Coord(-8), openvdb::Coord(40)), 0.0);
+    EXPECT_EQ(back->activeVoxelCount(), g->activeVoxelCount());
+    EXPECT_TRUE(back->tree().hasSameTopology(g->tree()));
+
+    // The mask survives the file (format version 3) and version 2 refuses it.
+    const std::vector<uint8_t> bytes = io::serializeModel(m);
+    const TSplineVolume r = io::deserializeModel(bytes.data(), bytes.size(), "mask.ts");
+    EXPECT_TRUE(r.activeBlocks() == ab);
+    ASSERT_TRUE(r.activeBlocks().hasVoxelMask());
+    const openvdb::CoordBBox around = box.expandBy(2);
+    for (auto it = around.begin(); it; ++it)
+        EXPECT_EQ(r.activeBlocks().isVoxelActive(*it), ab.isVoxelActive(*it));
+    io::WriteOptions v2;
+    v2.version = 2;
+    EXPECT_THROW(io::serializeModel(m, v2), ValueError);
+    EXPECT_NO_THROW(io::serializeModel(full, v2));
+
+    // A render with empty-space skipping (whose boxes shrink to the active voxels of partial
+    // blocks, and whose samples test the mask) sees what the march of the whole domain sees:
+    // the background outside the mask, whatever the spline does there.
+    RenderOptions ro;
+    ro.camera.width = 64;
+    ro.camera.height = 48;
+    ro.frame = true;
+    ro.settings.jitter = false;
+    ro.settings.threshold = 0.01;
+    const render::Image skipped = renderImage(m, ro);
+    ro.settings.skip = false;
+    const render::Image marched = renderImage(m, ro);
+    ro.settings.step = 0.02;
+    const render::Image fine = renderImage(m, ro); // the reference: march in fine steps
+    ASSERT_EQ(skipped.rgba.size(), fine.rgba.size());
+    double dSkip = 0.0, dMarch = 0.0, alpha = 0.0;
+    for (size_t i = 0; i < fine.rgba.size(); ++i) {
+        dSkip += std::abs(skipped.rgba[i] - fine.rgba[i]);
+        dMarch += std::abs(marched.rgba[i] - fine.rgba[i]);
+    }
+    for (size_t i = 3; i < fine.rgba.size(); i += 4) alpha += fine.rgba[i];
+    EXPECT_GT(alpha, 0.1 * 64 * 48); // the box fills a good part of the frame
+    // The faces where they are (the boxes' entry points), not where the first sample past them
+    // falls: closer to the reference than the same step without skipping.
+    EXPECT_LT(dSkip, 0.05 * alpha);
+    EXPECT_LT(dSkip, 0.5 * dMarch);
+
+    // Same model for one and two threads.
+    FitOptions serial = o;
+    serial.threaded = false;
+    const TSplineVolume m1 = fitGrid(*g, serial);
+    EXPECT_EQ(m1.attribute(0).controlValues(), m.attribute(0).controlValues());
+}
+
+TEST(TestApi, AFogVolumeNeedsNoVoxelMask)
+{
+    // Its rim falls to the background: the inactive voxels of its leaves are no step, so the
+    // automatic choice keeps no voxel mask (it would cost bytes and save nothing).
+    const openvdb::FloatGrid::Ptr g = fogSphere();
+    const openvdb::MaskTree mask(g->tree(), false, openvdb::TopologyCopy());
+    EXPECT_LT(fit::maskEdgeStepShare(*g, mask), 0.5);
+    const TSplineVolume m = fitGrid(*g, quickOptions());
+    EXPECT_FALSE(m.activeBlocks().hasVoxelMask());
+}

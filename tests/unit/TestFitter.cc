@@ -245,7 +245,7 @@ TEST(TestFitter, QuantisedFitsStayWithinTheTolerance)
     });
     auto src = fit::makeGridSource(g);
     const openvdb::math::MinMax<float> mm = openvdb::tools::minMax(g->tree());
-    const double range = double(mm.max()) - mm.min();
+    const double range = std::max(double(mm.max()), 0.0) - std::min(double(mm.min()), 0.0); // the background's included
     fit::FitOptions opts;
     opts.tolerance = 0.02;
     opts.quantise = true;
@@ -666,7 +666,7 @@ TEST(TestFitter, LocalRoundsKeepTheErrorsOfUnchangedCells)
     });
     auto src = fit::makeGridSource(g);
     fit::FitOptions opts;
-    opts.tolerance = 0.004;
+    opts.tolerance = 0.0036; // of the range [0, 1], the background included
     std::vector<std::pair<size_t, size_t>> evaluated; // per round: cells evaluated, cells
     opts.log = [&evaluated](const std::string& line) {
         size_t e = 0, n = 0;

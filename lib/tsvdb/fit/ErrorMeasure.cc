@@ -24,7 +24,7 @@ double SampleStats::range() const
     return r > 0.0 ? r : 1.0;
 }
 
-SampleStats sampleStats(const SampleSource& src)
+SampleStats sampleStats(const SampleSource& src, const std::vector<double>& background)
 {
     SampleStats s;
     const int ch = src.channels();
@@ -32,6 +32,12 @@ SampleStats sampleStats(const SampleSource& src)
         s.vmin[c] = c < ch ? 1e300 : 0.0;
         s.vmax[c] = c < ch ? -1e300 : 0.0;
     }
+    auto withBackground = [&] {
+        for (int c = 0; c < ch && size_t(c) < background.size(); ++c) {
+            s.vmin[c] = std::min(s.vmin[c], background[size_t(c)]);
+            s.vmax[c] = std::max(s.vmax[c], background[size_t(c)]);
+        }
+    };
     auto cur = src.cursor();
     double v[3];
     for (const auto& box : src.regions())
@@ -51,6 +57,8 @@ SampleStats sampleStats(const SampleSource& src)
         }
     if (s.count == 0)
         for (int c = 0; c < 3; ++c) s.vmin[c] = s.vmax[c] = 0.0;
+    else
+        withBackground();
     return s;
 }
 

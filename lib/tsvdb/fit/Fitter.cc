@@ -115,7 +115,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
     if (!(opts.smoothing >= 0.0)) throw ValueError("smoothing must be >= 0");
 
     throwIfCancelled(opts);
-    const SampleStats ss = sampleStats(src);
+    const SampleStats ss = sampleStats(src, background);
     if (ss.nonFinite)
         throw ValueError("grid '" + name + "' has " + std::to_string(ss.nonFinite) + " NaN/Inf voxels (first at [" +
                          std::to_string(ss.firstNonFinite[0]) + "," + std::to_string(ss.firstNonFinite[1]) + "," +
@@ -180,7 +180,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                     for (int k = 0; k < 3 && ok; ++k)
                         for (int j = 0; j < 3 && ok; ++j)
                             for (int i = 0; i < 3; ++i) {
-                                if (!cur->at(Coord(an.knots[0][1 + i], an.knots[1][1 + j], an.knots[2][1 + k]), v)) {
+                                if (!cur->dataAt(Coord(an.knots[0][1 + i], an.knots[1][1 + j], an.knots[2][1 + k]), v)) {
                                     ok = false;
                                     break;
                                 }
@@ -190,7 +190,7 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                 }
                 if (!ok) {
                     const openvdb::Vec3d g = lat.greville(a);
-                    const bool s = cur->at(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])),
+                    const bool s = cur->dataAt(Coord(int32_t(std::lround(g[0])), int32_t(std::lround(g[1])),
                                                  int32_t(std::lround(g[2]))), v);
                     for (int c = 0; c < ch; ++c) acc[c] = s ? v[c] : background[size_t(c)];
                 }

@@ -151,8 +151,11 @@ struct SampleStats {
     double range() const;
 };
 
-/// One pass over all samples of @a src. Deterministic.
-SampleStats sampleStats(const SampleSource& src);
+/// One pass over all samples of @a src. Deterministic. With @a background (one value per
+/// channel), the value range includes it: errors are fractions of the range of the volume's
+/// values, and the background is one of them (at every voxel that is no sample: the model
+/// is the background there), whether or not a sample carries it.
+SampleStats sampleStats(const SampleSource& src, const std::vector<double>& background = {});
 
 /// Errors of a model attribute at the samples of @a src (an independent pass).
 struct ErrorStats {

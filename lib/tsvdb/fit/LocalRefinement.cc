@@ -42,14 +42,58 @@ struct WindowOperator {
 };
 
 /// Largest deviation, over the samples of the cell at @a lo and channels, of the data from
-/// the window fit of @a op. Non-samples in the window count as the background (the model is
-/// the background there). Returns -1 when the cell holds no sample.
+/// the window fit of @a op. The window holds what the solve fits (Cursor::dataAt: the samples,
+/// and a voxel mask's stand-ins). Other positions count as the background, the model's value
+/// there, and the deviation is taken at them too; with a voxel mask, though, the model is free
+/// at every position without a sample (the background by its masks whatever the spline does
+/// there), so they take the nearest data along x, then y, then z (fillAlong) and only the
+/// samples are judged: else the end of the data at a crop would look like a step and split
+/// every cell along it down to the finest. Returns -1 when the cell holds no sample.
 struct WindowScratch {
     std::vector<double> q, t1, t2, e1, e2;
+    std::vector<uint8_t> judged; ///< per window position: the deviation counts there
+    std::vector<uint8_t> have;   ///< per window position: it holds data (fillAlong)
+    std::vector<int> near;
 };
 
+/// Fill the entries of q (m^3 per channel, x fastest) whose @a have flag is off, line by line
+/// along axis @a axis, with the nearest filled entry of the line (the lower one on a tie);
+/// lines with none stay empty.
+void fillAlong(int axis, int m, int ch, size_t m3, std::vector<double>& q, std::vector<uint8_t>& have,
+               std::vector<int>& near)
+{
+    const size_t stride = axis == 0 ? 1 : axis == 1 ? size_t(m) : size_t(m) * size_t(m);
+    const size_t s1 = axis == 0 ? size_t(m) : 1, s2 = axis == 2 ? size_t(m) : size_t(m) * size_t(m);
+    near.resize(size_t(m));
+    for (int b = 0; b < m; ++b)
+        for (int a = 0; a < m; ++a) {
+            const size_t base = size_t(a) * s1 + size_t(b) * s2;
+            int count = 0;
+            for (int i = 0; i < m; ++i) count += have[base + size_t(i) * stride];
+            if (count == 0 || count == m) continue;
+            int last = -1; // the nearest filled index per position: a pass up, then a pass down
+            for (int i = 0; i < m; ++i) {
+                if (have[base + size_t(i) * stride]) last = i;
+                near[size_t(i)] = last;
+            }
+            last = -1;
+            for (int i = m - 1; i >= 0; --i) {
+                if (have[base + size_t(i) * stride]) last = i;
+                const int lower = near[size_t(i)];
+                if (lower < 0 || (last >= 0 && last - i < i - lower)) near[size_t(i)] = last;
+            }
+            for (int i = 0; i < m; ++i) {
+                const size_t at = base + size_t(i) * stride;
+                if (have[at]) continue;
+                const size_t from = base + size_t(near[size_t(i)]) * stride;
+                for (int c = 0; c < ch; ++c) q[size_t(c) * m3 + at] = q[size_t(c) * m3 + from];
+            }
+            for (int i = 0; i < m; ++i) have[base + size_t(i) * stride] = 1;
+        }
+}
+
 double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::Cursor& cur, int ch,
-                      const std::vector<double>& background, WindowScratch& ws)
+                      const std::vector<double>& background, bool voxelMask, WindowScratch& ws)
 {
     std::vector<double>& q = ws.q;
     std::vector<double>& t1 = ws.t1;
@@ -59,17 +103,26 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
     const int h = op.h, m = op.m, r = op.r;
     const size_t m3 = size_t(m) * size_t(m) * size_t(m);
     q.resize(m3 * size_t(ch));
+    ws.judged.resize(m3);
+    ws.have.resize(m3);
     double v[3];
-    bool any = false;
+    bool any = false, all = true;
     size_t idx = 0;
     for (int k = 0; k < m; ++k)
         for (int j = 0; j < m; ++j)
             for (int i = 0; i < m; ++i, ++idx) {
-                const bool s = cur.at(Coord(lo[0] - r + i, lo[1] - r + j, lo[2] - r + k), v);
+                const Coord ijk(lo[0] - r + i, lo[1] - r + j, lo[2] - r + k);
+                const bool s = cur.at(ijk, v);
+                const bool d = s || cur.dataAt(ijk, v);
                 if (s && i >= r && i <= r + h && j >= r && j <= r + h && k >= r && k <= r + h) any = true;
-                for (int c = 0; c < ch; ++c) q[size_t(c) * m3 + idx] = s ? v[c] : background[size_t(c)];
+                ws.judged[idx] = s || (!d && !voxelMask);
+                ws.have[idx] = d;
+                all = all && d;
+                for (int c = 0; c < ch; ++c) q[size_t(c) * m3 + idx] = d ? v[c] : background[size_t(c)];
             }
     if (!any) return -1.0;
+    if (voxelMask && !all)
+        for (int axis = 0; axis < 3; ++axis) fillAlong(axis, m, ch, m3, q, ws.have, ws.near);
     double worst = 0.0;
     const Eigen::MatrixXd& W = op.W;
     const Eigen::MatrixXd& Vc = op.Vc;
@@ -121,7 +174,7 @@ double windowResidual(const WindowOperator& op, const Coord& lo, SampleSource::C
                     double s = 0.0;
                     for (int a = 0; a < 6; ++a) s += Vc(x, a) * e2[(size_t(z) * size_t(n) + size_t(y)) * 6 + size_t(a)];
                     const size_t qi = (size_t(z + r) * size_t(m) + size_t(y + r)) * size_t(m) + size_t(x + r);
-                    worst = std::max(worst, std::abs(Q[qi] - s));
+                    if (ws.judged[qi]) worst = std::max(worst, std::abs(Q[qi] - s));
                 }
     }
     return worst;
@@ -148,8 +201,8 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
             auto cur = src.cursor();
             WindowScratch ws;
             for (size_t i = b; i < e; ++i)
-                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background, ws) >
-                           absTolerance;
+                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background,
+                                          src.hasVoxelMask(), ws) > absTolerance;
         });
         for (size_t i = 0; i < cand.size(); ++i)
             if (split[i]) {
@@ -182,7 +235,8 @@ size_t widenFinestBands(TLattice& lat, const SampleSource& src, const std::vecto
         WindowScratch ws;
         for (size_t i = b; i < e; ++i)
             split[i] = absTolerance <= 0.0 ||
-                       windowResidual(op, lat.cellBox(cand[i]).lo, *cur, ch, background, ws) > absTolerance;
+                       windowResidual(op, lat.cellBox(cand[i]).lo, *cur, ch, background, src.hasVoxelMask(), ws) >
+                           absTolerance;
     });
     std::vector<int32_t> nodes;
     for (size_t i = 0; i < cand.size(); ++i)

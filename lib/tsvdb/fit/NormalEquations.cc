@@ -159,7 +159,7 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
                     w += v;
                 }
                 W[p] = w;
-                has[p] = cur.at(Coord(pos[0][i], pos[1][j], pos[2][k]), Q.data() + p * size_t(ch)) ? 1 : 0;
+                has[p] = cur.dataAt(Coord(pos[0][i], pos[1][j], pos[2][k]), Q.data() + p * size_t(ch)) ? 1 : 0;
                 if (has[p]) {
                     ++ns;
                     if (std::abs(w - 1.0) > 1e-12) ++nonUnity;

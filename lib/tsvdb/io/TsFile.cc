@@ -582,6 +582,28 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
         }
         if (v2) putFrame(k, deltas.buf, o.zstdLevel);
         else k.bytes(deltas.buf.data(), deltas.buf.size());
+        const model::ActiveBlocks& ab = m.activeBlocks();
+        if (ab.hasVoxelMask() && o.version < 3)
+            throw ValueError("the model has a voxel mask: format version " + std::to_string(o.version) +
+                             " cannot hold it (use version 3)");
+        if (o.version >= 3) {
+            // The partial blocks: index in the block order (varint: the index minus the
+            // previous partial block's, the first counted from -1) and the block's 512-bit
+            // voxel mask (8 x u64).
+            Writer vm;
+            uint64_t partial = 0, prevIndex = 0;
+            for (size_t i = 0; i < blocks.size(); ++i)
+                if (ab.partialBlock(blocks[i])) ++partial;
+            vm.varint(partial);
+            for (size_t i = 0; i < blocks.size(); ++i)
+                if (const auto* leaf = ab.partialBlock(blocks[i])) {
+                    vm.varint(uint64_t(i) + 1 - prevIndex);
+                    prevIndex = uint64_t(i) + 1;
+                    const auto& mask = leaf->getValueMask();
+                    for (openvdb::Index w = 0; w < mask.WORD_COUNT; ++w) vm.u64(mask.template getWord<uint64_t>(w));
+                }
+            putFrame(k, partial ? vm.buf : std::vector<uint8_t>(), o.zstdLevel);
+        }
         section(out, "MASK", k);
     }
     for (size_t i = 0; i < m.attributeCount(); ++i) {
@@ -715,6 +737,35 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                 }
                 if (version >= 2 && d.remaining() != 0) r.fail("active block list has trailing bytes");
                 if (version < 2) s = d;
+                if (version >= 3) {
+                    const std::vector<uint8_t> raw = getFrame(s, 66 * n + 10, "voxel mask");
+                    if (!raw.empty()) {
+                        Reader vm(raw.data(), raw.size(), source + " (section MASK, voxel mask)");
+                        const uint64_t partial = vm.varint("partial block count");
+                        if (partial == 0 || partial > n) r.fail("partial block count " + std::to_string(partial) +
+                                                                " is out of range");
+                        const std::vector<openvdb::Coord> sorted = blocks.sortedBlocks();
+                        openvdb::MaskTree::Ptr voxels(new openvdb::MaskTree(false));
+                        std::vector<uint8_t> isPartial(size_t(n), 0);
+                        uint64_t next = 0; // smallest index the next partial block may have
+                        for (uint64_t p = 0; p < partial; ++p) {
+                            const uint64_t delta = vm.varint("partial block index");
+                            if (delta == 0 || delta > n - next) r.fail("partial block index out of range");
+                            const uint64_t i = next + delta - 1;
+                            next = i + 1;
+                            isPartial[size_t(i)] = 1;
+                            auto* leaf = voxels->touchLeaf(blocks.blockBox(sorted[size_t(i)]).min());
+                            auto& mask = leaf->getValueMask();
+                            for (openvdb::Index w = 0; w < mask.WORD_COUNT; ++w)
+                                mask.template getWord<uint64_t>(w) = vm.u64("voxel mask");
+                            if (mask.isOff()) r.fail("a partial block of the voxel mask has no active voxel");
+                        }
+                        if (vm.remaining() != 0) r.fail("voxel mask has trailing bytes");
+                        for (size_t i = 0; i < sorted.size(); ++i)
+                            if (!isPartial[i]) voxels->addTile(1, blocks.blockBox(sorted[i]).min(), true, true);
+                        blocks.setVoxelMask(std::move(voxels));
+                    }
+                }
                 m->activeBlocks() = std::move(blocks);
             } else if (t == "ATTR") {
                 if (m->attributeCount() >= expectAttrs) r.fail("more attributes than HEAD declares");

@@ -4,7 +4,7 @@
 ///
 /// Layout (all little-endian):
 ///   magic      8 bytes  "\x89TSVDB\r\n"   (detects text-mode and truncation-at-start damage)
-///   version    u32      1 or 2 (kFormatVersion); files with a newer version are refused
+///   version    u32      1, 2 or 3 (kFormatVersion); files with a newer version are refused
 ///   sections   each: tag (4 ASCII bytes), payload length (u64), payload, CRC-32 (u32) of tag,
 ///              length and payload. Order: HEAD, MASK, one ATTR per attribute, BERR*, META, END.
 ///              Unknown tags with a valid checksum are skipped (forward-compatible additions).
@@ -14,6 +14,11 @@
 ///       matrix (16 x f64), source active voxel count (u64), attribute count (u32).
 /// MASK: log2 block size (u8), block count (u64), then the active blocks in ascending (x,y,z)
 ///       order as zig-zag varint deltas of their coordinates (version 2: in a frame).
+///       Version 3 adds a frame of the voxel mask (empty when there is none): the partial
+///       block count (varint), then per partial block, in block order, its index in the
+///       block list (varint: minus the previous partial block's index, the first counted
+///       from -1) and its 512 voxel bits (8 x u64, OpenVDB's leaf mask order). The other
+///       blocks are wholly active.
 /// ATTR, version 1: name, type (u8), precision (u8), background (channels x f64), octree split
 ///       bits (bit count u64 + packed bytes, pre-order per root: the structure, not a box
 ///       list), anchor count (u64), control values (anchors x channels, f32 or f64), fit
@@ -32,7 +37,8 @@
 ///       bits, as byte planes in a frame).
 /// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes
 ///       (version 2: in a frame).
-/// Version 2 is deterministic: the same bytes for any thread count.
+/// Version 3 is version 2 with the voxel mask. Versions 2 and 3 are deterministic: the same
+/// bytes for any thread count.
 ///
 /// Every size field is checked against the bytes that remain before anything is allocated,
 /// so a corrupt file raises FormatError and never allocates absurd memory.
@@ -48,7 +54,7 @@ namespace tsvdb {
 namespace io {
 
 /// The newest version this build writes and reads (it reads every older one).
-constexpr uint32_t kFormatVersion = 2;
+constexpr uint32_t kFormatVersion = 3;
 
 /// Format version of serialised data (after checking the magic number).
 /// @throw FormatError naming @a source if the data is not a .ts file.
@@ -56,8 +62,8 @@ uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& sour
 
 /// How a model is written.
 struct WriteOptions {
-    /// Format version: 2 (compact; the default) or 1 (for readers of older builds; it cannot
-    /// hold quantised attributes).
+    /// Format version: 3 (the default), 2 (for readers of older builds; it cannot hold a
+    /// voxel mask) or 1 (nor quantised attributes).
     uint32_t version = kFormatVersion;
     int zstdLevel = 19;
     bool threaded = true;

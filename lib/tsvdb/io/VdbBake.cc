@@ -65,6 +65,7 @@ BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math:
     // [lo - 0.5, hi + 0.5]) whose model index point rounds into the region, so that each output
     // voxel belongs to one region, and lies in the domain (TSplineVolume::isActiveAt's test);
     // concatenated in region order (deterministic).
+    const bool voxelMask = ab.hasVoxelMask();
     std::vector<BakeTargets> parts(regions.size());
     util::forRange(regions.size(), threaded, 16, [&](size_t b, size_t e) {
         for (size_t k = b; k < e; ++k) {
@@ -93,6 +94,7 @@ BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math:
                         const openvdb::Coord ijk{int32_t(x), int32_t(y), int32_t(z)};
                         const openvdb::Vec3d p = m.worldToIndex(xform.indexToWorld(ijk));
                         if (!r.isInside(openvdb::Coord::round(p))) continue;
+                        if (voxelMask && !ab.isActiveAt(p)) continue; // an inactive voxel of a partial block
                         bool inDomain = true; // as TSplineVolume::isActiveAt: the model is defined there
                         for (int a = 0; a < 3; ++a) inDomain = inDomain && p[a] >= d.lo[a] && p[a] <= d.hi[a];
                         if (!inDomain) continue;
@@ -119,6 +121,7 @@ BakeTargets scaledTargets(const model::TSplineVolume& m, double scale)
 {
     BakeTargets t;
     const model::ActiveBlocks& ab = m.activeBlocks();
+    const bool voxelMask = ab.hasVoxelMask();
     std::vector<openvdb::CoordBBox> regions; // model voxel boxes
     if (ab.empty()) {
         const lattice::IntBox d = m.domain();
@@ -137,8 +140,10 @@ BakeTargets scaledTargets(const model::TSplineVolume& m, double scale)
         for (int32_t x = lo[0]; x <= hi[0]; ++x)
             for (int32_t y = lo[1]; y <= hi[1]; ++y)
                 for (int32_t z = lo[2]; z <= hi[2]; ++z) {
+                    const openvdb::Vec3d p(x / scale, y / scale, z / scale);
+                    if (voxelMask && !ab.isActiveAt(p)) continue; // an inactive voxel of a partial block
                     t.voxels.emplace_back(x, y, z);
-                    t.modelIndex.emplace_back(x / scale, y / scale, z / scale);
+                    t.modelIndex.push_back(p);
                 }
     }
     return t;

@@ -44,8 +44,8 @@ struct BakeTargets {
 /// @throw ValueError for a grid type other than float, double, vec3s, bool or mask.
 BakeTargets likeTargets(const model::TSplineVolume& m, const openvdb::GridBase& like);
 /// The voxels of index box @a bbox (inclusive) of @a xform whose model index point p is active
-/// (TSplineVolume::isActiveAt(p): in the domain and rounding into an active block), in block
-/// order.
+/// (TSplineVolume::isActiveAt(p): in the domain and rounding into an active block, and into
+/// an active voxel of it where the model has a voxel mask), in block order.
 /// @throw ValueError for a non-linear transform.
 BakeTargets transformTargets(const model::TSplineVolume& m, const openvdb::math::Transform& xform,
                              const openvdb::CoordBBox& bbox, bool threaded = true);

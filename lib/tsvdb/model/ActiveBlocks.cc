@@ -3,6 +3,8 @@
 
 #include <tsvdb/Exception.h>
 
+#include <openvdb/tools/Prune.h>
+
 #include <algorithm>
 
 namespace tsvdb {
@@ -31,6 +33,37 @@ std::vector<openvdb::Coord> ActiveBlocks::sortedBlocks() const
         return a[0] != b[0] ? a[0] < b[0] : a[1] != b[1] ? a[1] < b[1] : a[2] < b[2];
     });
     return out;
+}
+
+void ActiveBlocks::setFromVoxels(const openvdb::MaskTree& voxels)
+{
+    if (mLog2 != 3) throw ValueError("a voxel mask needs blocks of 8^3 voxels (VDB leaves)");
+    setFromTopology(voxels); // resets the voxel mask
+    openvdb::MaskTree::Ptr v(new openvdb::MaskTree(false));
+    v->topologyUnion(voxels);
+    openvdb::tools::prune(*v); // full blocks become active tiles: only partial ones are leaves
+    if (v->leafCount() > 0) mVoxels = std::move(v);
+}
+
+void ActiveBlocks::setVoxelMask(openvdb::MaskTree::Ptr voxels)
+{
+    if (!voxels) {
+        mVoxels.reset();
+        return;
+    }
+    if (mLog2 != 3) throw ValueError("a voxel mask needs blocks of 8^3 voxels (VDB leaves)");
+    ActiveBlocks check(mLog2);
+    check.setFromTopology(*voxels);
+    if (!(check.sortedBlocks() == sortedBlocks()))
+        throw ValueError("the voxel mask's blocks differ from the active blocks");
+    openvdb::tools::prune(*voxels);
+    mVoxels = voxels->leafCount() > 0 ? std::move(voxels) : nullptr;
+}
+
+uint64_t ActiveBlocks::activeVoxelCount() const
+{
+    if (mVoxels) return uint64_t(mVoxels->activeVoxelCount());
+    return uint64_t(count()) << (3 * mLog2);
 }
 
 } // namespace model

@@ -5,6 +5,13 @@
 ///
 /// Stored as an OpenVDB MaskTree in which one "voxel" stands for one block, so membership is a
 /// sparse-tree lookup and huge sparse domains cost memory only where blocks are active.
+///
+/// Optionally it also holds a voxel mask: which voxels of the active blocks hold data, where
+/// some blocks are only partly active (a cropped, thresholded or masked volume: the inactive
+/// voxels of a VDB leaf). The model then equals the background at every inactive voxel, as
+/// the source does, and the fit is free there instead of having to reproduce a step to the
+/// background at every mask edge. The voxel mask is a voxel-level MaskTree in which full
+/// blocks are active tiles and only partial blocks are leaves (block size 8, a VDB leaf).
 #pragma once
 
 #include <openvdb/openvdb.h>
@@ -21,13 +28,18 @@ public:
 
     /// @param log2BlockSize block edge is 2^log2BlockSize voxels (3 = VDB leaf nodes)
     explicit ActiveBlocks(int log2BlockSize = 3);
-    ActiveBlocks(const ActiveBlocks& o) : mLog2(o.mLog2), mTree(new openvdb::MaskTree(*o.mTree)) {}
+    ActiveBlocks(const ActiveBlocks& o)
+        : mLog2(o.mLog2), mTree(new openvdb::MaskTree(*o.mTree)),
+          mVoxels(o.mVoxels ? new openvdb::MaskTree(*o.mVoxels) : nullptr)
+    {
+    }
     ActiveBlocks(ActiveBlocks&&) = default;
     ActiveBlocks& operator=(const ActiveBlocks& o)
     {
         if (this != &o) {
             mLog2 = o.mLog2;
             mTree.reset(new openvdb::MaskTree(*o.mTree));
+            mVoxels.reset(o.mVoxels ? new openvdb::MaskTree(*o.mVoxels) : nullptr);
         }
         return *this;
     }
@@ -49,13 +61,44 @@ public:
         return openvdb::CoordBBox(lo, lo.offsetBy(blockSize() - 1));
     }
 
-    void setActive(const Coord& block) { mTree->setValueOn(block); }
-    bool isActive(const Coord& block) const { return mTree->isValueOn(block); }
-    /// Whether the voxel nearest to index-space point @a p lies in an active block.
-    bool isActiveAt(const openvdb::Vec3d& p) const
+    /// Mark a block active (as a whole: this drops the voxel mask, which would no longer
+    /// cover every active block).
+    void setActive(const Coord& block)
     {
-        return isActive(blockOf(openvdb::Coord::round(p)));
+        mTree->setValueOn(block);
+        mVoxels.reset();
     }
+    bool isActive(const Coord& block) const { return mTree->isValueOn(block); }
+    /// Whether voxel @a ijk holds data: it lies in an active block and, with a voxel mask,
+    /// is active in it.
+    bool isVoxelActive(const Coord& ijk) const
+    {
+        return mVoxels ? mVoxels->isValueOn(ijk) : mTree->isValueOn(blockOf(ijk));
+    }
+    /// Whether the voxel nearest to index-space point @a p holds data (isVoxelActive).
+    bool isActiveAt(const openvdb::Vec3d& p) const { return isVoxelActive(openvdb::Coord::round(p)); }
+
+    /// Set the blocks, and the voxel mask, from the active voxels and tiles of @a voxels.
+    /// The voxel mask is kept only where some active block is partly inactive.
+    /// @throw ValueError if the block size is not 8 (a VDB leaf).
+    void setFromVoxels(const openvdb::MaskTree& voxels);
+    /// Install a voxel mask for the current blocks (as the file reader does): @a voxels'
+    /// active voxels must lie in active blocks, and each active block must hold one.
+    /// @throw ValueError otherwise, or if the block size is not 8.
+    void setVoxelMask(openvdb::MaskTree::Ptr voxels);
+    bool hasVoxelMask() const { return bool(mVoxels); }
+    /// The voxel mask (full blocks as active tiles, partial blocks as leaves); null if none.
+    const openvdb::MaskTree* voxelMask() const { return mVoxels.get(); }
+    /// The mask of the voxels of block @a b that hold data, if the block is partial; null
+    /// if the block is inactive or every voxel of it is active.
+    const openvdb::MaskTree::LeafNodeType* partialBlock(const Coord& b) const
+    {
+        return mVoxels ? mVoxels->probeConstLeaf(blockBox(b).min()) : nullptr;
+    }
+    /// Blocks that are only partly active (the voxel mask's leaves); 0 without a voxel mask.
+    size_t partialBlockCount() const { return mVoxels ? size_t(mVoxels->leafCount()) : 0; }
+    /// Voxels that hold data: the voxel mask's active voxels, or all voxels of the blocks.
+    uint64_t activeVoxelCount() const;
 
     /// Mark every block that contains an active voxel or tile of @a tree.
     template <typename TreeT> void setFromTopology(const TreeT& tree);
@@ -68,16 +111,20 @@ public:
 
     bool operator==(const ActiveBlocks& o) const
     {
-        return mLog2 == o.mLog2 && sortedBlocks() == o.sortedBlocks();
+        return mLog2 == o.mLog2 && sortedBlocks() == o.sortedBlocks() && bool(mVoxels) == bool(o.mVoxels) &&
+               (!mVoxels || (mVoxels->hasSameTopology(*o.mVoxels) &&
+                             mVoxels->activeVoxelCount() == o.mVoxels->activeVoxelCount()));
     }
 
 private:
     int mLog2;
-    openvdb::MaskTree::Ptr mTree; // never null
+    openvdb::MaskTree::Ptr mTree;   // never null
+    openvdb::MaskTree::Ptr mVoxels; // null: every voxel of an active block holds data
 };
 
 template <typename TreeT> void ActiveBlocks::setFromTopology(const TreeT& tree)
 {
+    mVoxels.reset();
     for (auto it = tree.cbeginLeaf(); it; ++it)
         if (!it->isEmpty()) {
             // A leaf may be larger than a block only if log2 < 3; iterate its active voxels then.

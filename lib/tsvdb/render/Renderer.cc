@@ -174,6 +174,9 @@ struct Renderer::Impl {
     double iso = 0.0, surfSign = 1.0;
     Vec3d ext{1.0}, albedo{1.0};
     uint64_t blocks = 0, visibleBlocks = 0;
+    /// Whether the model has a voxel mask: samples in visible boxes may still fall on
+    /// inactive voxels of a partial block, so they test it.
+    bool voxelMasked = false;
     size_t shadowPoints = 0;
     double setupSeconds = 0.0;
 
@@ -183,9 +186,10 @@ struct Renderer::Impl {
     void scalarAt(const Vec3d& p, int order, EvalResult& r, Counters& c) const
     {
         ++c.evaluations;
-        // With skipping, samples lie in visible boxes, inside active blocks; without it, the
-        // background outside them, as the model's masked evaluation gives.
-        if (!((s.skip || model.isActiveAt(p)) && scalarField->eval(p, order, r))) {
+        // With skipping, samples lie in visible boxes, inside active blocks (and, with a voxel
+        // mask, they test it); without it, the background outside them, as the model's masked
+        // evaluation gives.
+        if (!(((s.skip && !voxelMasked) || model.isActiveAt(p)) && scalarField->eval(p, order, r))) {
             r = EvalResult();
             r.value[0] = scalar->background()[0];
         }
@@ -194,7 +198,7 @@ struct Renderer::Impl {
     /// The colour at @a p (the background outside the active blocks when not skipping).
     bool colorAt(const Vec3d& p, EvalResult& col) const
     {
-        return (s.skip || model.isActiveAt(p)) && colorField->eval(p, 0, col);
+        return ((s.skip && !voxelMasked) || model.isActiveAt(p)) && colorField->eval(p, 0, col);
     }
 
     /// Boundary field from the scalar value (and its derivative with respect to the value).
@@ -291,8 +295,8 @@ struct Renderer::Impl {
             // A sample whose cell bounds the scalar below the threshold is outside the medium,
             // whatever its value: it is not evaluated unless a crossing needs its value.
             bool below = false;
-            if (!scalarField->evalBelow(p, valueThreshold, r, below)) {
-                r = EvalResult();
+            if ((voxelMasked && !model.isActiveAt(p)) || !scalarField->evalBelow(p, valueThreshold, r, below)) {
+                r = EvalResult(); // a masked voxel, or outside the field: the background
                 r.value[0] = scalar->background()[0];
             }
             if (below) {
@@ -620,12 +624,30 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         openvdb::Coord c; // lower corner in units of the box edge
         int level;        // edge = sub << level
     };
+    // With a voxel mask, the sub-boxes of partial blocks shrink to the bounding box of their
+    // active voxels and merge with nothing: a ray then enters a cropped or masked volume at
+    // its face, found exactly by the box query instead of by the first sample past it.
+    im.voxelMasked = ab.hasVoxelMask();
     std::vector<openvdb::Coord> cur;
-    for (size_t i = 0; i < blocks.size(); ++i)
-        for (int q = 0; q < perBlock; ++q)
-            if (visible[i * size_t(perBlock) + size_t(q)])
-                cur.emplace_back(blocks[i][0] * per + q % per, blocks[i][1] * per + (q / per) % per,
-                                 blocks[i][2] * per + q / (per * per));
+    std::vector<openvdb::CoordBBox> clippedBoxes; // voxel boxes
+    for (size_t i = 0; i < blocks.size(); ++i) {
+        const auto* partial = ab.partialBlock(blocks[i]);
+        openvdb::CoordBBox act;
+        if (partial) partial->evalActiveBoundingBox(act, /*visitVoxels=*/true);
+        for (int q = 0; q < perBlock; ++q) {
+            if (!visible[i * size_t(perBlock) + size_t(q)]) continue;
+            const openvdb::Coord c(blocks[i][0] * per + q % per, blocks[i][1] * per + (q / per) % per,
+                                   blocks[i][2] * per + q / (per * per));
+            if (!partial) {
+                cur.push_back(c);
+                continue;
+            }
+            const openvdb::Coord lo(c[0] * sub, c[1] * sub, c[2] * sub);
+            openvdb::CoordBBox vb(lo, lo.offsetBy(sub - 1));
+            vb.intersect(act);
+            if (!vb.empty()) clippedBoxes.push_back(vb);
+        }
+    }
     std::vector<GridBox> grid;
     auto parentOf = [](const openvdb::Coord& c) { return openvdb::Coord(c[0] >> 1, c[1] >> 1, c[2] >> 1); };
     auto less = [](const openvdb::Coord& a, const openvdb::Coord& b) {
@@ -652,8 +674,11 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     Box bounds{Vec3d(std::numeric_limits<double>::max()), Vec3d(-std::numeric_limits<double>::max())};
     for (const GridBox& g : grid) {
         const int32_t edge = sub << g.level;
-        Box b{Vec3d(g.c[0] * double(edge) - 0.5, g.c[1] * double(edge) - 0.5, g.c[2] * double(edge) - 0.5), Vec3d()};
-        b.hi = b.lo + Vec3d(edge);
+        const openvdb::Coord lo(g.c[0] * edge, g.c[1] * edge, g.c[2] * edge);
+        clippedBoxes.emplace_back(lo, lo.offsetBy(edge - 1));
+    }
+    for (const openvdb::CoordBBox& vb : clippedBoxes) {
+        Box b{vb.min().asVec3d() - Vec3d(0.5), vb.max().asVec3d() + Vec3d(0.5)};
         for (int a = 0; a < 3; ++a) { // the model is defined on its domain only
             b.lo[a] = std::max(b.lo[a], im.domainBox.lo[a]);
             b.hi[a] = std::min(b.hi[a], im.domainBox.hi[a]);
