@@ -518,6 +518,32 @@ TEST(TestApi, ACroppedVolumeKeepsItsVoxelMask)
     EXPECT_EQ(m1.attribute(0).controlValues(), m.attribute(0).controlValues());
 }
 
+TEST(TestApi, ACropOneVoxelPastALeafIsAStepToo)
+{
+    // The box [0, 16] x [0, 15] x [0, 15] ends one voxel into the leaves above x = 16 (a
+    // volume of 2^k + 1 voxels, say): those leaves hold one full layer of samples, so every
+    // pair of samples across their mask edge reaches into the neighbouring leaf. Judged by the
+    // leaf alone they would not be steps: their masked voxels would be fitted at the
+    // background (a jump of the whole range at the data's edge), the automatic choice would
+    // keep no mask, and the fit would refine along the face (8.7k control points, 4.3k with
+    // the mask forced on).
+    openvdb::initialize();
+    auto g = openvdb::FloatGrid::create(0.0f);
+    g->setName("density");
+    const openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15));
+    auto acc = g->getAccessor();
+    for (auto c = box.begin(); c; ++c)
+        acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    const openvdb::MaskTree mask(g->tree(), false, openvdb::TopologyCopy());
+    EXPECT_EQ(fit::maskEdgeStepShare(*g, mask), 1.0);
+    const FitOptions o = quickOptions();
+    const TSplineVolume m = fitGrid(*g, o);
+    ASSERT_TRUE(m.activeBlocks().hasVoxelMask());
+    EXPECT_LE(m.attribute(0).fitStats().maxError, o.tolerance);
+    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, g->activeVoxelCount());
+    EXPECT_LT(m.attribute(0).lattice().anchorCount(), 2000u); // about 1.1k
+}
+
 TEST(TestApi, AFogVolumeNeedsNoVoxelMask)
 {
     // Its rim falls to the background: the inactive voxels of its leaves are no step, so the

@@ -77,7 +77,8 @@ public:
     using LeafT = typename GridT::TreeType::LeafNodeType;
     static constexpr int kCh = std::is_same<typename GridT::ValueType, openvdb::Vec3s>::value ? 3 : 1;
 
-    MaskedLeaves(const GridT& grid, const openvdb::MaskTree& mask) : mGrid(grid), mMask(mask), q(512 * kCh), have(512)
+    MaskedLeaves(const GridT& grid, const openvdb::MaskTree& mask)
+        : mGrid(grid), mMask(mask), mAcc(grid.getConstAccessor()), mMaskAcc(mask), q(512 * kCh), have(512)
     {
         // The value range, the background included (as the fit's: fit::sampleStats).
         const typename GridT::ValueType bg = grid.background();
@@ -96,6 +97,7 @@ public:
     bool load(const LeafT& leaf)
     {
         if (leaf.isValueMaskOn()) return false;
+        mOrigin = leaf.origin();
         const typename GridT::ValueType bg = mGrid.background();
         bool masked = false, any = false;
         for (openvdb::Index i = 0; i < 512; ++i) {
@@ -111,28 +113,41 @@ public:
 
     /// Whether the loaded leaf's mask edge is a step: with the background beyond it, the
     /// data's second difference across the edge (over the pairs of samples next to a masked
-    /// voxel along an axis) averages more than a quarter of the value range. A crop or a hard
-    /// mask through material is one; data that fall to the background at the edge (a fog
-    /// volume's rim, a ramp) are not, and extending them would only add detail to fit.
-    bool isStep() const
+    /// voxel along an axis, in this leaf or its neighbour) averages more than a quarter of the
+    /// value range. A crop or a hard mask through material is one; data that fall to the
+    /// background at the edge (a fog volume's rim, a ramp) are not, and extending them would
+    /// only add detail to fit. The pairs reach into the neighbouring leaves, so that a leaf
+    /// whose samples are one layer at its face (a crop one voxel past a leaf boundary) is
+    /// judged by its data too.
+    bool isStep()
     {
-        const double bg[3] = {channel(mGrid.background(), 0), channel(mGrid.background(), kCh > 1 ? 1 : 0),
-                              channel(mGrid.background(), kCh > 2 ? 2 : 0)};
+        double bg[3];
+        for (int c = 0; c < kCh; ++c) bg[c] = channel(mGrid.background(), c);
         double sum = 0.0;
         size_t count = 0;
         const int stride[3] = {64, 8, 1};
+        // The sample at leaf coordinates @a co (possibly outside the leaf): false if none.
+        auto sample = [&](const int co[3], double* v) {
+            if (co[0] >= 0 && co[0] < 8 && co[1] >= 0 && co[1] < 8 && co[2] >= 0 && co[2] < 8) {
+                const int i = co[0] * stride[0] + co[1] * stride[1] + co[2];
+                if (!have[size_t(i)]) return false;
+                for (int c = 0; c < kCh; ++c) v[c] = q[size_t(c) * 512 + size_t(i)];
+                return true;
+            }
+            return sampleOutside(mOrigin.offsetBy(co[0], co[1], co[2]), v);
+        };
         for (int i = 0; i < 512; ++i) {
             if (have[size_t(i)]) continue;
             const int co[3] = {i >> 6, (i >> 3) & 7, i & 7};
             for (int a = 0; a < 3; ++a)
                 for (int sgn = -1; sgn <= 1; sgn += 2) {
-                    const int c2 = co[a] + 2 * sgn;
-                    if (c2 < 0 || c2 > 7) continue;
-                    const size_t e = size_t(i + sgn * stride[a]), e2 = size_t(i + 2 * sgn * stride[a]);
-                    if (!have[e] || !have[e2]) continue;
+                    int c1[3] = {co[0], co[1], co[2]}, c2[3] = {co[0], co[1], co[2]};
+                    c1[a] += sgn;
+                    c2[a] += 2 * sgn;
+                    double v1[3], v2[3];
+                    if (!sample(c1, v1) || !sample(c2, v2)) continue;
                     double w = 0.0;
-                    for (int c = 0; c < kCh; ++c)
-                        w = std::max(w, std::abs(q[size_t(c) * 512 + e2] - 2.0 * q[size_t(c) * 512 + e] + bg[c]));
+                    for (int c = 0; c < kCh; ++c) w = std::max(w, std::abs(v2[c] - 2.0 * v1[c] + bg[c]));
                     sum += w;
                     ++count;
                 }
@@ -146,8 +161,30 @@ public:
         for (int axis = 2; axis >= 0; --axis) fillLeafAlong(axis, kCh, q, have);
     }
 
+private:
+    /// The sample at @a ijk outside the loaded leaf, as the fit sees it (GridSource's
+    /// Cursor::at): an active voxel or tile, or a masked-in inactive voxel of a leaf at the
+    /// background; false where there is none.
+    bool sampleOutside(const openvdb::Coord& ijk, double* v)
+    {
+        typename GridT::ValueType x;
+        if (mAcc.probeValue(ijk, x)) {
+        } else if (mAcc.template probeConstNode<LeafT>(ijk) && mMaskAcc.isValueOn(ijk)) {
+            x = mGrid.background();
+        } else {
+            return false;
+        }
+        for (int c = 0; c < kCh; ++c) v[c] = channel(x, c);
+        return true;
+    }
+
     const GridT& mGrid;
     openvdb::tree::ValueAccessor<const openvdb::MaskTree> mMask;
+    typename GridT::ConstAccessor mAcc;
+    openvdb::tree::ValueAccessor<const openvdb::MaskTree> mMaskAcc;
+    openvdb::Coord mOrigin;
+
+public:
     std::vector<double> q; ///< 512 values per channel
     std::vector<uint8_t> have;
     double mRange = 0.0;
