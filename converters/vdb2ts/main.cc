@@ -92,7 +92,8 @@ struct Options {
 double peakMemoryMB() { return double(util::peakResidentBytes()) / (1024.0 * 1024.0); }
 
 
-/// |model - data| (max over channels) at every sample, and the mask of voxels above 1% of range.
+/// |model - data| (max over channels) at every sample of @a src, and the mask of voxels above
+/// 1% of range.
 void errorGrids(const model::Attribute& a, const fit::SampleSource& src, double range,
                 const openvdb::math::Transform::Ptr& xform, openvdb::GridPtrVec& out)
 {
@@ -271,7 +272,10 @@ int main(int argc, char** argv)
         openvdb::GridPtrVec errGrids;
         if (!o.errorGrid.empty())
             for (size_t i = 0; i < grids.size(); ++i) {
-                std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(grids[i]), finite;
+                // The fit's samples: with a voxel mask, not the masked voxels (the model is the
+                // background there, as the source is).
+                std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(grids[i], m.activeBlocks().voxelMask()),
+                                                   finite;
                 if (o.skipNonFinite) finite = fit::skipNonFinite(*src);
                 const fit::SampleSource& s = finite ? *finite : *src;
                 errorGrids(m.attribute(i), s, fit::sampleStats(s, fit::gridBackground(*grids[i])).range(),

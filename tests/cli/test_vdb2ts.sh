@@ -59,6 +59,22 @@ PY
 "$vdb2ts" vol.vdb both.ts --tolerance 0.05 --max-iterations 3 -v --threads 1 > both.txt 2> both.err
 grep -q "settings: tolerance 0.05" both.err || fail "-v does not print the settings"
 grep -q "^Cd " both.txt && grep -q "^opacity " both.txt || fail "both attributes should be fitted"
+# The procedural block is a crop, so the model keeps a voxel mask: the error grid then holds
+# the fit's samples only (the source's active voxels), and its largest error is the reported one.
+"$vdb2ts" vol.vdb err.ts --grids opacity --tolerance 0.05 --max-iterations 3 --stats err.json \
+    --error-grid vol_err.vdb > /dev/null 2>&1
+/usr/bin/python3 - <<'PY'
+import json
+import pyopenvdb as vdb
+src = vdb.read("vol.vdb", "opacity")
+err = vdb.read("vol_err.vdb", "opacity_error")
+assert err.activeVoxelCount() == src.activeVoxelCount(), (err.activeVoxelCount(), src.activeVoxelCount())
+lo, hi = src.evalMinMax()
+rng = max(hi, src.background) - min(lo, src.background)
+a = json.load(open("err.json"))["attributes"][0]
+worst = 100.0 * err.evalMinMax()[1] / rng
+assert abs(worst - a["max_error_pct"]) < 1e-3, (worst, a["max_error_pct"])
+PY
 "$vdb2ts" vol.vdb one2.ts --grids opacity --tolerance 0.05 --max-iterations 3 --threads 2 > one.txt 2>/dev/null
 grep -q "^Cd " one.txt && fail "--grids opacity fitted Cd too"
 "$vdb2ts" vol.vdb one1.ts --grids opacity --tolerance 0.05 --max-iterations 3 --threads 1 > /dev/null 2>&1
