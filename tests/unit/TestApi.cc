@@ -544,6 +544,28 @@ TEST(TestApi, ACropOneVoxelPastALeafIsAStepToo)
     EXPECT_LT(m.attribute(0).lattice().anchorCount(), 2000u); // about 1.1k
 }
 
+TEST(TestApi, AMaskCutThroughASmoothFieldNeedsNoRefinement)
+{
+    // A slab z in [6, 8] cut out of a smooth field: the leaves below and above it extend
+    // their own samples over it (the stand-ins), and the two extensions meet with a jump.
+    // Stand-ins are weighted low against samples, so the spline need not follow that jump into
+    // the samples; at full weight this fit took three rounds and 5.6k control points.
+    openvdb::initialize();
+    auto g = openvdb::FloatGrid::create(0.0f);
+    g->setName("density");
+    const openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15));
+    auto acc = g->getAccessor();
+    for (auto c = box.begin(); c; ++c)
+        if ((*c)[2] < 6 || (*c)[2] > 8)
+            acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    const FitOptions o = quickOptions();
+    const TSplineVolume m = fitGrid(*g, o);
+    ASSERT_TRUE(m.activeBlocks().hasVoxelMask());
+    EXPECT_LE(m.attribute(0).fitStats().maxError, o.tolerance);
+    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, g->activeVoxelCount());
+    EXPECT_LT(m.attribute(0).lattice().anchorCount(), 2500u); // about 1.4k
+}
+
 TEST(TestApi, AFogVolumeNeedsNoVoxelMask)
 {
     // Its rim falls to the background: the inactive voxels of its leaves are no step, so the

@@ -46,6 +46,17 @@ void detail::returnFreedMemory()
 
 namespace {
 
+/// The data term's weight of a voxel mask's stand-ins (Cursor::dataAt at a position without a
+/// sample), against 1 for a sample. They only keep the anchors past the mask's edge from
+/// being held by the weak smoothing alone (CG's slowest modes); they are no data, and a
+/// leaf's stand-ins (its samples extended along z, y, x) meet those of the next leaf with a
+/// jump wherever the mask cuts through material. At full weight the spline follows those
+/// jumps into the samples and the fit refines there: a smooth field around the built-in
+/// sample's sphere and slab took 202,945 control points for Cd, 14,294 at this weight, and CG
+/// needs fewer iterations (built-in sample: 12-13 against 21-25). 0.3 and 0.03 gave larger
+/// models on both.
+constexpr double kStandInWeight = 0.1;
+
 struct ElementSystem {
     std::vector<uint32_t> anchors;
     Eigen::MatrixXd G; // exact minus separable data Gram, upper triangle
@@ -97,7 +108,8 @@ struct ElementScratch {
 
 /// The element's share of the normal equations beyond the separable terms (SeparableTerms):
 /// its right-hand sides, and, where the separable data term is not exact (a sample position
-/// without a sample, or a normalised basis), its exact data Gram minus the separable one.
+/// without data, a stand-in, or a normalised basis), its exact data Gram minus the separable
+/// one.
 /// @a out.Gp is null for an element whose separable terms are exact.
 void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, const uint32_t* aend,
                    SampleSource::Cursor& cur, int ch, ElementSystem& out, ElementScratch& sc)
@@ -159,18 +171,24 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
                     w += v;
                 }
                 W[p] = w;
-                has[p] = cur.dataAt(Coord(pos[0][i], pos[1][j], pos[2][k]), Q.data() + p * size_t(ch)) ? 1 : 0;
+                {
+                    const Coord c(pos[0][i], pos[1][j], pos[2][k]);
+                    double* qp = Q.data() + p * size_t(ch);
+                    // 1: a sample; 2: a stand-in (weighted kStandInWeight); 0: no data.
+                    has[p] = cur.at(c, qp) ? 1 : cur.dataAt(c, qp) ? 2 : 0;
+                }
                 if (has[p]) {
                     ++ns;
-                    if (std::abs(w - 1.0) > 1e-12) ++nonUnity;
+                    if (std::abs(w - 1.0) > 1e-12 || has[p] == 2) ++nonUnity;
                 }
             }
-    // Right-hand sides: sum over the samples of the normalised basis phi = B / W times the data.
+    // Right-hand sides: sum over the data of the normalised basis phi = B / W times the datum
+    // and its weight.
     out.b.setZero(nA, ch);
     for (size_t p = 0; p < full; ++p) {
         if (!has[p]) continue;
         const double* row = B.data() + p * size_t(nA);
-        const double iw = 1.0 / W[p];
+        const double iw = (has[p] == 2 ? kStandInWeight : 1.0) / W[p];
         for (int c = 0; c < ch; ++c) {
             const double qc = iw * Q[p * size_t(ch) + size_t(c)];
             double* bc = out.b.col(c).data();
@@ -181,11 +199,12 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     if (ns == full && nonUnity == 0) return; // the separable terms are exact here
     // The exact data Gram minus the separable one, upper triangle (column i holds rows j <= i,
     // so that the group sum and the scatter, which go by rows of the normal matrix, read it
-    // contiguously): the sum over the positions of omega B_i B_j, with omega = 1 / W^2 - 1 at
-    // a sample where the basis is normalised, -1 at a position without a sample, else 0.
+    // contiguously): the sum over the positions of omega B_i B_j, with omega = w / W^2 - 1 at
+    // a datum of weight w (1 for a sample, kStandInWeight for a stand-in), -1 at a position
+    // without data.
     out.G.resize(nA, nA);
     for (int i = 0; i < nA; ++i) std::fill_n(out.G.data() + size_t(i) * size_t(nA), i + 1, 0.0);
-    // Positions to weight: the ones without a sample and the normalised samples. Where they
+    // Positions to weight: the ones without data, the stand-ins and the normalised samples. Where they
     // outnumber the samples, the exact Gram over the samples (phi = B / W) minus the separable
     // Gram (from the 1-D Grams of the positions) costs less.
     const size_t weighted = (full - ns) + nonUnity;
@@ -219,11 +238,12 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
             for (int j = 0; j <= i; ++j) col[j] = -dx[ux[j]] * dy[uy[j]] * dz[uz[j]];
         }
         for (size_t p = 0; p < full; ++p)
-            if (has[p]) addWeighted(p, 1.0 / (W[p] * W[p]));
+            if (has[p]) addWeighted(p, (has[p] == 2 ? kStandInWeight : 1.0) / (W[p] * W[p]));
     } else {
         for (size_t p = 0; p < full; ++p) {
             if (!has[p]) addWeighted(p, -1.0);
-            else if (std::abs(W[p] - 1.0) > 1e-12) addWeighted(p, 1.0 / (W[p] * W[p]) - 1.0);
+            else if (std::abs(W[p] - 1.0) > 1e-12 || has[p] == 2)
+                addWeighted(p, (has[p] == 2 ? kStandInWeight : 1.0) / (W[p] * W[p]) - 1.0);
         }
     }
     out.Gp = &out.G;
