@@ -46,6 +46,7 @@ struct PyFitSettings {
     double tolerance = 0.01, smoothing = -1.0;
     bool lossless = false, skipNonFinite = false;
     int maxIterations = 0, minCell = 0, threads = 0;
+    std::string voxelMask = "auto";
     py::object progress;
 };
 
@@ -59,6 +60,10 @@ FitOptions fitOptions(const PyFitSettings& s, std::atomic<bool>& interrupted)
     if (s.minCell > 0) o.minCell = s.minCell;
     o.quantise = !s.lossless;
     o.skipNonFinite = s.skipNonFinite;
+    if (s.voxelMask == "auto") o.voxelMask = FitOptions::VoxelMask::Auto;
+    else if (s.voxelMask == "on") o.voxelMask = FitOptions::VoxelMask::On;
+    else if (s.voxelMask == "off") o.voxelMask = FitOptions::VoxelMask::Off;
+    else throw ValueError("voxel_mask must be 'auto', 'on' or 'off', got '" + s.voxelMask + "'");
     if (!s.progress.is_none()) {
         py::object cb = s.progress;
         o.progress = [cb](const std::string& grid, int it, const model::IterationStats& st) {
@@ -231,6 +236,7 @@ PYBIND11_MODULE(_core, mod)
         .def_readwrite("max_iterations", &PyFitSettings::maxIterations)
         .def_readwrite("min_cell", &PyFitSettings::minCell)
         .def_readwrite("threads", &PyFitSettings::threads)
+        .def_readwrite("voxel_mask", &PyFitSettings::voxelMask)
         .def_readwrite("progress", &PyFitSettings::progress);
 
     py::class_<PyModel>(mod, "Model")

@@ -229,3 +229,24 @@ def test_surface_render(model):
     img = tsvdb.render(model, width=64, height=48, shading="surface", isovalue=0.5)
     assert img[24, 32, 3] == 1.0 and 0.0 < img[24, 32, 0] <= 1.0
     assert not img[0, 0].any()
+
+
+def test_voxel_mask_choices():
+    # A smooth field cut by a box that is not leaf-aligned: "auto" keeps the active voxels as
+    # the model's voxel mask (as vdb2ts --voxel-mask does), so the model is the background
+    # outside the box and fits no step at its faces; "off" fits those voxels as samples.
+    a = np.zeros((32, 32, 32), np.float32)
+    x, y, z = np.mgrid[3:27, 2:29, 5:22].astype(np.float64)
+    a[3:27, 2:29, 5:22] = 0.6 + 0.2 * np.sin(0.2 * x + 0.1 * y) * np.cos(0.15 * z)
+    auto = tsvdb.fit(a, tolerance=0.01, threads=1)
+    off = tsvdb.fit(a, tolerance=0.01, threads=1, voxel_mask="off")
+    assert auto.info()["partial_blocks"] > 0
+    assert off.info()["partial_blocks"] == 0
+    cps = lambda m: m.info()["attributes"][0]["control_points"]
+    assert 3 * cps(auto) < 2 * cps(off), (cps(auto), cps(off))
+    inside = np.argwhere(a > 0)
+    outside = np.argwhere(a == 0)
+    assert np.abs(auto.sample(inside, world=False) - a[tuple(inside.T)]).max() <= 0.01 * 0.8
+    assert np.all(auto.sample(outside, world=False) == 0.0)
+    with pytest.raises(ValueError, match="voxel_mask"):
+        tsvdb.fit(a, voxel_mask="sometimes")

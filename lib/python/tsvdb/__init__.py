@@ -82,7 +82,8 @@ def _points(points):
     return p
 
 
-def _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress):
+def _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress,
+              voxel_mask="auto"):
     s = _core.FitSettings()
     s.tolerance = float(tolerance)
     s.lossless = bool(lossless)
@@ -91,6 +92,7 @@ def _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_non
     s.min_cell = 0 if min_cell is None else int(min_cell)
     s.skip_nonfinite = bool(skip_nonfinite)
     s.threads = int(threads)
+    s.voxel_mask = str(voxel_mask)
     s.progress = progress
     return s
 
@@ -101,7 +103,7 @@ def _is_openvdb_grid(obj):
 
 def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background=0.0, active_tolerance=0.0,
         tolerance=0.01, lossless=False, smoothing=None, max_iterations=None, min_cell=None, skip_nonfinite=False,
-        threads=0, progress=None):
+        threads=0, progress=None, voxel_mask="auto"):
     """Fit a volume with an adaptive T-spline model, as vdb2ts does.
 
     data: a NumPy array (X, Y, Z) of float32/float64 values, or (X, Y, Z, 3) for a colour,
@@ -119,11 +121,16 @@ def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background
     within the same tolerance). smoothing, max_iterations, min_cell: vdb2ts's --smoothing,
     --max-iterations, --min-cell (None: its defaults). skip_nonfinite: NaN/Inf voxels are not
     samples (default: an error). threads: 0 for every core. progress: called as
-    progress(attribute_name, stats_dict) after each refinement round.
+    progress(attribute_name, stats_dict) after each refinement round. voxel_mask: vdb2ts's
+    --voxel-mask: "on" keeps the active voxels as a mask (the model is the background
+    elsewhere, as the source is) and fits them only, "off" fits the inactive voxels of active
+    8^3 blocks as samples at the background, "auto" (default) keeps the mask where the active
+    region ends in a step (a crop, a hard mask).
 
     Ctrl-C stops the fit (KeyboardInterrupt). Returns a Model.
     """
-    s = _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress)
+    s = _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress,
+                  voxel_mask)
     grids = data if isinstance(data, (list, tuple)) else [data]
     if grids and all(_is_openvdb_grid(g) for g in grids):
         # The grids travel through a .vdb file: their sparse topology, transform and metadata
