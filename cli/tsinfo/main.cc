@@ -26,9 +26,12 @@ int main(int argc, char** argv)
     const std::string prog = "tsinfo";
     CLI::App app{"tsinfo: describe a tsvdb T-spline model (.ts)", prog};
     std::string path;
-    bool json = false;
+    bool json = false, elements = false;
     app.add_option("model", path, "model file (.ts)")->required();
     app.add_flag("--json", json, "print JSON instead of text");
+    app.add_flag("--elements", elements,
+                 "also count the Bezier elements and the rational ones (extracts every cell: seconds and "
+                 "gigabytes for millions of control points)");
     app.set_version_flag("--version", std::string("tsinfo ") + TSVDB_VERSION_STRING + " (library " +
                                           libraryVersion() + ", OpenVDB " + openvdb::getLibraryVersionString() + ")");
     if (const int rc = tool::parse(app, argc, argv, prog); rc >= 0) return rc;
@@ -40,6 +43,9 @@ int main(int argc, char** argv)
         io::FileLayout layout;
         io::ReadOptions ro;
         ro.layout = &layout;
+        // Without --elements nothing is extracted: the summary needs the lattice, not the
+        // Bezier form (which takes gigabytes for millions of control points).
+        ro.extraction = elements ? model::Extraction::Eager : model::Extraction::Lazy;
         const model::TSplineVolume m = io::deserializeModel(bytes.data(), bytes.size(), path, ro);
 
         io::ModelFileInfo file;
@@ -96,8 +102,9 @@ int main(int argc, char** argv)
                 const auto& s = attrs[i];
                 const auto& st = m.attribute(i).fitStats();
                 o << "  attribute '" << s.name << "' (" << s.type << ")\n";
-                o << "    control points " << s.controlPoints << ", cells " << s.cells << ", elements "
-                  << s.elements << " (" << s.rationalElements << " rational)\n";
+                o << "    control points " << s.controlPoints << ", cells " << s.cells;
+                if (s.elementsKnown) o << ", elements " << s.elements << " (" << s.rationalElements << " rational)";
+                o << "\n";
                 o << "    refinement     depth " << s.depth << ", smallest cell " << s.minCell << " voxels\n";
                 o << "    coding         " << s.coding;
                 if (s.quantisationStep > 0.0) {

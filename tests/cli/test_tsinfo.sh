@@ -35,6 +35,19 @@ assert abs(a["bits_per_active_voxel"] - 8 * a["bytes"] / d["active_voxels"]) < 1
 assert a["name"] == "ls2fog_sphere" and a["type"] == "float" and a["control_points"] > 100
 assert a["fit"]["tolerance_reached"] and a["fit"]["max_error_pct"] <= 5
 assert abs(d["bits_per_active_voxel"] - 8 * d["file_bytes"] / d["active_voxels"]) < 1e-6
+assert a["elements"] is None and a["rational_elements"] is None  # nothing extracted without --elements
+PY
+# --elements extracts the cells and counts their Bezier elements.
+grep -q "elements" <<<"$out" && fail "tsinfo counted elements without --elements"
+"$tsinfo" model.ts --elements | grep -qE "cells [0-9]+, elements [0-9]+ \([0-9]+ rational\)" ||
+  fail "tsinfo --elements lacks the element counts"
+"$tsinfo" model.ts --json --elements > elements.json
+/usr/bin/python3 - info.json elements.json <<'PY'
+import json, sys
+a = json.load(open(sys.argv[1]))["attributes"][0]
+b = json.load(open(sys.argv[2]))["attributes"][0]
+assert b["cells"] == a["cells"] <= b["elements"] and 0 <= b["rational_elements"] <= b["elements"], b
+assert {k: v for k, v in a.items() if "elements" not in k} == {k: v for k, v in b.items() if "elements" not in k}
 PY
 
 check_bad() { # expected-substring, args...

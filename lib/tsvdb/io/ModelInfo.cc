@@ -44,8 +44,11 @@ std::vector<AttributeSummary> summarize(const model::TSplineVolume& m, const Mod
         s.type = model::typeName(a.type());
         s.controlPoints = a.lattice().anchorCount();
         s.cells = a.lattice().cellCount();
-        s.elements = a.lattice().elementCount();
-        s.rationalElements = a.field().rationalElementCount();
+        s.elementsKnown = a.extraction() == model::Extraction::Eager;
+        if (s.elementsKnown) {
+            s.elements = a.lattice().elementCount();
+            s.rationalElements = a.field().rationalElementCount();
+        }
         s.depth = a.lattice().maxDepth();
         s.minCell = a.lattice().rootSize() >> s.depth;
         s.coding = a.quantisationStep() > 0.0 ? "quantised" : "lossless";
@@ -108,7 +111,8 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
         o << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(s.name) << "\", \"type\": \"" << s.type
           << "\", \"evaluation_only\": " << (lat ? "false" : "true")
           << ", \"control_points\": " << count(lat, s.controlPoints) << ", \"cells\": " << count(lat, s.cells)
-          << ", \"elements\": " << count(lat, s.elements) << ", \"rational_elements\": " << count(lat, s.rationalElements)
+          << ", \"elements\": " << count(lat && s.elementsKnown, s.elements)
+          << ", \"rational_elements\": " << count(lat && s.elementsKnown, s.rationalElements)
           << ", \"depth\": " << count(lat, size_t(s.depth)) << ", \"min_cell\": " << count(lat, size_t(s.minCell))
           << ", \"coding\": \"" << s.coding
           << "\", \"quantisation_step\": " << num(s.quantisationStep) << ", \"quantisation_step_pct\": "

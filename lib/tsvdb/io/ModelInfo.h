@@ -25,6 +25,9 @@ struct ModelFileInfo {
 struct AttributeSummary {
     std::string name, type;
     size_t controlPoints = 0, cells = 0, elements = 0, rationalElements = 0;
+    /// Whether elements and rationalElements are known: an attribute read with lazy
+    /// extraction has cut and extracted none of its cells yet.
+    bool elementsKnown = false;
     int depth = 0, minCell = 0;
     std::string coding;            ///< "lossless" or "quantised"
     double quantisationStep = 0.0; ///< value units; 0 when lossless
