@@ -16,6 +16,7 @@
 
 #include <atomic>
 #include <cmath>
+#include <functional>
 #include <random>
 
 using namespace tsvdb;
@@ -412,6 +413,35 @@ TEST(TestApi, SurfaceShadingNormalsMatchTheClosedFormSphere)
                 hits, worstModel, sumSphere / double(hits), worstSphere, sumRadius / double(hits), worstRadius);
 }
 
+namespace {
+
+/// A smooth field (values in [0.4, 0.8]) on the voxels of @a box for which @a keep holds,
+/// in a "density" grid over a 0 background: the voxel-mask tests' volume.
+openvdb::FloatGrid::Ptr smoothBox(const openvdb::CoordBBox& box,
+                                  const std::function<bool(const openvdb::Coord&)>& keep = {})
+{
+    openvdb::initialize();
+    auto g = openvdb::FloatGrid::create(0.0f);
+    g->setName("density");
+    auto acc = g->getAccessor();
+    for (auto c = box.begin(); c; ++c)
+        if (!keep || keep(*c))
+            acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    return g;
+}
+
+/// Fit @a g with a voxel mask, which must be kept: within the tolerance, on the active voxels.
+TSplineVolume fitMasked(const openvdb::FloatGrid& g, const FitOptions& o)
+{
+    TSplineVolume m = fitGrid(g, o);
+    EXPECT_TRUE(m.activeBlocks().hasVoxelMask());
+    EXPECT_LE(m.attribute(0).fitStats().maxError, o.tolerance);
+    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, g.activeVoxelCount());
+    return m;
+}
+
+} // namespace
+
 TEST(TestApi, ACroppedVolumeKeepsItsVoxelMask)
 {
     // A smooth volume cut by a box that is not leaf-aligned: every face of the box is a step
@@ -419,13 +449,8 @@ TEST(TestApi, ACroppedVolumeKeepsItsVoxelMask)
     // mask, so it is the background at every inactive voxel (as the source is) and does not
     // refine along the faces: fewer control points than fitting those voxels as background
     // samples, the same tolerance at every voxel.
-    openvdb::initialize();
-    auto g = openvdb::FloatGrid::create(0.0f);
-    g->setName("density");
     const openvdb::CoordBBox box(openvdb::Coord(3, 2, 5), openvdb::Coord(26, 28, 21));
-    auto acc = g->getAccessor();
-    for (auto c = box.begin(); c; ++c)
-        acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    const openvdb::FloatGrid::Ptr g = smoothBox(box);
     const FitOptions o = quickOptions();
     const TSplineVolume m = fitGrid(*g, o);
     const model::ActiveBlocks& ab = m.activeBlocks();
@@ -527,20 +552,10 @@ TEST(TestApi, ACropOneVoxelPastALeafIsAStepToo)
     // background (a jump of the whole range at the data's edge), the automatic choice would
     // keep no mask, and the fit would refine along the face (8.7k control points, 4.3k with
     // the mask forced on).
-    openvdb::initialize();
-    auto g = openvdb::FloatGrid::create(0.0f);
-    g->setName("density");
-    const openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15));
-    auto acc = g->getAccessor();
-    for (auto c = box.begin(); c; ++c)
-        acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
+    const openvdb::FloatGrid::Ptr g = smoothBox(openvdb::CoordBBox(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15)));
     const openvdb::MaskTree mask(g->tree(), false, openvdb::TopologyCopy());
     EXPECT_EQ(fit::maskEdgeStepShare(*g, mask), 1.0);
-    const FitOptions o = quickOptions();
-    const TSplineVolume m = fitGrid(*g, o);
-    ASSERT_TRUE(m.activeBlocks().hasVoxelMask());
-    EXPECT_LE(m.attribute(0).fitStats().maxError, o.tolerance);
-    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, g->activeVoxelCount());
+    const TSplineVolume m = fitMasked(*g, quickOptions());
     EXPECT_LT(m.attribute(0).lattice().anchorCount(), 2000u); // about 1.1k
 }
 
@@ -550,19 +565,9 @@ TEST(TestApi, AMaskCutThroughASmoothFieldNeedsNoRefinement)
     // their own samples over it (the stand-ins), and the two extensions meet with a jump.
     // Stand-ins are weighted low against samples, so the spline need not follow that jump into
     // the samples; at full weight this fit took three rounds and 5.6k control points.
-    openvdb::initialize();
-    auto g = openvdb::FloatGrid::create(0.0f);
-    g->setName("density");
-    const openvdb::CoordBBox box(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15));
-    auto acc = g->getAccessor();
-    for (auto c = box.begin(); c; ++c)
-        if ((*c)[2] < 6 || (*c)[2] > 8)
-            acc.setValue(*c, float(0.6 + 0.2 * std::sin(0.2 * (*c)[0] + 0.1 * (*c)[1]) * std::cos(0.15 * (*c)[2])));
-    const FitOptions o = quickOptions();
-    const TSplineVolume m = fitGrid(*g, o);
-    ASSERT_TRUE(m.activeBlocks().hasVoxelMask());
-    EXPECT_LE(m.attribute(0).fitStats().maxError, o.tolerance);
-    EXPECT_EQ(m.attribute(0).fitStats().sampleCount, g->activeVoxelCount());
+    const openvdb::FloatGrid::Ptr g = smoothBox(openvdb::CoordBBox(openvdb::Coord(0, 0, 0), openvdb::Coord(16, 15, 15)),
+                                                [](const openvdb::Coord& c) { return c[2] < 6 || c[2] > 8; });
+    const TSplineVolume m = fitMasked(*g, quickOptions());
     EXPECT_LT(m.attribute(0).lattice().anchorCount(), 2500u); // about 1.4k
 }
 
