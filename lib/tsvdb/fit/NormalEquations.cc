@@ -204,9 +204,9 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
     // without data.
     out.G.resize(nA, nA);
     for (int i = 0; i < nA; ++i) std::fill_n(out.G.data() + size_t(i) * size_t(nA), i + 1, 0.0);
-    // Positions to weight: the ones without data, the stand-ins and the normalised samples. Where they
-    // outnumber the samples, the exact Gram over the samples (phi = B / W) minus the separable
-    // Gram (from the 1-D Grams of the positions) costs less.
+    // Positions to weight: the ones without data, the stand-ins and the normalised samples.
+    // Where they outnumber the data, the exact Gram over the data (phi = B / W, weighted)
+    // minus the separable Gram (from the 1-D Grams of the positions) costs less.
     const size_t weighted = (full - ns) + nonUnity;
     // G += omega B B^T at position p (upper triangle).
     auto addWeighted = [&](size_t p, double omega) {

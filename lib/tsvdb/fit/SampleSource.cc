@@ -78,7 +78,7 @@ public:
     static constexpr int kCh = std::is_same<typename GridT::ValueType, openvdb::Vec3s>::value ? 3 : 1;
 
     MaskedLeaves(const GridT& grid, const openvdb::MaskTree& mask)
-        : mGrid(grid), mMask(mask), mAcc(grid.getConstAccessor()), mMaskAcc(mask), q(512 * kCh), have(512)
+        : mGrid(grid), mMask(mask), mAcc(grid.getConstAccessor()), q(512 * kCh), have(512)
     {
         // The value range, the background included (as the fit's: fit::sampleStats).
         const typename GridT::ValueType bg = grid.background();
@@ -168,11 +168,9 @@ private:
     bool sampleOutside(const openvdb::Coord& ijk, double* v)
     {
         typename GridT::ValueType x;
-        if (mAcc.probeValue(ijk, x)) {
-        } else if (mAcc.template probeConstNode<LeafT>(ijk) && mMaskAcc.isValueOn(ijk)) {
+        if (!mAcc.probeValue(ijk, x)) {
+            if (!mAcc.template probeConstNode<LeafT>(ijk) || !mMask.isValueOn(ijk)) return false;
             x = mGrid.background();
-        } else {
-            return false;
         }
         for (int c = 0; c < kCh; ++c) v[c] = channel(x, c);
         return true;
@@ -181,7 +179,6 @@ private:
     const GridT& mGrid;
     openvdb::tree::ValueAccessor<const openvdb::MaskTree> mMask;
     typename GridT::ConstAccessor mAcc;
-    openvdb::tree::ValueAccessor<const openvdb::MaskTree> mMaskAcc;
     openvdb::Coord mOrigin;
 
 public:
