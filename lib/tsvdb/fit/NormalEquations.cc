@@ -182,13 +182,14 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
                     if (std::abs(w - 1.0) > 1e-12 || has[p] == 2) ++nonUnity;
                 }
             }
+    auto weightOf = [&has](size_t p) { return has[p] == 2 ? kStandInWeight : 1.0; };
     // Right-hand sides: sum over the data of the normalised basis phi = B / W times the datum
     // and its weight.
     out.b.setZero(nA, ch);
     for (size_t p = 0; p < full; ++p) {
         if (!has[p]) continue;
         const double* row = B.data() + p * size_t(nA);
-        const double iw = (has[p] == 2 ? kStandInWeight : 1.0) / W[p];
+        const double iw = weightOf(p) / W[p];
         for (int c = 0; c < ch; ++c) {
             const double qc = iw * Q[p * size_t(ch) + size_t(c)];
             double* bc = out.b.col(c).data();
@@ -238,12 +239,12 @@ void elementSystem(const TLattice& lat, const IntBox& eb, const uint32_t* abeg, 
             for (int j = 0; j <= i; ++j) col[j] = -dx[ux[j]] * dy[uy[j]] * dz[uz[j]];
         }
         for (size_t p = 0; p < full; ++p)
-            if (has[p]) addWeighted(p, (has[p] == 2 ? kStandInWeight : 1.0) / (W[p] * W[p]));
+            if (has[p]) addWeighted(p, weightOf(p) / (W[p] * W[p]));
     } else {
         for (size_t p = 0; p < full; ++p) {
             if (!has[p]) addWeighted(p, -1.0);
             else if (std::abs(W[p] - 1.0) > 1e-12 || has[p] == 2)
-                addWeighted(p, (has[p] == 2 ? kStandInWeight : 1.0) / (W[p] * W[p]) - 1.0);
+                addWeighted(p, weightOf(p) / (W[p] * W[p]) - 1.0);
         }
     }
     out.Gp = &out.G;
