@@ -96,11 +96,14 @@ int main(int argc, char** argv)
                   << m.activeBlocks().activeVoxelCount() << " voxels (the background elsewhere)\n";
             else
                 o << "  voxel mask       none (every voxel of an active block)\n";
+            if (m.activeBlocks().materialCount() > 0)
+                o << "  materials        " << m.activeBlocks().materialCount() << ", a part of each attribute per material; "
+                  << m.activeBlocks().mixedBlockCount() << " blocks of several materials\n";
             o << "  bits/active vox  " << std::fixed << std::setprecision(3) << bpav << std::defaultfloat << "\n";
             o << "  control points   " << totalCp << " in " << attrs.size() << " attribute(s)\n";
             for (size_t i = 0; i < attrs.size(); ++i) {
                 const auto& s = attrs[i];
-                const auto& st = m.attribute(i).fitStats();
+                const model::FitStats st = m.fitStats(i);
                 o << "  attribute '" << s.name << "' (" << s.type << ")\n";
                 o << "    control points " << s.controlPoints << ", cells " << s.cells;
                 if (s.elementsKnown) o << ", elements " << s.elements << " (" << s.rationalElements << " rational)";
@@ -108,9 +111,14 @@ int main(int argc, char** argv)
                 o << "    refinement     depth " << s.depth << ", smallest cell " << s.minCell << " voxels\n";
                 o << "    coding         " << s.coding;
                 if (s.quantisationStep > 0.0) {
-                    o << ", step " << std::setprecision(4) << s.quantisationStep;
-                    if (st.valid && st.valueMax > st.valueMin)
-                        o << " (" << 100 * s.quantisationStep / (st.valueMax - st.valueMin) << "% of the range)";
+                    const bool several = s.quantisationStepMax > s.quantisationStep; // materials' own steps
+                    o << (several ? ", steps " : ", step ") << std::setprecision(4) << s.quantisationStep;
+                    if (several) o << "-" << s.quantisationStepMax;
+                    if (st.valid && st.valueMax > st.valueMin) {
+                        o << " (" << 100 * s.quantisationStep / (st.valueMax - st.valueMin);
+                        if (several) o << "-" << 100 * s.quantisationStepMax / (st.valueMax - st.valueMin);
+                        o << "% of the range)";
+                    }
                     o << std::setprecision(6);
                 }
                 o << "\n    bytes          " << s.bytes << " (structure " << s.structureBytes << ", values "

@@ -165,6 +165,8 @@ private:
     /// TSplineVolume::evalIndex through this sampler's cursor and accessor.
     bool evalIndex(const Vec3d& ijk, int order, model::EvalResult& r) const
     {
+        // A model of materials: through the model, which picks the part (the cursor follows one field).
+        if (mModel->partCount() > 1) return mModel->evalIndex(mAttr, ijk, order, r, mMasked);
         const model::Attribute& a = attribute();
         const model::BrickField* bricks = a.bricks(); // Extraction::Bricks: they evaluate it
         if ((mMasked && !inActiveBlock(ijk)) ||

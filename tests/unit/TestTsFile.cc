@@ -204,7 +204,7 @@ TEST(TestTsFile, VersionOneFilesStillLoad)
     EXPECT_EQ(io::serializeModel(r, v1), old);
     // and the same model in version 2 is smaller
     const auto now = io::serializeModel(r);
-    EXPECT_EQ(io::formatVersion(now.data(), now.size(), "new.ts"), io::kFormatVersion);
+    EXPECT_EQ(io::formatVersion(now.data(), now.size(), "new.ts"), 3u); // the oldest that holds it
     EXPECT_LT(now.size(), old.size());
     for (size_t n = 0; n < old.size(); n += 61) EXPECT_THROW(io::deserializeModel(old.data(), n, "cut.ts"), FormatError);
 }

@@ -3,6 +3,7 @@
 
 #include <tsvdb/util/Json.h>
 
+#include <algorithm>
 #include <iomanip>
 #include <sstream>
 
@@ -42,17 +43,23 @@ std::vector<AttributeSummary> summarize(const model::TSplineVolume& m, const Mod
         AttributeSummary s;
         s.name = a.name();
         s.type = model::typeName(a.type());
-        s.controlPoints = a.lattice().anchorCount();
-        s.cells = a.lattice().cellCount();
         s.elementsKnown = a.extraction() == model::Extraction::Eager;
-        if (s.elementsKnown) {
-            s.elements = a.lattice().elementCount();
-            s.rationalElements = a.field().rationalElementCount();
-        }
-        s.depth = a.lattice().maxDepth();
-        s.minCell = a.lattice().rootSize() >> s.depth;
         s.coding = a.quantisationStep() > 0.0 ? "quantised" : "lossless";
-        s.quantisationStep = a.quantisationStep();
+        s.quantisationStep = s.quantisationStepMax = a.quantisationStep();
+        // A model of materials: the parts' sums (the deepest part's depth, the largest step).
+        for (size_t k = 0; k < m.partCount(); ++k) {
+            const auto& p = m.part(i, k);
+            s.controlPoints += p.lattice().anchorCount();
+            s.cells += p.lattice().cellCount();
+            if (s.elementsKnown) {
+                s.elements += p.lattice().elementCount();
+                s.rationalElements += p.field().rationalElementCount();
+            }
+            s.depth = std::max(s.depth, p.lattice().maxDepth());
+            s.quantisationStep = std::min(s.quantisationStep, p.quantisationStep());
+            s.quantisationStepMax = std::max(s.quantisationStepMax, p.quantisationStep());
+        }
+        s.minCell = a.lattice().rootSize() >> s.depth;
         if (file && i < file->layout.attributes.size()) {
             s.structureBytes = file->layout.attributes[i].structureBytes;
             s.valueBytes = file->layout.attributes[i].valueBytes;
@@ -106,7 +113,7 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
       << ",\n  \"attributes\": [";
     for (size_t i = 0; i < attrs.size(); ++i) {
         const auto& s = attrs[i];
-        const auto& st = m.attribute(i).fitStats();
+        const model::FitStats st = m.fitStats(i);
         const bool lat = !m.attribute(i).isEvaluationOnly();
         o << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(s.name) << "\", \"type\": \"" << s.type
           << "\", \"evaluation_only\": " << (lat ? "false" : "true")
@@ -117,6 +124,7 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
           << ", \"coding\": \"" << s.coding
           << "\", \"quantisation_step\": " << num(s.quantisationStep) << ", \"quantisation_step_pct\": "
           << num(st.valid && st.valueMax > st.valueMin ? 100 * s.quantisationStep / (st.valueMax - st.valueMin) : 0.0)
+          << ", \"quantisation_step_max\": " << num(s.quantisationStepMax)
           << ", \"bytes\": " << (file ? std::to_string(s.bytes) : std::string("null"))
           << ", \"structure_bytes\": " << (file ? std::to_string(s.structureBytes) : std::string("null"))
           << ", \"value_bytes\": " << (file ? std::to_string(s.valueBytes) : std::string("null"))

@@ -30,7 +30,8 @@ struct AttributeSummary {
     bool elementsKnown = false;
     int depth = 0, minCell = 0;
     std::string coding;            ///< "lossless" or "quantised"
-    double quantisationStep = 0.0; ///< value units; 0 when lossless
+    double quantisationStep = 0.0; ///< value units; 0 when lossless (with materials, the least part's)
+    double quantisationStepMax = 0.0; ///< the largest part's step (quantisationStep without materials)
     /// From the file (0 without one): its ATTR and BERR sections, and of ATTR the octree
     /// structure and the values.
     uint64_t bytes = 0, structureBytes = 0, valueBytes = 0;

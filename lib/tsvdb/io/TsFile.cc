@@ -550,8 +550,10 @@ uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& sour
     return r.u32("format version");
 }
 
-std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOptions& o)
+std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOptions& options)
 {
+    WriteOptions o = options;
+    if (o.version == 0) o.version = m.activeBlocks().materialCount() > 0 ? 4 : 3;
     if (o.version < 1 || o.version > kFormatVersion)
         throw ValueError("cannot write .ts format version " + std::to_string(o.version));
     const bool v2 = o.version >= 2;
@@ -586,7 +588,12 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
         if (ab.hasVoxelMask() && o.version < 3)
             throw ValueError("the model has a voxel mask: format version " + std::to_string(o.version) +
                              " cannot hold it (use version 3)");
-        if (o.version >= 3) {
+        if (ab.materialCount() > 0 && o.version < 4)
+            throw ValueError("the model has materials: format version " + std::to_string(o.version) +
+                             " cannot hold them (use version 4)");
+        if (o.version >= 3 && ab.materialCount() > 0) {
+            putFrame(k, std::vector<uint8_t>(), o.zstdLevel); // the labels imply the voxel mask
+        } else if (o.version >= 3) {
             // The partial blocks: index in the block order (varint: the index minus the
             // previous partial block's, the first counted from -1) and the block's 512-bit
             // voxel mask (8 x u64).
@@ -604,20 +611,41 @@ std::vector<uint8_t> serializeModel(const model::TSplineVolume& m, const WriteOp
                 }
             putFrame(k, partial ? vm.buf : std::vector<uint8_t>(), o.zstdLevel);
         }
+        if (o.version >= 4) {
+            // Material labels (empty without materials): the count (varint), per block in block
+            // order its label (u8; 0: the block holds several, or is partly unlabelled), then
+            // per such block its 512 labels (u8, OpenVDB's leaf order; 0 where no material is).
+            Writer lf;
+            if (const model::LabelTree* labels = ab.labels()) {
+                lf.varint(uint64_t(ab.materialCount()));
+                std::vector<const model::LabelTree::LeafNodeType*> mixed;
+                for (const auto& b : blocks) {
+                    const openvdb::Coord o0 = ab.blockBox(b).min();
+                    const auto* leaf = labels->probeConstLeaf(o0);
+                    lf.u8(leaf ? 0 : uint8_t(labels->getValue(o0)));
+                    if (leaf) mixed.push_back(leaf);
+                }
+                for (const auto* leaf : mixed)
+                    for (openvdb::Index i = 0; i < leaf->SIZE; ++i) lf.u8(leaf->isValueOn(i) ? leaf->getValue(i) : 0);
+            }
+            putFrame(k, lf.buf, o.zstdLevel);
+        }
         section(out, "MASK", k);
     }
-    for (size_t i = 0; i < m.attributeCount(); ++i) {
-        if (m.attribute(i).isEvaluationOnly())
-            throw ValueError("attribute '" + m.attribute(i).name() +
-                             "' was read for evaluation only and holds no control values: read the model "
-                             "without ReadOptions::evaluationOnly to write it");
-        if (!v2 && m.attribute(i).quantisationStep() > 0.0)
-            throw ValueError("attribute '" + m.attribute(i).name() + "' is quantised: format version 1 cannot hold it");
-        Writer a;
-        if (v2) writeAttributeV2(a, m.attribute(i), o);
-        else writeAttributeV1(a, m.attribute(i));
-        section(out, "ATTR", a);
-    }
+    for (size_t i = 0; i < m.attributeCount(); ++i)
+        for (size_t p = 0; p < m.partCount(); ++p) { // a model of materials: an ATTR per part, in order
+            const model::Attribute& part = m.part(i, p);
+            if (part.isEvaluationOnly())
+                throw ValueError("attribute '" + part.name() +
+                                 "' was read for evaluation only and holds no control values: read the model "
+                                 "without ReadOptions::evaluationOnly to write it");
+            if (!v2 && part.quantisationStep() > 0.0)
+                throw ValueError("attribute '" + part.name() + "' is quantised: format version 1 cannot hold it");
+            Writer a;
+            if (v2) writeAttributeV2(a, part, o);
+            else writeAttributeV1(a, part);
+            section(out, "ATTR", a);
+        }
     for (size_t i = 0; i < m.attributeCount(); ++i) {
         const std::vector<float>& be = m.attribute(i).blockErrors();
         if (be.empty()) continue;
@@ -673,6 +701,7 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
     std::unique_ptr<model::TSplineVolume> m;
     uint32_t expectAttrs = 0;
     bool haveMask = false, haveMeta = false, haveEnd = false;
+    std::vector<model::Attribute> pending; // the parts read so far of a model of materials' attribute
     try {
         while (!haveEnd) {
             if (r.remaining() == 0) r.fail("truncated: no END section");
@@ -766,18 +795,69 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
                         blocks.setVoxelMask(std::move(voxels));
                     }
                 }
+                if (version >= 4) {
+                    const std::vector<uint8_t> raw = getFrame(s, 514 * n + 10, "material labels");
+                    if (!raw.empty()) {
+                        if (blocks.hasVoxelMask()) r.fail("a model of materials has a voxel mask besides its labels");
+                        Reader lf(raw.data(), raw.size(), source + " (section MASK, material labels)");
+                        const uint64_t count = lf.varint("material count");
+                        if (count < 1 || count > uint64_t(model::kMaxMaterials))
+                            r.fail("material count " + std::to_string(count) + " is out of range");
+                        const std::vector<openvdb::Coord> sorted = blocks.sortedBlocks();
+                        model::LabelTree::Ptr labels(new model::LabelTree(0));
+                        std::vector<size_t> mixed;
+                        for (size_t i = 0; i < sorted.size(); ++i) {
+                            const uint8_t l = lf.u8("block label");
+                            if (l > count) r.fail("block label " + std::to_string(int(l)) + " exceeds the material count");
+                            if (l == 0) mixed.push_back(i);
+                            else labels->addTile(1, blocks.blockBox(sorted[i]).min(), l, true);
+                        }
+                        if (mixed.size() > lf.remaining() / 512) r.fail("material labels are truncated");
+                        for (size_t i : mixed) {
+                            auto* leaf = labels->touchLeaf(blocks.blockBox(sorted[i]).min());
+                            const uint8_t* v = lf.take(512, "voxel labels");
+                            bool any = false;
+                            for (openvdb::Index j = 0; j < 512; ++j) {
+                                if (v[j] > count) r.fail("voxel label " + std::to_string(int(v[j])) +
+                                                         " exceeds the material count");
+                                if (v[j]) leaf->setValueOn(j, v[j]);
+                                else leaf->setValueOff(j, 0);
+                                any = any || v[j];
+                            }
+                            if (!any) r.fail("an active block holds no labelled voxel");
+                        }
+                        if (lf.remaining() != 0) r.fail("material labels have trailing bytes");
+                        blocks.setLabelsForBlocks(std::move(labels), int(count));
+                    }
+                }
                 m->activeBlocks() = std::move(blocks);
             } else if (t == "ATTR") {
+                // A model of materials has an ATTR per part, an attribute's parts in a row.
+                if (version >= 4 && !haveMask) r.fail("ATTR section before MASK");
                 if (m->attributeCount() >= expectAttrs) r.fail("more attributes than HEAD declares");
                 FileLayout::Attribute* lay = nullptr;
+                FileLayout::Attribute partLay;
                 if (options.layout) {
                     options.layout->sections.back().attribute = int(m->attributeCount());
-                    options.layout->attributes.emplace_back();
-                    lay = &options.layout->attributes.back();
+                    if (pending.empty()) options.layout->attributes.emplace_back();
+                    lay = &partLay;
                 }
                 model::Attribute a = readAttribute(s, *m, version, options, lay);
-                if (m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
-                m->addAttribute(std::move(a));
+                if (options.layout) {
+                    FileLayout::Attribute& al = options.layout->attributes.back();
+                    al.structureBytes += partLay.structureBytes;
+                    al.valueBytes += partLay.valueBytes;
+                    if (pending.empty()) {
+                        al.coding = partLay.coding;
+                        al.quantisationStep = partLay.quantisationStep;
+                    }
+                }
+                if (pending.empty() && m->findAttribute(a.name()) >= 0) r.fail("duplicate attribute '" + a.name() + "'");
+                pending.push_back(std::move(a));
+                if (pending.size() == m->partCount()) {
+                    m->addAttribute(std::move(pending));
+                    pending.clear();
+                }
             } else if (t == "BERR") {
                 const uint32_t ai = s.u32("attribute index");
                 if (ai >= m->attributeCount()) r.fail("BERR names attribute " + std::to_string(ai) + ", which does not exist");
@@ -833,6 +913,9 @@ model::TSplineVolume deserializeModel(const uint8_t* data, size_t size, const st
         r.fail(e.what());
     }
     if (!haveMask) r.fail("missing MASK section");
+    if (!pending.empty())
+        r.fail("attribute '" + pending.front().name() + "' has " + std::to_string(pending.size()) + " of its " +
+               std::to_string(m->partCount()) + " parts");
     if (m->attributeCount() != expectAttrs)
         r.fail("HEAD declares " + std::to_string(expectAttrs) + " attributes, found " +
                std::to_string(m->attributeCount()));

@@ -4,9 +4,10 @@
 ///
 /// Layout (all little-endian):
 ///   magic      8 bytes  "\x89TSVDB\r\n"   (detects text-mode and truncation-at-start damage)
-///   version    u32      1, 2 or 3 (kFormatVersion); files with a newer version are refused
+///   version    u32      1, 2, 3 or 4 (kFormatVersion); files with a newer version are refused
 ///   sections   each: tag (4 ASCII bytes), payload length (u64), payload, CRC-32 (u32) of tag,
-///              length and payload. Order: HEAD, MASK, one ATTR per attribute, BERR*, META, END.
+///              length and payload. Order: HEAD, MASK, one ATTR per attribute (with materials
+///              one per part: an attribute's parts in material order), BERR*, META, END.
 ///              Unknown tags with a valid checksum are skipped (forward-compatible additions).
 /// A "frame" (version 2) is: raw size (varint), and when it is not 0, the zstd frame's size
 /// (varint) and the zstd frame of the raw bytes.
@@ -19,6 +20,11 @@
 ///       block list (varint: minus the previous partial block's index, the first counted
 ///       from -1) and its 512 voxel bits (8 x u64, OpenVDB's leaf mask order). The other
 ///       blocks are wholly active.
+///       Version 4 adds a frame of the material labels (empty without materials; then the
+///       voxel mask frame is empty, as the labels imply it): the material count K (varint),
+///       per block in block order its label (u8: 1 ... K, or 0 for a block of several labels
+///       or with unlabelled voxels), then per such block, in block order, its 512 voxel labels
+///       (u8, OpenVDB's leaf order, 0 where no material is).
 /// ATTR, version 1: name, type (u8), precision (u8), background (channels x f64), octree split
 ///       bits (bit count u64 + packed bytes, pre-order per root: the structure, not a box
 ///       list), anchor count (u64), control values (anchors x channels, f32 or f64), fit
@@ -37,8 +43,8 @@
 ///       bits, as byte planes in a frame).
 /// META: count (u32), then key/value string pairs. Strings are u32 length + UTF-8 bytes
 ///       (version 2: in a frame).
-/// Version 3 is version 2 with the voxel mask. Versions 2 and 3 are deterministic: the same
-/// bytes for any thread count.
+/// Version 3 is version 2 with the voxel mask, version 4 version 3 with the material labels.
+/// Versions 2 to 4 are deterministic: the same bytes for any thread count.
 ///
 /// Every size field is checked against the bytes that remain before anything is allocated,
 /// so a corrupt file raises FormatError and never allocates absurd memory.
@@ -54,7 +60,7 @@ namespace tsvdb {
 namespace io {
 
 /// The newest version this build writes and reads (it reads every older one).
-constexpr uint32_t kFormatVersion = 3;
+constexpr uint32_t kFormatVersion = 4;
 
 /// Format version of serialised data (after checking the magic number).
 /// @throw FormatError naming @a source if the data is not a .ts file.
@@ -62,9 +68,10 @@ uint32_t formatVersion(const uint8_t* data, size_t size, const std::string& sour
 
 /// How a model is written.
 struct WriteOptions {
-    /// Format version: 3 (the default), 2 (for readers of older builds; it cannot hold a
-    /// voxel mask) or 1 (nor quantised attributes).
-    uint32_t version = kFormatVersion;
+    /// Format version: 4, 3 (it cannot hold materials), 2 (nor a voxel mask) or 1 (nor
+    /// quantised attributes); 0, the default: the oldest of 3 and 4 that holds the model, so
+    /// that a model without materials stays readable by the builds that read version 3.
+    uint32_t version = 0;
     int zstdLevel = 19;
     bool threaded = true;
 };

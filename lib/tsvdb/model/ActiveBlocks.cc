@@ -47,6 +47,8 @@ void ActiveBlocks::setFromVoxels(const openvdb::MaskTree& voxels)
 
 void ActiveBlocks::setVoxelMask(openvdb::MaskTree::Ptr voxels)
 {
+    mLabels.reset();
+    mMaterials = 0;
     if (!voxels) {
         mVoxels.reset();
         return;
@@ -58,6 +60,59 @@ void ActiveBlocks::setVoxelMask(openvdb::MaskTree::Ptr voxels)
         throw ValueError("the voxel mask's blocks differ from the active blocks");
     openvdb::tools::prune(*voxels);
     mVoxels = voxels->leafCount() > 0 ? std::move(voxels) : nullptr;
+}
+
+void ActiveBlocks::installLabels(LabelTree::Ptr labels, int count)
+{
+    if (mLog2 != 3) throw ValueError("material labels need blocks of 8^3 voxels (VDB leaves)");
+    if (count < 1 || count > kMaxMaterials)
+        throw ValueError("material count " + std::to_string(count) + " is outside 1 ... " +
+                         std::to_string(kMaxMaterials));
+    for (auto it = labels->cbeginValueOn(); it; ++it)
+        if (*it == 0 || int(*it) > count)
+        {
+            const Coord c = it.getCoord();
+            throw ValueError("material label " + std::to_string(int(*it)) + " at [" + std::to_string(c[0]) + "," +
+                             std::to_string(c[1]) + "," + std::to_string(c[2]) + "] is outside 1 ... " +
+                             std::to_string(count));
+        }
+    // Inactive voxels and tiles read 0, so labelAt needs no activity test; uniform blocks
+    // become tiles.
+    for (auto it = labels->beginValueOff(); it; ++it) it.setValue(0);
+    labels->root().setBackground(0, true);
+    openvdb::tools::prune(*labels);
+    openvdb::MaskTree::Ptr v(new openvdb::MaskTree(*labels, false, openvdb::TopologyCopy()));
+    openvdb::tools::prune(*v);
+    mVoxels = v->leafCount() > 0 ? std::move(v) : nullptr;
+    mLabels = std::move(labels);
+    mMaterials = count;
+}
+
+void ActiveBlocks::setLabels(const LabelTree& labels, int count)
+{
+    openvdb::MaskTree mask(labels, false, openvdb::TopologyCopy());
+    setFromTopology(mask); // resets the voxel mask and the labels
+    installLabels(LabelTree::Ptr(new LabelTree(labels)), count);
+}
+
+void ActiveBlocks::setLabelsForBlocks(LabelTree::Ptr labels, int count)
+{
+    if (!labels) throw ValueError("no material labels");
+    ActiveBlocks check(mLog2);
+    check.setFromTopology(*labels);
+    if (!(check.sortedBlocks() == sortedBlocks()))
+        throw ValueError("the material labels' blocks differ from the active blocks");
+    installLabels(std::move(labels), count);
+}
+
+bool ActiveBlocks::sameLabels(const ActiveBlocks& o) const
+{
+    if (bool(mLabels) != bool(o.mLabels)) return false;
+    if (!mLabels) return true;
+    if (!mLabels->hasSameTopology(*o.mLabels)) return false;
+    for (auto it = mLabels->cbeginValueOn(); it; ++it)
+        if (o.mLabels->getValue(it.getCoord()) != *it) return false;
+    return true;
 }
 
 uint64_t ActiveBlocks::activeVoxelCount() const

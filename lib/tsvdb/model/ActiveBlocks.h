@@ -12,6 +12,15 @@
 /// the source does, and the fit is free there instead of having to reproduce a step to the
 /// background at every mask edge. The voxel mask is a voxel-level MaskTree in which full
 /// blocks are active tiles and only partial blocks are leaves (block size 8, a VDB leaf).
+///
+/// Optionally, in place of a plain voxel mask, it holds material labels: per voxel of the
+/// active blocks the material (1 ... materialCount()) whose part of each attribute holds the
+/// value there, 0 where no material does (the model is the background there, as outside a
+/// voxel mask). A model of materials fits every material on its own (FitOptions::materials):
+/// a step between two materials then costs no control points, where a single C2 spline needs
+/// 1-voxel cells on either side of it. The labels are a tree of bytes in which a block of one
+/// material is an active tile and only blocks of several materials (or partly unlabelled)
+/// are leaves; the voxel mask is then the labelled voxels.
 #pragma once
 
 #include <openvdb/openvdb.h>
@@ -22,6 +31,12 @@
 namespace tsvdb {
 namespace model {
 
+/// Per-voxel material labels (uint8: 0 none, 1 ... 255 a material).
+using LabelTree = openvdb::tree::Tree4<uint8_t, 5, 4, 3>::Type;
+
+/// The most materials a model holds (labels are bytes, 0 is "none").
+constexpr int kMaxMaterials = 255;
+
 class ActiveBlocks {
 public:
     using Coord = openvdb::Coord;
@@ -30,7 +45,8 @@ public:
     explicit ActiveBlocks(int log2BlockSize = 3);
     ActiveBlocks(const ActiveBlocks& o)
         : mLog2(o.mLog2), mTree(new openvdb::MaskTree(*o.mTree)),
-          mVoxels(o.mVoxels ? new openvdb::MaskTree(*o.mVoxels) : nullptr)
+          mVoxels(o.mVoxels ? new openvdb::MaskTree(*o.mVoxels) : nullptr),
+          mLabels(o.mLabels ? new LabelTree(*o.mLabels) : nullptr), mMaterials(o.mMaterials)
     {
     }
     ActiveBlocks(ActiveBlocks&&) = default;
@@ -40,6 +56,8 @@ public:
             mLog2 = o.mLog2;
             mTree.reset(new openvdb::MaskTree(*o.mTree));
             mVoxels.reset(o.mVoxels ? new openvdb::MaskTree(*o.mVoxels) : nullptr);
+            mLabels.reset(o.mLabels ? new LabelTree(*o.mLabels) : nullptr);
+            mMaterials = o.mMaterials;
         }
         return *this;
     }
@@ -61,12 +79,14 @@ public:
         return openvdb::CoordBBox(lo, lo.offsetBy(blockSize() - 1));
     }
 
-    /// Mark a block active (as a whole: this drops the voxel mask, which would no longer
-    /// cover every active block).
+    /// Mark a block active (as a whole: this drops the voxel mask and the labels, which
+    /// would no longer cover every active block).
     void setActive(const Coord& block)
     {
         mTree->setValueOn(block);
         mVoxels.reset();
+        mLabels.reset();
+        mMaterials = 0;
     }
     bool isActive(const Coord& block) const { return mTree->isValueOn(block); }
     /// Whether voxel @a ijk holds data: it lies in an active block and, with a voxel mask,
@@ -77,6 +97,28 @@ public:
     }
     /// Whether the voxel nearest to index-space point @a p holds data (isVoxelActive).
     bool isActiveAt(const openvdb::Vec3d& p) const { return isVoxelActive(openvdb::Coord::round(p)); }
+
+    /// @name Materials
+    /// @{
+    /// Set the blocks, the voxel mask and the material labels from @a labels: its active
+    /// voxels and tiles (each with a label in 1 ... @a count) are the voxels that hold data.
+    /// @throw ValueError for a block size other than 8, a count outside 1 ... kMaxMaterials,
+    /// or an active label of 0 or above @a count.
+    void setLabels(const LabelTree& labels, int count);
+    /// Install labels for the current blocks (as the file reader does): the voxel mask
+    /// becomes their active voxels. @throw ValueError as setLabels, or if a label lies outside
+    /// the active blocks or an active block holds none.
+    void setLabelsForBlocks(LabelTree::Ptr labels, int count);
+    /// Materials of the model; 0: no labels (one field per attribute).
+    int materialCount() const { return mMaterials; }
+    /// The labels (uniform blocks as active tiles, mixed ones as leaves); null without materials.
+    const LabelTree* labels() const { return mLabels.get(); }
+    /// The material (1 ... materialCount()) at voxel @a ijk; 0 where no material is (outside
+    /// the labelled voxels, and always without materials).
+    int labelAt(const Coord& ijk) const { return mLabels ? int(mLabels->getValue(ijk)) : 0; }
+    /// Blocks holding more than one label (the label tree's leaves); 0 without materials.
+    size_t mixedBlockCount() const { return mLabels ? size_t(mLabels->leafCount()) : 0; }
+    /// @}
 
     /// Set the blocks, and the voxel mask, from the active voxels and tiles of @a voxels.
     /// The voxel mask is kept only where some active block is partly inactive.
@@ -113,18 +155,27 @@ public:
     {
         return mLog2 == o.mLog2 && sortedBlocks() == o.sortedBlocks() && bool(mVoxels) == bool(o.mVoxels) &&
                (!mVoxels || (mVoxels->hasSameTopology(*o.mVoxels) &&
-                             mVoxels->activeVoxelCount() == o.mVoxels->activeVoxelCount()));
+                             mVoxels->activeVoxelCount() == o.mVoxels->activeVoxelCount())) &&
+               mMaterials == o.mMaterials && sameLabels(o);
     }
 
 private:
+    bool sameLabels(const ActiveBlocks& o) const;
+    /// Check @a labels against @a count and install them with the voxel mask they imply.
+    void installLabels(LabelTree::Ptr labels, int count);
+
     int mLog2;
     openvdb::MaskTree::Ptr mTree;   // never null
     openvdb::MaskTree::Ptr mVoxels; // null: every voxel of an active block holds data
+    std::shared_ptr<LabelTree> mLabels; // null: no materials
+    int mMaterials = 0;
 };
 
 template <typename TreeT> void ActiveBlocks::setFromTopology(const TreeT& tree)
 {
     mVoxels.reset();
+    mLabels.reset();
+    mMaterials = 0;
     for (auto it = tree.cbeginLeaf(); it; ++it)
         if (!it->isEmpty()) {
             // A leaf may be larger than a block only if log2 < 3; iterate its active voxels then.

@@ -61,19 +61,76 @@ bool TSplineVolume::isActiveAt(const Vec3d& p) const
 
 size_t TSplineVolume::addAttribute(Attribute attr)
 {
-    const lattice::TLattice& lat = attr.lattice();
-    if (lat.origin() != mOrigin || lat.rootSize() != mRootSize || lat.rootCounts() != mRootCounts)
-        throw ValueError("attribute '" + attr.name() + "': lattice domain differs from the model's");
-    if (findAttribute(attr.name()) >= 0)
-        throw ValueError("attribute '" + attr.name() + "' already exists");
-    mAttributes.push_back(std::move(attr));
+    if (mBlocks.materialCount() > 0)
+        throw ValueError("attribute '" + attr.name() + "': the model has " + std::to_string(mBlocks.materialCount()) +
+                         " materials, so an attribute needs a part per material");
+    std::vector<Attribute> parts;
+    parts.push_back(std::move(attr));
+    return addAttribute(std::move(parts));
+}
+
+size_t TSplineVolume::addAttribute(std::vector<Attribute> parts)
+{
+    if (parts.empty()) throw ValueError("an attribute needs at least one part");
+    const Attribute& first = parts.front();
+    if (parts.size() != partCount())
+        throw ValueError("attribute '" + first.name() + "' has " + std::to_string(parts.size()) + " parts; the model has " +
+                         std::to_string(mBlocks.materialCount()) + " materials");
+    for (const Attribute& a : parts) {
+        const lattice::TLattice& lat = a.lattice();
+        if (lat.origin() != mOrigin || lat.rootSize() != mRootSize || lat.rootCounts() != mRootCounts)
+            throw ValueError("attribute '" + first.name() + "': lattice domain differs from the model's");
+        if (a.name() != first.name() || a.type() != first.type() || a.background() != first.background() ||
+            a.precision() != first.precision())
+            throw ValueError("attribute '" + first.name() + "': its parts differ in name, type, background or precision");
+    }
+    if (findAttribute(first.name()) >= 0)
+        throw ValueError("attribute '" + first.name() + "' already exists");
+    mAttributes.push_back(std::move(parts));
     return mAttributes.size() - 1;
+}
+
+FitStats TSplineVolume::fitStats(size_t i) const
+{
+    const std::vector<Attribute>& parts = mAttributes.at(i);
+    if (parts.size() == 1) return parts.front().fitStats();
+    FitStats s;
+    double meanSum = 0.0, sqSum = 0.0;
+    s.toleranceReached = true;
+    for (const Attribute& a : parts) {
+        const FitStats& p = a.fitStats();
+        if (!p.valid) return FitStats();
+        if (!s.valid) {
+            s = p;
+            s.sampleCount = 0;
+            s.controlPoints = 0;
+            s.maxError = s.meanError = s.rmse = s.seconds = 0.0;
+            s.iterations.clear();
+            s.valid = true;
+            s.toleranceReached = true;
+        }
+        s.valueMin = std::min(s.valueMin, p.valueMin);
+        s.valueMax = std::max(s.valueMax, p.valueMax);
+        s.sampleCount += p.sampleCount;
+        s.controlPoints += p.controlPoints;
+        s.maxError = std::max(s.maxError, p.maxError);
+        meanSum += p.meanError * double(p.sampleCount);
+        sqSum += p.rmse * p.rmse * double(p.sampleCount);
+        s.toleranceReached = s.toleranceReached && p.toleranceReached;
+        s.seconds += p.seconds;
+        if (p.iterations.size() > s.iterations.size()) s.iterations = p.iterations; // the most rounds a part took
+    }
+    if (s.sampleCount) {
+        s.meanError = meanSum / double(s.sampleCount);
+        s.rmse = std::sqrt(sqSum / double(s.sampleCount));
+    }
+    return s;
 }
 
 int64_t TSplineVolume::findAttribute(const std::string& name) const
 {
     for (size_t i = 0; i < mAttributes.size(); ++i)
-        if (mAttributes[i].name() == name) return int64_t(i);
+        if (mAttributes[i].front().name() == name) return int64_t(i);
     return -1;
 }
 
@@ -82,7 +139,7 @@ size_t TSplineVolume::attributeIndex(const std::string& name) const
     const int64_t i = findAttribute(name);
     if (i >= 0) return size_t(i);
     std::string have;
-    for (const Attribute& a : mAttributes) have += (have.empty() ? "" : ", ") + a.name();
+    for (const auto& a : mAttributes) have += (have.empty() ? "" : ", ") + a.front().name();
     throw LookupError("no attribute '" + name + "' (the model has: " + (have.empty() ? "none" : have) + ")");
 }
 
@@ -111,7 +168,7 @@ void TSplineVolume::fillBackground(const Attribute& a, EvalResult& out) const
 
 bool TSplineVolume::evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResult& out, bool masked) const
 {
-    const Attribute& a = mAttributes[attr];
+    const Attribute& a = partAt(attr, ijk);
     if (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk)) {
         fillBackground(a, out);
         return false;
@@ -126,7 +183,7 @@ bool TSplineVolume::evalIndex(size_t attr, const Vec3d& ijk, int order, EvalResu
 bool TSplineVolume::evalWorld(size_t attr, const Vec3d& xyz, int order, EvalResult& out, bool masked) const
 {
     const bool inside = evalIndex(attr, worldToIndex(xyz), order, out, masked);
-    if (inside && order > 0) toWorld(mAttributes[attr].channels(), order, out);
+    if (inside && order > 0) toWorld(attribute(attr).channels(), order, out);
     return inside;
 }
 
@@ -159,7 +216,7 @@ constexpr size_t kBatch = 256; // points per stack buffer in the batched paths
 void TSplineVolume::evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int order, EvalResult* out,
                                    bool masked, bool threaded) const
 {
-    const int nc = mAttributes.at(attr).channels();
+    const int nc = attribute(attr).channels();
     util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
         Vec3d ijk[kBatch];
         for (size_t i = 0; i < m; ++i) ijk[i] = worldToIndex(xyz[first + i]);
@@ -172,13 +229,24 @@ void TSplineVolume::evalWorldBatch(size_t attr, const Vec3d* xyz, size_t n, int 
 void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int order, EvalResult* out,
                                    bool masked, bool threaded) const
 {
-    const Attribute& a = mAttributes.at(attr);
+    const Attribute& a = attribute(attr);
+    const bool parts = partCount() > 1;
     util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
         uint8_t inside[kBatch];
-        if (const BrickField* b = a.bricks())
+        if (parts) {
+            // Point by point, each through its material's part (a batch may cross interfaces).
+            for (size_t i = 0; i < m; ++i) {
+                const Attribute& p = partAt(attr, ijk[first + i]);
+                inside[i] = (p.bricks() ? p.bricks()->eval(ijk[first + i], order, out[first + i])
+                                        : p.field().eval(ijk[first + i], order, out[first + i]))
+                                ? 1
+                                : 0;
+            }
+        } else if (const BrickField* b = a.bricks()) {
             for (size_t i = 0; i < m; ++i) inside[i] = b->eval(ijk[first + i], order, out[first + i]) ? 1 : 0;
-        else
+        } else {
             a.field().evalBatch(ijk + first, m, order, out + first, inside);
+        }
         for (size_t i = 0; i < m; ++i)
             if (!inside[i] || (masked && !mBlocks.empty() && !mBlocks.isActiveAt(ijk[first + i])))
                 fillBackground(a, out[first + i]);
@@ -188,7 +256,7 @@ void TSplineVolume::evalIndexBatch(size_t attr, const Vec3d* ijk, size_t n, int 
 void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double* values, bool masked,
                                 bool threaded) const
 {
-    const int nc = mAttributes.at(attr).channels();
+    const int nc = attribute(attr).channels();
     util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
         EvalResult r[kBatch];
         evalIndexBatch(attr, ijk + first, m, 0, r, masked, false);
@@ -200,7 +268,7 @@ void TSplineVolume::valuesIndex(size_t attr, const Vec3d* ijk, size_t n, double*
 void TSplineVolume::gradientsIndex(size_t attr, const Vec3d* ijk, size_t n, double* values,
                                    double* gradients, bool masked, bool threaded) const
 {
-    const int nc = mAttributes.at(attr).channels();
+    const int nc = attribute(attr).channels();
     util::forChunks<kBatch>(n, threaded, [&](size_t first, size_t m) {
         EvalResult r[kBatch];
         evalIndexBatch(attr, ijk + first, m, 1, r, masked, false);

@@ -7,6 +7,11 @@
 /// is skipped on elements where the basis already sums to one. Outside the active blocks
 /// (masked evaluation) or outside the domain an attribute equals its background value, with
 /// zero derivatives.
+///
+/// A model of materials (ActiveBlocks::materialCount() > 0) holds, per attribute, one part
+/// per material: a T-spline of its own lattice fitted on that material's voxels. At a point
+/// the attribute is the part of the material labelled at its nearest voxel (as the voxel
+/// mask is tested), so a material interface is a step between voxels, as in the source.
 #pragma once
 
 #include <tsvdb/model/ActiveBlocks.h>
@@ -15,6 +20,7 @@
 #include <openvdb/math/Mat4.h>
 #include <openvdb/math/Transform.h>
 
+#include <algorithm>
 #include <string>
 #include <utility>
 #include <vector>
@@ -64,11 +70,34 @@ public:
     /// @name Attributes
     /// @{
     /// Add an attribute; its lattice must span this model's domain. Returns its index.
-    /// @throw ValueError on a domain mismatch or duplicate name.
+    /// @throw ValueError on a domain mismatch or duplicate name, or for a model of materials.
     size_t addAttribute(Attribute attr);
+    /// Add an attribute of a model of materials: @a parts holds material 1's part, then
+    /// material 2's, ... (materialCount() of them, one name, type, background and precision).
+    /// Without materials, one part (addAttribute). @throw ValueError as addAttribute, or on a
+    /// part count or a part that does not match.
+    size_t addAttribute(std::vector<Attribute> parts);
     size_t attributeCount() const { return mAttributes.size(); }
-    const Attribute& attribute(size_t i) const { return mAttributes.at(i); }
-    Attribute& attribute(size_t i) { return mAttributes.at(i); }
+    /// Attribute @a i: its field, or with materials its first part (name, type, background and
+    /// precision are those of every part; evaluate through the model, or part by part).
+    const Attribute& attribute(size_t i) const { return mAttributes.at(i).front(); }
+    Attribute& attribute(size_t i) { return mAttributes.at(i).front(); }
+    /// Parts per attribute: materialCount(), or 1 without materials.
+    size_t partCount() const { return size_t(std::max(1, mBlocks.materialCount())); }
+    /// Part @a k (material k + 1) of attribute @a i; part 0 is attribute(i).
+    const Attribute& part(size_t i, size_t k) const { return mAttributes.at(i).at(k); }
+    Attribute& part(size_t i, size_t k) { return mAttributes.at(i).at(k); }
+    /// The part of attribute @a i that holds its value at index point @a p (the material of
+    /// the nearest voxel; part 0 where none is labelled, or without materials).
+    const Attribute& partAt(size_t i, const Vec3d& p) const
+    {
+        const int l = mBlocks.labelAt(openvdb::Coord::round(p));
+        return mAttributes[i][l > 0 ? size_t(l - 1) : 0];
+    }
+    /// The fit statistics of attribute @a i over all its parts (its own without materials):
+    /// samples and control points summed, the largest max error, the mean errors weighted
+    /// by the samples.
+    FitStats fitStats(size_t i) const;
     /// @throw LookupError naming the attribute and the ones that exist.
     size_t attributeIndex(const std::string& name) const;
     /// -1 when absent.
@@ -123,7 +152,7 @@ private:
     openvdb::math::Mat3d mJacobian; ///< d(index)/d(world), for derivative chain rules
     ActiveBlocks mBlocks;
     uint64_t mActiveVoxels = 0;
-    std::vector<Attribute> mAttributes;
+    std::vector<std::vector<Attribute>> mAttributes; ///< per attribute its parts (one without materials)
     std::vector<std::pair<std::string, std::string>> mMeta;
 };
 

@@ -160,6 +160,22 @@ struct Renderer::Impl {
     const model::BrickField* scalarField = nullptr;
     const model::BrickField* colorField = nullptr;
     model::BrickField ownScalar, ownColor;
+    /// A model of materials: per material the parts' fields (scalarField and colorField are
+    /// material 1's); a sample evaluates the part of its nearest voxel's material.
+    std::vector<const model::BrickField*> scalarParts, colorParts;
+    std::vector<std::unique_ptr<model::BrickField>> ownParts;
+    const model::BrickField* scalarFieldAt(const Vec3d& p) const
+    {
+        if (scalarParts.empty()) return scalarField;
+        const int l = model.activeBlocks().labelAt(openvdb::Coord::round(p));
+        return scalarParts[l > 0 ? size_t(l - 1) : 0];
+    }
+    const model::BrickField* colorFieldAt(const Vec3d& p) const
+    {
+        if (colorParts.empty()) return colorField;
+        const int l = model.activeBlocks().labelAt(openvdb::Coord::round(p));
+        return colorParts[l > 0 ? size_t(l - 1) : 0];
+    }
     std::unique_ptr<BlockScene> scene;
     Box domainBox;
     std::unique_ptr<ShadowGrid> shadow;
@@ -189,7 +205,7 @@ struct Renderer::Impl {
         // With skipping, samples lie in visible boxes, inside active blocks (and, with a voxel
         // mask, they test it); without it, the background outside them, as the model's masked
         // evaluation gives.
-        if (!(((s.skip && !voxelMasked) || model.isActiveAt(p)) && scalarField->eval(p, order, r))) {
+        if (!(((s.skip && !voxelMasked) || model.isActiveAt(p)) && scalarFieldAt(p)->eval(p, order, r))) {
             r = EvalResult();
             r.value[0] = scalar->background()[0];
         }
@@ -198,7 +214,7 @@ struct Renderer::Impl {
     /// The colour at @a p (the background outside the active blocks when not skipping).
     bool colorAt(const Vec3d& p, EvalResult& col) const
     {
-        return ((s.skip && !voxelMasked) || model.isActiveAt(p)) && colorField->eval(p, 0, col);
+        return ((s.skip && !voxelMasked) || model.isActiveAt(p)) && colorFieldAt(p)->eval(p, 0, col);
     }
 
     /// Boundary field from the scalar value (and its derivative with respect to the value).
@@ -295,7 +311,7 @@ struct Renderer::Impl {
             // A sample whose cell bounds the scalar below the threshold is outside the medium,
             // whatever its value: it is not evaluated unless a crossing needs its value.
             bool below = false;
-            if ((voxelMasked && !model.isActiveAt(p)) || !scalarField->evalBelow(p, valueThreshold, r, below)) {
+            if ((voxelMasked && !model.isActiveAt(p)) || !scalarFieldAt(p)->evalBelow(p, valueThreshold, r, below)) {
                 r = EvalResult(); // a masked voxel, or outside the field: the background
                 r.value[0] = scalar->background()[0];
             }
@@ -569,6 +585,17 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     };
     im.scalarField = bricksOf(*im.scalar, im.ownScalar);
     if (im.color) im.colorField = bricksOf(*im.color, im.ownColor);
+    if (model.partCount() > 1) {
+        auto partsOf = [&](size_t attr, const model::BrickField* first, std::vector<const model::BrickField*>& out) {
+            out.push_back(first);
+            for (size_t k = 1; k < model.partCount(); ++k) {
+                im.ownParts.push_back(std::make_unique<model::BrickField>());
+                out.push_back(bricksOf(model.part(attr, k), *im.ownParts.back()));
+            }
+        };
+        partsOf(size_t(mChoice.scalar), im.scalarField, im.scalarParts);
+        if (im.color) partsOf(size_t(mChoice.color), im.colorField, im.colorParts);
+    }
     im.ext = settings.scatter + settings.absorb;
     for (int c = 0; c < 3; ++c) im.albedo[c] = settings.lightColor[c] * settings.scatter[c] / im.ext[c];
 
@@ -608,7 +635,26 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                                vb.min()[2] - 0.5 + sub * (q / (per * per)));
                 const Vec3d hi = lo + Vec3d(sub);
                 double vmin = 0, vmax = 0;
-                if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax, boundsMode)) continue;
+                if (im.scalarParts.empty()) {
+                    if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax, boundsMode)) continue;
+                } else {
+                    // A model of materials: the bounds of the parts of the materials in the block.
+                    const model::LabelTree& labels = *ab.labels();
+                    bool any = false;
+                    std::vector<uint8_t> present(im.scalarParts.size() + 1, 0);
+                    if (const auto* leaf = labels.probeConstLeaf(vb.min()))
+                        for (auto it = leaf->cbeginValueOn(); it; ++it) present[*it] = 1;
+                    else
+                        present[labels.getValue(vb.min())] = 1;
+                    for (size_t k = 0; k < im.scalarParts.size(); ++k) {
+                        double a = 0, z = 0;
+                        if (!present[k + 1] || !im.scalarParts[k]->valueBounds(lo, hi, &a, &z, boundsMode)) continue;
+                        vmin = any ? std::min(vmin, a) : a;
+                        vmax = any ? std::max(vmax, z) : z;
+                        any = true;
+                    }
+                    if (!any) continue;
+                }
                 const double omax = mChoice.shading == Shading::Transfer  ? settings.transfer.maxOpacity(vmin, vmax)
                                      : mChoice.shading == Shading::Surface ? (im.surfSign > 0 ? vmax - im.iso : im.iso - vmin)
                                                                            : vmax;
@@ -703,11 +749,12 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
         ss.spacing = settings.shadowGrid;
         ss.cutoff = settings.cutoff;
         ss.lazy = true; // columns from the light down to the visible samples only
-        const model::BrickField* field = im.scalarField;
+        const Impl* imp = &im;
         const double bg = im.scalar->background()[0];
-        auto density = [&model, field, bg](const Vec3d* p, size_t n, double* out) {
+        auto density = [&model, imp, bg](const Vec3d* p, size_t n, double* out) {
             EvalResult r;
-            for (size_t i = 0; i < n; ++i) out[i] = model.isActiveAt(p[i]) && field->eval(p[i], 0, r) ? r.value[0] : bg;
+            for (size_t i = 0; i < n; ++i)
+                out[i] = model.isActiveAt(p[i]) && imp->scalarFieldAt(p[i])->eval(p[i], 0, r) ? r.value[0] : bg;
         };
         im.shadow.reset(new ShadowGrid(bounds, ss, density, threaded));
         im.shadowPoints = im.shadow->pointCount();
@@ -717,7 +764,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     if (settings.sampling == Sampling::Adaptive) {
         std::vector<const Attribute*> errAttrs{im.scalar};
         if (im.color) errAttrs.insert(errAttrs.begin(), im.color); // thesis: the colour error
-        const model::FitStats& fs = errAttrs.front()->fitStats();
+        const model::FitStats fs = model.fitStats(size_t(mChoice.color >= 0 ? mChoice.color : mChoice.scalar));
         mD1 = settings.d1 >= 0 ? settings.d1 : (fs.valid ? fs.meanError : 0.0);
         mD2 = settings.d2 >= 0 ? settings.d2 : (fs.valid ? 0.5 * (fs.meanError + fs.maxError) : 0.0);
         if (mD2 < mD1) mD2 = mD1;
@@ -857,8 +904,13 @@ Image Renderer::render(const Camera& cam, RenderStats* stats, bool threaded) con
         stats->shadowGridPoints = im.shadowPoints;
         stats->shadowGridEvaluated = im.shadow ? im.shadow->evaluatedPointCount() : 0;
         stats->setupSeconds = im.setupSeconds;
-        const std::pair<const model::BrickField*, const Attribute*> fields[2] = {{im.scalarField, im.scalar},
-                                                                                 {im.colorField, im.color}};
+        std::vector<std::pair<const model::BrickField*, const Attribute*>> fields;
+        if (im.scalarParts.empty()) {
+            fields = {{im.scalarField, im.scalar}, {im.colorField, im.color}};
+        } else {
+            for (const auto* f : im.scalarParts) fields.emplace_back(f, im.scalar);
+            for (const auto* f : im.colorParts) fields.emplace_back(f, im.color);
+        }
         for (const auto& fa : fields)
             if (fa.first) { // two attributes: the scalar and the colour are distinct
                 const model::BrickField* f = fa.first;
