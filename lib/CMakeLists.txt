@@ -30,6 +30,7 @@ add_library(tsvdb
   tsvdb/fit/Quantise.cc
   tsvdb/fit/IncompleteCholesky.cc
   tsvdb/fit/Kernels.cc
+  tsvdb/fit/Materials.cc
   tsvdb/sample/ProceduralVolume.cc
   tsvdb/sample/ProceduralCloud.cc
   tsvdb/classify/RegionGrowing.cc

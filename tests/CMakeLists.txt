@@ -19,6 +19,7 @@ add_executable(tsvdb_unit
   unit/TestRegionGrowing.cc
   unit/TestParse.cc
   unit/TestApi.cc
+  unit/TestMaterials.cc
 )
 target_link_libraries(tsvdb_unit PRIVATE tsvdb::tsvdb GTest::gtest GTest::gtest_main ZLIB::ZLIB zstd::libzstd_shared)
 gtest_discover_tests(tsvdb_unit DISCOVERY_TIMEOUT 60)

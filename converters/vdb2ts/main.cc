@@ -51,6 +51,8 @@ struct Options {
     int64_t solveBlock = int64_t(fit::FitOptions().solveBlockSize);
     bool verbose = false, progress = false, skipNonFinite = false;
     std::string voxelMask = "auto"; ///< --voxel-mask: auto, on, off
+    std::string materials = "auto"; ///< --materials: auto, on, off
+    double materialJump = 0.1;      ///< --material-jump
     std::string concurrent = "auto"; ///< --concurrent-attributes: auto, on, off
     std::string maxMemory;           ///< --max-memory as given (empty: what is available)
 
@@ -66,6 +68,7 @@ struct Options {
         if (!(fit.fitShare > 0.0 && fit.fitShare <= 1.0)) return "--fit-share must be in (0, 1]";
         if (threads < 0) return "--threads must be >= 0";
         if (solveBlock < 0) return "--solve-block must be >= 0";
+        if (!(materialJump > 0.0 && materialJump <= 1.0)) return "--material-jump must be in (0, 1]";
         return {};
     }
     void print(std::ostream& o) const
@@ -74,6 +77,7 @@ struct Options {
           << ", max-iterations " << fit.maxIterations << ", initial-cell " << fit.initialCell << ", min-cell "
           << fit.minCell << ", threads " << (threads ? std::to_string(threads) : std::string("all"))
           << ", skip-nonfinite " << (skipNonFinite ? "yes" : "no") << ", voxel mask " << voxelMask
+          << ", materials " << materials << " (jump " << materialJump << " of the range)"
           << ", solver tolerance " << fit.solverTolerance
           << " of the tolerance, local refinement " << (fit.localRefinement ? "yes" : "no") << ", band widening "
           << (fit.localRefinement && fit.widenFinestBands ? "yes" : "no") << ", unsampled control points "
@@ -94,9 +98,11 @@ double peakMemoryMB() { return double(util::peakResidentBytes()) / (1024.0 * 102
 
 /// |model - data| (max over channels) at every sample of @a src, and the mask of voxels above
 /// 1% of range.
-void errorGrids(const model::Attribute& a, const fit::SampleSource& src, double range,
-                const openvdb::math::Transform::Ptr& xform, openvdb::GridPtrVec& out)
+void errorGrids(const model::TSplineVolume& m, size_t attr, const fit::SampleSource& src, double range,
+                openvdb::GridPtrVec& out)
 {
+    const model::Attribute& a = m.attribute(attr);
+    const openvdb::math::Transform::Ptr xform = m.transform();
     openvdb::FloatGrid::Ptr err = openvdb::FloatGrid::create(0.0f);
     openvdb::BoolGrid::Ptr mask = openvdb::BoolGrid::create(false);
     err->setName(a.name() + "_error");
@@ -118,8 +124,7 @@ void errorGrids(const model::Attribute& a, const fit::SampleSource& src, double 
                 q.insert(q.end(), v, v + ch);
             }
         std::vector<model::EvalResult> r(pts.size());
-        std::vector<uint8_t> inside(pts.size());
-        a.field().evalBatch(pts.data(), pts.size(), 0, r.data(), inside.data());
+        m.evalIndexBatch(attr, pts.data(), pts.size(), 0, r.data(), /*masked=*/true, /*threaded=*/false);
         for (size_t i = 0; i < pts.size(); ++i) {
             double e = 0.0;
             for (int c = 0; c < ch; ++c) e = std::max(e, std::abs(r[i].value[c] - q[i * size_t(ch) + size_t(c)]));
@@ -201,6 +206,16 @@ int main(int argc, char** argv)
                    "background (off); auto: on where the active region ends in a step (a crop, a hard mask)")
         ->check(CLI::IsMember({"auto", "on", "off"}))
         ->capture_default_str();
+    app.add_option("--materials", o.materials,
+                   "split the volume into materials (connected regions without a step of --material-jump between "
+                   "neighbours in any grid) and fit each on its own, so that the steps between them cost no control "
+                   "points (on); auto: where such regions hold nearly every voxel (a heterogeneous object of "
+                   "distinct materials, not a fog ramp or an MRI)")
+        ->check(CLI::IsMember({"auto", "on", "off"}))
+        ->capture_default_str();
+    app.add_option("--material-jump", o.materialJump,
+                   "a step between neighbouring voxels that separates materials, as a fraction of the value range")
+        ->capture_default_str();
     app.add_flag("--progress", o.progress, "report each iteration on stderr (default when stderr is a terminal)");
     app.add_flag("-v,--verbose", o.verbose, "print the effective settings and timings");
     app.set_version_flag("--version", std::string("vdb2ts ") + TSVDB_VERSION_STRING + " (library " +
@@ -248,6 +263,10 @@ int main(int argc, char** argv)
         fo.voxelMask = o.voxelMask == "on"    ? FitOptions::VoxelMask::On
                        : o.voxelMask == "off" ? FitOptions::VoxelMask::Off
                                               : FitOptions::VoxelMask::Auto;
+        fo.materials = o.materials == "on"    ? FitOptions::Materials::On
+                       : o.materials == "off" ? FitOptions::Materials::Off
+                                              : FitOptions::Materials::Auto;
+        fo.materialOptions.jump = o.materialJump;
         fo.concurrency = o.concurrent == "on"    ? FitOptions::Concurrency::Together
                          : o.concurrent == "off" ? FitOptions::Concurrency::OneAtATime
                                                  : FitOptions::Concurrency::Auto;
@@ -278,8 +297,7 @@ int main(int argc, char** argv)
                                                    finite;
                 if (o.skipNonFinite) finite = fit::skipNonFinite(*src);
                 const fit::SampleSource& s = finite ? *finite : *src;
-                errorGrids(m.attribute(i), s, fit::sampleStats(s, fit::gridBackground(*grids[i])).range(),
-                           m.transform(), errGrids);
+                errorGrids(m, i, s, fit::sampleStats(s, fit::gridBackground(*grids[i])).range(), errGrids);
             }
         const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
 
@@ -299,7 +317,7 @@ int main(int argc, char** argv)
             << std::setw(12) << "RMSE" << std::setw(7) << "iters" << std::setw(10) << "seconds" << "\n";
         bool allReached = true;
         for (size_t i = 0; i < m.attributeCount(); ++i) {
-            const auto& s = m.attribute(i).fitStats();
+            const auto s = m.fitStats(i);
             allReached = allReached && s.toleranceReached;
             tab << std::left << std::setw(20) << m.attribute(i).name() << std::right << std::setw(12) << s.sampleCount
                 << std::setw(16) << s.controlPoints << std::setw(10) << std::fixed << std::setprecision(4)
@@ -315,14 +333,23 @@ int main(int argc, char** argv)
             << " bits per active voxel\n";
         for (size_t i = 0; i < m.attributeCount(); ++i) {
             const auto& a = m.attribute(i);
-            const auto& s = a.fitStats();
-            if (a.quantisationStep() > 0.0)
-                tab << "  " << a.name() << ": control values quantised with step " << std::setprecision(4)
-                    << 100 * a.quantisationStep() / std::max(1e-300, s.valueMax - s.valueMin)
-                    << "% of the range; the errors above are the stored model's\n";
+            const auto s = m.fitStats(i);
+            // A model of materials quantises each part with a step of its own.
+            double lo = a.quantisationStep(), hi = lo;
+            for (size_t k = 1; k < m.partCount(); ++k) {
+                lo = std::min(lo, m.part(i, k).quantisationStep());
+                hi = std::max(hi, m.part(i, k).quantisationStep());
+            }
+            const double pct = 100.0 / std::max(1e-300, s.valueMax - s.valueMin);
+            if (lo > 0.0) {
+                tab << "  " << a.name() << ": control values quantised with step " << std::setprecision(4) << lo * pct;
+                if (hi > lo) tab << "-" << hi * pct;
+                tab << "% of the range" << (m.partCount() > 1 ? " (one per material)" : "")
+                    << "; the errors above are the stored model's\n";
+            }
         }
         for (size_t i = 0; i < m.attributeCount(); ++i) {
-            const auto& s = m.attribute(i).fitStats();
+            const auto s = m.fitStats(i);
             if (!s.toleranceReached)
                 tab << "TOLERANCE NOT REACHED for '" << m.attribute(i).name() << "': max error "
                     << std::setprecision(4) << 100 * s.maxError << "% > " << 100 * s.tolerance
@@ -336,9 +363,10 @@ int main(int argc, char** argv)
                << jsonEscape(o.output) << "\",\n  \"tolerance_reached\": " << (allReached ? "true" : "false")
                << ",\n  \"seconds\": " << seconds << ",\n  \"peak_memory_mb\": " << peakMemoryMB()
                << ",\n  \"file_bytes\": " << size_t(fileBytes) << ",\n  \"active_voxels\": " << m.activeVoxelCount()
+               << ",\n  \"materials\": " << m.activeBlocks().materialCount()
                << ",\n  \"attributes\": [";
             for (size_t i = 0; i < m.attributeCount(); ++i) {
-                const auto& s = m.attribute(i).fitStats();
+                const auto s = m.fitStats(i);
                 js << (i ? "," : "") << "\n    {\"name\": \"" << jsonEscape(m.attribute(i).name()) << "\", \"type\": \""
                    << model::typeName(m.attribute(i).type()) << "\", \"samples\": " << s.sampleCount
                    << ", \"value_min\": " << s.valueMin << ", \"value_max\": " << s.valueMax

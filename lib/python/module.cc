@@ -46,7 +46,7 @@ struct PyFitSettings {
     double tolerance = 0.01, smoothing = -1.0;
     bool lossless = false, skipNonFinite = false;
     int maxIterations = 0, minCell = 0, threads = 0;
-    std::string voxelMask = "auto";
+    std::string voxelMask = "auto", materials = "auto";
     py::object progress;
 };
 
@@ -64,6 +64,10 @@ FitOptions fitOptions(const PyFitSettings& s, std::atomic<bool>& interrupted)
     else if (s.voxelMask == "on") o.voxelMask = FitOptions::VoxelMask::On;
     else if (s.voxelMask == "off") o.voxelMask = FitOptions::VoxelMask::Off;
     else throw ValueError("voxel_mask must be 'auto', 'on' or 'off', got '" + s.voxelMask + "'");
+    if (s.materials == "auto") o.materials = FitOptions::Materials::Auto;
+    else if (s.materials == "on") o.materials = FitOptions::Materials::On;
+    else if (s.materials == "off") o.materials = FitOptions::Materials::Off;
+    else throw ValueError("materials must be 'auto', 'on' or 'off', got '" + s.materials + "'");
     if (!s.progress.is_none()) {
         py::object cb = s.progress;
         o.progress = [cb](const std::string& grid, int it, const model::IterationStats& st) {
@@ -237,6 +241,7 @@ PYBIND11_MODULE(_core, mod)
         .def_readwrite("min_cell", &PyFitSettings::minCell)
         .def_readwrite("threads", &PyFitSettings::threads)
         .def_readwrite("voxel_mask", &PyFitSettings::voxelMask)
+        .def_readwrite("materials", &PyFitSettings::materials)
         .def_readwrite("progress", &PyFitSettings::progress);
 
     py::class_<PyModel>(mod, "Model")

@@ -76,28 +76,29 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     // the blocks move into the model below.
     const openvdb::MaskTree* const voxelMask = blocks.voxelMask();
 
+    // A grid's source, with the view that skips non-finite voxels when asked for.
+    auto wrap = [&options](std::unique_ptr<fit::SampleSource> src) {
+        if (!options.skipNonFinite) return src;
+        // The view refers to the source it filters: keep both.
+        std::unique_ptr<fit::SampleSource> view = fit::skipNonFinite(*src);
+        struct Owning : fit::SampleSource {
+            std::unique_ptr<fit::SampleSource> base, view;
+            int channels() const override { return view->channels(); }
+            std::unique_ptr<Cursor> cursor() const override { return view->cursor(); }
+            openvdb::CoordBBox bbox() const override { return view->bbox(); }
+            std::vector<openvdb::CoordBBox> regions() const override { return view->regions(); }
+            bool hasVoxelMask() const override { return view->hasVoxelMask(); }
+        };
+        auto o = std::make_unique<Owning>();
+        o->base = std::move(src);
+        o->view = std::move(view);
+        return std::unique_ptr<fit::SampleSource>(std::move(o));
+    };
     std::vector<std::unique_ptr<fit::SampleSource>> sources;
     openvdb::CoordBBox bbox;
     for (const auto& g : grids) {
-        std::unique_ptr<fit::SampleSource> src = fit::makeGridSource(g, voxelMask);
-        if (options.skipNonFinite) {
-            // The view refers to the source it filters: keep both.
-            std::unique_ptr<fit::SampleSource> view = fit::skipNonFinite(*src);
-            struct Owning : fit::SampleSource {
-                std::unique_ptr<fit::SampleSource> base, view;
-                int channels() const override { return view->channels(); }
-                std::unique_ptr<Cursor> cursor() const override { return view->cursor(); }
-                openvdb::CoordBBox bbox() const override { return view->bbox(); }
-                std::vector<openvdb::CoordBBox> regions() const override { return view->regions(); }
-                bool hasVoxelMask() const override { return view->hasVoxelMask(); }
-            };
-            auto o = std::make_unique<Owning>();
-            o->base = std::move(src);
-            o->view = std::move(view);
-            src = std::move(o);
-        }
-        bbox.expand(src->bbox());
-        sources.push_back(std::move(src));
+        sources.push_back(wrap(fit::makeGridSource(g, voxelMask)));
+        bbox.expand(sources.back()->bbox());
     }
     lattice::Coord origin, counts;
     model::domainFor(bbox, options.initialCell, origin, counts);
@@ -106,11 +107,59 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     m.activeBlocks() = std::move(blocks);
     m.setActiveVoxelCount(topology.activeVoxelCount());
 
+    // Materials: per material and grid, the grid restricted to the material's voxels and a
+    // source reading it through the material's mask; each part's tolerance is a fraction of
+    // its whole grid's range.
+    std::vector<double> ranges(grids.size(), 0.0);
+    std::vector<fit::SampleStats> wholeStats(grids.size());
+    std::vector<openvdb::MaskTree::Ptr> materialMasks;
+    std::vector<std::vector<openvdb::GridBase::Ptr>> materialGrids; // [grid][material]
+    std::vector<std::vector<std::unique_ptr<fit::SampleSource>>> materialSources;
+    if (options.materials != FitOptions::Materials::Off) {
+        const auto tm = std::chrono::steady_clock::now();
+        for (size_t i = 0; i < grids.size(); ++i) {
+            wholeStats[i] = fit::sampleStats(*sources[i], fit::gridBackground(*grids[i]));
+            ranges[i] = wholeStats[i].range();
+        }
+        fit::MaterialOptions mo = options.materialOptions;
+        mo.threaded = options.threaded;
+        if (options.materials == FitOptions::Materials::On) mo.minCoverage = mo.minInterfaceShare = 0.0;
+        fit::MaterialSplit split = fit::segmentMaterials(grids, ranges, topology.tree(), mo);
+        if (options.log) {
+            char line[320];
+            std::snprintf(line, sizeof(line),
+                          "materials: %zu regions, %zu of at least %llu voxels holding %.1f%% of the voxels, "
+                          "%.1f%% of the %llu faces between regions between two of those: %d materials (%.2f s)",
+                          split.regions, split.largeRegions, (unsigned long long)mo.minVoxels, 100.0 * split.coverage,
+                          split.regionFaces ? 100.0 * double(split.interfaceFaces) / double(split.regionFaces) : 0.0,
+                          (unsigned long long)split.regionFaces, split.count >= 2 ? split.count : 0,
+                          std::chrono::duration<double>(std::chrono::steady_clock::now() - tm).count());
+            options.log("", line);
+        }
+        if (split.count >= 2) {
+            sources.clear(); // they read the voxel mask that the labels replace
+            m.activeBlocks().setLabels(*split.labels, split.count);
+            materialGrids.resize(grids.size());
+            materialSources.resize(grids.size());
+            for (int k = 1; k <= split.count; ++k) materialMasks.push_back(fit::materialMask(*split.labels, k));
+            for (size_t i = 0; i < grids.size(); ++i)
+                for (int k = 0; k < split.count; ++k) {
+                    materialGrids[i].push_back(fit::restrictToMask(*grids[i], *materialMasks[size_t(k)]));
+                    materialSources[i].push_back(wrap(fit::makeGridSource(materialGrids[i].back(),
+                                                                          materialMasks[size_t(k)].get())));
+                }
+        }
+    }
+    const size_t parts = m.partCount();
+
     // At once or one at a time: each fit is deterministic for any thread count, so the model
     // is the same; only the wall time and the peak memory differ.
     uint64_t sampleVoxels = 0;
     for (const auto& src : sources)
         for (const auto& box : src->regions()) sampleVoxels += uint64_t(box.volume());
+    for (const auto& perGrid : materialSources)
+        for (const auto& src : perGrid)
+            for (const auto& box : src->regions()) sampleVoxels += uint64_t(box.volume());
     const bool together =
         grids.size() > 1 && (options.concurrency == FitOptions::Concurrency::Together ||
                              (options.concurrency == FitOptions::Concurrency::Auto &&
@@ -118,7 +167,7 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     if (options.log && grids.size() > 1)
         options.log("", std::to_string(grids.size()) + " grids, up to " + std::to_string(sampleVoxels) +
                             " samples in all: fitted " + (together ? "at the same time" : "one at a time"));
-    std::vector<std::optional<model::Attribute>> fitted(grids.size());
+    std::vector<std::vector<model::Attribute>> fitted(grids.size());
     // Fits at the same time: one that fails stops the others through their cancel callback.
     // No exception leaves a task: a task group that sees one cancels its context, and with
     // it the parallel loops inside the fits still running, which would then go on with
@@ -128,15 +177,31 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     auto fitOne = [&](size_t i) {
         const openvdb::GridBase& g = *grids[i];
         const std::string name = nameOf(g, i);
-        fit::FitOptions fo = options; // the attribute's options (the grid-level callbacks below)
-        fo.progress = nullptr;
-        fo.log = nullptr;
-        if (together)
-            fo.cancel = [&failed, &options] { return failed.load() || (options.cancel && options.cancel()); };
-        if (options.progress)
-            fo.progress = [&options, name](int it, const model::IterationStats& s) { options.progress(name, it, s); };
-        if (options.log) fo.log = [&options, name](const std::string& line) { options.log(name, line); };
-        fitted[i].emplace(fit::fitAttribute(name, *sources[i], fit::gridBackground(g), m, fo));
+        for (size_t k = 0; k < parts; ++k) {
+            // The part's label in the callbacks: the grid's name, and its material if any.
+            const std::string label =
+                parts > 1 ? name + " (material " + std::to_string(k + 1) + "/" + std::to_string(parts) + ")" : name;
+            fit::FitOptions fo = options; // the attribute's options (the grid-level callbacks below)
+            fo.progress = nullptr;
+            fo.log = nullptr;
+            if (together)
+                fo.cancel = [&failed, &options] { return failed.load() || (options.cancel && options.cancel()); };
+            if (options.progress)
+                fo.progress = [&options, label](int it, const model::IterationStats& s) { options.progress(label, it, s); };
+            if (options.log) fo.log = [&options, label](const std::string& line) { options.log(label, line); };
+            if (parts > 1) fo.valueRange = ranges[i];
+            const fit::SampleSource& src = parts > 1 ? *materialSources[i][k] : *sources[i];
+            fitted[i].push_back(fit::fitAttribute(name, src, fit::gridBackground(g), m, fo));
+            if (parts > 1) {
+                // The part's statistics over its own samples, against the whole grid's range.
+                model::FitStats st = fitted[i].back().fitStats();
+                st.valueMin = *std::min_element(wholeStats[i].vmin, wholeStats[i].vmin + src.channels());
+                st.valueMax = *std::max_element(wholeStats[i].vmax, wholeStats[i].vmax + src.channels());
+                fitted[i].back().setFitStats(st);
+                materialSources[i][k].reset(); // its grid and mask go with the model's fit
+                materialGrids[i][k].reset();
+            }
+        }
     };
     if (together) {
         tbb::task_group tg;
@@ -171,7 +236,19 @@ TSplineVolume fitGrids(const openvdb::GridCPtrVec& grids, const FitOptions& opti
     for (size_t i = 0; i < grids.size(); ++i) {
         const openvdb::GridBase& g = *grids[i];
         const std::string name = nameOf(g, i);
-        m.addAttribute(std::move(*fitted[i]));
+        if (parts > 1) {
+            // The renderer's adaptive sampling reads one mean error per block: the largest
+            // of the parts' (each is 0 where its material has no sample).
+            std::vector<float> be = fitted[i].front().blockErrors();
+            for (size_t k = 1; k < parts; ++k) {
+                const std::vector<float>& e = fitted[i][k].blockErrors();
+                if (e.size() != be.size()) continue;
+                for (size_t b = 0; b < be.size(); ++b) be[b] = std::max(be[b], e[b]);
+            }
+            for (size_t k = 1; k < parts; ++k) fitted[i][k].setBlockErrors({});
+            fitted[i].front().setBlockErrors(std::move(be));
+        }
+        m.addAttribute(std::move(fitted[i]));
         // What bake() and ts2vdb need to give the grid back as it came: value type and class.
         m.setMeta("grid." + name + ".value_type", g.valueType());
         m.setMeta("grid." + name + ".class", openvdb::GridBase::gridClassToString(g.getGridClass()));

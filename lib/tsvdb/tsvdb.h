@@ -27,6 +27,7 @@
 #include <tsvdb/ModelSampler.h>
 #include <tsvdb/Version.h>
 #include <tsvdb/fit/Fitter.h>
+#include <tsvdb/fit/Materials.h>
 #include <tsvdb/io/ModelInfo.h>
 #include <tsvdb/io/TsFile.h>
 #include <tsvdb/io/VdbBake.h>
@@ -69,6 +70,17 @@ struct FitOptions : fit::FitOptions {
     /// (a fog volume's rim), where the mask would only add its own bytes.
     enum class VoxelMask { Auto, On, Off };
     VoxelMask voxelMask = VoxelMask::Auto;
+    /// Whether the model splits the volume into materials (fit/Materials.h) and fits each
+    /// on its own, with its voxels as its voxel mask: the steps between materials then cost
+    /// no control points. The materials are the connected regions without a jump of
+    /// materialOptions.jump between neighbours in any grid. On: split wherever two or more
+    /// regions of materialOptions.minVoxels are found. Auto: only where such regions also
+    /// hold materialOptions.minCoverage of the voxels (a heterogeneous object of distinct
+    /// materials; not a fog volume's ramp or an MRI, whose data vary steeply all over).
+    /// A model of materials always has a voxel mask (its labelled voxels), whatever voxelMask says.
+    enum class Materials { Auto, On, Off };
+    Materials materials = Materials::Auto;
+    fit::MaterialOptions materialOptions;
     /// Called after each refinement round of each grid, with the grid's name (replaces
     /// fit::FitOptions::progress). Grids fitted at the same time call it from their threads.
     std::function<void(const std::string& grid, int iteration, const model::IterationStats&)> progress;

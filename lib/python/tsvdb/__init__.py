@@ -83,7 +83,7 @@ def _points(points):
 
 
 def _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress,
-              voxel_mask="auto"):
+              voxel_mask="auto", materials="auto"):
     s = _core.FitSettings()
     s.tolerance = float(tolerance)
     s.lossless = bool(lossless)
@@ -93,6 +93,7 @@ def _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_non
     s.skip_nonfinite = bool(skip_nonfinite)
     s.threads = int(threads)
     s.voxel_mask = str(voxel_mask)
+    s.materials = str(materials)
     s.progress = progress
     return s
 
@@ -103,7 +104,7 @@ def _is_openvdb_grid(obj):
 
 def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background=0.0, active_tolerance=0.0,
         tolerance=0.01, lossless=False, smoothing=None, max_iterations=None, min_cell=None, skip_nonfinite=False,
-        threads=0, progress=None, voxel_mask="auto"):
+        threads=0, progress=None, voxel_mask="auto", materials="auto"):
     """Fit a volume with an adaptive T-spline model, as vdb2ts does.
 
     data: a NumPy array (X, Y, Z) of float32/float64 values, or (X, Y, Z, 3) for a colour,
@@ -125,12 +126,17 @@ def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background
     --voxel-mask: "on" keeps the active voxels as a mask (the model is the background
     elsewhere, as the source is) and fits them only, "off" fits the inactive voxels of active
     8^3 blocks as samples at the background, "auto" (default) keeps the mask where the active
-    region ends in a step (a crop, a hard mask).
+    region ends in a step (a crop, a hard mask). materials: vdb2ts's --materials: "on" splits
+    the volume into materials (connected regions without a step of a tenth of the range
+    between neighbours) and fits each on its own, so that the steps between them cost no
+    control points; "off" fits one spline per attribute; "auto" (default) splits where such
+    regions hold nearly every voxel and meet along most of the steps (an object of distinct
+    materials, not a fog ramp or an MRI).
 
     Ctrl-C stops the fit (KeyboardInterrupt). Returns a Model.
     """
     s = _settings(tolerance, lossless, smoothing, max_iterations, min_cell, skip_nonfinite, threads, progress,
-                  voxel_mask)
+                  voxel_mask, materials)
     grids = data if isinstance(data, (list, tuple)) else [data]
     if grids and all(_is_openvdb_grid(g) for g in grids):
         # The grids travel through a .vdb file: their sparse topology, transform and metadata

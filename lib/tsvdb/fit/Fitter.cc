@@ -121,7 +121,8 @@ model::Attribute fitAttribute(const std::string& name, const SampleSource& src, 
                          std::to_string(ss.firstNonFinite[0]) + "," + std::to_string(ss.firstNonFinite[1]) + "," +
                          std::to_string(ss.firstNonFinite[2]) + "])");
     if (ss.count == 0) throw ValueError("grid '" + name + "' has no samples (no active voxels)");
-    const double range = ss.range();
+    if (!(opts.valueRange >= 0.0) || !std::isfinite(opts.valueRange)) throw ValueError("value range must be >= 0");
+    const double range = opts.valueRange > 0.0 ? opts.valueRange : ss.range();
 
     lattice::TLattice lat = domainModel.makeLattice();
     lat.refineUniform(opts.initialCell);

@@ -46,6 +46,9 @@ namespace fit {
 
 struct FitOptions {
     double tolerance = 0.01;    ///< target max error as a fraction of the value range
+    /// > 0: the value range that tolerance and the errors are fractions of, instead of the
+    /// samples' own (with the background); a material's fit takes its whole grid's.
+    double valueRange = 0.0;
     double smoothing = 1e-5;    ///< sigma (see file comment)
     int maxIterations = 8;      ///< fit + refine rounds
     int initialCell = 8;        ///< initial cell edge in voxels (power of two)
