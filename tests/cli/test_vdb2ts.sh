@@ -103,6 +103,23 @@ grep -q '"Cd"' c.json && grep -q '"opacity"' c.json || fail "tsinfo --json lacks
 cmp -s c.json d.json || fail "models differ between --threads 1 and 2 with the grids fitted at the same time"
 cmp -s d.json e.json || fail "models differ between grids fitted at the same time and one at a time"
 expect_error "$vdb2ts" "concurrent-attributes" vol.vdb bad.ts --concurrent-attributes maybe
+# Materials: auto splits the procedural object (a block holding a sphere and a slab) and fits
+# each material on its own; off fits one spline per attribute. Both stay within the tolerance.
+grep -q "materials: .* 4 materials" both.err || fail "-v should report the 4 materials of the procedural object"
+"$vdb2ts" vol.vdb mat_off.ts --tolerance 0.05 --max-iterations 3 --materials off --stats mat_off.json > /dev/null 2>&1
+"$vdb2ts" vol.vdb mat_on.ts --tolerance 0.05 --max-iterations 3 --stats mat_on.json > /dev/null 2>&1
+"$tsinfo" mat_on.ts | grep -q "materials        4" || fail "tsinfo does not show the materials"
+"$tsinfo" mat_off.ts | grep -q "materials  " && fail "--materials off made materials"
+/usr/bin/python3 - <<'PY'
+import json
+on, off = json.load(open("mat_on.json")), json.load(open("mat_off.json"))
+assert on["materials"] == 4 and off["materials"] == 0, (on["materials"], off["materials"])
+for a in on["attributes"] + off["attributes"]:
+    assert a["tolerance_reached"] and a["max_error_pct"] <= 5.0, a
+assert on["file_bytes"] < off["file_bytes"], (on["file_bytes"], off["file_bytes"])
+PY
+expect_error "$vdb2ts" "materials" vol.vdb bad.ts --materials sometimes
+expect_error "$vdb2ts" "--material-jump must be in (0, 1]" vol.vdb bad.ts --material-jump 0
 
 # --- bad input
 check_bad() { # expected-substring, args...

@@ -250,3 +250,24 @@ def test_voxel_mask_choices():
     assert np.all(auto.sample(outside, world=False) == 0.0)
     with pytest.raises(ValueError, match="voxel_mask"):
         tsvdb.fit(a, voxel_mask="sometimes")
+
+
+def test_materials_choices():
+    # Two smooth materials meeting in a step (a jump of half the range at x = 12): "auto" fits
+    # each on its own (vdb2ts --materials), with fewer control points than one spline, which
+    # needs fine cells along the step; both within the tolerance at every voxel.
+    a = np.zeros((24, 24, 24), np.float32)
+    x, y, z = np.mgrid[0:24, 0:24, 0:24].astype(np.float64)
+    a[...] = 0.2 + 0.05 * np.sin(0.3 * y) * np.cos(0.2 * z) + 0.002 * x
+    a[12:] += 0.5
+    split = tsvdb.fit(a, tolerance=0.01, threads=1)
+    one = tsvdb.fit(a, tolerance=0.01, threads=1, materials="off")
+    assert split.info()["materials"] == 2 and one.info()["materials"] == 0
+    cps = lambda m: m.info()["attributes"][0]["control_points"]
+    assert cps(split) < cps(one), (cps(split), cps(one))
+    ijk = np.argwhere(np.ones_like(a, bool))
+    rng = float(a.max())  # the background, 0, is the least value
+    for m in (split, one):
+        assert np.abs(m.sample(ijk, world=False) - a[tuple(ijk.T)]).max() <= 0.01 * rng
+    with pytest.raises(ValueError, match="materials"):
+        tsvdb.fit(a, materials="sometimes")

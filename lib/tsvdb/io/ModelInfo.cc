@@ -108,6 +108,8 @@ std::string modelInfoJson(const model::TSplineVolume& m, const ModelFileInfo* fi
     o << "],\n  \"voxel_size\": [" << num(vs[0]) << ", " << num(vs[1]) << ", " << num(vs[2])
       << "],\n  \"active_blocks\": " << m.activeBlocks().count() << ",\n  \"block_size\": "
       << m.activeBlocks().blockSize() << ",\n  \"partial_blocks\": " << m.activeBlocks().partialBlockCount()
+      << ",\n  \"materials\": " << m.activeBlocks().materialCount()
+      << ",\n  \"mixed_blocks\": " << m.activeBlocks().mixedBlockCount()
       << ",\n  \"active_voxels\": " << m.activeVoxelCount()
       << ",\n  \"bits_per_active_voxel\": " << bits(file ? file->bytes : 0) << ",\n  \"control_points\": " << count(lattices, totalCp)
       << ",\n  \"attributes\": [";
