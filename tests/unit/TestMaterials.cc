@@ -226,19 +226,22 @@ TEST(TestMaterials, TheFileHoldsTheLabelsAndTheParts)
     EXPECT_EQ(r.activeBlocks().materialCount(), 4);
     ASSERT_EQ(r.partCount(), m.partCount());
     EXPECT_EQ(io::serializeModel(r), bytes);
-    // The same values at the voxels and between them, interfaces included.
+    // The same values at the voxels and between them, interfaces included, to @a tol.
     std::mt19937_64 rng(5);
     std::uniform_real_distribution<double> u(4.0, 36.0);
-    for (int n = 0; n < 2000; ++n) {
-        const openvdb::Vec3d p(u(rng), u(rng), u(rng));
-        for (size_t a = 0; a < m.attributeCount(); ++a) {
-            model::EvalResult x, y;
-            m.evalIndex(a, p, 0, x);
-            r.evalIndex(a, p, 0, y);
-            // The same control values; the Bezier sums may round differently (float coefficients).
-            for (int c = 0; c < m.attribute(a).channels(); ++c) ASSERT_NEAR(x.value[c], y.value[c], 1e-6);
+    auto expectSameValues = [&](const TSplineVolume& other, double tol) {
+        for (int n = 0; n < 2000; ++n) {
+            const openvdb::Vec3d p(u(rng), u(rng), u(rng));
+            for (size_t a = 0; a < m.attributeCount(); ++a) {
+                model::EvalResult x, y;
+                m.evalIndex(a, p, 0, x);
+                other.evalIndex(a, p, 0, y);
+                for (int c = 0; c < m.attribute(a).channels(); ++c) ASSERT_NEAR(x.value[c], y.value[c], tol) << p;
+            }
         }
-    }
+    };
+    // The same control values; the Bezier sums may round differently (float coefficients).
+    expectSameValues(r, 1e-6);
     // A cut file is refused, not misread.
     for (size_t n = 0; n < bytes.size(); n += bytes.size() / 40 + 1)
         EXPECT_THROW(io::deserializeModel(bytes.data(), n, "cut.ts"), FormatError);
@@ -247,15 +250,7 @@ TEST(TestMaterials, TheFileHoldsTheLabelsAndTheParts)
     ro.extraction = model::Extraction::Bricks;
     ro.evaluationOnly = true;
     const TSplineVolume e = io::deserializeModel(bytes.data(), bytes.size(), "m.ts", ro);
-    for (int n = 0; n < 2000; ++n) {
-        const openvdb::Vec3d p(u(rng), u(rng), u(rng));
-        for (size_t a = 0; a < m.attributeCount(); ++a) {
-            model::EvalResult x, y;
-            m.evalIndex(a, p, 0, x);
-            e.evalIndex(a, p, 0, y);
-            for (int c = 0; c < m.attribute(a).channels(); ++c) ASSERT_NEAR(x.value[c], y.value[c], 1e-3);
-        }
-    }
+    expectSameValues(e, 1e-3);
 }
 
 TEST(TestMaterials, AModelOfMaterialsRendersTheSameForAnyThreadCount)

@@ -57,6 +57,20 @@ std::unique_ptr<ValueReader> readerFor(const openvdb::GridBase& g, double range)
                      " for a material split (supported: float, double, vec3s)");
 }
 
+/// Voxel ids (leaf index * 512 + offset in the leaf) of face neighbours, through the leaf
+/// indices stored at the leaves' origins.
+struct NeighbourIds {
+    explicit NeighbourIds(const openvdb::Int32Tree& leafIndex) : acc(leafIndex) {}
+    /// The id of voxel @a q, a face neighbour of voxel @a p of leaf @a li; kNone when no leaf
+    /// of the topology holds @a q.
+    uint32_t operator()(size_t li, const Coord& p, const Coord& q)
+    {
+        const int32_t lj = (q & ~7) == (p & ~7) ? int32_t(li) : acc.getValue(q & ~7);
+        return lj < 0 ? kNone : uint32_t(lj) * kLeafVoxels + MaskLeaf::coordToOffset(q);
+    }
+    openvdb::tree::ValueAccessor<const openvdb::Int32Tree> acc;
+};
+
 uint32_t findRoot(std::vector<uint32_t>& parent, uint32_t x)
 {
     while (parent[x] != x) {
@@ -140,7 +154,7 @@ MaterialSplit segmentMaterials(const openvdb::GridCPtrVec& grids, const std::vec
     std::vector<uint32_t> parent(nv);
     std::iota(parent.begin(), parent.end(), 0u);
     {
-        openvdb::tree::ValueAccessor<const openvdb::Int32Tree> lacc(leafIndex);
+        NeighbourIds neighbour(leafIndex);
         for (size_t li = 0; li < leaves.size(); ++li) {
             const MaskLeaf& leaf = *leaves[li];
             for (auto it = leaf.cbeginValueOn(); it; ++it) {
@@ -152,8 +166,7 @@ MaterialSplit segmentMaterials(const openvdb::GridCPtrVec& grids, const std::vec
                     if (!(bits & (1u << a))) continue;
                     Coord q = p;
                     ++q[a];
-                    const int32_t lj = (q[a] & 7) ? int32_t(li) : lacc.getValue(q & ~7);
-                    unite(parent, id, uint32_t(lj) * kLeafVoxels + MaskLeaf::coordToOffset(q));
+                    unite(parent, id, neighbour(li, p, q)); // joined: q is in the topology
                 }
             }
         }
@@ -193,7 +206,7 @@ MaterialSplit segmentMaterials(const openvdb::GridCPtrVec& grids, const std::vec
     out.coverage = total ? double(inLarge) / double(total) : 0.0;
     // The faces between regions, and of them those between two large ones (the material
     // interfaces a split removes from the fit).
-    openvdb::tree::ValueAccessor<const openvdb::Int32Tree> lacc(leafIndex);
+    NeighbourIds neighbour(leafIndex);
     {
         std::vector<uint8_t> isLarge(size.size(), 0);
         for (uint32_t r : large) isLarge[r] = 1;
@@ -204,9 +217,8 @@ MaterialSplit segmentMaterials(const openvdb::GridCPtrVec& grids, const std::vec
                 for (int a = 0; a < 3; ++a) {
                     Coord q = p;
                     ++q[a];
-                    const int32_t lj = (q[a] & 7) ? int32_t(li) : lacc.getValue(q & ~7);
-                    if (lj < 0) continue;
-                    const uint32_t rq = region[uint32_t(lj) * kLeafVoxels + MaskLeaf::coordToOffset(q)];
+                    const uint32_t qid = neighbour(li, p, q);
+                    const uint32_t rq = qid == kNone ? kNone : region[qid];
                     if (rq == kNone || rq == r) continue;
                     ++out.regionFaces;
                     if (isLarge[r] && isLarge[rq]) ++out.interfaceFaces;
@@ -240,10 +252,8 @@ MaterialSplit segmentMaterials(const openvdb::GridCPtrVec& grids, const std::vec
                     for (int s = -1; s <= 1; s += 2) {
                         Coord q = p;
                         q[a] += s;
-                        const int32_t lj = (q & ~7) == (p & ~7) ? int32_t(li) : lacc.getValue(q & ~7);
-                        if (lj < 0) continue;
-                        const uint32_t qid = uint32_t(lj) * kLeafVoxels + MaskLeaf::coordToOffset(q);
-                        if (region[qid] == kNone) continue; // not in the topology
+                        const uint32_t qid = neighbour(li, p, q);
+                        if (qid == kNone || region[qid] == kNone) continue; // not in the topology
                         const int mq = material[region[qid]];
                         if (material[r] == 0 && mq != 0) faces.emplace_back(r, mq);
                     }
