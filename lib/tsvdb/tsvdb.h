@@ -81,8 +81,9 @@ struct FitOptions : fit::FitOptions {
     enum class Materials { Auto, On, Off };
     Materials materials = Materials::Auto;
     fit::MaterialOptions materialOptions;
-    /// Called after each refinement round of each grid, with the grid's name (replaces
-    /// fit::FitOptions::progress). Grids fitted at the same time call it from their threads.
+    /// Called after each refinement round of each grid, with the grid's name, in a model of
+    /// materials with its part's too ("Cd (material 2/4)") (replaces fit::FitOptions::progress).
+    /// Grids fitted at the same time call it from their threads.
     std::function<void(const std::string& grid, int iteration, const model::IterationStats&)> progress;
     /// Timing detail per phase, with the grid's name (replaces fit::FitOptions::log).
     std::function<void(const std::string& grid, const std::string& line)> log;

@@ -122,7 +122,8 @@ def fit(data, voxel_size=1.0, origin=(0.0, 0.0, 0.0), name="density", background
     within the same tolerance). smoothing, max_iterations, min_cell: vdb2ts's --smoothing,
     --max-iterations, --min-cell (None: its defaults). skip_nonfinite: NaN/Inf voxels are not
     samples (default: an error). threads: 0 for every core. progress: called as
-    progress(attribute_name, stats_dict) after each refinement round. voxel_mask: vdb2ts's
+    progress(attribute_name, stats_dict) after each refinement round (in a model of
+    materials the name holds the part too: "Cd (material 2/4)"). voxel_mask: vdb2ts's
     --voxel-mask: "on" keeps the active voxels as a mask (the model is the background
     elsewhere, as the source is) and fits them only, "off" fits the inactive voxels of active
     8^3 blocks as samples at the background, "auto" (default) keeps the mask where the active

@@ -187,6 +187,23 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
 {
     const int ch = src.channels();
     size_t splits = 0;
+    // The 8^3 blocks that may hold samples (the source's regions): a cell that meets none
+    // holds no sample and is not split, so its window (up to 25^3 reads at h = 8) is not
+    // read. That matters for a material's fit, whose domain is the whole model's.
+    openvdb::MaskTree sampled(false);
+    for (const openvdb::CoordBBox& box : src.regions())
+        sampled.sparseFill(openvdb::CoordBBox(Coord(box.min()[0] >> 3, box.min()[1] >> 3, box.min()[2] >> 3),
+                                              Coord(box.max()[0] >> 3, box.max()[1] >> 3, box.max()[2] >> 3)),
+                           true, true);
+    // The cell's samples are those of its closed box [lo, lo + h] (windowResidual).
+    auto mayHoldSamples = [&sampled](const Coord& lo, int h) {
+        const openvdb::CoordBBox blocks(Coord(lo[0] >> 3, lo[1] >> 3, lo[2] >> 3),
+                                        Coord((lo[0] + h) >> 3, (lo[1] + h) >> 3, (lo[2] + h) >> 3));
+        openvdb::tree::ValueAccessor<const openvdb::MaskTree> acc(sampled);
+        for (auto c = blocks.begin(); c; ++c)
+            if (acc.isValueOn(*c)) return true;
+        return false;
+    };
     int h = 0;
     for (const auto& nd : lat.nodes())
         if (nd.isLeaf()) h = std::max(h, nd.size);
@@ -200,9 +217,11 @@ size_t refineByLocalFit(TLattice& lat, const SampleSource& src, const std::vecto
         forRange(cand.size(), threaded, 8, [&](size_t b, size_t e) {
             auto cur = src.cursor();
             WindowScratch ws;
-            for (size_t i = b; i < e; ++i)
-                split[i] = windowResidual(op, lat.nodes()[size_t(cand[i])].origin, *cur, ch, background,
-                                          src.hasVoxelMask(), ws) > absTolerance;
+            for (size_t i = b; i < e; ++i) {
+                const Coord& lo = lat.nodes()[size_t(cand[i])].origin;
+                split[i] = mayHoldSamples(lo, h) &&
+                           windowResidual(op, lo, *cur, ch, background, src.hasVoxelMask(), ws) > absTolerance;
+            }
         });
         for (size_t i = 0; i < cand.size(); ++i)
             if (split[i]) {
