@@ -162,7 +162,7 @@ class Bench:
             cases = [("procedural", 20), ("procedural", 32), ("procedural", 64), ("fog sphere", 64)]
         else:
             cases = [("procedural", 20), ("procedural", 32), ("procedural", 64), ("procedural", 128),
-                     ("fog sphere", 128), ("MRI (MNI T1 crop)", 128), ("fog sphere", 256)]
+                     ("procedural", 256), ("fog sphere", 128), ("MRI (MNI T1 crop)", 128), ("fog sphere", 256)]
         rows, self.fits = [], {}
         for kind, n in cases:
             try:
