@@ -628,8 +628,17 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
     const model::BrickField::Bounds boundsMode =
         sub == bs ? model::BrickField::Bounds::Cheap : model::BrickField::Bounds::Coefficients;
     util::forRange(blocks.size(), threaded, 16, [&](size_t b, size_t e) {
+        std::vector<uint8_t> present(im.scalarParts.size() + 1, 0); // a model of materials: labels in the block
         for (size_t i = b; i < e; ++i) {
             const openvdb::CoordBBox vb = ab.blockBox(blocks[i]);
+            if (!im.scalarParts.empty()) {
+                const model::LabelTree& labels = *ab.labels();
+                std::fill(present.begin(), present.end(), 0);
+                if (const auto* leaf = labels.probeConstLeaf(vb.min()))
+                    for (auto it = leaf->cbeginValueOn(); it; ++it) present[*it] = 1;
+                else
+                    present[labels.getValue(vb.min())] = 1;
+            }
             for (int q = 0; q < perBlock; ++q) {
                 const Vec3d lo(vb.min()[0] - 0.5 + sub * (q % per), vb.min()[1] - 0.5 + sub * ((q / per) % per),
                                vb.min()[2] - 0.5 + sub * (q / (per * per)));
@@ -639,13 +648,7 @@ Renderer::Renderer(const model::TSplineVolume& model, const RenderSettings& sett
                     if (!im.scalarField->valueBounds(lo, hi, &vmin, &vmax, boundsMode)) continue;
                 } else {
                     // A model of materials: the bounds of the parts of the materials in the block.
-                    const model::LabelTree& labels = *ab.labels();
                     bool any = false;
-                    std::vector<uint8_t> present(im.scalarParts.size() + 1, 0);
-                    if (const auto* leaf = labels.probeConstLeaf(vb.min()))
-                        for (auto it = leaf->cbeginValueOn(); it; ++it) present[*it] = 1;
-                    else
-                        present[labels.getValue(vb.min())] = 1;
                     for (size_t k = 0; k < im.scalarParts.size(); ++k) {
                         double a = 0, z = 0;
                         if (!present[k + 1] || !im.scalarParts[k]->valueBounds(lo, hi, &a, &z, boundsMode)) continue;
